@@ -1,0 +1,620 @@
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+use base64::Engine as _;
+use cleartrace_schemas::foxglove::{CompressedImage, FrameTransforms, Log, RawImage, SceneUpdate};
+use cleartrace_schemas::{
+    topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image, ImageFormat, Observation, Prompt,
+    StepAction, StepOutcome, StepRecord, StepSummary, Trajectory, VlmExchange,
+};
+use mcap::records::Record;
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+use serde::de::DeserializeOwned;
+
+use crate::error::{describe_mcap_error, io_err, RecordError, Result};
+
+/// Limits for reading untrusted files.
+#[derive(Debug, Clone)]
+pub struct ReadOptions {
+    /// Largest record (or decompressed chunk) accepted; a length field above
+    /// it is reported as corruption instead of being allocated.
+    pub record_length_limit: usize,
+    /// Check chunk CRCs.
+    pub validate_crcs: bool,
+}
+
+impl Default for ReadOptions {
+    fn default() -> Self {
+        ReadOptions { record_length_limit: 256 * 1024 * 1024, validate_crcs: true }
+    }
+}
+
+/// What reading a file found besides the episode itself.
+#[derive(Debug, Clone, Default)]
+pub struct ReadReport {
+    /// Why reading stopped before the end of the file (truncation, corruption).
+    pub damage: Option<String>,
+    /// Content problems: undecodable messages, wrong schemas, order, gaps.
+    pub problems: Vec<String>,
+    /// Messages read per topic.
+    pub topic_counts: BTreeMap<String, u64>,
+    /// Schema name and encoding of every channel, by topic.
+    pub channels: BTreeMap<String, (String, String, String)>,
+    pub chunks: u32,
+    pub messages: u64,
+    /// Attachments: name and bytes.
+    pub attachments: Vec<(String, Vec<u8>)>,
+    /// Metadata records: name and entries.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Steps of which some parts were read but not all, with the missing topics.
+    pub incomplete_steps: Vec<(u32, Vec<&'static str>)>,
+    pub saw_footer: bool,
+    pub file_bytes: u64,
+}
+
+/// A decoded episode: every complete planning step, in order.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub path: PathBuf,
+    pub header: EpisodeHeader,
+    pub steps: Vec<StepRecord>,
+    pub outcome: Option<EpisodeOutcome>,
+    pub report: ReadReport,
+}
+
+impl Episode {
+    /// Whether the file ended or broke before its end.
+    pub fn is_damaged(&self) -> bool {
+        self.report.damage.is_some()
+    }
+
+    /// The index `inspect` shows, rebuilt from the steps.
+    pub fn index(&self) -> EpisodeIndex {
+        EpisodeIndex {
+            header: self.header.clone(),
+            steps: self
+                .steps
+                .iter()
+                .map(|s| StepSummary {
+                    step: s.step(),
+                    action: s.action.action.as_ref().map(|a| a.display()).unwrap_or_else(|| "invalid".into()),
+                    success: s.outcome.feedback.success,
+                    error: s.outcome.feedback.error,
+                    t_end_ns: s.outcome.t_end_ns,
+                })
+                .collect(),
+            outcome: self.outcome.clone(),
+        }
+    }
+}
+
+#[derive(Default)]
+struct PartialStep {
+    observation: Option<Observation>,
+    image: Option<Vec<u8>>,
+    depth: Option<Vec<u8>>,
+    prompt: Option<Prompt>,
+    vlm: Option<VlmExchange>,
+    action: Option<StepAction>,
+    trajectory: Option<Trajectory>,
+    outcome: Option<StepOutcome>,
+}
+
+impl PartialStep {
+    fn missing(&self) -> Vec<&'static str> {
+        let mut m = Vec::new();
+        if self.observation.is_none() {
+            m.push(topics::OBSERVATION);
+        }
+        if self.image.is_none() {
+            m.push(topics::CAMERA_RGB);
+        }
+        if self.prompt.is_none() {
+            m.push(topics::PROMPT);
+        }
+        if self.vlm.is_none() {
+            m.push(topics::VLM);
+        }
+        if self.action.is_none() {
+            m.push(topics::ACTION);
+        }
+        if self.trajectory.is_none() {
+            m.push(topics::TRAJECTORY);
+        }
+        if self.outcome.is_none() {
+            m.push(topics::OUTCOME);
+        }
+        if let Some(obs) = &self.observation {
+            if obs.depth.is_some() && self.depth.is_none() {
+                m.push(topics::CAMERA_DEPTH);
+            }
+        }
+        m
+    }
+
+    fn into_record(self) -> Option<StepRecord> {
+        let observation = self.observation?;
+        let image = Image {
+            format: observation.image.format,
+            width: observation.image.width,
+            height: observation.image.height,
+            data: self.image?,
+        };
+        let depth = match (&observation.depth, self.depth) {
+            (Some(r), Some(data)) => Some(Image { format: ImageFormat::Depth32F, width: r.width, height: r.height, data }),
+            (None, _) => None,
+            (Some(_), None) => return None,
+        };
+        Some(StepRecord {
+            observation,
+            image,
+            depth,
+            prompt: self.prompt?,
+            vlm: self.vlm?,
+            action: self.action?,
+            trajectory: self.trajectory?,
+            outcome: self.outcome?,
+        })
+    }
+}
+
+struct Channel {
+    topic: String,
+    schema_name: String,
+    encoding: String,
+}
+
+struct Scan {
+    schemas: BTreeMap<u16, (String, String)>,
+    channels: BTreeMap<u16, Channel>,
+    header: Option<EpisodeHeader>,
+    header_error: Option<RecordError>,
+    outcome: Option<EpisodeOutcome>,
+    steps: BTreeMap<u32, PartialStep>,
+    current_step: u32,
+    last_log_time: BTreeMap<u16, u64>,
+    first_message_seen: bool,
+    report: ReadReport,
+    path: PathBuf,
+    limit: usize,
+    validate_crcs: bool,
+}
+
+const MAX_PROBLEMS: usize = 200;
+
+impl Scan {
+    fn problem(&mut self, p: String) {
+        if self.report.problems.len() < MAX_PROBLEMS {
+            self.report.problems.push(p);
+        } else if self.report.problems.len() == MAX_PROBLEMS {
+            self.report.problems.push("... further problems not listed".into());
+        }
+    }
+
+    fn decode<T: DeserializeOwned>(&mut self, topic: &str, seq: u32, data: &[u8]) -> Option<T> {
+        match serde_json::from_slice(data) {
+            Ok(v) => Some(v),
+            Err(e) => {
+                self.problem(format!("{topic} message {seq}: does not match its schema: {e}"));
+                None
+            }
+        }
+    }
+
+    fn record(&mut self, rec: Record<'_>) {
+        match rec {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(c) => {
+                let (schema_name, schema_encoding) = match self.schemas.get(&c.schema_id) {
+                    Some(s) => s.clone(),
+                    None if c.schema_id == 0 => (String::new(), String::new()),
+                    None => {
+                        self.problem(format!("channel {} references schema {}, which is not defined", c.topic, c.schema_id));
+                        (String::new(), String::new())
+                    }
+                };
+                self.report
+                    .channels
+                    .insert(c.topic.clone(), (schema_name.clone(), schema_encoding, c.message_encoding.clone()));
+                self.channels.insert(c.id, Channel { topic: c.topic, schema_name, encoding: c.message_encoding });
+            }
+            Record::Message { header, data } => self.message(header, &data),
+            Record::Chunk { header, data } => self.chunk(header, &data),
+            Record::Attachment { header, data, .. } => self.report.attachments.push((header.name, data.into_owned())),
+            Record::Metadata(m) => self.report.metadata.push((m.name, m.metadata)),
+            Record::Footer(_) => self.report.saw_footer = true,
+            _ => {}
+        }
+    }
+
+    /// Decompresses a chunk itself (bounded by the record limit, CRC checked)
+    /// so that one damaged chunk is skipped instead of ending the read.
+    fn chunk(&mut self, header: mcap::records::ChunkHeader, data: &[u8]) {
+        self.report.chunks += 1;
+        let at = self.report.chunks;
+        let size = header.uncompressed_size;
+        if size > self.limit as u64 {
+            return self.damage(format!("chunk {at} claims {size} uncompressed bytes, over the {} byte limit", self.limit));
+        }
+        let bytes: std::borrow::Cow<'_, [u8]> = match header.compression.as_str() {
+            "" => data.into(),
+            "zstd" => match zstd::bulk::decompress(data, size as usize) {
+                Ok(b) => b.into(),
+                Err(e) => return self.damage(format!("chunk {at} does not decompress: {e}")),
+            },
+            other => return self.damage(format!("chunk {at} is compressed with {other:?}, which this build does not read (zstd or none)")),
+        };
+        if bytes.len() as u64 != size {
+            return self.damage(format!("chunk {at} holds {} bytes, its header says {size}", bytes.len()));
+        }
+        if self.validate_crcs && header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(&bytes);
+            if crc != header.uncompressed_crc {
+                return self.damage(format!(
+                    "chunk {at} CRC mismatch (stored {:08x}, computed {crc:08x}): its messages were skipped",
+                    header.uncompressed_crc
+                ));
+            }
+        }
+        for rec in mcap::read::LinearReader::sans_magic(&bytes) {
+            match rec {
+                Ok(r) => self.record(r),
+                Err(e) => return self.damage(format!("chunk {at} holds a malformed record: {}", describe_mcap_error(&e))),
+            }
+        }
+    }
+
+    fn damage(&mut self, d: String) {
+        if self.report.damage.is_none() {
+            self.report.damage = Some(d);
+        } else {
+            self.problem(format!("damaged: {d}"));
+        }
+    }
+
+    fn message(&mut self, h: mcap::records::MessageHeader, data: &[u8]) {
+        self.report.messages += 1;
+        let Some(ch) = self.channels.get(&h.channel_id) else {
+            self.problem(format!("message {} on channel {}, which is not defined", h.sequence, h.channel_id));
+            return;
+        };
+        let topic = ch.topic.clone();
+        *self.report.topic_counts.entry(topic.clone()).or_default() += 1;
+        if ch.encoding != "json" {
+            let enc = ch.encoding.clone();
+            self.problem(format!("{topic}: message encoding {enc:?}, expected \"json\""));
+            return;
+        }
+        match topics::schema_for_topic(&topic) {
+            Some(expected) if expected != ch.schema_name => {
+                let found = ch.schema_name.clone();
+                self.problem(format!("{topic}: schema {found:?}, expected {expected:?}"));
+                return;
+            }
+            _ => {}
+        }
+        if let Some(&last) = self.last_log_time.get(&h.channel_id) {
+            if h.log_time < last {
+                self.problem(format!("{topic} message {}: log time goes backwards ({} < {last})", h.sequence, h.log_time));
+            }
+        }
+        self.last_log_time.insert(h.channel_id, h.log_time);
+
+        let first = !self.first_message_seen;
+        self.first_message_seen = true;
+        if topic == topics::EPISODE {
+            if !first {
+                self.problem("the episode header is not the first message".into());
+            }
+            if self.header.is_some() {
+                self.problem("more than one episode header".into());
+                return;
+            }
+            self.read_header(data);
+            return;
+        }
+        if first {
+            self.problem(format!("the first message is on {topic}, not {}", topics::EPISODE));
+        }
+        let seq = h.sequence;
+        match topic.as_str() {
+            topics::EPISODE_OUTCOME => {
+                if self.outcome.is_some() {
+                    self.problem("more than one episode outcome".into());
+                }
+                self.outcome = self.decode(&topic, seq, data);
+            }
+            topics::TF => {
+                let _: Option<FrameTransforms> = self.decode(&topic, seq, data);
+            }
+            topics::SCENE => {
+                let _: Option<SceneUpdate> = self.decode(&topic, seq, data);
+            }
+            topics::LOG => {
+                let _: Option<Log> = self.decode(&topic, seq, data);
+            }
+            t if t.starts_with("/cleartrace/step/") || t == topics::CAMERA_RGB || t == topics::CAMERA_DEPTH => {
+                self.step_part(&topic, seq, data)
+            }
+            _ => {} // Other topics are allowed and ignored.
+        }
+    }
+
+    fn read_header(&mut self, data: &[u8]) {
+        let value: serde_json::Value = match serde_json::from_slice(data) {
+            Ok(v) => v,
+            Err(e) => {
+                self.header_error = Some(RecordError::NotAnEpisode {
+                    path: self.path.clone(),
+                    message: format!("episode header is not JSON: {e}"),
+                });
+                return;
+            }
+        };
+        let version = value.get("format_version").and_then(|v| v.as_str()).map(str::parse::<FormatVersion>);
+        match version {
+            Some(Ok(v)) => {
+                if let Err(e) = v.check_readable() {
+                    self.header_error = Some(RecordError::Version { path: self.path.clone(), message: e.to_string() });
+                    return;
+                }
+            }
+            Some(Err(e)) => {
+                self.header_error = Some(RecordError::Version { path: self.path.clone(), message: e.to_string() });
+                return;
+            }
+            None => {
+                self.header_error = Some(RecordError::NotAnEpisode {
+                    path: self.path.clone(),
+                    message: "episode header has no format_version".into(),
+                });
+                return;
+            }
+        }
+        match serde_json::from_value::<EpisodeHeader>(value) {
+            Ok(h) => self.header = Some(h),
+            Err(e) => {
+                self.header_error = Some(RecordError::NotAnEpisode {
+                    path: self.path.clone(),
+                    message: format!("episode header does not match its schema: {e}"),
+                })
+            }
+        }
+    }
+
+    fn step_part(&mut self, topic: &str, seq: u32, data: &[u8]) {
+        // Every step message carries its step index in the MCAP sequence
+        // field; the cleartrace messages also carry it as `step`.
+        let step = seq;
+        if step < self.current_step {
+            self.problem(format!("{topic}: a message of step {step} comes after step {}", self.current_step));
+        }
+        self.current_step = self.current_step.max(step);
+        macro_rules! put {
+            ($field:ident, $ty:ty) => {{
+                if let Some(v) = self.decode::<$ty>(topic, seq, data) {
+                    if v.step != step {
+                        self.problem(format!("{topic}: message sequence {seq} holds step {}", v.step));
+                    }
+                    let slot = &mut self.steps.entry(step).or_default().$field;
+                    if slot.is_some() {
+                        self.problem(format!("step {step}: more than one {topic} message"));
+                    } else {
+                        *slot = Some(v);
+                    }
+                }
+            }};
+        }
+        match topic {
+            topics::OBSERVATION => put!(observation, Observation),
+            topics::PROMPT => put!(prompt, Prompt),
+            topics::VLM => put!(vlm, VlmExchange),
+            topics::ACTION => put!(action, StepAction),
+            topics::TRAJECTORY => put!(trajectory, Trajectory),
+            topics::OUTCOME => put!(outcome, StepOutcome),
+            topics::CAMERA_RGB | topics::CAMERA_DEPTH => {
+                let b64 = if topic == topics::CAMERA_RGB {
+                    self.decode::<CompressedImage>(topic, seq, data).map(|m| m.data)
+                } else {
+                    self.decode::<RawImage>(topic, seq, data).map(|m| m.data)
+                };
+                let Some(b64) = b64 else { return };
+                match base64::engine::general_purpose::STANDARD.decode(b64.as_bytes()) {
+                    Ok(bytes) => {
+                        let entry = self.steps.entry(step).or_default();
+                        let slot = if topic == topics::CAMERA_RGB { &mut entry.image } else { &mut entry.depth };
+                        if slot.is_some() {
+                            self.problem(format!("step {step}: more than one {topic} message"));
+                        } else {
+                            *slot = Some(bytes);
+                        }
+                    }
+                    Err(e) => self.problem(format!("{topic} message {seq}: image data is not base64: {e}")),
+                }
+            }
+            other => self.problem(format!("{other}: unknown step topic")),
+        }
+    }
+}
+
+/// Reads an episode with the default limits. See [`read_episode_with`].
+pub fn read_episode(path: impl AsRef<Path>) -> Result<Episode> {
+    read_episode_with(path, &ReadOptions::default())
+}
+
+/// Reads every message of an episode file from start to end.
+///
+/// A truncated or corrupt file is not an error: the episode holds every
+/// complete step read before the damage, and `report.damage` says what
+/// stopped the read. Errors are for files that hold no readable episode
+/// header, or a format this build cannot read.
+pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Episode> {
+    let path = path.as_ref();
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let file_bytes = file.metadata().map_err(io_err(path))?.len();
+    // Reads are clamped to what is left of the file, so a bogus length below
+    // the limit ends as "truncated" instead of allocating.
+    let limit = opts.record_length_limit;
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_emit_chunks(true).with_record_length_limit(limit),
+    );
+    let mut scan = Scan {
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        header: None,
+        header_error: None,
+        outcome: None,
+        steps: BTreeMap::new(),
+        current_step: 0,
+        last_log_time: BTreeMap::new(),
+        first_message_seen: false,
+        report: ReadReport { file_bytes, ..Default::default() },
+        path: path.to_path_buf(),
+        limit,
+        validate_crcs: opts.validate_crcs,
+    };
+    let mut pos: u64 = 0;
+    while let Some(event) = reader.next_event() {
+        match event {
+            Err(e) => {
+                scan.damage(describe_mcap_error(&e));
+                break;
+            }
+            Ok(LinearReadEvent::ReadRequest(n)) => {
+                let remaining = usize::try_from(file_bytes.saturating_sub(pos)).unwrap_or(usize::MAX);
+                let n = n.min(remaining).min(16 << 20);
+                let got = if n == 0 { 0 } else { file.read(reader.insert(n)).map_err(io_err(path))? };
+                pos += got as u64;
+                reader.notify_read(got);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => match mcap::parse_record(opcode, data) {
+                Ok(rec) => scan.record(rec),
+                Err(e) => {
+                    scan.damage(format!("malformed record (opcode {opcode:#04x}): {}", describe_mcap_error(&e)));
+                    break;
+                }
+            },
+        }
+    }
+    if !scan.report.saw_footer {
+        scan.damage("file ends without a footer (truncated)".into());
+    }
+    if let Some(e) = scan.header_error.take() {
+        return Err(e);
+    }
+    let Some(header) = scan.header.take() else {
+        let message = match &scan.report.damage {
+            Some(d) if scan.report.messages == 0 => format!("no episode header could be read ({d})"),
+            _ => format!("no message on {}", topics::EPISODE),
+        };
+        return Err(RecordError::NotAnEpisode { path: path.to_path_buf(), message });
+    };
+
+    let mut steps = Vec::new();
+    let mut expected = 0u32;
+    let partials = std::mem::take(&mut scan.steps);
+    for (index, partial) in partials {
+        let missing = partial.missing();
+        if !missing.is_empty() {
+            scan.report.incomplete_steps.push((index, missing));
+            continue;
+        }
+        if index != expected {
+            scan.problem(format!("step {index} follows step {} (steps {}..{} are missing)", expected as i64 - 1, expected, index - 1));
+        }
+        expected = index + 1;
+        if let Some(rec) = partial.into_record() {
+            steps.push(rec);
+        }
+    }
+    Ok(Episode { path: path.to_path_buf(), header, steps, outcome: scan.outcome.take(), report: scan.report })
+}
+
+/// The episode overview, and where it came from.
+#[derive(Debug, Clone)]
+pub struct IndexRead {
+    pub index: EpisodeIndex,
+    /// True when read through the summary's metadata index (constant time);
+    /// false when the file had to be read in full (no summary: truncated).
+    pub from_summary: bool,
+    pub file_bytes: u64,
+    pub messages: u64,
+    /// Damage found while falling back to a full read.
+    pub damage: Option<String>,
+}
+
+/// Reads the episode overview from the summary and the `cleartrace.index`
+/// metadata record, without touching the messages; falls back to a full
+/// read when the file has no summary.
+pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
+    let path = path.as_ref();
+    match read_index_from_summary(path) {
+        Ok(Some(read)) => Ok(read),
+        Ok(None) | Err(_) => {
+            let ep = read_episode(path)?;
+            Ok(IndexRead {
+                index: ep.index(),
+                from_summary: false,
+                file_bytes: ep.report.file_bytes,
+                messages: ep.report.messages,
+                damage: ep.report.damage.clone(),
+            })
+        }
+    }
+}
+
+fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let file_bytes = file.metadata().map_err(io_err(path))?.len();
+    let mut reader = SummaryReader::new_with_options(
+        SummaryReaderOptions::default().with_file_size(file_bytes).with_record_length_limit(64 << 20),
+    );
+    let bad = |m: String| RecordError::Mcap { path: path.to_path_buf(), message: m };
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| bad(describe_mcap_error(&e)))? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let got = file.read(reader.insert(n)).map_err(io_err(path))?;
+                reader.notify_read(got);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let at = file.seek(to).map_err(io_err(path))?;
+                reader.notify_seeked(at);
+            }
+        }
+    }
+    let Some(summary) = reader.finish() else { return Ok(None) };
+    let Some(idx) = summary.metadata_indexes.iter().find(|m| m.name == topics::INDEX_METADATA) else {
+        return Ok(None);
+    };
+    let end = idx.offset.checked_add(idx.length).filter(|&e| e <= file_bytes && idx.length <= 64 << 20);
+    if end.is_none() {
+        return Err(bad("metadata index points outside the file".into()));
+    }
+    let mut buf = vec![0u8; idx.length as usize];
+    file.seek(SeekFrom::Start(idx.offset)).map_err(io_err(path))?;
+    file.read_exact(&mut buf).map_err(io_err(path))?;
+    let mut records = mcap::read::LinearReader::sans_magic(&buf);
+    let metadata = match records.next() {
+        Some(Ok(Record::Metadata(m))) => m,
+        _ => return Err(bad("metadata index does not point at a metadata record".into())),
+    };
+    let json = metadata.metadata.get("index").ok_or_else(|| bad("cleartrace.index has no `index` entry".into()))?;
+    let index: EpisodeIndex = serde_json::from_str(json).map_err(|e| bad(format!("cleartrace.index is not valid: {e}")))?;
+    index
+        .header
+        .format_version
+        .check_readable()
+        .map_err(|e| RecordError::Version { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(Some(IndexRead {
+        index,
+        from_summary: true,
+        file_bytes,
+        messages: summary.stats.map(|s| s.message_count).unwrap_or(0),
+        damage: None,
+    }))
+}

@@ -1,0 +1,136 @@
+use cleartrace_record::synth::{self, SynthSpec};
+use cleartrace_record::{read_episode, read_index, recover, validate_file, RecordError, RecordOptions};
+use cleartrace_schemas::EpisodeOutcome;
+
+fn write(dir: &std::path::Path, name: &str, spec: &SynthSpec) -> std::path::PathBuf {
+    let (header, steps, outcome) = synth::episode(spec);
+    let path = dir.join(name);
+    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+    for s in &steps {
+        rec.write_step(s).unwrap();
+    }
+    rec.finish(&outcome).unwrap();
+    path
+}
+
+#[test]
+fn an_episode_reads_back_exactly_as_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = SynthSpec { steps: 5, invalid_reply_at: Some(2), ..Default::default() };
+    let (header, steps, outcome) = synth::episode(&spec);
+    let path = write(dir.path(), "a.mcap", &spec);
+    let ep = read_episode(&path).unwrap();
+    assert_eq!(ep.header, header);
+    assert_eq!(ep.steps, steps);
+    assert_eq!(ep.outcome, Some(outcome));
+    assert!(!ep.is_damaged(), "{:?}", ep.report.damage);
+    assert!(ep.report.problems.is_empty(), "{:?}", ep.report.problems);
+    let v = validate_file(&path);
+    assert!(v.is_valid(), "{:?}", v.problems);
+    let idx = read_index(&path).unwrap();
+    assert!(idx.from_summary);
+    assert_eq!(idx.index, ep.index());
+}
+
+#[test]
+fn same_input_gives_byte_identical_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = SynthSpec::default();
+    let a = std::fs::read(write(dir.path(), "a.mcap", &spec)).unwrap();
+    let b = std::fs::read(write(dir.path(), "b.mcap", &spec)).unwrap();
+    assert_eq!(a, b);
+}
+
+#[test]
+fn steps_must_come_in_order_and_be_consistent() {
+    let dir = tempfile::tempdir().unwrap();
+    let (header, steps, _) = synth::episode(&SynthSpec::default());
+    let path = dir.path().join("gap.mcap");
+    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+    rec.write_step(&steps[0]).unwrap();
+    let err = rec.write_step(&steps[2]).unwrap_err().to_string();
+    assert!(err.contains("expected step 1 next"), "{err}");
+    let mut bad = steps[1].clone();
+    bad.prompt.sha256 = "0".repeat(64);
+    bad.trajectory.step = 7;
+    let err = rec.write_step(&bad).unwrap_err().to_string();
+    assert!(err.contains("prompt.sha256 does not match") && err.contains("trajectory is numbered step 7"), "{err}");
+    let mut nan = steps[1].clone();
+    nan.trajectory.samples[3].q_rad[4] = f64::NAN;
+    let err = rec.write_step(&nan).unwrap_err().to_string();
+    assert!(err.contains("samples[3].q_rad[4] is not finite"), "{err}");
+    rec.abandon().unwrap();
+}
+
+#[test]
+fn finishing_with_missing_steps_is_an_error_that_keeps_the_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let (header, steps, outcome) = synth::episode(&SynthSpec { steps: 4, ..Default::default() });
+    let path = dir.path().join("short.mcap");
+    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+    rec.write_step(&steps[0]).unwrap();
+    rec.write_step(&steps[1]).unwrap();
+    let err = rec.finish(&outcome).unwrap_err();
+    assert!(matches!(err, RecordError::Integrity { .. }));
+    assert!(err.to_string().contains("steps 2..3 are missing"), "{err}");
+    let ep = read_episode(&path).unwrap();
+    assert_eq!(ep.steps.len(), 2);
+    assert!(ep.outcome.is_none());
+    let v = validate_file(&path);
+    assert!(v.problems.iter().any(|p| p.contains("no episode outcome")), "{:?}", v.problems);
+}
+
+#[test]
+fn a_dropped_recorder_still_leaves_a_readable_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (header, steps, _) = synth::episode(&SynthSpec::default());
+    let path = dir.path().join("dropped.mcap");
+    {
+        let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+        rec.write_step(&steps[0]).unwrap();
+    }
+    let ep = read_episode(&path).unwrap();
+    assert_eq!(ep.steps.len(), 1);
+    assert!(!ep.is_damaged());
+}
+
+#[test]
+fn every_truncation_keeps_the_steps_before_it_and_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = SynthSpec { steps: 4, samples_per_step: 30, ..Default::default() };
+    let (_, steps, outcome) = synth::episode(&spec);
+    let path = write(dir.path(), "full.mcap", &spec);
+    let bytes = std::fs::read(&path).unwrap();
+    let mut seen_counts = std::collections::BTreeSet::new();
+    let cut_points: Vec<usize> = (8..bytes.len()).step_by(61).collect();
+    for cut in cut_points {
+        let t = dir.path().join("cut.mcap");
+        std::fs::write(&t, &bytes[..cut]).unwrap();
+        let Ok(ep) = read_episode(&t) else { continue };
+        assert!(ep.is_damaged(), "cut at {cut} not detected");
+        let n = ep.steps.len();
+        assert_eq!(ep.steps[..], steps[..n], "cut at {cut}");
+        // Recovering every cut is slow in debug builds: recover the first cut
+        // that reaches each step count, and every 16th besides.
+        if !seen_counts.insert(n) && cut % 16 != 0 {
+            continue;
+        }
+        let out = dir.path().join("rec.mcap");
+        let r = recover(&t, &out).unwrap();
+        assert!(!r.lossless);
+        assert_eq!(r.steps_recovered as usize, n);
+        let v = validate_file(&out);
+        assert!(v.is_valid(), "cut at {cut}: {:?}", v.problems);
+        let back = read_episode(&out).unwrap();
+        assert_eq!(back.steps[..], steps[..n]);
+        let o: &EpisodeOutcome = back.outcome.as_ref().unwrap();
+        assert_eq!(o.steps as usize, n);
+    }
+    assert!(seen_counts.len() >= 4, "cuts covered only {seen_counts:?} step counts");
+    // A whole file recovers losslessly with its own outcome.
+    let out = dir.path().join("whole.mcap");
+    let r = recover(&path, &out).unwrap();
+    assert!(r.lossless, "{:?}", r.losses);
+    assert_eq!(read_episode(&out).unwrap().outcome, Some(outcome));
+}
+

@@ -1,0 +1,62 @@
+//! The cleartrace episode data model.
+//!
+//! One episode is one MCAP file. It holds an [`EpisodeHeader`], one
+//! [`StepRecord`] per planning step (six parts: observation + image, prompt,
+//! VLM exchange, action, trajectory, outcome) and one [`EpisodeOutcome`].
+//! This crate holds the serde types, the topic names, the format version and
+//! the JSON Schemas generated from the types. It does no I/O.
+//!
+//! ```
+//! use cleartrace_schemas::{Action, Side, StepAction};
+//!
+//! let action = StepAction::valid(0, Action::Push { side: Side::Left, dist_m: 0.05 }, "clear the mug");
+//! let json = serde_json::to_string(&action).unwrap();
+//! assert!(json.contains(r#""action":"push""#));
+//! let back: StepAction = serde_json::from_str(&json).unwrap();
+//! assert_eq!(back, action);
+//! ```
+
+mod action;
+mod episode;
+pub mod foxglove;
+mod hash;
+mod index;
+pub mod ingest;
+mod robot;
+mod scene;
+pub mod schema;
+mod step;
+pub mod topics;
+mod version;
+
+pub use action::{Action, ActionKind, Side, DIST_M_MAX, HEIGHT_M_MAX};
+pub use episode::{
+    EpisodeHeader, EpisodeOutcome, Lineage, Method, PlannerConfig, PlannerKind, RootCause,
+    SoftwareInfo, Source, Termination,
+};
+pub use hash::{sha256_hex, Digest};
+pub use index::{EpisodeIndex, StepSummary};
+pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
+pub use scene::{PlanarPose, SceneConfig, SceneObject};
+pub use step::{
+    CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject, ErrorCode,
+    Feedback, Image, ImageFormat, ImageRef, ObjectRole, Observation, ParseWarning, Pose3, Prompt,
+    ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, Trajectory,
+    TrajectorySample, VlmExchange, VlmRequest,
+};
+pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
+
+/// Checks that a value holds only finite numbers. JSON cannot carry NaN or
+/// infinity (serde_json writes them as `null`, which no reader accepts), so
+/// the recorder refuses them before anything is written.
+pub trait CheckFinite {
+    /// Returns the dotted path of the first non-finite number.
+    fn first_non_finite(&self) -> Option<String>;
+}
+
+pub(crate) fn non_finite_in(values: &[f64], name: &str) -> Option<String> {
+    values
+        .iter()
+        .position(|v| !v.is_finite())
+        .map(|i| format!("{name}[{i}]"))
+}

@@ -1,0 +1,561 @@
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::action::{Action, ActionKind};
+use crate::hash::{sha256_hex, Digest};
+use crate::{non_finite_in, CheckFinite};
+
+/// A rigid transform: translation in metres and a unit quaternion (x, y, z, w).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Pose3 {
+    pub translation_m: [f64; 3],
+    pub rotation_xyzw: [f64; 4],
+}
+
+impl Pose3 {
+    pub const IDENTITY: Pose3 = Pose3 { translation_m: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] };
+
+    pub fn from_translation(x: f64, y: f64, z: f64) -> Pose3 {
+        Pose3 { translation_m: [x, y, z], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] }
+    }
+}
+
+impl CheckFinite for Pose3 {
+    fn first_non_finite(&self) -> Option<String> {
+        non_finite_in(&self.translation_m, "translation_m").or_else(|| non_finite_in(&self.rotation_xyzw, "rotation_xyzw"))
+    }
+}
+
+/// Whether a detected object is the grasp target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ObjectRole {
+    Target,
+    Obstacle,
+}
+
+/// One detected object with its 6D pose in the world frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct DetectedObject {
+    pub name: String,
+    /// YCB model id.
+    pub object_id: String,
+    pub role: ObjectRole,
+    pub world_from_object: Pose3,
+    /// Axis-aligned size of the object in its own frame, if known (drawn in `/scene`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub size_m: Option<[f64; 3]>,
+}
+
+/// Pinhole intrinsics and the camera's pose (optical frame: +z forward, +x right, +y down).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct CameraInfo {
+    pub frame_id: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub world_from_camera: Pose3,
+}
+
+/// Encoding of an image's bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageFormat {
+    /// PNG, RGB8 or RGBA8.
+    Png,
+    /// JPEG.
+    Jpeg,
+    /// Depth in metres, little-endian f32, row-major (`foxglove.RawImage` `32FC1`).
+    #[serde(rename = "32fc1")]
+    Depth32F,
+}
+
+impl ImageFormat {
+    pub fn media_type(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "image/png",
+            ImageFormat::Jpeg => "image/jpeg",
+            ImageFormat::Depth32F => "application/octet-stream",
+        }
+    }
+}
+
+/// A reference, by content hash, to an image published on an image topic.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ImageRef {
+    /// SHA-256 of the image bytes as published (the PNG file, or the raw depth buffer).
+    pub sha256: String,
+    pub format: ImageFormat,
+    pub width: u32,
+    pub height: u32,
+    /// Topic the bytes are published on, for example `/camera/rgb`.
+    pub topic: String,
+}
+
+/// Image bytes with their reference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Image {
+    pub format: ImageFormat,
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+impl Image {
+    /// The reference that an observation stores for these bytes.
+    pub fn reference(&self, topic: &str) -> ImageRef {
+        ImageRef {
+            sha256: sha256_hex(&self.data),
+            format: self.format,
+            width: self.width,
+            height: self.height,
+            topic: topic.to_string(),
+        }
+    }
+}
+
+/// What the planner observed at the start of a step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Observation {
+    pub step: u32,
+    /// Episode time at the start of the step.
+    pub t_ns: u64,
+    pub objects: Vec<DetectedObject>,
+    pub camera: CameraInfo,
+    pub image: ImageRef,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<ImageRef>,
+}
+
+impl CheckFinite for Observation {
+    fn first_non_finite(&self) -> Option<String> {
+        for o in &self.objects {
+            if let Some(p) = o.world_from_object.first_non_finite() {
+                return Some(format!("objects[{}].world_from_object.{p}", o.name));
+            }
+        }
+        let c = &self.camera;
+        non_finite_in(&[c.fx, c.fy, c.cx, c.cy], "camera.intrinsics")
+            .or_else(|| c.world_from_camera.first_non_finite().map(|p| format!("camera.world_from_camera.{p}")))
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ChatRole {
+    System,
+    User,
+    Assistant,
+}
+
+/// One part of a chat message. Images are stored by reference: the bytes sent
+/// as a `data:image/png;base64,...` URL are the ones on the image's topic.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ContentPart {
+    Text { text: String },
+    ImageUrl { image_sha256: String, media_type: String },
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ChatMessage {
+    pub role: ChatRole,
+    pub content: Vec<ContentPart>,
+}
+
+/// The prompt exactly as sent.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct Prompt {
+    pub step: u32,
+    /// Version of the template that produced the messages, for example `adaclear-v1`.
+    pub template_version: String,
+    pub messages: Vec<ChatMessage>,
+    /// SHA-256 of the compact JSON of `messages` (see docs/FORMAT.md).
+    pub sha256: String,
+}
+
+impl Prompt {
+    /// Builds a prompt and computes its hash.
+    pub fn new(step: u32, template_version: impl Into<String>, messages: Vec<ChatMessage>) -> Prompt {
+        let sha256 = Prompt::hash_messages(&messages);
+        Prompt { step, template_version: template_version.into(), messages, sha256 }
+    }
+
+    /// SHA-256 of `serde_json::to_vec(messages)`: keys in declaration order, no
+    /// white space, non-ASCII characters unescaped.
+    pub fn hash_messages(messages: &[ChatMessage]) -> String {
+        // Serialising plain strings and enums cannot fail.
+        let bytes = serde_json::to_vec(messages).unwrap_or_default();
+        sha256_hex(&bytes)
+    }
+}
+
+/// Where a step's reply came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ResponseSource {
+    /// A live request to a VLM endpoint.
+    Live,
+    /// A cached VLM reply.
+    Cache,
+    /// The built-in heuristic planner.
+    Heuristic,
+    /// A fixed script of replies.
+    Scripted,
+    /// Recorded by another tool (ingest).
+    External,
+    /// The MCP client that called the tool.
+    Mcp,
+    /// No planner was consulted (the `no-vlm` ablation).
+    None,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum CacheStatus {
+    Hit,
+    Miss,
+    /// The source does not use the cache.
+    Bypass,
+}
+
+/// Request parameters, without secrets: API keys never enter a recording.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+pub struct VlmRequest {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub endpoint: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_tokens: Option<u32>,
+    /// `json_object`, `json_schema`, or absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub response_format: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
+pub struct TokenUsage {
+    pub prompt_tokens: u32,
+    pub completion_tokens: u32,
+    pub total_tokens: u32,
+}
+
+/// One exchange with the planner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct VlmExchange {
+    pub step: u32,
+    pub source: ResponseSource,
+    pub request: VlmRequest,
+    /// The reply text exactly as received; absent when no reply arrived.
+    pub raw_reply: Option<String>,
+    pub latency_s: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub usage: Option<TokenUsage>,
+    /// Content key of the request (model, decoding parameters, messages, image bytes).
+    pub cache_key: String,
+    pub cache: CacheStatus,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub http_status: Option<u16>,
+    /// Connection refused, timeout, malformed HTTP: what went wrong before a reply.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transport_error: Option<String>,
+    /// Requests made, retries included.
+    pub attempts: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub finish_reason: Option<String>,
+}
+
+/// Step-error and feedback codes. Parse errors come from the planner's reply;
+/// skill errors from execution; `transport_error` from the VLM connection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    // The reply.
+    EmptyReply,
+    InvalidJson,
+    NotAnObject,
+    MultipleObjects,
+    UnknownAction,
+    MissingArgument,
+    WrongType,
+    OutOfRange,
+    UnknownObject,
+    UnexpectedArgument,
+    TooLarge,
+    TransportError,
+    // Execution.
+    CollisionDetected,
+    StuckDetected,
+    TargetNotReached,
+    GripperSlip,
+    IkFailed,
+    InvalidArgs,
+    NoSuchObject,
+    KnockedOut,
+    PreconditionFailed,
+    GraspFailed,
+    HoldFailed,
+}
+
+impl ErrorCode {
+    /// Whether the code describes the planner's reply rather than execution.
+    pub fn is_parse_error(self) -> bool {
+        use ErrorCode::*;
+        matches!(
+            self,
+            EmptyReply | InvalidJson | NotAnObject | MultipleObjects | UnknownAction | MissingArgument | WrongType
+                | OutOfRange | UnknownObject | UnexpectedArgument | TooLarge | TransportError
+        )
+    }
+
+    pub fn as_str(self) -> &'static str {
+        use ErrorCode::*;
+        match self {
+            EmptyReply => "empty_reply",
+            InvalidJson => "invalid_json",
+            NotAnObject => "not_an_object",
+            MultipleObjects => "multiple_objects",
+            UnknownAction => "unknown_action",
+            MissingArgument => "missing_argument",
+            WrongType => "wrong_type",
+            OutOfRange => "out_of_range",
+            UnknownObject => "unknown_object",
+            UnexpectedArgument => "unexpected_argument",
+            TooLarge => "too_large",
+            TransportError => "transport_error",
+            CollisionDetected => "collision_detected",
+            StuckDetected => "stuck_detected",
+            TargetNotReached => "target_not_reached",
+            GripperSlip => "gripper_slip",
+            IkFailed => "ik_failed",
+            InvalidArgs => "invalid_args",
+            NoSuchObject => "no_such_object",
+            KnockedOut => "knocked_out",
+            PreconditionFailed => "precondition_failed",
+            GraspFailed => "grasp_failed",
+            HoldFailed => "hold_failed",
+        }
+    }
+}
+
+/// A rejected reply: a step error with its code.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct StepError {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+/// Something tolerated in a reply (code fences, prose around the JSON, `pick` for `grasp`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ParseWarning {
+    pub code: String,
+    pub message: String,
+}
+
+/// The parsed, validated action, or the reason there is none.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct StepAction {
+    pub step: u32,
+    /// The action to run; absent when the reply was rejected.
+    pub action: Option<Action>,
+    /// The planner's stated reason (empty if it gave none).
+    pub reason: String,
+    /// Why the reply was rejected; absent when `action` is present.
+    pub error: Option<StepError>,
+    #[serde(default)]
+    pub warnings: Vec<ParseWarning>,
+}
+
+impl StepAction {
+    pub fn valid(step: u32, action: Action, reason: impl Into<String>) -> StepAction {
+        StepAction { step, action: Some(action), reason: reason.into(), error: None, warnings: Vec::new() }
+    }
+
+    pub fn invalid(step: u32, code: ErrorCode, message: impl Into<String>) -> StepAction {
+        StepAction {
+            step,
+            action: None,
+            reason: String::new(),
+            error: Some(StepError { code, message: message.into() }),
+            warnings: Vec::new(),
+        }
+    }
+
+    /// The action name, or the name the reply tried to use.
+    pub fn kind(&self) -> Option<ActionKind> {
+        self.action.as_ref().map(Action::kind)
+    }
+}
+
+/// One control-rate sample of a skill's execution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct TrajectorySample {
+    /// Episode time of the sample.
+    pub t_ns: u64,
+    /// Joint positions in the order of `RobotDescription::joint_names` (19 values).
+    pub q_rad: Vec<f64>,
+    pub world_from_tcp: Pose3,
+    pub world_from_target: Pose3,
+    /// Finger links in contact with the target.
+    pub finger_contacts: u32,
+    /// Physics-state digest after this tick.
+    pub digest: Digest,
+    /// The 59-value GeoGrasp observation, when the grasp controller ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geograsp: Option<Vec<f32>>,
+}
+
+/// The control-rate trajectory of one step's skill.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Trajectory {
+    pub step: u32,
+    pub control_rate_hz: f64,
+    pub samples: Vec<TrajectorySample>,
+    /// Digest after the last tick of the step (equal to the last sample's, or
+    /// the state digest at the start of the step when nothing ran).
+    pub final_digest: Digest,
+}
+
+impl CheckFinite for Trajectory {
+    fn first_non_finite(&self) -> Option<String> {
+        if !self.control_rate_hz.is_finite() {
+            return Some("control_rate_hz".into());
+        }
+        for (i, s) in self.samples.iter().enumerate() {
+            let found = non_finite_in(&s.q_rad, "q_rad")
+                .or_else(|| s.world_from_tcp.first_non_finite().map(|p| format!("world_from_tcp.{p}")))
+                .or_else(|| s.world_from_target.first_non_finite().map(|p| format!("world_from_target.{p}")))
+                .or_else(|| {
+                    s.geograsp.as_ref().and_then(|g| g.iter().position(|v| !v.is_finite()).map(|j| format!("geograsp[{j}]")))
+                });
+            if let Some(p) = found {
+                return Some(format!("samples[{i}].{p}"));
+            }
+        }
+        None
+    }
+}
+
+/// The structured feedback the planner sees next step, as in the paper:
+/// `{"action": "push", "success": false, "error": "stuck_detected", "message": "stuck detected"}`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct Feedback {
+    pub action: String,
+    pub success: bool,
+    pub error: Option<ErrorCode>,
+    pub message: String,
+}
+
+/// How a step ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct StepOutcome {
+    pub step: u32,
+    pub feedback: Feedback,
+    /// Episode time at the end of the step.
+    pub t_end_ns: u64,
+    /// Height of the target above its initial height at the end of the step.
+    pub target_lift_m: f64,
+    /// Objects whose centre left the workspace during this step.
+    #[serde(default)]
+    pub knocked_out: Vec<String>,
+}
+
+/// The six parts of one planning step, and the image bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub observation: Observation,
+    pub image: Image,
+    pub depth: Option<Image>,
+    pub prompt: Prompt,
+    pub vlm: VlmExchange,
+    pub action: StepAction,
+    pub trajectory: Trajectory,
+    pub outcome: StepOutcome,
+}
+
+impl StepRecord {
+    pub fn step(&self) -> u32 {
+        self.observation.step
+    }
+
+    /// Checks that the parts agree with each other: one step index, image
+    /// hashes that match the bytes, a prompt hash that matches the messages,
+    /// an action or an error (not both), 19-joint samples in time order,
+    /// finite numbers. Returns every problem found.
+    pub fn problems(&self, num_joints: usize) -> Vec<String> {
+        let mut out = Vec::new();
+        let step = self.observation.step;
+        for (part, s) in [
+            ("prompt", self.prompt.step),
+            ("vlm", self.vlm.step),
+            ("action", self.action.step),
+            ("trajectory", self.trajectory.step),
+            ("outcome", self.outcome.step),
+        ] {
+            if s != step {
+                out.push(format!("{part} is numbered step {s} but the observation is step {step}"));
+            }
+        }
+        if self.image.reference(&self.observation.image.topic) != self.observation.image {
+            out.push("observation.image does not match the image bytes (hash, format or size)".into());
+        }
+        match (&self.depth, &self.observation.depth) {
+            (Some(d), Some(r)) if d.reference(&r.topic) != *r => {
+                out.push("observation.depth does not match the depth bytes".into())
+            }
+            (Some(_), None) => out.push("depth bytes given but observation.depth is absent".into()),
+            (None, Some(_)) => out.push("observation.depth is set but no depth bytes were given".into()),
+            _ => {}
+        }
+        if Prompt::hash_messages(&self.prompt.messages) != self.prompt.sha256 {
+            out.push("prompt.sha256 does not match the prompt messages".into());
+        }
+        match (&self.action.action, &self.action.error) {
+            (Some(_), Some(_)) => out.push("action has both an action and an error".into()),
+            (None, None) => out.push("action has neither an action nor an error".into()),
+            _ => {}
+        }
+        if let Some(a) = &self.action.action {
+            if let Err(e) = a.check_bounds() {
+                out.push(format!("action out of bounds: {e}"));
+            }
+        }
+        let mut last_t = self.observation.t_ns;
+        for (i, s) in self.trajectory.samples.iter().enumerate() {
+            if s.q_rad.len() != num_joints {
+                out.push(format!("trajectory sample {i} has {} joint values, expected {num_joints}", s.q_rad.len()));
+                break;
+            }
+            if s.t_ns < last_t {
+                out.push(format!("trajectory sample {i} at {} ns goes back in time", s.t_ns));
+                break;
+            }
+            last_t = s.t_ns;
+        }
+        if let Some(last) = self.trajectory.samples.last() {
+            if last.digest != self.trajectory.final_digest {
+                out.push("trajectory.final_digest differs from the last sample's digest".into());
+            }
+        }
+        if self.outcome.t_end_ns < last_t {
+            out.push("outcome.t_end_ns is before the last trajectory sample".into());
+        }
+        if !self.outcome.target_lift_m.is_finite() || !self.vlm.latency_s.is_finite() {
+            out.push("outcome.target_lift_m or vlm.latency_s is not finite".into());
+        }
+        if let Some(p) = self.observation.first_non_finite() {
+            out.push(format!("observation.{p} is not finite"));
+        }
+        if let Some(p) = self.trajectory.first_non_finite() {
+            out.push(format!("trajectory.{p} is not finite"));
+        }
+        out
+    }
+}
