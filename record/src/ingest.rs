@@ -5,7 +5,7 @@ use std::path::{Component, Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::ingest::{IngestImage, IngestLine, IngestStep};
 use cleartrace_schemas::{
-    topics, ContentPart, EpisodeHeader, Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord,
+    topics, ContentPart, Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord,
     Trajectory,
 };
 
@@ -55,12 +55,37 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
         None => None,
     };
     let mut recorder: Option<Recorder> = None;
+    let result = read_lines(&mut reader, input, max_line, images_dir.as_deref(), tmp, &mut recorder);
+    match result {
+        Ok((outcome, at)) => {
+            let rec = recorder.ok_or_else(|| err(1, "no header line".into()))?;
+            rec.finish(&outcome).map_err(|e| err(at, strip_path(&e)))
+        }
+        Err(e) => {
+            // The output is discarded; close it quietly.
+            if let Some(rec) = recorder {
+                let _ = rec.abandon();
+            }
+            Err(e)
+        }
+    }
+}
+
+fn read_lines(
+    reader: &mut BufReader<File>,
+    input: &Path,
+    max_line: usize,
+    images_dir: Option<&Path>,
+    tmp: &Path,
+    recorder: &mut Option<Recorder>,
+) -> Result<(cleartrace_schemas::EpisodeOutcome, usize)> {
+    let err = |line: usize, message: String| RecordError::Ingest { path: input.to_path_buf(), line, message };
     let mut buf = Vec::new();
     let mut line_no = 0usize;
     let mut finished = None;
     loop {
         buf.clear();
-        let n = (&mut reader).take(max_line as u64 + 1).read_until(b'\n', &mut buf).map_err(io_err(input))?;
+        let n = (&mut *reader).take(max_line as u64 + 1).read_until(b'\n', &mut buf).map_err(io_err(input))?;
         if n == 0 {
             break;
         }
@@ -81,11 +106,11 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
                 if recorder.is_some() {
                     return Err(err(line_no, "a second header line".into()));
                 }
-                recorder = Some(RecordOptions::default().create(tmp, &h).map_err(|e| err(line_no, e.to_string()))?);
+                *recorder = Some(RecordOptions::default().create(tmp, &h).map_err(|e| err(line_no, e.to_string()))?);
             }
             IngestLine::Step(s) => {
                 let rec = recorder.as_mut().ok_or_else(|| err(line_no, "a step line before the header line".into()))?;
-                let step = convert_step(*s, rec.header(), images_dir.as_deref()).map_err(|m| err(line_no, m))?;
+                let step = convert_step(*s, images_dir).map_err(|m| err(line_no, m))?;
                 rec.write_step(&step).map_err(|e| err(line_no, strip_path(&e)))?;
             }
             IngestLine::Outcome(o) => {
@@ -96,9 +121,10 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
             }
         }
     }
-    let rec = recorder.ok_or_else(|| err(line_no.max(1), "no header line".into()))?;
-    let (outcome, at) = finished.ok_or_else(|| err(line_no, "no outcome line (the episode is not finished)".into()))?;
-    rec.finish(&outcome).map_err(|e| err(at, strip_path(&e)))
+    if recorder.is_none() {
+        return Err(err(line_no.max(1), "no header line".into()));
+    }
+    finished.ok_or_else(|| err(line_no, "no outcome line (the episode is not finished)".into()))
 }
 
 /// Recorder errors name the temporary file; the ingest error names the input instead.
@@ -110,7 +136,7 @@ fn strip_path(e: &RecordError) -> String {
     }
 }
 
-fn convert_step(s: IngestStep, header: &EpisodeHeader, images_dir: Option<&Path>) -> std::result::Result<StepRecord, String> {
+fn convert_step(s: IngestStep, images_dir: Option<&Path>) -> std::result::Result<StepRecord, String> {
     let image = load_image(&s.image, images_dir, "image")?;
     if image.format == ImageFormat::Depth32F {
         return Err("image: format 32fc1 is for depth; the camera image must be png or jpeg".into());
@@ -140,7 +166,6 @@ fn convert_step(s: IngestStep, header: &EpisodeHeader, images_dir: Option<&Path>
         return Err(format!("vlm.step is {} on the line of step {}", s.vlm.step, s.step));
     }
     let final_digest = s.samples.last().map(|x| x.digest).unwrap_or_default();
-    let _ = header;
     Ok(StepRecord {
         observation: Observation {
             step: s.step,

@@ -501,7 +501,7 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
             },
         }
     }
-    if !scan.report.saw_footer {
+    if !scan.report.saw_footer && scan.report.damage.is_none() {
         scan.damage("file ends without a footer (truncated)".into());
     }
     if let Some(e) = scan.header_error.take() {
@@ -525,7 +525,8 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
             continue;
         }
         if index != expected {
-            scan.problem(format!("step {index} follows step {} (steps {}..{} are missing)", expected as i64 - 1, expected, index - 1));
+            let gap = if index - expected == 1 { format!("step {expected} is") } else { format!("steps {expected}..{} are", index - 1) };
+            scan.problem(format!("step {index} follows step {} ({gap} missing)", expected as i64 - 1));
         }
         expected = index + 1;
         if let Some(rec) = partial.into_record() {

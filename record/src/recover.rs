@@ -53,7 +53,11 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
     let tmp = output.with_extension("mcap.partial");
     let mut rec = RecordOptions::default().create(&tmp, &ep.header)?;
     for step in &ep.steps[..keep] {
-        rec.write_step(step)?;
+        if let Err(e) = rec.write_step(step) {
+            let _ = rec.abandon();
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
     }
     let steps = keep as u32;
     let original = ep.outcome.as_ref().filter(|o| o.steps == steps);
@@ -82,7 +86,10 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
             }
         }
     };
-    rec.finish(&outcome)?;
+    if let Err(e) = rec.finish(&outcome) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
     std::fs::rename(&tmp, output).map_err(io_err(output))?;
     Ok(RecoverReport {
         output: output.to_path_buf(),

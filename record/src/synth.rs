@@ -34,6 +34,13 @@ impl Default for SynthSpec {
     }
 }
 
+impl SynthSpec {
+    /// The episode `cleartrace fixtures synth-record` writes step by step.
+    pub fn streaming(steps: u32, seed: u64) -> SynthSpec {
+        SynthSpec { episode_id: format!("stream-{seed}"), steps, objects: 6, samples_per_step: 120, seed, ..Default::default() }
+    }
+}
+
 /// A fixed creation time so that synthetic files are byte-identical across runs.
 pub const SYNTH_CREATED_UNIX_NS: u64 = 1_765_584_000_000_000_000;
 

@@ -1,0 +1,57 @@
+"""Peer measurement for `cleartrace perf io`: the official Python mcap
+library writes the same messages (zstd chunks, same chunk size) and reads
+the Rust-written file, decoding every JSON message. Prints JSON timings."""
+
+import base64
+import json
+import sys
+import time
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+
+def main() -> None:
+    messages_path, rust_file, out_file, repeat = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+    msgs = []
+    with open(messages_path) as f:
+        for line in f:
+            m = json.loads(line)
+            m["data"] = base64.b64decode(m["data"])
+            msgs.append(m)
+
+    def write() -> None:
+        with open(out_file, "wb") as f:
+            w = Writer(f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+            w.start(profile="cleartrace", library="python-mcap")
+            channels = {}
+            for m in msgs:
+                cid = channels.get(m["topic"])
+                if cid is None:
+                    sid = w.register_schema(m["schema"], "jsonschema", m["schema_data"].encode())
+                    cid = w.register_channel(m["topic"], "json", sid)
+                    channels[m["topic"]] = cid
+                w.add_message(cid, m["log_time"], m["data"], m["log_time"], sequence=m["sequence"])
+            w.finish()
+
+    def read() -> None:
+        n = 0
+        with open(rust_file, "rb") as f:
+            for _schema, _channel, message in make_reader(f).iter_messages():
+                json.loads(message.data)
+                n += 1
+        assert n == len(msgs), (n, len(msgs))
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    print(json.dumps({"write_s": best(write), "read_s": best(read), "messages": len(msgs)}))
+
+
+if __name__ == "__main__":
+    main()

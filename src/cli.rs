@@ -1,0 +1,123 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use crate::cmd;
+
+/// Exit codes, as documented in `--help`.
+pub mod exit {
+    pub const OK: u8 = 0;
+    pub const FAILURE: u8 = 1;
+    pub const USAGE: u8 = 2;
+    pub const DATA_LOSS: u8 = 3;
+}
+
+const AFTER_HELP: &str = "\
+Exit codes: 0 success; 1 failure (an invalid file, nothing recovered); 2 usage or input error; \
+3 completed with data loss (recover of a damaged file).
+
+The episode format is described in docs/FORMAT.md.";
+
+/// Record, replay and analyze VLM-planned dexterous grasping in clutter.
+///
+/// Every planning step of an episode (image, object poses, prompt, VLM reply,
+/// skill trajectory, outcome) lives in one MCAP file per episode, readable by
+/// Foxglove and the official MCAP libraries.
+#[derive(Debug, Parser)]
+#[command(name = "cleartrace", version, after_help = AFTER_HELP)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Show what episode files hold: scene, method, steps and outcome.
+    ///
+    /// Reads the summary and the episode index only, so its time depends on
+    /// the number of files, not their size. Files without a summary (cut off
+    /// while recording) are read in full and marked as damaged.
+    Inspect(cmd::inspect::Args),
+    /// Check episode files: MCAP structure, schemas, every message, and the
+    /// integrity rules (steps from 0 without gaps, each step complete, one outcome).
+    Validate(cmd::validate::Args),
+    /// Salvage every complete planning step of a truncated or corrupt file
+    /// into a new valid file. Exit 0 lossless, 3 lossy, 1 nothing recovered.
+    Recover(cmd::recover::Args),
+    /// Record episodes.
+    #[command(subcommand)]
+    Record(RecordCommand),
+    /// Regenerate the bundled fixtures.
+    #[command(subcommand)]
+    Fixtures(FixturesCommand),
+    /// Benchmarks that measure a peer in the same run and print the ratio.
+    #[command(subcommand)]
+    Perf(PerfCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum RecordCommand {
+    /// Convert a JSON Lines episode log (real robot, other simulators) into a recording.
+    Ingest(cmd::ingest::Args),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum FixturesCommand {
+    /// Write the format fixtures (synthetic episodes: success, failure, an
+    /// unparsable reply, a truncated file, an ingest log) to a directory.
+    Format {
+        /// Output directory.
+        #[arg(long, default_value = "fixtures/format")]
+        out: PathBuf,
+    },
+    /// Record a synthetic episode step by step, printing `flushed N` after
+    /// each step reaches the disk (used by the crash-safety test).
+    #[command(hide = true)]
+    SynthRecord {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 30)]
+        steps: u32,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Pause after each step, in milliseconds.
+        #[arg(long, default_value_t = 0)]
+        pause_ms: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PerfCommand {
+    /// Recording and reading throughput against zstd alone and the Python mcap library.
+    Io(cmd::perf::IoArgs),
+}
+
+pub fn run() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let code = if e.use_stderr() { exit::USAGE } else { exit::OK };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let result = match cli.command {
+        Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Validate(a) => cmd::validate::run(a),
+        Command::Recover(a) => cmd::recover::run(a),
+        Command::Record(RecordCommand::Ingest(a)) => cmd::ingest::run(a),
+        Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
+        Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
+            cmd::fixtures::synth_record(&out, steps, seed, pause_ms)
+        }
+        Command::Perf(PerfCommand::Io(a)) => cmd::perf::run_io(a),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(exit::USAGE)
+        }
+    }
+}

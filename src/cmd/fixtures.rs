@@ -1,0 +1,106 @@
+//! `cleartrace fixtures format`: the small synthetic episodes that the format
+//! tests and the interop checks run on.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use cleartrace_record::synth::{self, SynthSpec};
+use cleartrace_record::RecordOptions;
+use cleartrace_schemas::ingest::{IngestImage, IngestLine, IngestPrompt, IngestStep};
+use cleartrace_schemas::{ImageFormat, Source};
+
+use crate::cli::exit;
+
+fn spec(id: &str) -> SynthSpec {
+    SynthSpec { episode_id: id.into(), steps: 4, objects: 5, samples_per_step: 40, ..Default::default() }
+}
+
+fn write(path: &Path, spec: &SynthSpec) -> Result<()> {
+    let (header, steps, outcome) = synth::episode(spec);
+    let mut rec = RecordOptions::default().create(path, &header)?;
+    for s in &steps {
+        rec.write_step(s)?;
+    }
+    rec.finish(&outcome)?;
+    Ok(())
+}
+
+pub fn run(out: &Path) -> Result<u8> {
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    write(&out.join("success.mcap"), &SynthSpec { seed: 11, ..spec("format-success") })?;
+    write(&out.join("failure.mcap"), &SynthSpec { seed: 12, success: false, ..spec("format-failure") })?;
+    write(&out.join("parse-error.mcap"), &SynthSpec { seed: 13, invalid_reply_at: Some(1), ..spec("format-parse-error") })?;
+
+    // A recorder killed in the middle of step 3: steps 0-2 were flushed,
+    // half of step 3's chunk reached the disk.
+    let truncated_spec = SynthSpec { seed: 14, ..spec("format-truncated") };
+    let (header, steps, _) = synth::episode(&truncated_spec);
+    let path = out.join("truncated.mcap");
+    let mut rec = RecordOptions::default().create(&path, &header)?;
+    for s in &steps[..3] {
+        rec.write_step(s)?;
+    }
+    std::mem::forget(rec); // as if killed: no finish, no summary
+    let flushed = std::fs::read(&path)?;
+    let full_path = out.join("truncated.full.tmp");
+    write(&full_path, &truncated_spec)?;
+    let full = std::fs::read(&full_path)?;
+    std::fs::remove_file(&full_path)?;
+    let cut = (flushed.len() + 1500).min(full.len() - 1);
+    std::fs::write(&path, &full[..cut])?;
+
+    // An ingest log: what a real-robot stack in any language would write.
+    let ingest_dir = out.join("ingest");
+    let images = ingest_dir.join("images");
+    std::fs::create_dir_all(&images)?;
+    let (mut header, steps, outcome) = synth::episode(&SynthSpec { seed: 15, ..spec("format-ingest") });
+    header.source = Source::Real;
+    let mut lines = vec![serde_json::to_string(&IngestLine::Header(Box::new(header)))?];
+    for s in steps {
+        let name = format!("step-{:03}.png", s.step());
+        std::fs::write(images.join(&name), &s.image.data)?;
+        let line = IngestStep {
+            step: s.step(),
+            t_ns: s.observation.t_ns,
+            t_end_ns: s.outcome.t_end_ns,
+            image: IngestImage { format: ImageFormat::Png, path: Some(name), base64: None, width: None, height: None },
+            depth: None,
+            camera: s.observation.camera,
+            objects: s.observation.objects,
+            prompt: IngestPrompt { template_version: s.prompt.template_version, messages: s.prompt.messages },
+            vlm: s.vlm,
+            action: s.action.action,
+            reason: s.action.reason,
+            error: s.action.error,
+            warnings: s.action.warnings,
+            control_rate_hz: s.trajectory.control_rate_hz,
+            samples: s.trajectory.samples,
+            feedback: s.outcome.feedback,
+            target_lift_m: s.outcome.target_lift_m,
+            knocked_out: s.outcome.knocked_out,
+        };
+        lines.push(serde_json::to_string(&IngestLine::Step(Box::new(line)))?);
+    }
+    lines.push(serde_json::to_string(&IngestLine::Outcome(Box::new(outcome)))?);
+    std::fs::write(ingest_dir.join("episode.jsonl"), lines.join("\n") + "\n")?;
+    println!("wrote format fixtures to {}", out.display());
+    Ok(exit::OK)
+}
+
+pub fn synth_record(out: &Path, steps: u32, seed: u64, pause_ms: u64) -> Result<u8> {
+    use std::io::Write as _;
+    let (header, records, outcome) = synth::episode(&SynthSpec::streaming(steps, seed));
+    let mut rec = RecordOptions::default().create(out, &header)?;
+    let mut stdout = std::io::stdout().lock();
+    for s in &records {
+        rec.write_step(s)?;
+        writeln!(stdout, "flushed {}", s.step())?;
+        stdout.flush()?;
+        if pause_ms > 0 {
+            std::thread::sleep(std::time::Duration::from_millis(pause_ms));
+        }
+    }
+    rec.finish(&outcome)?;
+    writeln!(stdout, "finished")?;
+    Ok(exit::OK)
+}

@@ -1,0 +1,157 @@
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::Result;
+use cleartrace_record::{read_index, IndexRead};
+use serde_json::json;
+
+use crate::cli::exit;
+use crate::files::{expand_mcap_paths, human_bytes};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Episode files, or directories searched recursively for `*.mcap`.
+    #[arg(required = true)]
+    pub paths: Vec<PathBuf>,
+    /// Print one JSON object per file, as a JSON array.
+    #[arg(long)]
+    pub json: bool,
+    /// Leave out the per-step lines.
+    #[arg(long)]
+    pub no_steps: bool,
+}
+
+pub fn run(args: Args) -> Result<u8> {
+    let files = expand_mcap_paths(&args.paths)?;
+    let mut json_out = Vec::new();
+    let mut failures = 0;
+    for f in &files {
+        match read_index(f) {
+            Ok(read) => {
+                if args.json {
+                    json_out.push(to_json(f, &read));
+                } else {
+                    print!("{}", table(f, &read, !args.no_steps));
+                }
+            }
+            Err(e) => {
+                failures += 1;
+                if args.json {
+                    json_out.push(json!({"path": f, "error": e.to_string()}));
+                } else {
+                    println!("{}\n  error: {e}\n", f.display());
+                }
+            }
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&json_out)?);
+    }
+    Ok(if failures > 0 { exit::FAILURE } else { exit::OK })
+}
+
+/// The name a value has in the JSON format (`scripted`, `step_budget`).
+fn name<T: serde::Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        _ => "?".into(),
+    }
+}
+
+fn duration_s(read: &IndexRead) -> f64 {
+    read.index.steps.last().map(|s| s.t_end_ns as f64 * 1e-9).unwrap_or(0.0)
+}
+
+fn to_json(path: &std::path::Path, read: &IndexRead) -> serde_json::Value {
+    let h = &read.index.header;
+    json!({
+        "path": path,
+        "file_bytes": read.file_bytes,
+        "messages": read.messages,
+        "from_summary": read.from_summary,
+        "damage": read.damage,
+        "episode_id": h.episode_id,
+        "source": h.source,
+        "method": h.method,
+        "planner": h.planner.kind,
+        "model": h.planner.request.model,
+        "scene_id": h.scene.scene_id,
+        "target": h.scene.target.name,
+        "level": h.scene.level,
+        "scene_index": h.scene.scene_index,
+        "duration_s": duration_s(read),
+        "steps": read.index.steps,
+        "outcome": read.index.outcome,
+    })
+}
+
+fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
+    let h = &read.index.header;
+    let mut s = String::new();
+    let _ = writeln!(s, "{}", path.display());
+    let _ = writeln!(s, "  episode   {}", h.episode_id);
+    let _ = writeln!(
+        s,
+        "  method    {} ({} planner{}), source {}",
+        h.method.as_str(),
+        name(&h.planner.kind),
+        h.planner.request.model.as_deref().map(|m| format!(", model {m}")).unwrap_or_default(),
+        name(&h.source)
+    );
+    let _ = writeln!(
+        s,
+        "  scene     {}: target {}, level {}, scene {}, {} obstacles",
+        h.scene.scene_id,
+        h.scene.target.name,
+        h.scene.level,
+        h.scene.scene_index,
+        h.scene.obstacles.len()
+    );
+    let _ = writeln!(
+        s,
+        "  file      {}, {} messages, {:.1} s episode time{}",
+        human_bytes(read.file_bytes),
+        read.messages,
+        duration_s(read),
+        if read.from_summary { "" } else { " (no summary: read in full)" }
+    );
+    if let Some(d) = &read.damage {
+        let _ = writeln!(s, "  DAMAGED   {d}");
+    }
+    match &read.index.outcome {
+        Some(o) => {
+            let _ = writeln!(
+                s,
+                "  outcome   {} ({}) after {} steps, {} replans; lift {:.3} m (max {:.3}), held {:.2} s",
+                if o.success { "SUCCESS" } else { "FAILURE" },
+                name(&o.termination),
+                o.steps,
+                o.replans,
+                o.final_target_lift_m,
+                o.max_target_lift_m,
+                o.hold_time_s
+            );
+            if let Some(rc) = o.root_cause {
+                let _ = writeln!(s, "  cause     {}", name(&rc));
+            }
+        }
+        None => {
+            let _ = writeln!(s, "  outcome   none (the recording was not finished)");
+        }
+    }
+    if steps && !read.index.steps.is_empty() {
+        let _ = writeln!(s, "  steps");
+        for st in &read.index.steps {
+            let _ = writeln!(
+                s,
+                "    {:>3}  {:<28} {}{}",
+                st.step,
+                st.action,
+                if st.success { "ok" } else { "failed" },
+                st.error.map(|e| format!(" ({})", e.as_str())).unwrap_or_default()
+            );
+        }
+    }
+    s.push('\n');
+    s
+}

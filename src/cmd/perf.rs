@@ -1,0 +1,189 @@
+//! `cleartrace perf io`: recording and reading throughput, each next to a
+//! peer measured in the same run (zstd alone on the same bytes, the Python
+//! `mcap` library on the same messages), and `inspect` time against file size.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use base64::Engine as _;
+use cleartrace_record::synth::{self, SynthSpec};
+use cleartrace_record::{read_episode, read_index, RecordOptions};
+use cleartrace_schemas::StepRecord;
+
+use crate::cli::exit;
+
+#[derive(Debug, clap::Args)]
+pub struct IoArgs {
+    /// Planning steps to record (each: a 128x128 PNG, 10 objects, 300 samples of 19 joints).
+    #[arg(long, default_value_t = 200)]
+    pub steps: u32,
+    /// Repetitions; the best time of each side is reported.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: u32,
+    /// Python interpreter with the `mcap` package, for the peer measurement.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Total size of the large-file directory for the inspect scaling check, in MB.
+    #[arg(long, default_value_t = 200)]
+    pub inspect_mb: u64,
+    /// Working directory (default: a temporary one).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+}
+
+fn best<F: FnMut() -> Result<()>>(n: u32, mut f: F) -> Result<f64> {
+    let mut best = f64::INFINITY;
+    for _ in 0..n.max(1) {
+        let t = Instant::now();
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+fn record(path: &Path, header: &cleartrace_schemas::EpisodeHeader, steps: &[StepRecord], outcome: &cleartrace_schemas::EpisodeOutcome) -> Result<u64> {
+    let mut rec = RecordOptions::default().create(path, header)?;
+    for s in steps {
+        rec.write_step(s)?;
+    }
+    Ok(rec.finish(outcome)?.bytes)
+}
+
+pub fn run_io(args: IoArgs) -> Result<u8> {
+    let tmp = tempfile::tempdir()?;
+    let dir = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
+    std::fs::create_dir_all(&dir)?;
+    let spec = SynthSpec { episode_id: "perf".into(), steps: args.steps, objects: 10, samples_per_step: 300, ..Default::default() };
+    let (header, steps, outcome) = synth::episode(&spec);
+    let path = dir.join("perf.mcap");
+
+    // Rust writer.
+    let mut bytes = 0;
+    let write_s = best(args.repeat, || {
+        bytes = record(&path, &header, &steps, &outcome)?;
+        Ok(())
+    })?;
+
+    // The messages exactly as written, for the peers.
+    let file = std::fs::read(&path)?;
+    let mut per_step: Vec<Vec<u8>> = Vec::new();
+    let mut dump = std::io::BufWriter::new(std::fs::File::create(dir.join("messages.jsonl"))?);
+    let mut payload = 0usize;
+    for m in mcap::MessageStream::new(&file)? {
+        let m = m?;
+        let schema = m.channel.schema.as_ref().context("schemaless channel")?;
+        payload += m.data.len();
+        let step = m.sequence as usize;
+        if per_step.len() <= step {
+            per_step.resize(step + 1, Vec::new());
+        }
+        per_step[step].extend_from_slice(&m.data);
+        serde_json::to_writer(
+            &mut dump,
+            &serde_json::json!({
+                "topic": m.channel.topic, "schema": schema.name, "schema_data": String::from_utf8_lossy(&schema.data),
+                "log_time": m.log_time, "sequence": m.sequence,
+                "data": base64::engine::general_purpose::STANDARD.encode(&m.data),
+            }),
+        )?;
+        dump.write_all(b"\n")?;
+    }
+    dump.flush()?;
+    drop(dump);
+
+    // Peer: zstd alone, one frame per step, same level.
+    let zstd_s = best(args.repeat, || {
+        let mut total = 0;
+        for chunk in &per_step {
+            total += zstd::bulk::compress(chunk, 3)?.len();
+        }
+        std::hint::black_box(total);
+        Ok(())
+    })?;
+
+    // Rust full read (every message decoded into typed steps, images base64-decoded).
+    let read_s = best(args.repeat, || {
+        let ep = read_episode(&path)?;
+        anyhow::ensure!(ep.steps.len() == steps.len(), "read back {} steps", ep.steps.len());
+        Ok(())
+    })?;
+
+    let mb = payload as f64 / 1e6;
+    let n = steps.len() as f64;
+    println!("perf io: {} steps, {:.1} MB of JSON messages, file {:.1} MB (best of {})", steps.len(), mb, bytes as f64 / 1e6, args.repeat);
+    println!("  rust write      {:>8.0} steps/s  {:>7.1} MB/s", n / write_s, mb / write_s);
+    println!("  zstd alone      {:>8.0} steps/s  {:>7.1} MB/s   write / zstd time = {:.2}x", n / zstd_s, mb / zstd_s, write_s / zstd_s);
+    println!("  rust read       {:>8.0} steps/s  {:>7.1} MB/s", n / read_s, mb / read_s);
+
+    let py = python_peer(&args.python, &dir, args.repeat);
+    match py {
+        Ok((py_write_s, py_read_s)) => {
+            println!("  python write    {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster", n / py_write_s, mb / py_write_s, py_write_s / write_s);
+            println!("  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster", n / py_read_s, mb / py_read_s, py_read_s / read_s);
+        }
+        Err(e) => println!("  python peer     skipped: {e:#}"),
+    }
+
+    inspect_scaling(&dir, args.inspect_mb)?;
+    Ok(exit::OK)
+}
+
+fn python_peer(python: &str, dir: &Path, repeat: u32) -> Result<(f64, f64)> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/perf_io.py");
+    let out = Command::new(python)
+        .arg(&script)
+        .arg(dir.join("messages.jsonl"))
+        .arg(dir.join("perf.mcap"))
+        .arg(dir.join("python.mcap"))
+        .arg(repeat.to_string())
+        .output()
+        .with_context(|| format!("cannot run {python}"))?;
+    anyhow::ensure!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).trim());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    Ok((v["write_s"].as_f64().context("write_s")?, v["read_s"].as_f64().context("read_s")?))
+}
+
+/// `inspect` reads the summary and the index only: per-file time should not grow with file size.
+fn inspect_scaling(dir: &Path, total_mb: u64) -> Result<()> {
+    let small_dir = dir.join("inspect-small");
+    let large_dir = dir.join("inspect-large");
+    std::fs::create_dir_all(&small_dir)?;
+    std::fs::create_dir_all(&large_dir)?;
+    let files = 20u32;
+    // A 300-sample step is about 0.13 MB on disk.
+    let large_steps = ((total_mb as f64 / files as f64) / 0.13).ceil().max(2.0) as u32;
+    let mut large_bytes = 0u64;
+    for (d, n) in [(&small_dir, 1u32), (&large_dir, large_steps)] {
+        let spec = SynthSpec { episode_id: "inspect".into(), steps: n, objects: 10, samples_per_step: 300, ..Default::default() };
+        let (header, steps, outcome) = synth::episode(&spec);
+        let first = d.join("ep-000.mcap");
+        let b = record(&first, &header, &steps, &outcome)?;
+        for i in 1..files {
+            std::fs::copy(&first, d.join(format!("ep-{i:03}.mcap")))?;
+        }
+        if n > 1 {
+            large_bytes = b * files as u64;
+        }
+    }
+    let time_dir = |d: &Path| -> Result<f64> {
+        best(3, || {
+            for e in std::fs::read_dir(d)? {
+                std::hint::black_box(read_index(e?.path())?);
+            }
+            Ok(())
+        })
+    };
+    let small_s = time_dir(&small_dir)?;
+    let large_s = time_dir(&large_dir)?;
+    println!(
+        "  inspect         {files} files of 1 step: {:.2} ms/file; {files} files of {large_steps} steps ({:.0} MB in all): {:.2} ms/file; ratio {:.2}x",
+        small_s * 1e3 / files as f64,
+        large_bytes as f64 / 1e6,
+        large_s * 1e3 / files as f64,
+        large_s / small_s
+    );
+    Ok(())
+}
