@@ -1,0 +1,106 @@
+//! The CLI as a user runs it: output, exit codes, errors.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn cleartrace(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cleartrace")).args(args).current_dir(root()).output().unwrap()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn inspect_prints_the_episode_and_reads_only_the_summary() {
+    let o = cleartrace(&["inspect", "fixtures/format/parse-error.mcap"]);
+    assert_eq!(o.status.code(), Some(0));
+    let s = stdout(&o);
+    for want in ["episode   format-parse-error", "target apple, level 2", "SUCCESS (success) after 4 steps", "1  invalid", "failed (invalid_json)"] {
+        assert!(s.contains(want), "{want:?} not in:\n{s}");
+    }
+    assert!(!s.contains("read in full"));
+    let o = cleartrace(&["inspect", "--json", "fixtures/format"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let files = v.as_array().unwrap();
+    assert_eq!(files.len(), 4);
+    let truncated = files.iter().find(|f| f["episode_id"] == "format-truncated").unwrap();
+    assert_eq!(truncated["from_summary"], false);
+    assert!(truncated["damage"].as_str().unwrap().contains("truncated"));
+    assert_eq!(truncated["steps"].as_array().unwrap().len(), 3);
+}
+
+#[test]
+fn validate_exit_code_and_problem_list() {
+    let o = cleartrace(&["validate", "fixtures/format/success.mcap", "fixtures/format/failure.mcap"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
+    let o = cleartrace(&["validate", "fixtures/format"]);
+    assert_eq!(o.status.code(), Some(1));
+    let s = stdout(&o);
+    assert!(s.contains("FAIL  fixtures/format/truncated.mcap"), "{s}");
+    assert!(s.contains("no episode outcome"), "{s}");
+    let o = cleartrace(&["validate", "no/such/dir"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no/such/dir"));
+}
+
+#[test]
+fn recover_exit_codes_follow_mcap_recover() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r.mcap");
+    let out_s = out.to_str().unwrap();
+    let o = cleartrace(&["recover", "fixtures/format/truncated.mcap", "-o", out_s]);
+    assert_eq!(o.status.code(), Some(3), "{}", stdout(&o));
+    assert!(stdout(&o).contains("3 complete steps recovered"));
+    assert_eq!(cleartrace(&["validate", out_s]).status.code(), Some(0));
+    let o = cleartrace(&["recover", "fixtures/format/success.mcap", "-o", out_s]);
+    assert_eq!(o.status.code(), Some(0));
+    assert!(stdout(&o).contains("lossless"));
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    let o = cleartrace(&["recover", junk.to_str().unwrap(), "-o", out_s]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nothing recovered"));
+}
+
+#[test]
+fn ingest_from_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("i.mcap");
+    let o = cleartrace(&[
+        "record", "ingest", "fixtures/format/ingest/episode.jsonl", "--images", "fixtures/format/ingest/images", "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout(&o).contains("4 steps"));
+    let o = cleartrace(&["record", "ingest", "fixtures/format/ingest/episode.jsonl", "-o", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("episode.jsonl: line 2") && e.contains("no --images directory"), "{e}");
+}
+
+#[test]
+fn usage_errors_exit_2_and_help_explains() {
+    let o = cleartrace(&["inspect"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = cleartrace(&["--help"]);
+    assert_eq!(o.status.code(), Some(0));
+    let s = stdout(&o);
+    assert!(s.contains("Exit codes") && s.contains("validate") && s.contains("recover"), "{s}");
+}
+
+#[test]
+fn the_committed_format_fixtures_regenerate_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = cleartrace(&["fixtures", "format", "--out", dir.path().to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0));
+    for f in ["success.mcap", "failure.mcap", "parse-error.mcap", "truncated.mcap", "ingest/episode.jsonl", "ingest/images/step-000.png"] {
+        let fresh = std::fs::read(dir.path().join(f)).unwrap();
+        let committed = std::fs::read(root().join("fixtures/format").join(f)).unwrap();
+        assert!(fresh == committed, "fixtures/format/{f} differs from `cleartrace fixtures format`; regenerate and commit");
+    }
+}
