@@ -1,6 +1,10 @@
 """Peer measurement for `cleartrace perf io`: the official Python mcap
-library writes the same messages (zstd chunks, same chunk size) and reads
-the Rust-written file, decoding every JSON message. Prints JSON timings."""
+library records the same messages and reads the Rust-written file.
+
+Write: from the messages as Python objects (dicts, as a Python recorder
+holds them) to a file: json.dumps each, zstd chunks of the same size, a
+chunk closed at the end of every step as cleartrace does. Read: every
+message of the Rust-written file, each JSON decoded. Prints JSON timings."""
 
 import base64
 import json
@@ -17,7 +21,8 @@ def main() -> None:
     with open(messages_path) as f:
         for line in f:
             m = json.loads(line)
-            m["data"] = base64.b64decode(m["data"])
+            m["obj"] = json.loads(base64.b64decode(m["data"]))
+            del m["data"]
             msgs.append(m)
 
     def write() -> None:
@@ -25,13 +30,18 @@ def main() -> None:
             w = Writer(f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
             w.start(profile="cleartrace", library="python-mcap")
             channels = {}
+            step = 0
             for m in msgs:
+                if m["sequence"] != step and m["topic"].startswith("/cleartrace/step/observation"):
+                    w.flush()  # close the chunk at the end of each step, as cleartrace does
+                    step = m["sequence"]
                 cid = channels.get(m["topic"])
                 if cid is None:
                     sid = w.register_schema(m["schema"], "jsonschema", m["schema_data"].encode())
                     cid = w.register_channel(m["topic"], "json", sid)
                     channels[m["topic"]] = cid
-                w.add_message(cid, m["log_time"], m["data"], m["log_time"], sequence=m["sequence"])
+                data = json.dumps(m["obj"], separators=(",", ":")).encode()
+                w.add_message(cid, m["log_time"], data, m["log_time"], sequence=m["sequence"])
             w.finish()
 
     def read() -> None:
