@@ -148,6 +148,34 @@ fn a_wrong_or_missing_schema_is_reported_per_topic() {
 }
 
 #[test]
+fn a_channel_without_a_schema_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = std::fs::read(good_file(dir.path())).unwrap();
+    let p = dir.path().join("noschema.mcap");
+    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap())).unwrap();
+    let mut channels: BTreeMap<String, u16> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&good).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        let cid = *channels.entry(topic.clone()).or_insert_with(|| {
+            // Schema id 0: "no schema". The step actions lose theirs.
+            let sid = if topic == "/cleartrace/step/action" { 0 } else { w.add_schema(&schema_of(&topic), "jsonschema", b"{}").unwrap() };
+            w.add_channel(sid, &topic, "json", &BTreeMap::new()).unwrap()
+        });
+        let h = mcap::records::MessageHeader { channel_id: cid, sequence: m.sequence, log_time: m.log_time, publish_time: m.log_time };
+        w.write_to_known_channel(&h, &m.data).unwrap();
+    }
+    w.finish().unwrap();
+    drop(w);
+    let v = validate_file(&p);
+    assert!(
+        v.problems.iter().any(|p| p.contains("/cleartrace/step/action: schema \"\", expected \"cleartrace.StepAction\"")),
+        "{:?}",
+        v.problems
+    );
+}
+
+#[test]
 fn messages_out_of_order_and_missing_steps_are_reported() {
     let dir = tempfile::tempdir().unwrap();
     let good = good_file(dir.path());
