@@ -48,6 +48,12 @@ pub enum Command {
     /// Record episodes.
     #[command(subcommand)]
     Record(RecordCommand),
+    /// The Clutter-Bench benchmark: generate its scenes.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+    /// Look at the simulation.
+    #[command(subcommand)]
+    Sim(SimCommand),
     /// Regenerate the bundled fixtures.
     #[command(subcommand)]
     Fixtures(FixturesCommand),
@@ -60,6 +66,20 @@ pub enum Command {
 pub enum RecordCommand {
     /// Convert a JSON Lines episode log (real robot, other simulators) into a recording.
     Ingest(cmd::ingest::Args),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Generate the 210 Clutter-Bench scenes (7 targets x 3 levels x 10) by
+    /// the paper's protocol, as JSON files and a manifest. The same seed gives
+    /// byte-identical files.
+    Generate(cmd::bench::GenerateArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SimCommand {
+    /// Render a scene as the front camera sees it (PNG), after letting it settle.
+    View(cmd::sim::ViewArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -107,6 +127,8 @@ pub fn run() -> ExitCode {
         Command::Validate(a) => cmd::validate::run(a),
         Command::Recover(a) => cmd::recover::run(a),
         Command::Record(RecordCommand::Ingest(a)) => cmd::ingest::run(a),
+        Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
+        Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
         Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
             cmd::fixtures::synth_record(&out, steps, seed, pause_ms)

@@ -104,3 +104,40 @@ fn the_committed_format_fixtures_regenerate_byte_for_byte() {
         assert!(fresh == committed, "fixtures/format/{f} differs from `cleartrace fixtures format`; regenerate and commit");
     }
 }
+
+#[test]
+fn bench_generate_is_byte_identical_and_matches_the_committed_scenes() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    for d in [&a, &b] {
+        let o = cleartrace(&["bench", "generate", "--scenes-per-cell", "1", "--seed", "2026", "--out", d.path().to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let mut n = 0;
+    for e in std::fs::read_dir(a.path()).unwrap() {
+        let name = e.unwrap().file_name();
+        let x = std::fs::read(a.path().join(&name)).unwrap();
+        assert_eq!(x, std::fs::read(b.path().join(&name)).unwrap(), "{name:?} differs between two runs");
+        if name != "manifest.json" {
+            let committed = std::fs::read(root().join("fixtures/clutter-bench").join(&name)).unwrap();
+            assert!(x == committed, "{name:?} differs from fixtures/clutter-bench: regenerate with `cleartrace bench generate`");
+            n += 1;
+        }
+    }
+    assert_eq!(n, 21);
+}
+
+#[test]
+fn sim_view_renders_a_scene_and_names_a_bad_scene_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v.png");
+    let o = cleartrace(&["sim", "view", "fixtures/clutter-bench/apple-l2-00.json", "-o", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0));
+    assert!(std::fs::read(&out).unwrap().starts_with(b"\x89PNG"));
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"benchmark": "x", "scene_id": "x", "target": {"name": "unicorn", "object_id": "999_unicorn", "pose": {"x_m": 0, "y_m": 0, "yaw_rad": 0}}, "obstacles": [], "level": 1, "scene_index": 0}"#).unwrap();
+    let o = cleartrace(&["sim", "view", bad.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("bad.json") && e.contains("unicorn") && e.contains("not in the catalog"), "{e}");
+}

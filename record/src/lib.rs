@@ -27,6 +27,7 @@ mod write;
 
 pub use error::{RecordError, Result};
 pub use ingest::{ingest_jsonl, IngestOptions};
+pub use synth::encode_png_rgb;
 pub use read::{read_episode, read_episode_with, read_index, Episode, IndexRead, ReadOptions, ReadReport};
 pub use recover::{recover, RecoverReport};
 pub use validate::{validate_file, ValidationReport};

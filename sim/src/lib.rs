@@ -1,0 +1,23 @@
+//! The deterministic tabletop simulation of cleartrace: the Clutter-Bench
+//! objects on a table, stepped by rapier3d with enhanced determinism.
+//!
+//! ```
+//! use cleartrace_sim::{bench, SimParams, SimWorld};
+//!
+//! let scene = bench::example_scene();
+//! let mut world = SimWorld::new(&scene, &SimParams::default()).unwrap();
+//! let before = world.digest();
+//! world.step();
+//! assert_ne!(world.digest(), before);
+//! ```
+
+pub mod bench;
+pub mod camera;
+pub mod catalog;
+mod error;
+mod rng;
+mod world;
+
+pub use error::{Result, SimError};
+pub use rng::SplitMix64;
+pub use world::{SimObject, SimParams, SimWorld, Snapshot, TABLE_HALF_M};

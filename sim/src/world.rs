@@ -1,0 +1,282 @@
+//! The physics world: a static table, the scene's objects, fixed time step.
+
+use cleartrace_schemas::{ObjectRole, Pose3, SceneConfig};
+use rapier3d::prelude::*;
+
+use crate::catalog::{self, ObjectSpec};
+use crate::error::{Result, SimError};
+
+/// Physics and detector parameters. The defaults follow the paper's
+/// appendix ("Simulation Parameters") where it gives a value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimParams {
+    /// Physics step. 240 Hz keeps finger contacts stable.
+    pub physics_dt_s: f32,
+    /// Physics steps per control tick: the control rate is `1 / (dt * substeps)` = 60 Hz.
+    pub substeps: u32,
+    /// Solver iterations (rapier's default of 4 is too soft for grasping).
+    pub solver_iterations: usize,
+    /// Friction of the target (paper: 2.0).
+    pub target_friction: f32,
+    /// Friction of the clutter (paper: 1.0).
+    pub clutter_friction: f32,
+    /// Friction of the table top.
+    pub table_friction: f32,
+    /// Linear and angular damping of every object (paper: 0.1).
+    pub damping: f32,
+    /// Objects are released this far above their resting height (paper: about 3 mm).
+    pub drop_height_m: f32,
+    /// An object whose centre leaves |x|, |y| <= this is knocked out of the workspace.
+    pub table_region_half_m: f32,
+    /// An object whose centre falls below this height has left the table.
+    pub below_table_m: f32,
+}
+
+impl Default for SimParams {
+    fn default() -> Self {
+        SimParams {
+            physics_dt_s: 1.0 / 240.0,
+            substeps: 4,
+            solver_iterations: 8,
+            target_friction: 2.0,
+            clutter_friction: 1.0,
+            table_friction: 0.5,
+            damping: 0.1,
+            drop_height_m: 0.003,
+            table_region_half_m: 0.25,
+            below_table_m: -0.01,
+        }
+    }
+}
+
+impl SimParams {
+    pub fn control_rate_hz(&self) -> f64 {
+        1.0 / (f64::from(self.physics_dt_s) * f64::from(self.substeps))
+    }
+
+    /// The parameters as sorted key-value pairs, for episode headers.
+    pub fn settings(&self) -> Vec<(String, String)> {
+        vec![
+            ("sim.clutter_friction".into(), self.clutter_friction.to_string()),
+            ("sim.damping".into(), self.damping.to_string()),
+            ("sim.drop_height_m".into(), self.drop_height_m.to_string()),
+            ("sim.physics_dt_s".into(), self.physics_dt_s.to_string()),
+            ("sim.solver_iterations".into(), self.solver_iterations.to_string()),
+            ("sim.substeps".into(), self.substeps.to_string()),
+            ("sim.table_friction".into(), self.table_friction.to_string()),
+            ("sim.table_region_half_m".into(), self.table_region_half_m.to_string()),
+            ("sim.target_friction".into(), self.target_friction.to_string()),
+        ]
+    }
+}
+
+/// Table top half extents (x, y); its top surface is at z = 0.
+pub const TABLE_HALF_M: [f32; 2] = [0.6, 0.5];
+const TABLE_THICKNESS_M: f32 = 0.04;
+
+/// One object of the scene in the world.
+#[derive(Debug, Clone)]
+pub struct SimObject {
+    pub name: String,
+    pub spec: &'static ObjectSpec,
+    pub role: ObjectRole,
+    pub body: RigidBodyHandle,
+    pub collider: ColliderHandle,
+}
+
+/// A deterministic physics world. Bodies are inserted in a fixed order
+/// (table, then target, then obstacles in scene order) and iterated in
+/// handle order, so the same scene gives the same bits everywhere.
+pub struct SimWorld {
+    pub(crate) phys: PhysicsWorld,
+    pub(crate) params: SimParams,
+    objects: Vec<SimObject>,
+    /// Control ticks stepped so far.
+    tick: u64,
+}
+
+/// A copy of the whole simulation state, to restore later.
+#[derive(Clone)]
+pub struct Snapshot {
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    islands: IslandManager,
+    broad_phase: BroadPhaseBvh,
+    narrow_phase: NarrowPhase,
+    impulse_joints: ImpulseJointSet,
+    multibody_joints: MultibodyJointSet,
+    tick: u64,
+}
+
+pub(crate) fn to_pose3(p: &Pose) -> Pose3 {
+    let t = p.translation;
+    let r = p.rotation;
+    Pose3 {
+        translation_m: [f64::from(t.x), f64::from(t.y), f64::from(t.z)],
+        rotation_xyzw: [f64::from(r.x), f64::from(r.y), f64::from(r.z), f64::from(r.w)],
+    }
+}
+
+pub(crate) fn from_pose3(p: &Pose3) -> Pose {
+    let [x, y, z] = p.translation_m;
+    let [qx, qy, qz, qw] = p.rotation_xyzw;
+    let q = Rotation::from_xyzw(qx as f32, qy as f32, qz as f32, qw as f32).normalize();
+    Pose::from_parts(Vector::new(x as f32, y as f32, z as f32), q)
+}
+
+/// Rotation about +z, with libm so the bits do not depend on the platform.
+pub(crate) fn yaw_rotation(yaw_rad: f64) -> Rotation {
+    let h = yaw_rad / 2.0;
+    Rotation::from_xyzw(0.0, 0.0, libm::sin(h) as f32, libm::cos(h) as f32)
+}
+
+impl SimWorld {
+    /// Builds the world of a scene: each object at its settled pose if the
+    /// scene has one, else at its planar pose released `drop_height_m` above
+    /// its resting height.
+    pub fn new(scene: &SceneConfig, params: &SimParams) -> Result<SimWorld> {
+        let mut phys = PhysicsWorld::new();
+        phys.gravity = Vector::new(0.0, 0.0, -9.81);
+        phys.integration_parameters.dt = params.physics_dt_s;
+        phys.integration_parameters.num_solver_iterations = params.solver_iterations;
+        let table = RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS_M / 2.0));
+        let table_collider = ColliderBuilder::cuboid(TABLE_HALF_M[0], TABLE_HALF_M[1], TABLE_THICKNESS_M / 2.0)
+            .friction(params.table_friction)
+            .restitution(0.0);
+        phys.insert(table, table_collider);
+
+        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), tick: 0 };
+        let mut names = std::collections::BTreeSet::new();
+        for (i, o) in scene.objects().enumerate() {
+            let spec = catalog::lookup(&o.object_id)
+                .or_else(|| catalog::lookup(&o.name))
+                .ok_or_else(|| SimError::UnknownObject(o.object_id.clone()))?;
+            if !names.insert(o.name.clone()) {
+                return Err(SimError::BadScene { scene: scene.scene_id.clone(), message: format!("two objects are named {:?}", o.name) });
+            }
+            let pose = match &o.settled {
+                Some(p) => from_pose3(p),
+                None => Pose::from_parts(
+                    Vector::new(o.pose.x_m as f32, o.pose.y_m as f32, spec.half_extents[2] + params.drop_height_m),
+                    yaw_rotation(o.pose.yaw_rad),
+                ),
+            };
+            if !pose.is_finite() {
+                return Err(SimError::BadScene { scene: scene.scene_id.clone(), message: format!("{} has a non-finite pose", o.name) });
+            }
+            let role = if i == 0 { ObjectRole::Target } else { ObjectRole::Obstacle };
+            world.add_object(&o.name, spec, role, pose);
+        }
+        Ok(world)
+    }
+
+    fn add_object(&mut self, name: &str, spec: &'static ObjectSpec, role: ObjectRole, pose: Pose) {
+        let p = &self.params;
+        let friction = if role == ObjectRole::Target { p.target_friction } else { p.clutter_friction };
+        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(p.damping).angular_damping(p.damping);
+        let collider = ColliderBuilder::new(spec.shape()).mass(spec.mass_kg).friction(friction).restitution(0.0);
+        let (body, collider) = self.phys.insert(body, collider);
+        self.objects.push(SimObject { name: name.to_string(), spec, role, body, collider });
+    }
+
+    pub fn params(&self) -> &SimParams {
+        &self.params
+    }
+
+    /// Target first, then obstacles, in scene order.
+    pub fn objects(&self) -> &[SimObject] {
+        &self.objects
+    }
+
+    pub fn object(&self, name: &str) -> Option<&SimObject> {
+        self.objects.iter().find(|o| o.name == name)
+    }
+
+    pub fn target(&self) -> &SimObject {
+        &self.objects[0]
+    }
+
+    /// Control ticks stepped since the world was built.
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Episode time in nanoseconds (exact: ticks times the control period).
+    pub fn time_ns(&self) -> u64 {
+        let period_ns = (f64::from(self.params.physics_dt_s) * 1e9).round() as u64 * u64::from(self.params.substeps);
+        self.tick * period_ns
+    }
+
+    /// Advances one control tick (`substeps` physics steps).
+    pub fn step(&mut self) {
+        for _ in 0..self.params.substeps {
+            self.phys.step();
+        }
+        self.tick += 1;
+    }
+
+    pub fn pose(&self, body: RigidBodyHandle) -> Pose {
+        self.phys.bodies.get(body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY)
+    }
+
+    pub fn object_pose(&self, o: &SimObject) -> Pose3 {
+        to_pose3(&self.pose(o.body))
+    }
+
+    /// A 64-bit FNV-1a digest of the bit patterns of every body's pose and
+    /// velocities, in handle order.
+    pub fn digest(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |v: f32| {
+            for b in v.to_bits().to_le_bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x100_0000_01b3);
+            }
+        };
+        for (_, b) in self.phys.bodies.iter() {
+            let p = b.position();
+            let (t, r, lv, av) = (p.translation, p.rotation, b.linvel(), b.angvel());
+            for v in [t.x, t.y, t.z, r.x, r.y, r.z, r.w, lv.x, lv.y, lv.z, av.x, av.y, av.z] {
+                eat(v);
+            }
+        }
+        h
+    }
+
+    /// Names of the objects whose centre has left the table region or fallen below the table top.
+    pub fn knocked_out(&self) -> Vec<String> {
+        let p = &self.params;
+        self.objects
+            .iter()
+            .filter(|o| {
+                let t = self.pose(o.body).translation;
+                t.x.abs() > p.table_region_half_m || t.y.abs() > p.table_region_half_m || t.z < p.below_table_m
+            })
+            .map(|o| o.name.clone())
+            .collect()
+    }
+
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            bodies: self.phys.bodies.clone(),
+            colliders: self.phys.colliders.clone(),
+            islands: self.phys.islands.clone(),
+            broad_phase: self.phys.broad_phase.clone(),
+            narrow_phase: self.phys.narrow_phase.clone(),
+            impulse_joints: self.phys.impulse_joints.clone(),
+            multibody_joints: self.phys.multibody_joints.clone(),
+            tick: self.tick,
+        }
+    }
+
+    pub fn restore(&mut self, s: &Snapshot) {
+        self.phys.bodies = s.bodies.clone();
+        self.phys.colliders = s.colliders.clone();
+        self.phys.islands = s.islands.clone();
+        self.phys.broad_phase = s.broad_phase.clone();
+        self.phys.narrow_phase = s.narrow_phase.clone();
+        self.phys.impulse_joints = s.impulse_joints.clone();
+        self.phys.multibody_joints = s.multibody_joints.clone();
+        self.tick = s.tick;
+    }
+}
