@@ -201,6 +201,6 @@ impl SimWorld {
 
     /// Colliders of the robot, when one is in the world.
     pub(crate) fn robot_colliders(&self) -> Vec<ColliderHandle> {
-        Vec::new()
+        self.robot.as_ref().map(|r| r.colliders.clone()).unwrap_or_default()
     }
 }

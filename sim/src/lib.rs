@@ -14,10 +14,16 @@
 pub mod bench;
 pub mod camera;
 pub mod catalog;
+pub mod kinematics;
+pub mod geograsp;
+pub mod robot;
+pub mod skills;
 mod error;
 mod rng;
 mod world;
 
 pub use error::{Result, SimError};
 pub use rng::SplitMix64;
+pub use robot::{Robot, RobotConfig};
+pub use skills::{SkillOutcome, SkillParams};
 pub use world::{SimObject, SimParams, SimWorld, Snapshot, TABLE_HALF_M};

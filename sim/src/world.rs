@@ -5,6 +5,7 @@ use rapier3d::prelude::*;
 
 use crate::catalog::{self, ObjectSpec};
 use crate::error::{Result, SimError};
+use crate::robot::{Robot, RobotConfig};
 
 /// Physics and detector parameters. The defaults follow the paper's
 /// appendix ("Simulation Parameters") where it gives a value.
@@ -91,6 +92,7 @@ pub struct SimWorld {
     pub(crate) phys: PhysicsWorld,
     pub(crate) params: SimParams,
     objects: Vec<SimObject>,
+    pub(crate) robot: Option<Robot>,
     /// Control ticks stepped so far.
     tick: u64,
 }
@@ -105,6 +107,7 @@ pub struct Snapshot {
     narrow_phase: NarrowPhase,
     impulse_joints: ImpulseJointSet,
     multibody_joints: MultibodyJointSet,
+    robot: Option<Robot>,
     tick: u64,
 }
 
@@ -145,7 +148,7 @@ impl SimWorld {
             .restitution(0.0);
         phys.insert(table, table_collider);
 
-        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), tick: 0 };
+        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), robot: None, tick: 0 };
         let mut names = std::collections::BTreeSet::new();
         for (i, o) in scene.objects().enumerate() {
             let spec = catalog::lookup(&o.object_id)
@@ -168,6 +171,27 @@ impl SimWorld {
             world.add_object(&o.name, spec, role, pose);
         }
         Ok(world)
+    }
+
+    /// The scene with the robot at its home configuration, hand open.
+    pub fn with_robot(scene: &SceneConfig, params: &SimParams, robot: &RobotConfig) -> Result<SimWorld> {
+        let mut world = SimWorld::new(scene, params)?;
+        world.robot = Some(Robot::build(&mut world.phys, robot));
+        Ok(world)
+    }
+
+    pub fn robot(&self) -> Option<&Robot> {
+        self.robot.as_ref()
+    }
+
+    /// The robot and the physics state it acts on.
+    pub fn robot_mut(&mut self) -> Option<(&mut Robot, &mut PhysicsWorld)> {
+        let phys = &mut self.phys;
+        self.robot.as_mut().map(|r| (r, phys))
+    }
+
+    pub fn physics(&self) -> &PhysicsWorld {
+        &self.phys
     }
 
     fn add_object(&mut self, name: &str, spec: &'static ObjectSpec, role: ObjectRole, pose: Pose) {
@@ -209,8 +233,15 @@ impl SimWorld {
 
     /// Advances one control tick (`substeps` physics steps).
     pub fn step(&mut self) {
-        for _ in 0..self.params.substeps {
+        let n = self.params.substeps;
+        for k in 0..n {
+            if let Some(r) = self.robot.as_mut() {
+                r.drive(&mut self.phys, f64::from(k + 1) / f64::from(n));
+            }
             self.phys.step();
+        }
+        if let Some(r) = self.robot.as_mut() {
+            r.end_tick();
         }
         self.tick += 1;
     }
@@ -265,6 +296,7 @@ impl SimWorld {
             narrow_phase: self.phys.narrow_phase.clone(),
             impulse_joints: self.phys.impulse_joints.clone(),
             multibody_joints: self.phys.multibody_joints.clone(),
+            robot: self.robot.clone(),
             tick: self.tick,
         }
     }
@@ -277,6 +309,7 @@ impl SimWorld {
         self.phys.narrow_phase = s.narrow_phase.clone();
         self.phys.impulse_joints = s.impulse_joints.clone();
         self.phys.multibody_joints = s.multibody_joints.clone();
+        self.robot = s.robot.clone();
         self.tick = s.tick;
     }
 }

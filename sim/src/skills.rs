@@ -1,0 +1,631 @@
+//! The atomic skills: deterministic geometric motion plans executed through
+//! the physics, each returning structured feedback and the control-rate
+//! trajectory. Every threshold is a named field of [`SkillParams`].
+
+use cleartrace_schemas::{Action, Digest, ErrorCode, Feedback, ObjectRole, Side, TrajectorySample};
+use rapier3d::prelude::*;
+
+use crate::kinematics::{self, Mat4};
+use crate::robot::{HAND_CLOSED, HAND_OPEN};
+use crate::world::{to_pose3, SimWorld};
+
+/// Skill thresholds and speeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkillParams {
+    /// TCP speed of free motions (m/s).
+    pub move_speed_m_s: f64,
+    /// TCP speed while pushing, pulling, descending and lifting (m/s).
+    pub contact_speed_m_s: f64,
+    /// Hover height above an object's top for `move_to` and the grasp approach (m).
+    pub pregrasp_height_m: f64,
+    /// Height above every object for transit moves (m).
+    pub safe_height_m: f64,
+    /// A contact force above this between the robot and an object it was not
+    /// meant to touch is a collision (N).
+    pub collision_force_n: f32,
+    /// A pushed or pulled object that moved less than this fraction of `dist_m` is stuck.
+    pub stuck_fraction: f64,
+    /// IK position error above which a pose is unreachable (m).
+    pub ik_tolerance_m: f64,
+    /// A TCP that ends farther than this from its goal did not reach it (m).
+    pub reach_tolerance_m: f64,
+    /// Success: the target at least this far above its starting height (paper: 15 cm)...
+    pub success_lift_m: f64,
+    /// ...for this long (paper: 2 s).
+    pub success_hold_s: f64,
+    /// How far the grasp lifts the target (m).
+    pub grasp_lift_m: f64,
+    /// Ticks to close the hand.
+    pub close_ticks: u32,
+    /// Finger-target contacts count when the contact force exceeds this (paper: 0.5 N).
+    pub contact_force_n: f32,
+    /// Lateral offset of the `left`/`right` contact point, as a fraction of the obstacle's radius.
+    pub side_offset_fraction: f64,
+    /// Yaw offset of the end effector for `left` (and minus for `right`), paper: pi/6.
+    pub side_yaw_rad: f64,
+}
+
+impl Default for SkillParams {
+    fn default() -> Self {
+        SkillParams {
+            move_speed_m_s: 0.25,
+            contact_speed_m_s: 0.1,
+            pregrasp_height_m: 0.08,
+            safe_height_m: 0.12,
+            collision_force_n: 20.0,
+            stuck_fraction: 0.3,
+            ik_tolerance_m: 0.005,
+            reach_tolerance_m: 0.02,
+            success_lift_m: 0.15,
+            success_hold_s: 2.0,
+            grasp_lift_m: 0.20,
+            close_ticks: 30,
+            contact_force_n: 0.5,
+            side_offset_fraction: 0.6,
+            side_yaw_rad: core::f64::consts::FRAC_PI_6,
+        }
+    }
+}
+
+/// The result of one skill.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkillOutcome {
+    pub feedback: Feedback,
+    pub samples: Vec<TrajectorySample>,
+    /// The target was lifted and held long enough: the episode succeeded.
+    pub episode_success: bool,
+    /// Longest time the target stayed at or above the success height (s).
+    pub hold_time_s: f64,
+    /// Largest lift of the target above its height at the start of the episode (m).
+    pub max_target_lift_m: f64,
+}
+
+struct Run<'a> {
+    world: &'a mut SimWorld,
+    params: &'a SkillParams,
+    samples: Vec<TrajectorySample>,
+    log_geograsp: bool,
+    target_z0: f64,
+    max_lift: f64,
+}
+
+type Step<T> = std::result::Result<T, (ErrorCode, String)>;
+
+fn feedback(action: &str, result: Step<String>) -> Feedback {
+    match result {
+        Ok(message) => Feedback { action: action.into(), success: true, error: None, message },
+        Err((code, message)) => Feedback { action: action.into(), success: false, error: Some(code), message },
+    }
+}
+
+impl<'a> Run<'a> {
+    fn tick(&mut self) {
+        self.world.step();
+        let w = &*self.world;
+        let Some(robot) = w.robot() else { return };
+        let mut q: Vec<f64> = robot.arm_q().to_vec();
+        q.extend(robot.hand_q(w.physics()).iter().map(|v| f64::from(*v)));
+        let palm = w.physics().bodies.get(robot.palm).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
+        let target_pose = w.pose(w.target().body);
+        self.max_lift = self.max_lift.max(f64::from(target_pose.translation.z) - self.target_z0);
+        let geograsp = if self.log_geograsp { w.geograsp_observation().map(|o| o.values.to_vec()) } else { None };
+        self.samples.push(TrajectorySample {
+            t_ns: w.time_ns(),
+            q_rad: q,
+            world_from_tcp: to_pose3(&palm),
+            world_from_target: to_pose3(&target_pose),
+            finger_contacts: w.finger_contacts(self.params.contact_force_n),
+            digest: Digest(w.digest()),
+            geograsp,
+        });
+    }
+
+    fn tcp(&self) -> Mat4 {
+        self.world.robot().map(|r| r.tcp()).unwrap_or(kinematics::IDENTITY)
+    }
+
+    /// Moves the TCP along a straight line (position and orientation
+    /// interpolated) at `speed`; `stop` is checked every tick and may end the
+    /// motion early with an error.
+    fn move_line(&mut self, goal: &Mat4, speed: f64, stop: &mut dyn FnMut(&SimWorld) -> Option<(ErrorCode, String)>) -> Step<()> {
+        let start = self.tcp();
+        let err = kinematics::pose_error(&start, goal);
+        let dist = libm::sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2]);
+        let angle = libm::sqrt(err[3] * err[3] + err[4] * err[4] + err[5] * err[5]);
+        let dt = 1.0 / self.world.params().control_rate_hz();
+        let ticks = ((dist / (speed * dt)).max(angle / (1.5 * dt))).ceil().max(1.0) as u32;
+        let (p0, p1) = (kinematics::position(&start), kinematics::position(goal));
+        let q0 = kinematics::quaternion(&start);
+        let q1 = kinematics::quaternion(goal);
+        for i in 1..=ticks {
+            let s = f64::from(i) / f64::from(ticks);
+            let p = [p0[0] + (p1[0] - p0[0]) * s, p0[1] + (p1[1] - p0[1]) * s, p0[2] + (p1[2] - p0[2]) * s];
+            let target = pose_matrix(p, slerp(q0, q1, s));
+            let robot = self.world.robot().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+            let (q, pe, _) = robot.arm.ik(&target, &robot.arm_q(), 60);
+            if pe > self.params.ik_tolerance_m {
+                return Err((ErrorCode::IkFailed, format!("ik failed: no arm configuration reaches {:.3}, {:.3}, {:.3}", p[0], p[1], p[2])));
+            }
+            // Respect the joint speed limit.
+            let cur = robot.arm_q();
+            let max_step = kinematics::MAX_JOINT_SPEED_RAD_S * dt;
+            let worst = (0..7).map(|k| (q[k] - cur[k]).abs()).fold(0.0, f64::max);
+            let mut next = q;
+            if worst > max_step {
+                for k in 0..7 {
+                    next[k] = cur[k] + (q[k] - cur[k]) * max_step / worst;
+                }
+            }
+            if let Some((r, _)) = self.world.robot_mut() {
+                r.set_arm_target(next);
+            }
+            self.tick();
+            if let Some(e) = stop(self.world) {
+                return Err(e);
+            }
+        }
+        Ok(())
+    }
+
+    fn set_hand(&mut self, targets: [f32; 12], ticks: u32) {
+        let start = self.world.robot().map(|r| r.hand_targets()).unwrap_or(HAND_OPEN);
+        for i in 1..=ticks.max(1) {
+            let s = i as f32 / ticks.max(1) as f32;
+            let mut t = [0.0; 12];
+            for k in 0..12 {
+                t[k] = start[k] + (targets[k] - start[k]) * s;
+            }
+            if let Some((r, phys)) = self.world.robot_mut() {
+                r.set_hand_targets(phys, t);
+            }
+            self.tick();
+        }
+    }
+
+    fn wait(&mut self, ticks: u32) {
+        for _ in 0..ticks {
+            self.tick();
+        }
+    }
+
+    fn target_lift(&self) -> f64 {
+        f64::from(self.world.pose(self.world.target().body).translation.z) - self.target_z0
+    }
+}
+
+fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
+    let mut dot: f64 = (0..4).map(|i| a[i] * b[i]).sum();
+    let b = if dot < 0.0 {
+        dot = -dot;
+        [-b[0], -b[1], -b[2], -b[3]]
+    } else {
+        b
+    };
+    let (wa, wb) = if dot > 0.9995 {
+        (1.0 - t, t)
+    } else {
+        let th = libm::acos(dot.clamp(-1.0, 1.0));
+        let s = libm::sin(th);
+        (libm::sin((1.0 - t) * th) / s, libm::sin(t * th) / s)
+    };
+    let q = [wa * a[0] + wb * b[0], wa * a[1] + wb * b[1], wa * a[2] + wb * b[2], wa * a[3] + wb * b[3]];
+    let n = libm::sqrt(q.iter().map(|v| v * v).sum::<f64>());
+    [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+}
+
+fn pose_matrix(p: [f64; 3], q: [f64; 4]) -> Mat4 {
+    let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
+    [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), p[0]],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), p[1]],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), p[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+}
+
+fn yaw_of(r: Rotation) -> f64 {
+    let (x, y, z, w) = (f64::from(r.x), f64::from(r.y), f64::from(r.z), f64::from(r.w));
+    libm::atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+}
+
+impl SimWorld {
+    /// Finger links touching the target with more than `min_force_n`.
+    pub fn finger_contacts(&self, min_force_n: f32) -> u32 {
+        let Some(robot) = self.robot() else { return 0 };
+        let dt = self.params().physics_dt_s;
+        let target = self.target().collider;
+        let mut n = 0;
+        for &c in &robot.finger_colliders {
+            if let Some(pair) = self.physics().narrow_phase.contact_pair(target, c) {
+                let impulse: f32 = pair.manifolds().iter().flat_map(|m| m.points.iter()).map(|p| p.data.impulse).sum();
+                if impulse / dt > min_force_n {
+                    n += 1;
+                }
+            }
+        }
+        n
+    }
+
+    /// The largest contact force between any robot collider and object `index` (N).
+    pub fn robot_contact_force(&self, index: usize) -> f32 {
+        let Some(robot) = self.robot() else { return 0.0 };
+        let dt = self.params().physics_dt_s;
+        let obj = self.objects()[index].collider;
+        robot
+            .colliders
+            .iter()
+            .filter_map(|&c| self.physics().narrow_phase.contact_pair(obj, c))
+            .map(|pair| pair.manifolds().iter().flat_map(|m| m.points.iter()).map(|p| p.data.impulse).sum::<f32>() / dt)
+            .fold(0.0, f32::max)
+    }
+
+    fn xy(&self, index: usize) -> [f64; 2] {
+        let t = self.pose(self.objects()[index].body).translation;
+        [f64::from(t.x), f64::from(t.y)]
+    }
+
+    /// Height of an object's top above the table (its bounding sphere, conservatively).
+    fn top_z(&self, index: usize) -> f64 {
+        let o = &self.objects()[index];
+        let c = self.physics().colliders.get(o.collider).map(|c| c.compute_aabb());
+        c.map(|a| f64::from(a.maxs.z)).unwrap_or(0.1)
+    }
+
+    fn highest_top(&self) -> f64 {
+        (0..self.objects().len()).map(|i| self.top_z(i)).fold(0.0, f64::max)
+    }
+
+    /// The obstacle whose centre is nearest the target's.
+    pub fn nearest_obstacle(&self) -> Option<usize> {
+        let t = self.xy(0);
+        (1..self.objects().len()).min_by(|&a, &b| {
+            let (pa, pb) = (self.xy(a), self.xy(b));
+            let da = (pa[0] - t[0]).powi(2) + (pa[1] - t[1]).powi(2);
+            let db = (pb[0] - t[0]).powi(2) + (pb[1] - t[1]).powi(2);
+            da.total_cmp(&db)
+        })
+    }
+
+    /// Runs one action. Invalid arguments and unknown objects are rejected
+    /// before the world is stepped.
+    pub fn execute(&mut self, action: &Action, params: &SkillParams, target_z0: f64) -> SkillOutcome {
+        let name = action.kind().as_str();
+        if let Err(e) = action.check_bounds() {
+            return SkillOutcome::rejected(name, ErrorCode::InvalidArgs, format!("invalid args: {e}"));
+        }
+        if self.robot().is_none() {
+            return SkillOutcome::rejected(name, ErrorCode::PreconditionFailed, "no robot in this world".into());
+        }
+        if let Action::MoveTo { name: obj } = action {
+            if self.object(obj).is_none() {
+                return SkillOutcome::rejected(name, ErrorCode::NoSuchObject, format!("no such object: {obj}"));
+            }
+        }
+        let knocked_before = self.knocked_out();
+        let mut run = Run { world: self, params, samples: Vec::new(), log_geograsp: matches!(action, Action::Grasp {}), target_z0, max_lift: 0.0 };
+        let mut success_hold = 0.0;
+        let result = match action {
+            Action::MoveTo { name: obj } => run.move_to(obj),
+            Action::Lift { height_m } => run.vertical(*height_m),
+            Action::Lower { height_m } => run.vertical(-*height_m),
+            Action::InitArm {} => run.init_arm(),
+            Action::InitHand {} => {
+                run.set_hand(HAND_OPEN, 20);
+                Ok("hand opened".into())
+            }
+            Action::Push { side, dist_m } => run.push_pull(*side, *dist_m, false),
+            Action::Pull { side, dist_m } => run.push_pull(*side, *dist_m, true),
+            Action::Grasp {} => run.grasp(&mut success_hold),
+        };
+        let (samples, max_lift) = (run.samples, run.max_lift);
+        let knocked: Vec<String> = self.knocked_out().into_iter().filter(|n| !knocked_before.contains(n)).collect();
+        let result = match result {
+            Ok(_) if !knocked.is_empty() => Err((ErrorCode::KnockedOut, format!("knocked out of the workspace: {}", knocked.join(", ")))),
+            r => r,
+        };
+        let episode_success = result.is_ok() && success_hold >= params.success_hold_s;
+        SkillOutcome { feedback: feedback(name, result), samples, episode_success, hold_time_s: success_hold, max_target_lift_m: max_lift }
+    }
+}
+
+impl SkillOutcome {
+    fn rejected(action: &str, code: ErrorCode, message: String) -> SkillOutcome {
+        SkillOutcome {
+            feedback: Feedback { action: action.into(), success: false, error: Some(code), message },
+            samples: Vec::new(),
+            episode_success: false,
+            hold_time_s: 0.0,
+            max_target_lift_m: 0.0,
+        }
+    }
+}
+
+impl Run<'_> {
+    /// A collision is contact above the threshold with any object but `allowed`.
+    fn collision_check(params: &SkillParams, allowed: Option<usize>) -> impl FnMut(&SimWorld) -> Option<(ErrorCode, String)> + '_ {
+        move |w: &SimWorld| {
+            for i in 0..w.objects().len() {
+                if Some(i) == allowed {
+                    continue;
+                }
+                let f = w.robot_contact_force(i);
+                if f > params.collision_force_n {
+                    return Some((ErrorCode::CollisionDetected, format!("collision detected with {} ({f:.0} N)", w.objects()[i].name)));
+                }
+            }
+            None
+        }
+    }
+
+    fn move_to(&mut self, obj: &str) -> Step<String> {
+        let index = self.world.objects().iter().position(|o| o.name == obj).ok_or((ErrorCode::NoSuchObject, format!("no such object: {obj}")))?;
+        let [x, y] = self.world.xy(index);
+        let z = self.world.top_z(index) + self.params.pregrasp_height_m;
+        let yaw = self.grasp_yaw(index);
+        self.transit([x, y, z], yaw)?;
+        Ok(format!("hovering above {obj}"))
+    }
+
+    /// Up to the safe height, across, down to `p`: the free-space motion every skill starts with.
+    fn transit(&mut self, p: [f64; 3], yaw: f64) -> Step<()> {
+        let params = self.params;
+        let safe = (self.world.highest_top() + params.safe_height_m).max(p[2]);
+        let cur = kinematics::position(&self.tcp());
+        let mut free = |_: &SimWorld| None;
+        if cur[2] < safe - 1e-3 {
+            let up = kinematics::top_down([cur[0], cur[1], safe], yaw_of_mat(&self.tcp()));
+            self.move_line(&up, params.move_speed_m_s, &mut free)?;
+        }
+        let over = kinematics::top_down([p[0], p[1], safe], yaw);
+        self.move_line(&over, params.move_speed_m_s, &mut free)?;
+        let goal = kinematics::top_down(p, yaw);
+        self.move_line(&goal, params.move_speed_m_s, &mut Run::collision_check(params, None))?;
+        self.check_reached(&goal)
+    }
+
+    fn check_reached(&self, goal: &Mat4) -> Step<()> {
+        let palm = self.world.robot().and_then(|r| self.world.physics().bodies.get(r.palm)).map(|b| b.translation()).unwrap_or(Vector::ZERO);
+        let g = kinematics::position(goal);
+        let d = libm::sqrt((f64::from(palm.x) - g[0]).powi(2) + (f64::from(palm.y) - g[1]).powi(2) + (f64::from(palm.z) - g[2]).powi(2));
+        if d > self.params.reach_tolerance_m {
+            return Err((ErrorCode::TargetNotReached, format!("target not reached ({:.0} mm away)", d * 1e3)));
+        }
+        Ok(())
+    }
+
+    fn vertical(&mut self, dz: f64) -> Step<String> {
+        let tcp = self.tcp();
+        let p = kinematics::position(&tcp);
+        let goal = kinematics::top_down([p[0], p[1], (p[2] + dz).max(0.01)], yaw_of_mat(&tcp));
+        let params = self.params;
+        self.move_line(&goal, params.contact_speed_m_s, &mut Run::collision_check(params, None))?;
+        self.check_reached(&goal)?;
+        Ok(format!("tcp at {:.3} m", p[2] + dz))
+    }
+
+    fn init_arm(&mut self) -> Step<String> {
+        let tcp = self.tcp();
+        let p = kinematics::position(&tcp);
+        let safe = self.world.highest_top() + self.params.safe_height_m;
+        let mut free = |_: &SimWorld| None;
+        if p[2] < safe {
+            let up = kinematics::top_down([p[0], p[1], safe], yaw_of_mat(&tcp));
+            self.move_line(&up, self.params.move_speed_m_s, &mut free)?;
+        }
+        let robot = self.world.robot().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+        let home = robot.config.home_q;
+        let start = robot.arm_q();
+        let dt = 1.0 / self.world.params().control_rate_hz();
+        let worst = (0..7).map(|k| (home[k] - start[k]).abs()).fold(0.0, f64::max);
+        let ticks = (worst / (kinematics::MAX_JOINT_SPEED_RAD_S * 0.5 * dt)).ceil().max(1.0) as u32;
+        for i in 1..=ticks {
+            let s = f64::from(i) / f64::from(ticks);
+            let mut q = start;
+            for k in 0..7 {
+                q[k] = start[k] + (home[k] - start[k]) * s;
+            }
+            if let Some((r, _)) = self.world.robot_mut() {
+                r.set_arm_target(q);
+            }
+            self.tick();
+        }
+        Ok("arm at home".into())
+    }
+
+    /// Yaw of the hand's closing axis for grasping object `index`: across the
+    /// object's narrow side, turned to the candidate with the most room
+    /// between the fingers' sweep and the other objects.
+    fn grasp_yaw(&self, index: usize) -> f64 {
+        let w = &*self.world;
+        let o = &w.objects()[index];
+        let pose = w.pose(o.body);
+        let base = yaw_of(pose.rotation);
+        let [hx, hy, _] = o.spec.half_extents;
+        // Close along the object's narrower horizontal axis.
+        let narrow = if hx <= hy { base } else { base + core::f64::consts::FRAC_PI_2 };
+        let c = w.xy(index);
+        let candidates: Vec<f64> = (0..6).map(|k| narrow + f64::from(k) * core::f64::consts::PI / 6.0).collect();
+        let reach = 0.13; // fingers and thumb extend this far along the closing axis
+        let clearance = |yaw: f64| -> f64 {
+            let (s, cy) = (libm::sin(yaw), libm::cos(yaw));
+            (0..w.objects().len())
+                .filter(|&j| j != index)
+                .map(|j| {
+                    let p = w.xy(j);
+                    let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+                    let along = (dx * cy + dy * s).abs().min(reach);
+                    let across = (-dx * s + dy * cy).abs();
+                    let r = f64::from(w.objects()[j].spec.footprint_radius_m());
+                    // Distance from the obstacle to the fingers' sweep segment.
+                    let dist = libm::hypot((dx * cy + dy * s).abs() - along, across);
+                    dist - r
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let mut best = narrow;
+        let mut best_c = clearance(narrow) + 0.02; // prefer the narrow axis unless another is clearly better
+        for y in candidates {
+            let cl = clearance(y);
+            if cl > best_c {
+                best = y;
+                best_c = cl;
+            }
+        }
+        wrap(best)
+    }
+
+    fn push_pull(&mut self, side: Side, dist: f64, pull: bool) -> Step<String> {
+        let action = if pull { "pull" } else { "push" };
+        let obs = self.world.nearest_obstacle().ok_or((ErrorCode::PreconditionFailed, format!("nothing to {action}: the scene has no obstacle")))?;
+        let name = self.world.objects()[obs].name.clone();
+        let t = self.world.xy(0);
+        let o = self.world.xy(obs);
+        let r = f64::from(self.world.objects()[obs].spec.footprint_radius_m());
+        // Push: away from the target. Pull: toward the robot base.
+        let dir = if pull {
+            let b = self.world.robot().map(|rb| rb.config.base_m).unwrap_or([-0.45, 0.0, 0.0]);
+            unit([b[0] - o[0], b[1] - o[1]])
+        } else {
+            unit([o[0] - t[0], o[1] - t[1]])
+        };
+        let perp = [-dir[1], dir[0]];
+        let lateral = match side {
+            Side::Left => self.params.side_offset_fraction * r,
+            Side::Center => 0.0,
+            Side::Right => -self.params.side_offset_fraction * r,
+        };
+        let yaw_offset = match side {
+            Side::Left => self.params.side_yaw_rad,
+            Side::Center => 0.0,
+            Side::Right => -self.params.side_yaw_rad,
+        };
+        // The hand closes into a paddle; its finger side leads, the palm's
+        // x axis along the motion.
+        let yaw = wrap(libm::atan2(dir[1], dir[0]) + yaw_offset);
+        let contact_gap = r + 0.05;
+        let start = [o[0] - dir[0] * contact_gap + perp[0] * lateral, o[1] - dir[1] * contact_gap + perp[1] * lateral];
+        let height = (self.world.top_z(obs) * 0.5).max(0.02) + 0.075;
+        self.set_hand(HAND_CLOSED, 15);
+        self.transit([start[0], start[1], height], yaw)?;
+        let before = self.world.xy(obs);
+        let end = [start[0] + dir[0] * (dist + 0.05), start[1] + dir[1] * (dist + 0.05)];
+        let goal = kinematics::top_down([end[0], end[1], height], yaw);
+        let params = self.params;
+        let stroke = self.move_line(&goal, params.contact_speed_m_s, &mut Run::collision_check(params, Some(obs)));
+        let after = self.world.xy(obs);
+        let moved = ((after[0] - before[0]) * dir[0] + (after[1] - before[1]) * dir[1]).max(0.0);
+        // Back up and out of the clutter, hand open again.
+        let p = kinematics::position(&self.tcp());
+        let up = kinematics::top_down([p[0], p[1], self.world.highest_top() + params.safe_height_m], yaw);
+        let mut free = |_: &SimWorld| None;
+        let _ = self.move_line(&up, params.move_speed_m_s, &mut free);
+        self.set_hand(HAND_OPEN, 15);
+        stroke?;
+        if moved < params.stuck_fraction * dist {
+            return Err((ErrorCode::StuckDetected, format!("stuck detected: {name} moved {:.0} mm of {:.0} mm", moved * 1e3, dist * 1e3)));
+        }
+        Ok(format!("{action}ed {name} {:.0} mm", moved * 1e3))
+    }
+
+    /// The scripted GeoGrasp controller: hover, descend guided by the
+    /// observation's keypoint distances, close with force-limited fingers,
+    /// lift, hold.
+    fn grasp(&mut self, success_hold: &mut f64) -> Step<String> {
+        let params = self.params;
+        let [x, y] = self.world.xy(0);
+        let top = self.world.top_z(0);
+        let yaw = self.grasp_yaw(0);
+        self.set_hand(HAND_OPEN, 10);
+        self.transit([x, y, top + params.pregrasp_height_m], yaw)?;
+        // Descend until the palm keypoints are within 8 mm of the surface.
+        let dt = 1.0 / self.world.params().control_rate_hz();
+        let step = params.contact_speed_m_s * dt;
+        let mut touched_obstacle = None;
+        for _ in 0..200 {
+            let obs = self.world.geograsp_observation().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+            let palm_min = obs.distances_m[..6].iter().copied().fold(f32::INFINITY, f32::min);
+            let p = kinematics::position(&self.tcp());
+            if palm_min < 0.008 || p[2] < 0.015 {
+                break;
+            }
+            let goal = kinematics::top_down([x, y, p[2] - step], yaw);
+            let mut none = |_: &SimWorld| None;
+            self.move_line(&goal, params.contact_speed_m_s, &mut none)?;
+            for i in 1..self.world.objects().len() {
+                if self.world.robot_contact_force(i) > params.collision_force_n {
+                    touched_obstacle = Some(self.world.objects()[i].name.clone());
+                }
+            }
+            if touched_obstacle.is_some() {
+                break;
+            }
+        }
+        self.set_hand(HAND_CLOSED, params.close_ticks);
+        self.wait(10);
+        let contacts = self.world.finger_contacts(params.contact_force_n);
+        // Lift.
+        let p = kinematics::position(&self.tcp());
+        let goal = kinematics::top_down([p[0], p[1], p[2] + params.grasp_lift_m], yaw);
+        let mut none = |_: &SimWorld| None;
+        self.move_line(&goal, params.contact_speed_m_s, &mut none)?;
+        let lifted = self.target_lift();
+        if lifted < 0.5 * params.success_lift_m {
+            let why = match (&touched_obstacle, contacts) {
+                (Some(o), _) => format!("grasp failed: the hand hit {o} and the target was not lifted ({:.0} mm)", lifted * 1e3),
+                (None, 0) => "grasp failed: no finger reached the target".into(),
+                (None, n) => format!("grasp failed: {n} finger contacts but the target was not lifted ({:.0} mm)", lifted * 1e3),
+            };
+            self.set_hand(HAND_OPEN, 15);
+            return Err((ErrorCode::GraspFailed, why));
+        }
+        // Hold and watch.
+        let hold_ticks = (params.success_hold_s / dt).ceil() as u32;
+        let mut run = 0u32;
+        let mut best = 0u32;
+        for _ in 0..hold_ticks + 5 {
+            self.tick();
+            if self.target_lift() >= params.success_lift_m {
+                run += 1;
+                best = best.max(run);
+            } else {
+                run = 0;
+            }
+        }
+        *success_hold = f64::from(best) * dt;
+        let lift = self.target_lift();
+        if lift < 0.5 * params.success_lift_m {
+            return Err((ErrorCode::GripperSlip, format!("gripper slip: the target dropped to {:.0} mm", lift * 1e3)));
+        }
+        if *success_hold < params.success_hold_s {
+            return Err((ErrorCode::HoldFailed, format!("hold failed: {:.0} mm lifted, held {:.1} s", lift * 1e3, *success_hold)));
+        }
+        Ok(format!("grasped and lifted the target {:.0} mm, held {:.1} s", lift * 1e3, *success_hold))
+    }
+}
+
+fn yaw_of_mat(m: &Mat4) -> f64 {
+    // top_down: x axis = (cos, sin, 0).
+    libm::atan2(m[1][0], m[0][0])
+}
+
+fn unit(v: [f64; 2]) -> [f64; 2] {
+    let n = libm::hypot(v[0], v[1]);
+    if n < 1e-9 { [1.0, 0.0] } else { [v[0] / n, v[1] / n] }
+}
+
+fn wrap(a: f64) -> f64 {
+    let pi = core::f64::consts::PI;
+    let mut a = a % (2.0 * pi);
+    if a > pi {
+        a -= 2.0 * pi;
+    }
+    if a < -pi {
+        a += 2.0 * pi;
+    }
+    a
+}
+
+/// Which objects are the target and which obstacles.
+pub fn role_of(world: &SimWorld, name: &str) -> Option<ObjectRole> {
+    world.object(name).map(|o| o.role)
+}
