@@ -80,6 +80,12 @@ pub enum BenchCommand {
 pub enum SimCommand {
     /// Render a scene as the front camera sees it (PNG), after letting it settle.
     View(cmd::sim::ViewArgs),
+    /// Measure the simulation against the paper: isolated grasp success per
+    /// target over random poses, and direct grasping (no clearing) on the
+    /// Clutter-Bench scenes by level. Prints Markdown tables with Wilson intervals.
+    Validate(cmd::sim::ValidateArgs),
+    /// Physics steps per second and camera frame time on level-3 scenes with the robot.
+    Perf(cmd::sim::PerfArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -129,6 +135,8 @@ pub fn run() -> ExitCode {
         Command::Record(RecordCommand::Ingest(a)) => cmd::ingest::run(a),
         Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
+        Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
+        Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),
         Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
         Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
             cmd::fixtures::synth_record(&out, steps, seed, pause_ms)

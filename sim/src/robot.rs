@@ -80,6 +80,9 @@ pub const HAND_LIMITS: [[f32; 2]; 12] = [
 
 /// `inithand`: fingers slightly curled, thumb across from them.
 pub const HAND_OPEN: [f32; 12] = [0.15, 0.0, 0.25, 0.0, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15];
+/// Push and pull: fingers curled into a paddle, thumb rolled under the palm
+/// so that nothing trails behind the hand.
+pub const HAND_FIST: [f32; 12] = [1.5, 1.6, 1.6, 0.0, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6];
 /// Grasp: every flexion joint toward its limit; the torque limit decides the squeeze.
 pub const HAND_CLOSED: [f32; 12] = [1.5, 0.0, 1.6, 0.0, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6];
 
@@ -204,7 +207,7 @@ impl Robot {
     }
 
     fn add_link(&mut self, phys: &mut PhysicsWorld, pose: Pose, dir: Vector, length: f32, mass: f32) -> RigidBodyHandle {
-        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(0.5).angular_damping(0.5).can_sleep(false).additional_solver_iterations(8);
+        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(0.5).angular_damping(0.5).can_sleep(false);
         let h = phys.insert_body(body);
         let collider = if length > 0.0 {
             ColliderBuilder::capsule_from_endpoints(dir * PHALANX_RADIUS_M, dir * length, PHALANX_RADIUS_M)

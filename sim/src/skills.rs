@@ -6,7 +6,7 @@ use cleartrace_schemas::{Action, Digest, ErrorCode, Feedback, ObjectRole, Side, 
 use rapier3d::prelude::*;
 
 use crate::kinematics::{self, Mat4};
-use crate::robot::{HAND_CLOSED, HAND_OPEN};
+use crate::robot::{HAND_CLOSED, HAND_FIST, HAND_OPEN};
 use crate::world::{to_pose3, SimWorld};
 
 /// Skill thresholds and speeds.
@@ -505,7 +505,7 @@ impl Run<'_> {
         let contact_gap = r + 0.05;
         let start = [o[0] - dir[0] * contact_gap + perp[0] * lateral, o[1] - dir[1] * contact_gap + perp[1] * lateral];
         let height = (self.world.top_z(obs) * 0.5).max(0.02) + 0.075;
-        self.set_hand(HAND_CLOSED, 15);
+        self.set_hand(HAND_FIST, 20);
         self.transit([start[0], start[1], height], yaw)?;
         let before = self.world.xy(obs);
         let end = [start[0] + dir[0] * (dist + 0.05), start[1] + dir[1] * (dist + 0.05)];

@@ -11,7 +11,8 @@ use crate::robot::{Robot, RobotConfig};
 /// appendix ("Simulation Parameters") where it gives a value.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimParams {
-    /// Physics step. 240 Hz keeps finger contacts stable.
+    /// Physics step. 240 Hz: at 120 Hz, box grasps lose their hold (measured:
+    /// isolated cube success fell from 1.00 to 0.58, can from 1.00 to 0.19).
     pub physics_dt_s: f32,
     /// Physics steps per control tick: the control rate is `1 / (dt * substeps)` = 60 Hz.
     pub substeps: u32,

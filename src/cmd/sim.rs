@@ -41,3 +41,176 @@ pub fn view(args: ViewArgs) -> Result<u8> {
     }
     Ok(exit::OK)
 }
+
+#[derive(Debug, clap::Args)]
+pub struct ValidateArgs {
+    /// Random poses per target for the isolated grasp table.
+    #[arg(long, default_value_t = 36)]
+    pub poses: u32,
+    /// Directory of Clutter-Bench scenes for the direct-grasp table.
+    #[arg(long, default_value = "fixtures/clutter-bench")]
+    pub scenes: PathBuf,
+    /// Seed of the random poses.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Wilson 95% interval.
+pub fn wilson(k: u32, n: u32) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (n, p, z) = (f64::from(n), f64::from(k) / f64::from(n), 1.96f64);
+    let denom = 1.0 + z * z / n;
+    let centre = p + z * z / (2.0 * n);
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    ((centre - half) / denom, (centre + half) / denom)
+}
+
+fn cell(k: u32, n: u32) -> String {
+    let (lo, hi) = wilson(k, n);
+    format!("{k}/{n} = {:.2} [{lo:.2}, {hi:.2}]", f64::from(k) / f64::from(n.max(1)))
+}
+
+/// Grasps the target of `scene` directly; (success, feedback code or "ok").
+fn direct_grasp(scene: &cleartrace_schemas::SceneConfig) -> Result<(bool, String)> {
+    use cleartrace_sim::{RobotConfig, SkillParams};
+    let mut world = SimWorld::with_robot(scene, &SimParams::default(), &RobotConfig::default())?;
+    let z0 = f64::from(world.pose(world.target().body).translation.z);
+    let out = world.execute(&cleartrace_schemas::Action::Grasp {}, &SkillParams::default(), z0);
+    let code = out.feedback.error.map(|e| e.as_str().to_string()).unwrap_or_else(|| "ok".into());
+    Ok((out.episode_success, code))
+}
+
+pub fn validate(args: ValidateArgs) -> Result<u8> {
+    use cleartrace_schemas::{PlanarPose, SceneConfig, SceneObject};
+    use cleartrace_sim::{catalog, SplitMix64};
+    use std::collections::BTreeMap;
+    let paper = [("rubiks_cube", 0.86), ("mug", 0.89), ("apple", 1.00), ("potted_meat_can", 0.83), ("pear", 0.72), ("mini_soccer_ball", 0.61), ("lego_duplo", 0.47)];
+    let mut jobs = Vec::new();
+    let mut rng = SplitMix64::new(args.seed);
+    for (name, _) in paper {
+        let spec = catalog::lookup(name).context("catalog")?;
+        for _ in 0..args.poses {
+            let pose = PlanarPose { x_m: rng.range(-0.1, 0.1), y_m: rng.range(-0.1, 0.1), yaw_rad: rng.range(-std::f64::consts::PI, std::f64::consts::PI) };
+            jobs.push(SceneConfig {
+                benchmark: "isolated".into(),
+                scene_id: format!("{name}-isolated"),
+                target: SceneObject { name: name.into(), object_id: spec.ycb_id.into(), pose, settled: None },
+                obstacles: vec![],
+                level: 1,
+                scene_index: 0,
+                seed: None,
+            });
+        }
+    }
+    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let bench: Vec<SceneConfig> = files.iter().map(|f| read_scene(f)).collect::<std::result::Result<_, _>>()?;
+    let all: Vec<&SceneConfig> = jobs.iter().chain(bench.iter()).collect();
+    let progress = crate::progress::Progress::new("grasping", all.len() as u64);
+    let results = crate::cmd::validate::parallel_map(&all, |s| {
+        let r = direct_grasp(s);
+        progress.inc();
+        r
+    });
+    progress.finish();
+    let results: Vec<(bool, String)> = results.into_iter().collect::<Result<_>>()?;
+    let (iso, clutter) = results.split_at(jobs.len());
+
+    println!("## Isolated grasp success ({} random poses per target, x, y in +-10 cm, any yaw)\n", args.poses);
+    println!("| target | cleartrace | paper |\n|---|---|---|");
+    let mut codes: BTreeMap<String, u32> = BTreeMap::new();
+    for (i, (name, p)) in paper.iter().enumerate() {
+        let r = &iso[i * args.poses as usize..(i + 1) * args.poses as usize];
+        let k = r.iter().filter(|x| x.0).count() as u32;
+        for x in r.iter().filter(|x| !x.0) {
+            *codes.entry(x.1.clone()).or_default() += 1;
+        }
+        println!("| {name} | {} | {:.2} |", cell(k, args.poses), p);
+    }
+    println!("\nIsolated failures by feedback code: {codes:?}\n");
+
+    println!("## Direct grasping in clutter, no clearing (the paper's GeoGrasp without VLM)\n");
+    println!("| level | obstacles | cleartrace | paper |\n|---|---|---|---|");
+    let mut by_level: BTreeMap<u8, (u32, u32, BTreeMap<String, u32>)> = BTreeMap::new();
+    for (s, r) in bench.iter().zip(clutter) {
+        let e = by_level.entry(s.level).or_default();
+        e.1 += 1;
+        if r.0 {
+            e.0 += 1;
+        } else {
+            *e.2.entry(r.1.clone()).or_default() += 1;
+        }
+    }
+    let paper_levels = [0.77, 0.40, 0.27];
+    for (level, (k, n, _)) in &by_level {
+        println!("| {level} | {} | {} | {:.2} |", [2, 4, 6][usize::from(*level) - 1], cell(*k, *n), paper_levels[usize::from(*level) - 1]);
+    }
+    println!();
+    for (level, (_, _, codes)) in &by_level {
+        println!("Level {level} failures by feedback code: {codes:?}");
+    }
+    let mut by_target: BTreeMap<&str, [(u32, u32); 3]> = BTreeMap::new();
+    for (s, r) in bench.iter().zip(clutter) {
+        let e = &mut by_target.entry(s.target.name.as_str()).or_default()[usize::from(s.level) - 1];
+        e.1 += 1;
+        e.0 += u32::from(r.0);
+    }
+    println!("\n| target | level 1 | level 2 | level 3 |\n|---|---|---|---|");
+    for (t, cells) in &by_target {
+        println!("| {t} | {} | {} | {} |", cells[0].0.to_string() + "/" + &cells[0].1.to_string(), cells[1].0.to_string() + "/" + &cells[1].1.to_string(), cells[2].0.to_string() + "/" + &cells[2].1.to_string());
+    }
+    Ok(exit::OK)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PerfArgs {
+    /// Control ticks to step per scene.
+    #[arg(long, default_value_t = 600)]
+    pub ticks: u32,
+    /// Directory of Clutter-Bench scenes; the level-3 ones are used.
+    #[arg(long, default_value = "fixtures/clutter-bench")]
+    pub scenes: PathBuf,
+    /// Number of level-3 scenes to measure.
+    #[arg(long, default_value_t = 10)]
+    pub count: usize,
+}
+
+pub fn perf(args: PerfArgs) -> Result<u8> {
+    use cleartrace_sim::RobotConfig;
+    use std::time::Instant;
+    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let scenes: Vec<_> = files.iter().filter_map(|f| read_scene(f).ok()).filter(|s| s.level == 3).take(args.count).collect();
+    anyhow::ensure!(!scenes.is_empty(), "no level-3 scenes in {}", args.scenes.display());
+    let params = SimParams::default();
+    let (mut steps, mut secs, mut frames, mut frame_secs) = (0u64, 0.0, 0u64, 0.0);
+    let mut bodies = 0;
+    for s in &scenes {
+        let mut w = SimWorld::with_robot(s, &params, &RobotConfig::default())?;
+        bodies = w.physics().bodies.len();
+        // Close the hand and sweep the arm so that the fingers' joints and contacts are live.
+        let t = Instant::now();
+        for i in 0..args.ticks {
+            if let Some((r, _)) = w.robot_mut() {
+                let mut q = r.arm_q();
+                q[0] = 0.3 * (f64::from(i) * 0.01).sin();
+                r.set_arm_target(q);
+            }
+            w.step();
+        }
+        secs += t.elapsed().as_secs_f64();
+        steps += u64::from(args.ticks) * u64::from(params.substeps);
+        let cam = Camera::front();
+        let t = Instant::now();
+        for _ in 0..20 {
+            std::hint::black_box(cam.render(&w));
+        }
+        frame_secs += t.elapsed().as_secs_f64();
+        frames += 20;
+    }
+    let sim_s = steps as f64 * f64::from(params.physics_dt_s);
+    println!("sim perf: {} level-3 scenes with the robot ({bodies} bodies), one thread", scenes.len());
+    println!("  physics   {:.0} steps/s ({:.1} us/step), real-time factor {:.0}x", steps as f64 / secs, secs / steps as f64 * 1e6, sim_s / secs);
+    println!("  camera    {:.2} ms per 128x128 frame (RGB + depth + segmentation)", frame_secs / frames as f64 * 1e3);
+    Ok(exit::OK)
+}
