@@ -43,6 +43,11 @@ pub struct SkillParams {
     pub side_offset_fraction: f64,
     /// Yaw offset of the end effector for `left` (and minus for `right`), paper: pi/6.
     pub side_yaw_rad: f64,
+    /// An MLP policy to close the hand with instead of the scripted
+    /// controller: from the pre-grasp hover it drives all 19 joints for
+    /// `policy_ticks`, then the grasp lifts and checks the hold as usual.
+    pub policy: Option<std::sync::Arc<crate::geograsp::Policy>>,
+    pub policy_ticks: u32,
 }
 
 impl Default for SkillParams {
@@ -63,6 +68,8 @@ impl Default for SkillParams {
             contact_force_n: 0.5,
             side_offset_fraction: 0.6,
             side_yaw_rad: core::f64::consts::FRAC_PI_6,
+            policy: None,
+            policy_ticks: 120,
         }
     }
 }
@@ -87,6 +94,8 @@ struct Run<'a> {
     log_geograsp: bool,
     target_z0: f64,
     max_lift: f64,
+    /// Objects seen outside the workspace at any tick of this skill.
+    knocked: Vec<String>,
 }
 
 type Step<T> = std::result::Result<T, (ErrorCode, String)>;
@@ -108,6 +117,11 @@ impl<'a> Run<'a> {
         let palm = w.physics().bodies.get(robot.palm).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
         let target_pose = w.pose(w.target().body);
         self.max_lift = self.max_lift.max(f64::from(target_pose.translation.z) - self.target_z0);
+        for name in w.knocked_out() {
+            if !self.knocked.contains(&name) {
+                self.knocked.push(name);
+            }
+        }
         let geograsp = if self.log_geograsp { w.geograsp_observation().map(|o| o.values.to_vec()) } else { None };
         self.samples.push(TrajectorySample {
             t_ns: w.time_ns(),
@@ -302,7 +316,7 @@ impl SimWorld {
             }
         }
         let knocked_before = self.knocked_out();
-        let mut run = Run { world: self, params, samples: Vec::new(), log_geograsp: matches!(action, Action::Grasp {}), target_z0, max_lift: 0.0 };
+        let mut run = Run { world: self, params, samples: Vec::new(), log_geograsp: matches!(action, Action::Grasp {}), target_z0, max_lift: 0.0, knocked: Vec::new() };
         let mut success_hold = 0.0;
         let result = match action {
             Action::MoveTo { name: obj } => run.move_to(obj),
@@ -318,7 +332,7 @@ impl SimWorld {
             Action::Grasp {} => run.grasp(&mut success_hold),
         };
         let (samples, max_lift) = (run.samples, run.max_lift);
-        let knocked: Vec<String> = self.knocked_out().into_iter().filter(|n| !knocked_before.contains(n)).collect();
+        let knocked: Vec<String> = run.knocked.into_iter().filter(|n| !knocked_before.contains(n)).collect();
         let result = match result {
             Ok(_) if !knocked.is_empty() => Err((ErrorCode::KnockedOut, format!("knocked out of the workspace: {}", knocked.join(", ")))),
             r => r,
@@ -537,6 +551,10 @@ impl Run<'_> {
         let yaw = self.grasp_yaw(0);
         self.set_hand(HAND_OPEN, 10);
         self.transit([x, y, top + params.pregrasp_height_m], yaw)?;
+        if let Some(policy) = params.policy.clone() {
+            self.run_policy(&policy);
+            return self.lift_and_hold(yaw, None, success_hold);
+        }
         // Descend until the palm keypoints are within 8 mm of the surface.
         let dt = 1.0 / self.world.params().control_rate_hz();
         let step = params.contact_speed_m_s * dt;
@@ -562,6 +580,41 @@ impl Run<'_> {
         }
         self.set_hand(HAND_CLOSED, params.close_ticks);
         self.wait(10);
+        self.lift_and_hold(yaw, touched_obstacle, success_hold)
+    }
+
+    /// Runs the MLP: relative joint targets from the GeoGrasp observation,
+    /// every tick (the arm within its speed limit, the hand through its motors).
+    fn run_policy(&mut self, policy: &crate::geograsp::Policy) {
+        for _ in 0..self.params.policy_ticks {
+            let Some(obs) = self.world.geograsp_observation() else { return };
+            let Some(robot) = self.world.robot() else { return };
+            let arm = robot.arm_q();
+            let hand = robot.hand_q(self.world.physics());
+            let mut q = [0.0f32; 19];
+            for k in 0..7 {
+                q[k] = arm[k] as f32;
+            }
+            q[7..].copy_from_slice(&hand);
+            let t = policy.joint_targets(&obs.values, &q);
+            let mut arm_next = arm;
+            for k in 0..7 {
+                let [lo, hi] = crate::kinematics::JOINTS[k].2;
+                arm_next[k] = f64::from(t[k]).clamp(lo, hi);
+            }
+            let mut hand_next = [0.0f32; 12];
+            hand_next.copy_from_slice(&t[7..]);
+            if let Some((r, phys)) = self.world.robot_mut() {
+                r.set_arm_target(arm_next);
+                r.set_hand_targets(phys, hand_next);
+            }
+            self.tick();
+        }
+    }
+
+    fn lift_and_hold(&mut self, yaw: f64, touched_obstacle: Option<String>, success_hold: &mut f64) -> Step<String> {
+        let params = self.params;
+        let dt = 1.0 / self.world.params().control_rate_hz();
         let contacts = self.world.finger_contacts(params.contact_force_n);
         // Lift.
         let p = kinematics::position(&self.tcp());

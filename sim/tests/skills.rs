@@ -91,3 +91,30 @@ fn the_same_skill_sequence_gives_identical_digests_at_every_tick() {
     assert!(a.len() > 300);
     assert_eq!(a, run());
 }
+
+#[test]
+fn snapshot_restore_continue_with_the_robot_equals_the_uninterrupted_run() {
+    let params = SkillParams::default();
+    let mut a = world(obj("apple", 0.0, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.02, 0.0)]);
+    let mut b = world(obj("apple", 0.0, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.02, 0.0)]);
+    a.execute(&Action::MoveTo { name: "apple".into() }, &params, 0.0375);
+    b.execute(&Action::MoveTo { name: "apple".into() }, &params, 0.0375);
+    let snap = b.snapshot();
+    b.execute(&Action::Push { side: Side::Right, dist_m: 0.05 }, &params, 0.0375);
+    b.restore(&snap);
+    let da: Vec<_> = a.execute(&Action::Grasp {}, &params, 0.0375).samples.iter().map(|s| s.digest).collect();
+    let db: Vec<_> = b.execute(&Action::Grasp {}, &params, 0.0375).samples.iter().map(|s| s.digest).collect();
+    assert_eq!(da, db);
+}
+
+#[test]
+fn the_mlp_runner_can_drive_the_grasp() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/policy/geograsp-random.safetensors");
+    let policy = cleartrace_sim::geograsp::Policy::load(&path).unwrap();
+    let params = SkillParams { policy: Some(std::sync::Arc::new(policy)), policy_ticks: 30, ..SkillParams::default() };
+    let mut w = world(obj("rubiks_cube", 0.0, 0.0, 0.0), vec![]);
+    let out = w.execute(&Action::Grasp {}, &params, 0.0285);
+    // Random weights do not grasp; the point is that the loop runs on the real observation.
+    assert!(!out.episode_success);
+    assert!(out.samples.iter().filter(|s| s.geograsp.as_ref().is_some_and(|g| g.len() == 59)).count() >= 30);
+}
