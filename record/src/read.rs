@@ -569,27 +569,80 @@ pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
     }
 }
 
-fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
-    let mut file = File::open(path).map_err(io_err(path))?;
-    let file_bytes = file.metadata().map_err(io_err(path))?.len();
-    let mut reader = SummaryReader::new_with_options(
-        SummaryReaderOptions::default().with_file_size(file_bytes).with_record_length_limit(64 << 20),
-    );
-    let bad = |m: String| RecordError::Mcap { path: path.to_path_buf(), message: m };
-    while let Some(event) = reader.next_event() {
-        match event.map_err(|e| bad(describe_mcap_error(&e)))? {
-            SummaryReadEvent::ReadRequest(n) => {
-                let got = file.read(reader.insert(n)).map_err(io_err(path))?;
-                reader.notify_read(got);
-            }
-            SummaryReadEvent::SeekRequest(to) => {
-                let at = file.seek(to).map_err(io_err(path))?;
-                reader.notify_seeked(at);
+/// Reads `len` bytes at `offset`, refusing ranges outside the file or over `max`.
+fn read_at(file: &mut File, file_bytes: u64, offset: u64, len: u64, max: u64) -> Option<Vec<u8>> {
+    let end = offset.checked_add(len)?;
+    if end > file_bytes || len > max {
+        return None;
+    }
+    let mut buf = vec![0u8; usize::try_from(len).ok()?];
+    file.seek(SeekFrom::Start(offset)).ok()?;
+    file.read_exact(&mut buf).ok()?;
+    Some(buf)
+}
+
+/// The metadata indexes and the message count, read through the footer's
+/// summary offsets: only the metadata-index and statistics groups are read,
+/// so the time does not grow with the number of chunks.
+fn summary_groups(file: &mut File, file_bytes: u64) -> Option<(Vec<mcap::records::MetadataIndex>, u64)> {
+    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+    let tail = read_at(file, file_bytes, file_bytes.checked_sub(FOOTER_AND_MAGIC)?, FOOTER_AND_MAGIC, 64)?;
+    if tail[0] != 0x02 || &tail[29..] != b"\x89MCAP0\r\n" {
+        return None;
+    }
+    let summary_offset_start = u64::from_le_bytes(tail[17..25].try_into().ok()?);
+    if summary_offset_start == 0 {
+        return None;
+    }
+    let footer_at = file_bytes - FOOTER_AND_MAGIC;
+    let offsets = read_at(file, file_bytes, summary_offset_start, footer_at.checked_sub(summary_offset_start)?, 1 << 20)?;
+    let mut indexes = Vec::new();
+    let mut messages = 0;
+    for rec in mcap::read::LinearReader::sans_magic(&offsets) {
+        let Ok(Record::SummaryOffset(o)) = rec else { return None };
+        if o.group_opcode != 0x0d && o.group_opcode != 0x0b {
+            continue;
+        }
+        let group = read_at(file, file_bytes, o.group_start, o.group_length, 16 << 20)?;
+        for r in mcap::read::LinearReader::sans_magic(&group) {
+            match r.ok()? {
+                Record::MetadataIndex(m) => indexes.push(m),
+                Record::Statistics(st) => messages = st.message_count,
+                _ => {}
             }
         }
     }
-    let Some(summary) = reader.finish() else { return Ok(None) };
-    let Some(idx) = summary.metadata_indexes.iter().find(|m| m.name == topics::INDEX_METADATA) else {
+    Some((indexes, messages))
+}
+
+fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let file_bytes = file.metadata().map_err(io_err(path))?.len();
+    let bad = |m: String| RecordError::Mcap { path: path.to_path_buf(), message: m };
+    let (metadata_indexes, messages) = match summary_groups(&mut file, file_bytes) {
+        Some(x) => x,
+        None => {
+            // No summary offsets: read the whole summary section.
+            let mut reader = SummaryReader::new_with_options(
+                SummaryReaderOptions::default().with_file_size(file_bytes).with_record_length_limit(64 << 20),
+            );
+            while let Some(event) = reader.next_event() {
+                match event.map_err(|e| bad(describe_mcap_error(&e)))? {
+                    SummaryReadEvent::ReadRequest(n) => {
+                        let got = file.read(reader.insert(n)).map_err(io_err(path))?;
+                        reader.notify_read(got);
+                    }
+                    SummaryReadEvent::SeekRequest(to) => {
+                        let at = file.seek(to).map_err(io_err(path))?;
+                        reader.notify_seeked(at);
+                    }
+                }
+            }
+            let Some(summary) = reader.finish() else { return Ok(None) };
+            (summary.metadata_indexes.clone(), summary.stats.map(|s| s.message_count).unwrap_or(0))
+        }
+    };
+    let Some(idx) = metadata_indexes.iter().find(|m| m.name == topics::INDEX_METADATA) else {
         return Ok(None);
     };
     let end = idx.offset.checked_add(idx.length).filter(|&e| e <= file_bytes && idx.length <= 64 << 20);
@@ -615,7 +668,7 @@ fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
         index,
         from_summary: true,
         file_bytes,
-        messages: summary.stats.map(|s| s.message_count).unwrap_or(0),
+        messages,
         damage: None,
     }))
 }

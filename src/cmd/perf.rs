@@ -153,8 +153,8 @@ fn inspect_scaling(dir: &Path, total_mb: u64) -> Result<()> {
     std::fs::create_dir_all(&small_dir)?;
     std::fs::create_dir_all(&large_dir)?;
     let files = 20u32;
-    // A 300-sample step is about 0.13 MB on disk.
-    let large_steps = ((total_mb as f64 / files as f64) / 0.13).ceil().max(2.0) as u32;
+    // A 300-sample step is about 0.081 MB on disk.
+    let large_steps = ((total_mb as f64 / files as f64) / 0.081).ceil().max(2.0) as u32;
     let mut large_bytes = 0u64;
     for (d, n) in [(&small_dir, 1u32), (&large_dir, large_steps)] {
         let spec = SynthSpec { episode_id: "inspect".into(), steps: n, objects: 10, samples_per_step: 300, ..Default::default() };
