@@ -1,0 +1,366 @@
+//! The closed-loop engine: one episode of observe, prompt, reply, parse,
+//! act, feed back, record. A live run and a replay are this same loop with
+//! different response sources.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use cleartrace_record::{encode_png_rgb, RecordOptions, RecordSummary};
+use cleartrace_schemas::{
+    topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode, Feedback, Image, ImageFormat, Lineage, Method,
+    Observation, PlannerConfig, PlannerKind, Prompt, ResponseSource, RobotDescription, RootCause, SceneConfig, SoftwareInfo, Source, StepAction,
+    StepOutcome, StepRecord, Termination, Trajectory, VlmExchange, VlmRequest, FORMAT_VERSION,
+};
+use cleartrace_sim::camera::Camera;
+use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
+
+use crate::parse::{parse_plan, parse_reply, Parsed};
+use crate::prompt::{self, StepInput, TEMPLATE_VERSION};
+use crate::source::{cache_key, PlanRequest, Planner, Reply};
+
+/// Errors that stop an episode before it could be recorded.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Sim(#[from] cleartrace_sim::SimError),
+    #[error(transparent)]
+    Record(#[from] cleartrace_record::RecordError),
+}
+
+/// How an episode is run.
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub method: Method,
+    /// Planning-step budget (paper: 40).
+    pub max_steps: u32,
+    /// Replans after failures (paper: 5).
+    pub max_replans: u32,
+    /// Consecutive rejected replies that end the episode as a planner failure.
+    pub max_invalid_in_a_row: u32,
+    pub sim: SimParams,
+    pub robot: RobotConfig,
+    pub skills: SkillParams,
+    pub episode_id: String,
+    pub created_unix_ns: u64,
+    pub seed: u64,
+    pub source: Source,
+    pub lineage: Option<Lineage>,
+}
+
+impl EngineConfig {
+    pub fn new(method: Method, episode_id: impl Into<String>) -> EngineConfig {
+        EngineConfig {
+            method,
+            max_steps: 40,
+            max_replans: 5,
+            max_invalid_in_a_row: 5,
+            sim: SimParams::default(),
+            robot: RobotConfig::default(),
+            skills: SkillParams::default(),
+            episode_id: episode_id.into(),
+            created_unix_ns: 0,
+            seed: 0,
+            source: Source::Sim,
+            lineage: None,
+        }
+    }
+}
+
+/// What a finished episode looked like.
+#[derive(Debug, Clone)]
+pub struct EpisodeReport {
+    pub path: PathBuf,
+    pub outcome: EpisodeOutcome,
+    pub summary: RecordSummary,
+}
+
+fn detected(world: &SimWorld) -> Vec<DetectedObject> {
+    world
+        .objects()
+        .iter()
+        .map(|o| DetectedObject {
+            name: o.name.clone(),
+            object_id: o.spec.ycb_id.to_string(),
+            role: o.role,
+            world_from_object: world.object_pose(o),
+            size_m: Some(o.spec.half_extents.map(|h| f64::from(h) * 2.0)),
+        })
+        .collect()
+}
+
+/// The header an episode of `scene` gets under `config` with `planner`.
+pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig) -> EpisodeHeader {
+    let mut settings: BTreeMap<String, String> = config.sim.settings().into_iter().collect();
+    settings.insert("robot.finger_max_torque".into(), config.robot.finger_max_torque.to_string());
+    settings.insert("skills.collision_force_n".into(), config.skills.collision_force_n.to_string());
+    settings.insert("skills.stuck_fraction".into(), config.skills.stuck_fraction.to_string());
+    let robot = RobotDescription { control_rate_hz: config.sim.control_rate_hz(), ..RobotDescription::default() };
+    let (kind, request) = if config.method == Method::NoVlm { (PlannerKind::None, VlmRequest::default()) } else { (planner.kind(), planner.request()) };
+    EpisodeHeader {
+        format_version: FORMAT_VERSION,
+        episode_id: config.episode_id.clone(),
+        created_unix_ns: config.created_unix_ns,
+        source: config.source,
+        robot,
+        method: config.method,
+        planner: PlannerConfig {
+            kind,
+            request,
+            prompt_template_version: Some(TEMPLATE_VERSION.into()),
+            max_steps: config.max_steps,
+            max_replans: config.max_replans,
+            settings: planner.settings(),
+        },
+        scene: scene.clone(),
+        software: SoftwareInfo::default(),
+        seed: config.seed,
+        lineage: config.lineage.clone(),
+        settings,
+    }
+}
+
+fn exchange(step: u32, request: &VlmRequest, key: &str, r: &Reply) -> VlmExchange {
+    VlmExchange {
+        step,
+        source: r.source,
+        request: request.clone(),
+        raw_reply: r.raw.clone(),
+        latency_s: r.latency_s,
+        usage: r.usage,
+        cache_key: key.to_string(),
+        cache: r.cache,
+        http_status: r.http_status,
+        transport_error: r.transport_error.clone(),
+        attempts: r.attempts,
+        finish_reason: r.finish_reason.clone(),
+    }
+}
+
+/// The step's action from a parsed reply; a rejection becomes feedback.
+fn step_action(step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>) -> StepAction {
+    match parsed {
+        Ok(p) => StepAction { step, action: Some(p.action.clone()), reason: p.reason.clone(), error: None, warnings: p.warnings.clone() },
+        Err(e) => StepAction { step, action: None, reason: String::new(), error: Some(e.clone()), warnings: Vec::new() },
+    }
+}
+
+struct Episode<'a> {
+    world: SimWorld,
+    camera: Camera,
+    config: &'a EngineConfig,
+    target: String,
+    target_z0: f64,
+    history: Vec<(Option<Action>, Feedback)>,
+    max_lift: f64,
+    hold_s: f64,
+    success: bool,
+}
+
+impl Episode<'_> {
+    fn observe(&self, step: u32) -> (Observation, Image) {
+        let frame = self.camera.render(&self.world);
+        let png = encode_png_rgb(&frame.rgb, frame.width, frame.height);
+        let image = Image { format: ImageFormat::Png, width: frame.width, height: frame.height, data: png };
+        let obs = Observation {
+            step,
+            t_ns: self.world.time_ns(),
+            objects: detected(&self.world),
+            camera: self.camera.info("camera"),
+            image: image.reference(topics::CAMERA_RGB),
+            depth: None,
+        };
+        (obs, image)
+    }
+
+    /// Runs a parsed action (or turns the rejection into feedback).
+    fn act(&mut self, step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>) -> (Trajectory, StepOutcome) {
+        let start_digest = cleartrace_schemas::Digest(self.world.digest());
+        let (feedback, samples) = match parsed {
+            Ok(p) => {
+                let out = self.world.execute(&p.action, &self.config.skills, self.target_z0);
+                self.max_lift = self.max_lift.max(out.max_target_lift_m);
+                self.hold_s = self.hold_s.max(out.hold_time_s);
+                self.success |= out.episode_success;
+                (out.feedback, out.samples)
+            }
+            Err(e) => (
+                Feedback { action: "unknown".into(), success: false, error: Some(e.code), message: e.message.clone() },
+                Vec::new(),
+            ),
+        };
+        let final_digest = samples.last().map(|s| s.digest).unwrap_or(start_digest);
+        let lift = f64::from(self.world.pose(self.world.target().body).translation.z) - self.target_z0;
+        let knocked_out = self.world.knocked_out();
+        let trajectory = Trajectory { step, control_rate_hz: self.config.sim.control_rate_hz(), samples, final_digest };
+        let outcome = StepOutcome { step, feedback, t_end_ns: self.world.time_ns(), target_lift_m: lift, knocked_out };
+        (trajectory, outcome)
+    }
+}
+
+/// Runs one episode of `scene` and records it to `path`.
+pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &EngineConfig, path: &Path) -> Result<EpisodeReport, EngineError> {
+    let wall = Instant::now();
+    let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
+    let target = world.target().name.clone();
+    let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+    let header = header(scene, planner, config);
+    let mut rec = RecordOptions::default().create(path, &header)?;
+    let request = header.planner.request.clone();
+    let mut ep = Episode { world, camera: Camera::front(), config, target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false };
+    let names: Vec<String> = ep.world.objects().iter().map(|o| o.name.clone()).collect();
+
+    let mut steps = 0u32;
+    let mut failures = 0u32;
+    let mut invalid_in_a_row = 0u32;
+    let mut termination = Termination::StepBudget;
+    let mut message = String::new();
+    // `no-replan`: the plan, asked for once at step 0.
+    let mut plan: Option<std::collections::VecDeque<Result<Parsed, cleartrace_schemas::StepError>>> = None;
+
+    while steps < config.max_steps {
+        let step = steps;
+        let (obs, image) = ep.observe(step);
+        let (prompt, reply, parsed) = match config.method {
+            Method::NoVlm => {
+                let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/no-vlm"), Vec::new());
+                let r = Reply { attempts: 0, ..Reply::text(ResponseSource::None, String::new()) };
+                let parsed = Ok(Parsed { action: Action::Grasp {}, reason: "no-vlm ablation: grasp directly, no clearing".into(), warnings: Vec::new() });
+                (p, Reply { raw: None, ..r }, parsed)
+            }
+            Method::NoReplan if plan.is_some() => {
+                let next = plan.as_mut().and_then(|p| p.pop_front());
+                let Some(parsed) = next else {
+                    termination = Termination::PlanExhausted;
+                    message = "the plan ran to its end without success".into();
+                    break;
+                };
+                let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/plan-step"), Vec::new());
+                let raw = parsed.as_ref().ok().map(|x| {
+                    let mut v = serde_json::to_value(&x.action).unwrap_or_default();
+                    v["reason"] = x.reason.clone().into();
+                    v.to_string()
+                });
+                let r = Reply { raw, attempts: 0, cache: CacheStatus::Bypass, ..Reply::text(ResponseSource::None, String::new()) };
+                (p, r, parsed)
+            }
+            Method::NoReplan => {
+                let messages = prompt::plan_messages(&ep.target, &obs.objects, &obs.image.sha256);
+                let key = cache_key(&request, &messages);
+                let t = Instant::now();
+                let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: true, cache_key: &key };
+                let mut r = planner.respond(&req);
+                if r.latency_s == 0.0 {
+                    r.latency_s = t.elapsed().as_secs_f64();
+                }
+                let mut items: std::collections::VecDeque<_> = match parse_plan(r.raw.as_deref(), &names) {
+                    Ok(list) => list.into(),
+                    Err(e) => vec![Err(e)].into(),
+                };
+                let first = items.pop_front().unwrap_or_else(|| Err(cleartrace_schemas::StepError { code: ErrorCode::EmptyReply, message: "the plan is empty".into() }));
+                plan = Some(items);
+                (Prompt::new(step, TEMPLATE_VERSION, messages), r, first)
+            }
+            Method::Full => {
+                let shown: Vec<(String, Feedback)> =
+                    ep.history.iter().map(|(a, f)| (a.as_ref().map(|a| a.display()).unwrap_or_else(|| "invalid reply".into()), f.clone())).collect();
+                let messages = prompt::step_messages(&StepInput { step, target: &ep.target, objects: &obs.objects, image_sha256: &obs.image.sha256, history: &shown });
+                let key = cache_key(&request, &messages);
+                let t = Instant::now();
+                let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: false, cache_key: &key };
+                let mut r = planner.respond(&req);
+                if r.latency_s == 0.0 {
+                    r.latency_s = t.elapsed().as_secs_f64();
+                }
+                let parsed = parse_reply(r.raw.as_deref(), &names);
+                (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
+            }
+        };
+        let key = cache_key(&request, &prompt.messages);
+        // A transport failure is not the planner's answer: no reply arrived.
+        let parsed = match (&reply.raw, &reply.transport_error, parsed) {
+            (None, Some(e), _) if config.method != Method::NoVlm => Err(cleartrace_schemas::StepError { code: ErrorCode::TransportError, message: format!("no reply: {e}") }),
+            (_, _, p) => p,
+        };
+        let action = step_action(step, &parsed);
+        let (trajectory, outcome) = ep.act(step, &parsed);
+        let feedback = outcome.feedback.clone();
+        let knocked = outcome.knocked_out.clone();
+        let vlm = exchange(step, &request, &key, &reply);
+        let record = StepRecord { observation: obs, image, depth: None, prompt, vlm, action, trajectory, outcome };
+        rec.write_step(&record)?;
+        steps += 1;
+        ep.history.push((parsed.as_ref().ok().map(|p| p.action.clone()), feedback.clone()));
+
+        if ep.success {
+            termination = Termination::Success;
+            message = format!("target lifted and held {:.1} s", ep.hold_s);
+            break;
+        }
+        if knocked.iter().any(|n| *n == ep.target) {
+            termination = Termination::TargetKnockedOut;
+            message = format!("the {} left the workspace", ep.target);
+            break;
+        }
+        if let Some(n) = knocked.first() {
+            termination = Termination::ObstacleKnockedOut;
+            message = format!("{n} left the workspace");
+            break;
+        }
+        if feedback.error == Some(ErrorCode::TransportError) {
+            termination = Termination::InfrastructureError;
+            message = feedback.message.clone();
+            break;
+        }
+        if parsed.is_err() {
+            invalid_in_a_row += 1;
+            if invalid_in_a_row >= config.max_invalid_in_a_row {
+                termination = Termination::PlannerFailure;
+                message = format!("{invalid_in_a_row} replies in a row were rejected");
+                break;
+            }
+        } else {
+            invalid_in_a_row = 0;
+        }
+        if !feedback.success {
+            failures += 1;
+            if config.method == Method::Full && failures > config.max_replans {
+                termination = Termination::ReplanBudget;
+                message = format!("{failures} failures: the replan budget of {} is spent", config.max_replans);
+                break;
+            }
+        }
+        if config.method == Method::NoVlm {
+            termination = Termination::PlanExhausted;
+            message = format!("direct grasp failed: {}", feedback.message);
+            break;
+        }
+    }
+    if termination == Termination::StepBudget {
+        message = format!("{} planning steps without success", config.max_steps);
+    }
+    let final_lift = f64::from(ep.world.pose(ep.world.target().body).translation.z) - ep.target_z0;
+    let root_cause = match termination {
+        Termination::Success => None,
+        Termination::TargetKnockedOut => Some(RootCause::TargetKnockedOut),
+        Termination::ObstacleKnockedOut => Some(RootCause::ObstacleKnockedOut),
+        Termination::PlannerFailure => Some(RootCause::PlannerFormatFailure),
+        Termination::InfrastructureError => Some(RootCause::InfrastructureError),
+        _ => Some(RootCause::BudgetExhausted),
+    };
+    let outcome = EpisodeOutcome {
+        success: termination == Termination::Success,
+        termination,
+        root_cause,
+        steps,
+        replans: if config.method == Method::Full { failures.min(config.max_replans + 1) } else { 0 },
+        final_target_lift_m: final_lift,
+        max_target_lift_m: ep.max_lift,
+        hold_time_s: ep.hold_s,
+        episode_time_s: ep.world.time_ns() as f64 * 1e-9,
+        wall_time_s: wall.elapsed().as_secs_f64(),
+        message,
+    };
+    let summary = rec.finish(&outcome)?;
+    Ok(EpisodeReport { path: path.to_path_buf(), outcome, summary })
+}

@@ -1,0 +1,269 @@
+//! Parsing the planner's reply into a bounded action. Tolerated, with a
+//! warning: code fences, prose around the JSON object, `pick` for `grasp`,
+//! `dist`/`height`/`target` for `dist_m`/`height_m`/`name`, a missing reason
+//! or lift height. Rejected, with a step-error code: everything else that is
+//! not exactly one valid action inside the bounds.
+
+use cleartrace_schemas::{Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, DIST_M_MAX, HEIGHT_M_MAX};
+use serde_json::{Map, Value};
+
+/// Replies longer than this are refused unread.
+pub const MAX_REPLY_BYTES: usize = 64 * 1024;
+/// Height used for `lift()` without an argument (the paper's tool has it optional).
+pub const DEFAULT_LIFT_M: f64 = 0.10;
+
+/// A valid action with what the planner said about it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Parsed {
+    pub action: Action,
+    pub reason: String,
+    pub warnings: Vec<ParseWarning>,
+}
+
+fn err(code: ErrorCode, message: impl Into<String>) -> StepError {
+    StepError { code, message: message.into() }
+}
+
+fn warn(code: &str, message: impl Into<String>) -> ParseWarning {
+    ParseWarning { code: code.into(), message: message.into() }
+}
+
+/// Top-level `{...}` spans of `text`, honouring JSON strings.
+fn object_spans(text: &str) -> Vec<(usize, usize)> {
+    let bytes = text.as_bytes();
+    let (mut depth, mut start, mut in_str, mut escaped) = (0usize, 0usize, false, false);
+    let mut out = Vec::new();
+    for (i, &b) in bytes.iter().enumerate() {
+        if in_str {
+            if escaped {
+                escaped = false;
+            } else if b == b'\\' {
+                escaped = true;
+            } else if b == b'"' {
+                in_str = false;
+            }
+            continue;
+        }
+        match b {
+            b'"' if depth > 0 => in_str = true,
+            b'{' => {
+                if depth == 0 {
+                    start = i;
+                }
+                depth += 1;
+            }
+            b'}' if depth > 0 => {
+                depth -= 1;
+                if depth == 0 {
+                    out.push((start, i + 1));
+                }
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+fn serde_code(e: &serde_json::Error) -> ErrorCode {
+    let m = e.to_string();
+    if m.contains("number out of range") { ErrorCode::OutOfRange } else { ErrorCode::InvalidJson }
+}
+
+/// Finds the one JSON value in a reply: the whole text, the inside of a code
+/// fence, or the one `{...}` object in prose.
+pub fn extract_json(raw: Option<&str>, warnings: &mut Vec<ParseWarning>) -> Result<Value, StepError> {
+    let raw = raw.ok_or_else(|| err(ErrorCode::EmptyReply, "no reply"))?;
+    if raw.len() > MAX_REPLY_BYTES {
+        return Err(err(ErrorCode::TooLarge, format!("reply is {} bytes, over the {MAX_REPLY_BYTES} byte limit", raw.len())));
+    }
+    let mut text = raw.trim();
+    if text.is_empty() {
+        return Err(err(ErrorCode::EmptyReply, "the reply is empty"));
+    }
+    if let Some(start) = text.find("```") {
+        let after = &text[start + 3..];
+        let after = after.strip_prefix("json").or_else(|| after.strip_prefix("JSON")).unwrap_or(after);
+        if let Some(end) = after.find("```") {
+            warnings.push(warn("code_fence", "the JSON was inside a code fence"));
+            text = after[..end].trim();
+        }
+    }
+    match serde_json::from_str::<Value>(text) {
+        Ok(v) => Ok(v),
+        Err(e) => {
+            // Objects in prose: the valid, non-empty `{...}` spans.
+            let spans: Vec<(usize, usize)> = object_spans(text)
+                .into_iter()
+                .filter(|(a, b)| matches!(serde_json::from_str::<Value>(&text[*a..*b]), Ok(Value::Object(m)) if !m.is_empty()))
+                .collect();
+            if text.starts_with('[') || (text.starts_with('{') && spans.first().is_none_or(|s| s.0 != 0)) {
+                // A broken value, not prose around one.
+                return Err(err(serde_code(&e), format!("reply is not valid JSON: {e}")));
+            }
+            match spans.len() {
+                0 => Err(err(serde_code(&e), format!("reply is not valid JSON: {e}"))),
+                1 => {
+                    warnings.push(warn("prose_around_json", "text around the JSON object was ignored"));
+                    let (a, b) = spans[0];
+                    serde_json::from_str(&text[a..b]).map_err(|e| err(ErrorCode::InvalidJson, format!("reply is not valid JSON: {e}")))
+                }
+                n => Err(err(ErrorCode::MultipleObjects, format!("the reply holds {n} JSON objects; send exactly one"))),
+            }
+        }
+    }
+}
+
+/// Parses one step reply. `objects` are the names `move_to` may use.
+pub fn parse_reply(raw: Option<&str>, objects: &[String]) -> Result<Parsed, StepError> {
+    let mut warnings = Vec::new();
+    let v = extract_json(raw, &mut warnings)?;
+    let Value::Object(map) = v else {
+        return Err(err(ErrorCode::NotAnObject, format!("expected a JSON object with action, args and reason, got {}", kind_of(&v))));
+    };
+    parse_object(&map, objects, warnings)
+}
+
+/// Parses a `no-replan` plan: a JSON list of actions (or `{"plan": [...]}`).
+pub fn parse_plan(raw: Option<&str>, objects: &[String]) -> Result<Vec<Result<Parsed, StepError>>, StepError> {
+    let mut warnings = Vec::new();
+    let v = extract_json(raw, &mut warnings)?;
+    let list = match v {
+        Value::Array(a) => a,
+        Value::Object(mut m) => match m.remove("plan") {
+            Some(Value::Array(a)) => a,
+            _ => vec![Value::Object(m)],
+        },
+        other => return Err(err(ErrorCode::NotAnObject, format!("expected a JSON list of actions, got {}", kind_of(&other)))),
+    };
+    if list.is_empty() {
+        return Err(err(ErrorCode::EmptyReply, "the plan is empty"));
+    }
+    Ok(list
+        .into_iter()
+        .take(40)
+        .map(|item| match item {
+            Value::Object(m) => parse_object(&m, objects, warnings.clone()),
+            other => Err(err(ErrorCode::NotAnObject, format!("a plan step is {}, not an object", kind_of(&other)))),
+        })
+        .collect())
+}
+
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    }
+}
+
+fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<ParseWarning>) -> Result<Parsed, StepError> {
+    for key in map.keys() {
+        if !matches!(key.as_str(), "action" | "args" | "reason" | "arguments" | "parameters") {
+            return Err(err(ErrorCode::UnexpectedArgument, format!("unexpected field {key:?} (expected action, args, reason)")));
+        }
+    }
+    let name = match map.get("action") {
+        Some(Value::String(s)) => s.trim().to_ascii_lowercase(),
+        Some(other) => return Err(err(ErrorCode::WrongType, format!("action must be a string, got {}", kind_of(other)))),
+        None => return Err(err(ErrorCode::MissingArgument, "the reply has no action")),
+    };
+    let kind = ActionKind::from_name(&name).ok_or_else(|| {
+        let shown: String = name.chars().take(40).collect();
+        err(ErrorCode::UnknownAction, format!("unknown action {shown:?}; use one of push, pull, move_to, lift, lower, grasp, initarm, inithand"))
+    })?;
+    if name == "pick" {
+        warnings.push(warn("alias", "pick is grasp"));
+    }
+    let reason = match map.get("reason") {
+        Some(Value::String(s)) => s.clone(),
+        None | Some(Value::Null) => {
+            warnings.push(warn("no_reason", "the reply gives no reason"));
+            String::new()
+        }
+        Some(other) => return Err(err(ErrorCode::WrongType, format!("reason must be a string, got {}", kind_of(other)))),
+    };
+    let empty = Map::new();
+    let args_value = map.get("args").or_else(|| map.get("arguments")).or_else(|| map.get("parameters"));
+    let args = match args_value {
+        Some(Value::Object(a)) => a,
+        None | Some(Value::Null) => &empty,
+        Some(other) => return Err(err(ErrorCode::WrongType, format!("args must be an object, got {}", kind_of(other)))),
+    };
+    let mut used: Vec<&str> = Vec::new();
+    let mut get = |keys: &[&'static str], warnings: &mut Vec<ParseWarning>| -> Option<&Value> {
+        for (i, k) in keys.iter().enumerate() {
+            if let Some(v) = args.get(*k) {
+                used.push(k);
+                if i > 0 {
+                    warnings.push(warn("alias", format!("{k} is {}", keys[0])));
+                }
+                return Some(v);
+            }
+        }
+        None
+    };
+    let number = |key: &str, v: Option<&Value>, max: f64| -> Result<f64, StepError> {
+        let v = v.ok_or_else(|| err(ErrorCode::MissingArgument, format!("invalid args: {key} is missing")))?;
+        let x = match v {
+            Value::Number(n) => n.as_f64().ok_or_else(|| err(ErrorCode::OutOfRange, format!("invalid args: {key} {n} is not a number we can use")))?,
+            other => return Err(err(ErrorCode::WrongType, format!("invalid args: {key} must be a number, got {}", kind_of(other)))),
+        };
+        if !(x.is_finite() && x > 0.0 && x <= max) {
+            return Err(err(ErrorCode::OutOfRange, format!("invalid args: {key} {x} outside (0, {max}]")));
+        }
+        Ok(x)
+    };
+    let action = match kind {
+        ActionKind::Push | ActionKind::Pull => {
+            let side = match get(&["side"], &mut warnings) {
+                Some(Value::String(s)) => match s.trim().to_ascii_lowercase().as_str() {
+                    "left" => Side::Left,
+                    "center" | "centre" | "middle" => Side::Center,
+                    "right" => Side::Right,
+                    other => {
+                        let shown: String = other.chars().take(40).collect();
+                        return Err(err(ErrorCode::OutOfRange, format!("invalid args: side {shown:?} is not left, center or right")));
+                    }
+                },
+                Some(other) => return Err(err(ErrorCode::WrongType, format!("invalid args: side must be a string, got {}", kind_of(other)))),
+                None => return Err(err(ErrorCode::MissingArgument, "invalid args: side is missing")),
+            };
+            let dist_m = number("dist_m", get(&["dist_m", "dist", "distance"], &mut warnings), DIST_M_MAX)?;
+            if kind == ActionKind::Push { Action::Push { side, dist_m } } else { Action::Pull { side, dist_m } }
+        }
+        ActionKind::MoveTo => {
+            let name = match get(&["name", "target", "object"], &mut warnings) {
+                Some(Value::String(s)) => s.trim().to_string(),
+                Some(other) => return Err(err(ErrorCode::WrongType, format!("invalid args: name must be a string, got {}", kind_of(other)))),
+                None => return Err(err(ErrorCode::MissingArgument, "invalid args: name is missing")),
+            };
+            if !objects.iter().any(|o| *o == name) {
+                let shown: String = name.chars().take(60).collect();
+                return Err(err(ErrorCode::UnknownObject, format!("unknown object {shown:?}; the scene has {}", objects.join(", "))));
+            }
+            Action::MoveTo { name }
+        }
+        ActionKind::Lift | ActionKind::Lower => {
+            let v = get(&["height_m", "height", "dist_m"], &mut warnings);
+            let height_m = match (kind, v) {
+                (ActionKind::Lift, None) => {
+                    warnings.push(warn("default", format!("lift without height: {DEFAULT_LIFT_M} m")));
+                    DEFAULT_LIFT_M
+                }
+                (_, v) => number("height_m", v, HEIGHT_M_MAX)?,
+            };
+            if kind == ActionKind::Lift { Action::Lift { height_m } } else { Action::Lower { height_m } }
+        }
+        ActionKind::Grasp => Action::Grasp {},
+        ActionKind::InitArm => Action::InitArm {},
+        ActionKind::InitHand => Action::InitHand {},
+    };
+    if let Some(extra) = args.keys().find(|k| !used.contains(&k.as_str())) {
+        let shown: String = extra.chars().take(40).collect();
+        return Err(err(ErrorCode::UnexpectedArgument, format!("invalid args: {} takes no argument {shown:?}", kind.as_str())));
+    }
+    Ok(Parsed { action, reason, warnings })
+}

@@ -1,0 +1,296 @@
+//! Response sources: where a planning step's reply comes from. A live run
+//! and a replay are the same engine with different sources.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use cleartrace_schemas::{Action, CacheStatus, ChatMessage, DetectedObject, Feedback, PlannerKind, ResponseSource, TokenUsage, VlmRequest};
+use serde::{Deserialize, Serialize};
+
+/// Everything a source may look at to answer one step.
+pub struct PlanRequest<'a> {
+    pub step: u32,
+    /// The messages as recorded (images by hash).
+    pub messages: &'a [ChatMessage],
+    /// The bytes of the step's camera image (PNG).
+    pub image_png: &'a [u8],
+    pub objects: &'a [DetectedObject],
+    pub target: &'a str,
+    /// Earlier steps: the action run (if the reply was valid) and its feedback.
+    pub history: &'a [(Option<Action>, Feedback)],
+    /// The `no-replan` request for a whole plan.
+    pub whole_plan: bool,
+    /// The cache key of this request.
+    pub cache_key: &'a str,
+}
+
+/// One reply, with what the exchange looked like.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reply {
+    pub raw: Option<String>,
+    pub latency_s: f64,
+    pub usage: Option<TokenUsage>,
+    pub http_status: Option<u16>,
+    pub transport_error: Option<String>,
+    pub attempts: u32,
+    pub finish_reason: Option<String>,
+    pub source: ResponseSource,
+    pub cache: CacheStatus,
+}
+
+impl Reply {
+    pub fn text(source: ResponseSource, raw: String) -> Reply {
+        Reply {
+            raw: Some(raw),
+            latency_s: 0.0,
+            usage: None,
+            http_status: None,
+            transport_error: None,
+            attempts: 1,
+            finish_reason: None,
+            source,
+            cache: CacheStatus::Bypass,
+        }
+    }
+
+    pub fn failed(source: ResponseSource, error: String) -> Reply {
+        Reply { raw: None, transport_error: Some(error), attempts: 0, ..Reply::text(source, String::new()) }
+    }
+}
+
+/// A source of planner replies.
+pub trait Planner: Send {
+    fn kind(&self) -> PlannerKind;
+    /// Model and decoding parameters (no secrets): recorded, and part of the cache key.
+    fn request(&self) -> VlmRequest;
+    /// Free-form settings recorded in the episode header.
+    fn settings(&self) -> BTreeMap<String, String> {
+        BTreeMap::new()
+    }
+    fn respond(&mut self, req: &PlanRequest<'_>) -> Reply;
+}
+
+/// The content key of a request: model, decoding parameters and the
+/// messages, whose image parts name the image bytes by their SHA-256.
+pub fn cache_key(request: &VlmRequest, messages: &[ChatMessage]) -> String {
+    let keyed = VlmRequest { endpoint: None, ..request.clone() };
+    let bytes = serde_json::to_vec(&(keyed, messages)).unwrap_or_default();
+    cleartrace_schemas::sha256_hex(&bytes)
+}
+
+/// A fixed list of replies, for tests: step k gets reply k.
+pub struct Scripted {
+    replies: Vec<String>,
+    next: usize,
+}
+
+impl Scripted {
+    pub fn new(replies: Vec<String>) -> Scripted {
+        Scripted { replies, next: 0 }
+    }
+
+    /// One reply per line of a file (JSON Lines of strings, or raw lines).
+    pub fn from_file(path: &Path) -> Result<Scripted, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let replies = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| serde_json::from_str::<String>(l).unwrap_or_else(|_| l.to_string()))
+            .collect();
+        Ok(Scripted::new(replies))
+    }
+}
+
+impl Planner for Scripted {
+    fn kind(&self) -> PlannerKind {
+        PlannerKind::Scripted
+    }
+    fn request(&self) -> VlmRequest {
+        VlmRequest { model: Some("scripted".into()), ..Default::default() }
+    }
+    fn respond(&mut self, _req: &PlanRequest<'_>) -> Reply {
+        let r = match self.replies.get(self.next) {
+            Some(r) => Reply::text(ResponseSource::Scripted, r.clone()),
+            None => Reply::failed(ResponseSource::Scripted, format!("script exhausted after {} replies", self.replies.len())),
+        };
+        self.next += 1;
+        r
+    }
+}
+
+/// A cached reply.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CachedReply {
+    pub key: String,
+    pub step: u32,
+    pub raw_reply: Option<String>,
+    #[serde(default)]
+    pub usage: Option<TokenUsage>,
+    #[serde(default)]
+    pub finish_reason: Option<String>,
+}
+
+/// What to do when the cache has no reply for a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissPolicy {
+    /// The step gets no reply (a transport error `cache miss`).
+    Fail,
+    /// Ask the inner source and store its reply.
+    Live,
+    /// Serve the reply recorded for the same step index, whatever the prompt.
+    Sequential,
+}
+
+/// A content-addressed reply cache: a directory of `<key>.json` files, or
+/// the replies of a recording.
+pub struct Cache {
+    by_key: BTreeMap<String, CachedReply>,
+    by_step: BTreeMap<u32, CachedReply>,
+    dir: Option<PathBuf>,
+    policy: MissPolicy,
+    inner: Option<Box<dyn Planner>>,
+    request: VlmRequest,
+}
+
+impl Cache {
+    pub fn new(policy: MissPolicy, inner: Option<Box<dyn Planner>>, request: VlmRequest) -> Cache {
+        Cache { by_key: BTreeMap::new(), by_step: BTreeMap::new(), dir: None, policy, inner, request }
+    }
+
+    /// Loads every `*.json` reply of `dir` (created if missing); live replies are stored there.
+    pub fn with_dir(mut self, dir: &Path) -> Result<Cache, String> {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| format!("{}: {e}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .collect();
+        entries.sort();
+        for p in entries {
+            let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+            let r: CachedReply = serde_json::from_str(&text).map_err(|e| format!("{}: not a cached reply: {e}", p.display()))?;
+            self.insert(r);
+        }
+        self.dir = Some(dir.to_path_buf());
+        Ok(self)
+    }
+
+    pub fn insert(&mut self, r: CachedReply) {
+        self.by_step.entry(r.step).or_insert_with(|| r.clone());
+        self.by_key.insert(r.key.clone(), r);
+    }
+
+    pub fn len(&self) -> usize {
+        self.by_key.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.by_key.is_empty()
+    }
+}
+
+impl Planner for Cache {
+    fn kind(&self) -> PlannerKind {
+        self.inner.as_ref().map(|i| i.kind()).unwrap_or(PlannerKind::Vlm)
+    }
+    fn request(&self) -> VlmRequest {
+        self.request.clone()
+    }
+    fn settings(&self) -> BTreeMap<String, String> {
+        self.inner.as_ref().map(|i| i.settings()).unwrap_or_default()
+    }
+    fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
+        let hit = |c: &CachedReply, status| Reply {
+            raw: c.raw_reply.clone(),
+            usage: c.usage,
+            finish_reason: c.finish_reason.clone(),
+            cache: status,
+            attempts: 0,
+            ..Reply::text(ResponseSource::Cache, String::new())
+        };
+        if let Some(c) = self.by_key.get(req.cache_key) {
+            return hit(c, CacheStatus::Hit);
+        }
+        match self.policy {
+            MissPolicy::Fail => Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, format!("cache miss for key {}", req.cache_key)) },
+            MissPolicy::Sequential => match self.by_step.get(&req.step) {
+                Some(c) => hit(c, CacheStatus::Miss),
+                None => Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, format!("no cached reply for step {}", req.step)) },
+            },
+            MissPolicy::Live => {
+                let Some(inner) = self.inner.as_mut() else {
+                    return Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, "cache miss and no live source".into()) };
+                };
+                let mut r = inner.respond(req);
+                r.cache = CacheStatus::Miss;
+                if r.raw.is_some() {
+                    let c = CachedReply { key: req.cache_key.to_string(), step: req.step, raw_reply: r.raw.clone(), usage: r.usage, finish_reason: r.finish_reason.clone() };
+                    if let Some(dir) = &self.dir {
+                        if let Ok(text) = serde_json::to_string_pretty(&c) {
+                            let _ = std::fs::write(dir.join(format!("{}.json", c.key)), text);
+                        }
+                    }
+                    self.insert(c);
+                }
+                r
+            }
+        }
+    }
+}
+
+/// Corrupts a fraction of another source's replies, deterministically from
+/// a seed: malformed JSON, the wrong side, an unknown object, an argument
+/// out of range. Exercises recovery and the failure taxonomy.
+pub struct FaultInjection {
+    inner: Box<dyn Planner>,
+    rate: f64,
+    rng: cleartrace_sim::SplitMix64,
+    seed: u64,
+}
+
+impl FaultInjection {
+    pub fn new(inner: Box<dyn Planner>, rate: f64, seed: u64) -> FaultInjection {
+        FaultInjection { inner, rate: rate.clamp(0.0, 1.0), rng: cleartrace_sim::SplitMix64::new(seed ^ 0xfa17), seed }
+    }
+}
+
+impl Planner for FaultInjection {
+    fn kind(&self) -> PlannerKind {
+        PlannerKind::FaultInjected
+    }
+    fn request(&self) -> VlmRequest {
+        self.inner.request()
+    }
+    fn settings(&self) -> BTreeMap<String, String> {
+        let mut s = self.inner.settings();
+        s.insert("fault.rate".into(), self.rate.to_string());
+        s.insert("fault.seed".into(), self.seed.to_string());
+        s.insert("fault.inner".into(), format!("{:?}", self.inner.kind()).to_lowercase());
+        s
+    }
+    fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
+        let mut r = self.inner.respond(req);
+        let roll = self.rng.unit_f64();
+        let which = self.rng.next_u64() % 4;
+        if roll >= self.rate {
+            return r;
+        }
+        let Some(raw) = r.raw.clone() else { return r };
+        let mutated = match which {
+            0 => raw.chars().take(raw.chars().count() / 2).collect::<String>(),
+            1 => {
+                if raw.contains("\"left\"") {
+                    raw.replace("\"left\"", "\"right\"")
+                } else if raw.contains("\"right\"") {
+                    raw.replace("\"right\"", "\"left\"")
+                } else {
+                    raw.replace("\"center\"", "\"left\"")
+                }
+            }
+            2 => serde_json::json!({"action": "move_to", "args": {"name": "banana"}, "reason": "injected fault: an object that is not there"}).to_string(),
+            _ => serde_json::json!({"action": "push", "args": {"side": "center", "dist_m": 3.0}, "reason": "injected fault: out of range"}).to_string(),
+        };
+        r.raw = Some(mutated);
+        r
+    }
+}

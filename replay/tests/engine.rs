@@ -1,0 +1,109 @@
+use std::path::{Path, PathBuf};
+
+use cleartrace_record::{read_episode, validate_file};
+use cleartrace_replay::engine::{run_episode, EngineConfig};
+use cleartrace_replay::heuristic::Heuristic;
+use cleartrace_replay::source::{FaultInjection, Scripted};
+use cleartrace_schemas::{ErrorCode, Method, Termination};
+use cleartrace_sim::bench::read_scene;
+
+fn scene(name: &str) -> cleartrace_schemas::SceneConfig {
+    read_scene(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/clutter-bench").join(name)).unwrap()
+}
+
+fn out(dir: &tempfile::TempDir, name: &str) -> PathBuf {
+    dir.path().join(name)
+}
+
+#[test]
+fn a_heuristic_level3_episode_records_end_to_end_and_validates() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = out(&dir, "full.mcap");
+    let s = scene("mug-l3-00.json");
+    let report = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "test/mug-l3-00-full"), &path).unwrap();
+    let v = validate_file(&path);
+    assert!(v.is_valid(), "{:?}", v.problems);
+    let ep = read_episode(&path).unwrap();
+    assert_eq!(ep.steps.len() as u32, report.outcome.steps);
+    assert!(report.outcome.steps >= 1);
+    // Every step carries the real prompt, the heuristic's JSON reply and a reason.
+    for st in &ep.steps {
+        assert_eq!(st.prompt.template_version, "adaclear-v1");
+        assert!(st.vlm.raw_reply.as_deref().is_some_and(|r| r.contains("\"reason\"")));
+        assert!(st.action.action.is_some(), "{:?}", st.action.error);
+        assert!(!st.action.reason.is_empty());
+        assert!(st.image.data.starts_with(b"\x89PNG"));
+    }
+    // A level-3 scene is cluttered: the planner clears before it grasps.
+    let first = ep.steps[0].action.action.as_ref().unwrap().kind();
+    assert_ne!(first, cleartrace_schemas::ActionKind::Grasp, "{}", ep.steps[0].action.reason);
+}
+
+#[test]
+fn the_same_scene_and_replies_give_identical_digests() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("apple-l2-03.json");
+    let digests = |name: &str| {
+        let p = out(&dir, name);
+        run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "d"), &p).unwrap();
+        read_episode(&p).unwrap().steps.iter().flat_map(|s| s.trajectory.samples.iter().map(|x| x.digest)).collect::<Vec<_>>()
+    };
+    let a = digests("a.mcap");
+    assert!(!a.is_empty());
+    assert_eq!(a, digests("b.mcap"));
+}
+
+#[test]
+fn no_vlm_grasps_once_and_no_replan_follows_its_plan() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("pear-l3-01.json");
+    let p = out(&dir, "novlm.mcap");
+    let r = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::NoVlm, "n"), &p).unwrap();
+    assert_eq!(r.outcome.steps, 1);
+    let ep = read_episode(&p).unwrap();
+    assert_eq!(ep.header.planner.kind, cleartrace_schemas::PlannerKind::None);
+    assert!(validate_file(&p).is_valid());
+
+    let p = out(&dir, "noreplan.mcap");
+    let r = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::NoReplan, "r"), &p).unwrap();
+    let ep = read_episode(&p).unwrap();
+    assert!(validate_file(&p).is_valid());
+    // One request: the plan; later steps replay its items without prompting.
+    assert!(ep.steps[0].vlm.raw_reply.as_deref().unwrap().starts_with('['));
+    for st in &ep.steps[1..] {
+        assert!(st.prompt.messages.is_empty());
+    }
+    assert!(matches!(r.outcome.termination, Termination::Success | Termination::PlanExhausted | Termination::ObstacleKnockedOut | Termination::TargetKnockedOut));
+}
+
+#[test]
+fn rejected_replies_become_feedback_and_end_the_episode_as_a_planner_failure() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("rubiks_cube-l1-00.json");
+    let replies = vec!["not json".to_string(), r#"{"action": "teleport", "args": {}}"#.into(), r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}}"#.into(), "```\n{\"action\": \"move_to\", \"args\": {\"name\": \"banana\"}}\n```".into(), "".into()];
+    let p = out(&dir, "bad.mcap");
+    let r = run_episode(&s, &mut Scripted::new(replies), &EngineConfig::new(Method::Full, "bad"), &p).unwrap();
+    assert_eq!(r.outcome.termination, Termination::PlannerFailure);
+    let ep = read_episode(&p).unwrap();
+    let codes: Vec<_> = ep.steps.iter().map(|s| s.action.error.as_ref().unwrap().code).collect();
+    assert_eq!(codes, vec![ErrorCode::InvalidJson, ErrorCode::UnknownAction, ErrorCode::OutOfRange, ErrorCode::UnknownObject, ErrorCode::EmptyReply]);
+    // The next prompt carries the previous rejection as feedback.
+    let text = serde_json::to_string(&ep.steps[3].prompt.messages).unwrap();
+    assert!(text.contains("invalid args: dist_m 3 outside (0, 0.2]"), "{text}");
+    // Nothing moved: rejected replies do not step the world.
+    assert!(ep.steps.iter().all(|s| s.trajectory.samples.is_empty()));
+    assert!(validate_file(&p).is_valid());
+}
+
+#[test]
+fn fault_injection_is_recorded_and_recovered_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("apple-l3-02.json");
+    let p = out(&dir, "fault.mcap");
+    let mut planner = FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3);
+    run_episode(&s, &mut planner, &EngineConfig::new(Method::Full, "f"), &p).unwrap();
+    let ep = read_episode(&p).unwrap();
+    assert_eq!(ep.header.planner.kind, cleartrace_schemas::PlannerKind::FaultInjected);
+    assert_eq!(ep.header.planner.settings.get("fault.rate").map(String::as_str), Some("0.5"));
+    assert!(validate_file(&p).is_valid());
+}
