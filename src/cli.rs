@@ -45,9 +45,14 @@ pub enum Command {
     /// Salvage every complete planning step of a truncated or corrupt file
     /// into a new valid file. Exit 0 lossless, 3 lossy, 1 nothing recovered.
     Recover(cmd::recover::Args),
-    /// Record episodes.
-    #[command(subcommand)]
-    Record(RecordCommand),
+    /// Record episodes: run the closed loop (planner, skills, physics) on
+    /// scenes and write one MCAP per episode plus a run manifest.
+    ///
+    /// `cleartrace record --scenes fixtures/clutter-bench --method full --planner heuristic --out runs/demo`
+    /// records the bundled Clutter-Bench with the offline heuristic planner.
+    /// Ctrl-C finishes the episodes in flight and leaves valid files;
+    /// `--resume` skips episodes already recorded and valid.
+    Record(cmd::record::Args),
     /// The Clutter-Bench benchmark: generate its scenes.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -62,11 +67,6 @@ pub enum Command {
     Perf(PerfCommand),
 }
 
-#[derive(Debug, Subcommand)]
-pub enum RecordCommand {
-    /// Convert a JSON Lines episode log (real robot, other simulators) into a recording.
-    Ingest(cmd::ingest::Args),
-}
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -132,7 +132,7 @@ pub fn run() -> ExitCode {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Validate(a) => cmd::validate::run(a),
         Command::Recover(a) => cmd::recover::run(a),
-        Command::Record(RecordCommand::Ingest(a)) => cmd::ingest::run(a),
+        Command::Record(a) => cmd::record::run(a),
         Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),

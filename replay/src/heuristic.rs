@@ -14,7 +14,8 @@
 //!    a failed grasp with clutter still near, clear more; after two failed
 //!    grasps in a row, reset the arm and hand once.
 
-use cleartrace_schemas::{Action, ActionKind, DetectedObject, ErrorCode, Feedback, ObjectRole, PlannerKind, ResponseSource, Side, VlmRequest, DIST_M_MAX};
+use cleartrace_schemas::{Action, ActionKind, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, Side, VlmRequest, DIST_M_MAX};
+use cleartrace_sim::{clearing_path, SkillParams, HAND_RADIUS_M};
 
 use crate::source::{PlanRequest, Planner, Reply};
 
@@ -29,11 +30,13 @@ pub struct HeuristicParams {
     pub min_dist_m: f64,
     /// Destinations must stay within this half-width of the workspace centre.
     pub workspace_half_m: f64,
+    /// Grasp directly when the fingers' sweep can keep this far from every obstacle.
+    pub sweep_clearance_m: f64,
 }
 
 impl Default for HeuristicParams {
     fn default() -> Self {
-        HeuristicParams { clear_radius_m: 0.11, margin_m: 0.03, min_dist_m: 0.04, workspace_half_m: 0.18 }
+        HeuristicParams { clear_radius_m: 0.11, margin_m: 0.03, min_dist_m: 0.04, workspace_half_m: 0.18, sweep_clearance_m: 0.01 }
     }
 }
 
@@ -75,6 +78,32 @@ fn reply(action: &Action, reason: String) -> String {
 
 const ROBOT_BASE_XY: [f64; 2] = [-0.45, 0.0];
 
+/// Reach of the fingers and thumb along the hand's closing axis (m).
+const SWEEP_REACH_M: f64 = 0.13;
+
+/// The largest, over 12 closing directions, of the smallest gap between the
+/// fingers' sweep segment through the target and an obstacle's footprint.
+fn best_sweep_clearance(t: &DetectedObject, obstacles: &[(&DetectedObject, f64)]) -> f64 {
+    let c = xy(t);
+    (0..12)
+        .map(|k| {
+            let yaw = f64::from(k) * std::f64::consts::PI / 12.0;
+            let (s, co) = (libm::sin(yaw), libm::cos(yaw));
+            obstacles
+                .iter()
+                .map(|(o, _)| {
+                    let p = xy(o);
+                    let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+                    let along = (dx * co + dy * s).abs();
+                    let across = (-dx * s + dy * co).abs();
+                    let beyond = (along - SWEEP_REACH_M).max(0.0);
+                    (beyond * beyond + across * across).sqrt() - radius(o) - 0.02
+                })
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(f64::NEG_INFINITY, f64::max)
+}
+
 impl Heuristic {
     /// The action for the current scene and history, with its reason.
     pub fn decide(&self, target: &str, objects: &[DetectedObject], history: &[(Option<Action>, Feedback)]) -> (Action, String) {
@@ -98,6 +127,11 @@ impl Heuristic {
             return (Action::InitHand {}, "arm reset; opening the hand too".into());
         }
 
+        // The hand can grasp when some closing direction leaves the fingers'
+        // sweep clear of every obstacle (the grasp picks that direction).
+        let sweep_clear = best_sweep_clearance(t, &obstacles) >= p.sweep_clearance_m;
+        let grasp_failed_here = matches!(last, Some((Some(Action::Grasp {}), f)) if !f.success);
+        let near = if sweep_clear && !grasp_failed_here { Vec::new() } else { near };
         let Some(&&(o, d)) = near.first() else {
             let why = match obstacles.first() {
                 Some((o, d)) => format!("the nearest obstacle, {}, is {:.0} mm from the {}: the hand has room; grasping", o.name, d * 1e3, t.name),
@@ -105,61 +139,75 @@ impl Heuristic {
             };
             return (Action::Grasp {}, why);
         };
-        // After a failed grasp with nothing inside the radius we would have
-        // grasped; with clutter inside, clear it (below) with a longer stroke.
         let op = xy(o);
-        let away = if d > 1e-6 { [(op[0] - tp[0]) / d, (op[1] - tp[1]) / d] } else { [0.0, 1.0] };
         let needed = (p.clear_radius_m + p.margin_m - d).clamp(p.min_dist_m, DIST_M_MAX);
-        let grasp_failed = matches!(last, Some((Some(Action::Grasp {}), f)) if !f.success);
-        let dist_m = if grasp_failed { (needed + 0.04).min(DIST_M_MAX) } else { needed };
-        let free = |dest: [f64; 2]| {
-            dest[0].abs() < p.workspace_half_m
-                && dest[1].abs() < p.workspace_half_m
-                && obstacles.iter().all(|(k, _)| k.name == o.name || dist(xy(k), dest) > radius(k) + radius(o))
-                && dist(dest, tp) > radius(t) + radius(o)
-        };
-        let push_dest = [op[0] + away[0] * dist_m, op[1] + away[1] * dist_m];
-        let to_base = {
-            let v = [ROBOT_BASE_XY[0] - op[0], ROBOT_BASE_XY[1] - op[1]];
-            let n = (v[0] * v[0] + v[1] * v[1]).sqrt().max(1e-9);
-            [v[0] / n, v[1] / n]
-        };
-        let pull_dest = [op[0] + to_base[0] * dist_m, op[1] + to_base[1] * dist_m];
-        // Pulling drags toward the base: not through the target.
-        let pull_clear = (to_base[0] * -away[0] + to_base[1] * -away[1]) < 0.5 && free(pull_dest);
-
-        // Failures on this obstacle change the strategy.
-        let failures: Vec<&(Option<Action>, Feedback)> = history
+        let dist_m = if grasp_failed_here { (needed + 0.04).min(DIST_M_MAX) } else { needed };
+        let ro = radius(o);
+        let skill = SkillParams::default();
+        // Earlier failures with this obstacle rule their (skill, side) out.
+        let tried: Vec<(ActionKind, Side)> = history
             .iter()
             .rev()
             .take_while(|(a, f)| !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. })))
-            .filter(|(_, f)| matches!(f.error, Some(ErrorCode::StuckDetected | ErrorCode::CollisionDetected | ErrorCode::TargetNotReached | ErrorCode::IkFailed)))
+            .filter_map(|(a, _)| match a {
+                Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
+                Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
+                _ => None,
+            })
             .collect();
-        let mut kind = if free(push_dest) || !pull_clear { ActionKind::Push } else { ActionKind::Pull };
-        let mut side = Side::Center;
-        let mut note = String::new();
-        if let Some((Some(prev), f)) = failures.first() {
-            let prev_kind = prev.kind();
-            let prev_side = match prev {
-                Action::Push { side, .. } | Action::Pull { side, .. } => *side,
-                _ => Side::Center,
+        let mut best: Option<(f64, ActionKind, Side)> = None;
+        for (kind, side) in [
+            (ActionKind::Push, Side::Center),
+            (ActionKind::Push, Side::Left),
+            (ActionKind::Push, Side::Right),
+            (ActionKind::Pull, Side::Center),
+            (ActionKind::Pull, Side::Left),
+            (ActionKind::Pull, Side::Right),
+        ] {
+            if tried.contains(&(kind, side)) {
+                continue;
+            }
+            let path = clearing_path(kind == ActionKind::Pull, side, dist_m, tp, op, ro, ROBOT_BASE_XY, &skill);
+            let room = |at: [f64; 2]| {
+                dist(at, tp) >= radius(t) + HAND_RADIUS_M
+                    && obstacles.iter().all(|(k, _)| k.name == o.name || dist(xy(k), at) >= radius(k) + HAND_RADIUS_M - 0.01)
             };
-            let n = failures.len();
-            kind = if n % 2 == 1 { if prev_kind == ActionKind::Push { ActionKind::Pull } else { ActionKind::Push } } else { prev_kind };
-            side = if n >= 2 {
-                match prev_side {
-                    Side::Center => Side::Left,
-                    Side::Left => Side::Right,
-                    Side::Right => Side::Center,
-                }
-            } else {
-                prev_side
-            };
-            note = format!(" The last {} failed ({}), so switching to {} from the {} side.", prev_kind, f.message, kind, side.as_str());
+            let end = path.obstacle_end;
+            let lands = end[0].abs() < p.workspace_half_m
+                && end[1].abs() < p.workspace_half_m
+                && dist(end, tp) > radius(t) + ro
+                && obstacles.iter().all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
+            // The stroke must not drive the obstacle through the target.
+            let toward_target = (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / d.max(1e-6);
+            if !room(path.start) || !lands || toward_target > 0.3 {
+                continue;
+            }
+            let score = dist(end, tp);
+            if best.is_none_or(|(b, _, _)| score > b + 0.005) {
+                best = Some((score, kind, side));
+            }
         }
+        let (kind, side, feasible) = match best {
+            Some((_, k, s)) => (k, s, true),
+            // No stroke has room: a blind push would shove the clutter into the
+            // target, so grasp first; only after a failed grasp try them anyway.
+            None if !grasp_failed_here => {
+                return (Action::Grasp {}, format!("{} is {:.0} mm from the {}, but no push or pull has room for the hand; grasping directly", o.name, d * 1e3, t.name));
+            }
+            None => match [(ActionKind::Push, Side::Left), (ActionKind::Push, Side::Right), (ActionKind::Pull, Side::Center)].into_iter().find(|c| !tried.contains(c)) {
+                Some((k, s)) => (k, s, false),
+                None => return (Action::Grasp {}, format!("no push or pull of {} looks feasible and all were tried; grasping anyway", o.name)),
+            },
+        };
+        let note = match history.last() {
+            Some((Some(prev @ (Action::Push { .. } | Action::Pull { .. })), f)) if !f.success => {
+                format!(" The last {} failed ({}), so trying {} from the {} side.", prev.kind(), f.message, kind, side.as_str())
+            }
+            _ => String::new(),
+        };
         let action = if kind == ActionKind::Pull { Action::Pull { side, dist_m } } else { Action::Push { side, dist_m } };
         let why = format!(
-            "{} is {:.0} mm from the {}, inside the {:.0} mm the hand needs; {} it {:.0} mm {}.{}",
+            "{} is {:.0} mm from the {}, inside the {:.0} mm the hand needs; {} it {:.0} mm {} from the {} side{}.{}",
             o.name,
             d * 1e3,
             t.name,
@@ -167,6 +215,8 @@ impl Heuristic {
             if kind == ActionKind::Pull { "pulling" } else { "pushing" },
             dist_m * 1e3,
             if kind == ActionKind::Pull { "toward the robot" } else { "away from the target" },
+            side.as_str(),
+            if feasible { "" } else { " (no stroke looks clear; trying anyway)" },
             note
         );
         (action, why)

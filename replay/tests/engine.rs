@@ -23,6 +23,20 @@ fn a_heuristic_level3_episode_records_end_to_end_and_validates() {
     let report = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "test/mug-l3-00-full"), &path).unwrap();
     let v = validate_file(&path);
     assert!(v.is_valid(), "{:?}", v.problems);
+    assert!(report.outcome.steps >= 1);
+    let ep = read_episode(&path).unwrap();
+    // The reasoning names the clutter around the target.
+    assert!(ep.steps[0].action.reason.contains("mm from the mug"), "{}", ep.steps[0].action.reason);
+}
+
+#[test]
+fn the_heuristic_clears_before_it_grasps_when_there_is_room() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = out(&dir, "clear.mcap");
+    let s = scene("rubiks_cube-l2-01.json");
+    let report = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "test/rubiks_cube-l2-01-full"), &path).unwrap();
+    let v = validate_file(&path);
+    assert!(v.is_valid(), "{:?}", v.problems);
     let ep = read_episode(&path).unwrap();
     assert_eq!(ep.steps.len() as u32, report.outcome.steps);
     assert!(report.outcome.steps >= 1);

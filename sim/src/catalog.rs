@@ -26,6 +26,10 @@ pub struct ObjectSpec {
     /// Half extents of the bounding box.
     pub half_extents: [f32; 3],
     pub color: [u8; 3],
+    /// Angular damping added to the paper's 0.1 for round objects: the real
+    /// YCB fruit and ball are not perfect spheres and stop rolling; a
+    /// primitive sphere without it rolls off the table after any nudge.
+    pub rolling_damping: f32,
 }
 
 const fn sphere(x: f32, y: f32, z: f32, radius: f32) -> Part {
@@ -40,8 +44,8 @@ const fn cylinder(x: f32, y: f32, z: f32, radius: f32, half_height: f32) -> Part
 
 /// The roster, in a fixed order. Sizes follow the YCB models; masses the YCB table.
 pub const CATALOG: [ObjectSpec; 10] = [
-    ObjectSpec { name: "apple", ycb_id: "013_apple", mass_kg: 0.068, parts: &[sphere(0.0, 0.0, 0.0, 0.0375)], half_extents: [0.0375; 3], color: [200, 30, 35] },
-    ObjectSpec { name: "rubiks_cube", ycb_id: "077_rubiks_cube", mass_kg: 0.094, parts: &[cuboid(0.0, 0.0, 0.0, 0.0285, 0.0285, 0.0285)], half_extents: [0.0285; 3], color: [240, 120, 20] },
+    ObjectSpec { name: "apple", ycb_id: "013_apple", mass_kg: 0.068, parts: &[sphere(0.0, 0.0, 0.0, 0.0375)], half_extents: [0.0375; 3], color: [200, 30, 35], rolling_damping: 2.0 },
+    ObjectSpec { name: "rubiks_cube", ycb_id: "077_rubiks_cube", mass_kg: 0.094, parts: &[cuboid(0.0, 0.0, 0.0, 0.0285, 0.0285, 0.0285)], half_extents: [0.0285; 3], color: [240, 120, 20], rolling_damping: 0.0 },
     ObjectSpec {
         name: "potted_meat_can",
         ycb_id: "010_potted_meat_can",
@@ -49,6 +53,7 @@ pub const CATALOG: [ObjectSpec; 10] = [
         parts: &[cuboid(0.0, 0.0, 0.0, 0.0485, 0.0265, 0.0415)],
         half_extents: [0.0485, 0.0265, 0.0415],
         color: [40, 70, 170],
+        rolling_damping: 0.0,
     },
     ObjectSpec {
         name: "pear",
@@ -57,6 +62,7 @@ pub const CATALOG: [ObjectSpec; 10] = [
         parts: &[sphere(0.0, 0.0, -0.017, 0.031), sphere(0.0, 0.0, 0.027, 0.021)],
         half_extents: [0.031, 0.031, 0.048],
         color: [170, 200, 50],
+        rolling_damping: 2.0,
     },
     ObjectSpec {
         name: "mug",
@@ -65,6 +71,7 @@ pub const CATALOG: [ObjectSpec; 10] = [
         parts: &[cylinder(-0.012, 0.0, 0.0, 0.04, 0.041), cuboid(0.040, 0.0, 0.0, 0.012, 0.006, 0.028)],
         half_extents: [0.052, 0.04, 0.041],
         color: [230, 230, 225],
+        rolling_damping: 0.0,
     },
     ObjectSpec {
         name: "lego_duplo",
@@ -73,10 +80,11 @@ pub const CATALOG: [ObjectSpec; 10] = [
         parts: &[cuboid(0.0, 0.0, -0.002, 0.032, 0.016, 0.0095), cylinder(-0.016, 0.0, 0.0095, 0.0048, 0.0025), cylinder(0.016, 0.0, 0.0095, 0.0048, 0.0025)],
         half_extents: [0.032, 0.016, 0.012],
         color: [30, 160, 60],
+        rolling_damping: 0.0,
     },
-    ObjectSpec { name: "mini_soccer_ball", ycb_id: "053_mini_soccer_ball", mass_kg: 0.123, parts: &[sphere(0.0, 0.0, 0.0, 0.07)], half_extents: [0.07; 3], color: [245, 245, 245] },
-    ObjectSpec { name: "orange", ycb_id: "017_orange", mass_kg: 0.047, parts: &[sphere(0.0, 0.0, 0.0, 0.036)], half_extents: [0.036; 3], color: [250, 140, 0] },
-    ObjectSpec { name: "foam_brick", ycb_id: "061_foam_brick", mass_kg: 0.028, parts: &[cuboid(0.0, 0.0, 0.0, 0.025, 0.0375, 0.025)], half_extents: [0.025, 0.0375, 0.025], color: [210, 40, 60] },
+    ObjectSpec { name: "mini_soccer_ball", ycb_id: "053_mini_soccer_ball", mass_kg: 0.123, parts: &[sphere(0.0, 0.0, 0.0, 0.07)], half_extents: [0.07; 3], color: [245, 245, 245], rolling_damping: 1.0 },
+    ObjectSpec { name: "orange", ycb_id: "017_orange", mass_kg: 0.047, parts: &[sphere(0.0, 0.0, 0.0, 0.036)], half_extents: [0.036; 3], color: [250, 140, 0], rolling_damping: 2.0 },
+    ObjectSpec { name: "foam_brick", ycb_id: "061_foam_brick", mass_kg: 0.028, parts: &[cuboid(0.0, 0.0, 0.0, 0.025, 0.0375, 0.025)], half_extents: [0.025, 0.0375, 0.025], color: [210, 40, 60], rolling_damping: 0.0 },
     ObjectSpec {
         name: "tuna_fish_can",
         ycb_id: "007_tuna_fish_can",
@@ -84,6 +92,7 @@ pub const CATALOG: [ObjectSpec; 10] = [
         parts: &[cylinder(0.0, 0.0, 0.0, 0.0425, 0.0165)],
         half_extents: [0.0425, 0.0425, 0.0165],
         color: [150, 150, 160],
+        rolling_damping: 0.0,
     },
 ];
 

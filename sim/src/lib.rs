@@ -25,5 +25,5 @@ mod world;
 pub use error::{Result, SimError};
 pub use rng::SplitMix64;
 pub use robot::{Robot, RobotConfig};
-pub use skills::{SkillOutcome, SkillParams};
+pub use skills::{clearing_path, ClearingPath, SkillOutcome, SkillParams, HAND_RADIUS_M};
 pub use world::{SimObject, SimParams, SimWorld, Snapshot, TABLE_HALF_M};

@@ -39,8 +39,6 @@ pub struct SkillParams {
     pub close_ticks: u32,
     /// Finger-target contacts count when the contact force exceeds this (paper: 0.5 N).
     pub contact_force_n: f32,
-    /// Lateral offset of the `left`/`right` contact point, as a fraction of the obstacle's radius.
-    pub side_offset_fraction: f64,
     /// Yaw offset of the end effector for `left` (and minus for `right`), paper: pi/6.
     pub side_yaw_rad: f64,
     /// An MLP policy to close the hand with instead of the scripted
@@ -66,7 +64,6 @@ impl Default for SkillParams {
             grasp_lift_m: 0.20,
             close_ticks: 30,
             contact_force_n: 0.5,
-            side_offset_fraction: 0.6,
             side_yaw_rad: core::f64::consts::FRAC_PI_6,
             policy: None,
             policy_ticks: 120,
@@ -495,29 +492,20 @@ impl Run<'_> {
         let t = self.world.xy(0);
         let o = self.world.xy(obs);
         let r = f64::from(self.world.objects()[obs].spec.footprint_radius_m());
-        // Push: away from the target. Pull: toward the robot base.
-        let dir = if pull {
-            let b = self.world.robot().map(|rb| rb.config.base_m).unwrap_or([-0.45, 0.0, 0.0]);
-            unit([b[0] - o[0], b[1] - o[1]])
-        } else {
-            unit([o[0] - t[0], o[1] - t[1]])
-        };
-        let perp = [-dir[1], dir[0]];
-        let lateral = match side {
-            Side::Left => self.params.side_offset_fraction * r,
-            Side::Center => 0.0,
-            Side::Right => -self.params.side_offset_fraction * r,
-        };
-        let yaw_offset = match side {
-            Side::Left => self.params.side_yaw_rad,
-            Side::Center => 0.0,
-            Side::Right => -self.params.side_yaw_rad,
-        };
-        // The hand closes into a paddle; its finger side leads, the palm's
-        // x axis along the motion.
-        let yaw = wrap(libm::atan2(dir[1], dir[0]) + yaw_offset);
-        let contact_gap = r + 0.05;
-        let start = [o[0] - dir[0] * contact_gap + perp[0] * lateral, o[1] - dir[1] * contact_gap + perp[1] * lateral];
+        let b = self.world.robot().map(|rb| rb.config.base_m).unwrap_or([-0.45, 0.0, 0.0]);
+        let path = clearing_path(pull, side, dist, t, o, r, [b[0], b[1]], self.params);
+        let (dir, start, yaw) = (path.dir, path.start, path.yaw);
+        // The hand needs room to come down beside the obstacle; lowering it
+        // onto the target would shove the target instead.
+        let rt = f64::from(self.world.objects()[0].spec.footprint_radius_m());
+        let room = libm::hypot(start[0] - t[0], start[1] - t[1]) - rt - HAND_RADIUS_M;
+        if room < 0.0 {
+            let target = self.world.objects()[0].name.clone();
+            return Err((
+                ErrorCode::PreconditionFailed,
+                format!("no room to lower the hand beside {name}: the {target} is in the way ({:.0} mm short); try another side or skill", -room * 1e3),
+            ));
+        }
         let height = (self.world.top_z(obs) * 0.5).max(0.02) + 0.075;
         self.set_hand(HAND_FIST, 20);
         self.transit([start[0], start[1], height], yaw)?;
@@ -653,6 +641,55 @@ impl Run<'_> {
             return Err((ErrorCode::HoldFailed, format!("hold failed: {:.0} mm lifted, held {:.1} s", lift * 1e3, *success_hold)));
         }
         Ok(format!("grasped and lifted the target {:.0} mm, held {:.1} s", lift * 1e3, *success_hold))
+    }
+}
+
+/// Radius of the closed hand's footprint around the TCP, for placing it.
+pub const HAND_RADIUS_M: f64 = 0.06;
+
+/// Where a push or pull puts the hand and which way it moves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClearingPath {
+    /// Unit direction of the stroke in the table plane.
+    pub dir: [f64; 2],
+    /// Where the hand comes down, beside the obstacle.
+    pub start: [f64; 2],
+    /// Where the obstacle should end up.
+    pub obstacle_end: [f64; 2],
+    /// End-effector yaw during the stroke.
+    pub yaw: f64,
+}
+
+/// The geometry of `push` (`pull = false`) or `pull` of the obstacle at
+/// `obstacle` (footprint radius `radius`) next to the target at `target`.
+///
+/// A push moves the obstacle away from the target: `center` straight out
+/// (the hand comes down between the two), `left` and `right` turned 60
+/// degrees so that the hand comes down beside the obstacle instead. A pull
+/// drags it toward the robot base, turned likewise. The end-effector yaw is
+/// the stroke direction plus the paper's pi/6 offset for `left` (minus for
+/// `right`).
+#[allow(clippy::too_many_arguments)]
+pub fn clearing_path(pull: bool, side: Side, dist: f64, target: [f64; 2], obstacle: [f64; 2], radius: f64, base: [f64; 2], params: &SkillParams) -> ClearingPath {
+    let base_dir = if pull { unit([base[0] - obstacle[0], base[1] - obstacle[1]]) } else { unit([obstacle[0] - target[0], obstacle[1] - target[1]]) };
+    let turn = match side {
+        Side::Left => -core::f64::consts::FRAC_PI_3,
+        Side::Center => 0.0,
+        Side::Right => core::f64::consts::FRAC_PI_3,
+    };
+    let (s, c) = (libm::sin(turn), libm::cos(turn));
+    let dir = [base_dir[0] * c - base_dir[1] * s, base_dir[0] * s + base_dir[1] * c];
+    let yaw_offset = match side {
+        Side::Left => params.side_yaw_rad,
+        Side::Center => 0.0,
+        Side::Right => -params.side_yaw_rad,
+    };
+    let gap = radius + 0.05;
+    ClearingPath {
+        dir,
+        start: [obstacle[0] - dir[0] * gap, obstacle[1] - dir[1] * gap],
+        obstacle_end: [obstacle[0] + dir[0] * dist, obstacle[1] + dir[1] * dist],
+        yaw: wrap(libm::atan2(dir[1], dir[0]) + yaw_offset),
     }
 }
 

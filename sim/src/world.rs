@@ -198,7 +198,7 @@ impl SimWorld {
     fn add_object(&mut self, name: &str, spec: &'static ObjectSpec, role: ObjectRole, pose: Pose) {
         let p = &self.params;
         let friction = if role == ObjectRole::Target { p.target_friction } else { p.clutter_friction };
-        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(p.damping).angular_damping(p.damping);
+        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(p.damping).angular_damping(p.damping + spec.rolling_damping);
         let collider = ColliderBuilder::new(spec.shape()).mass(spec.mass_kg).friction(friction).restitution(0.0);
         let (body, collider) = self.phys.insert(body, collider);
         self.objects.push(SimObject { name: name.to_string(), spec, role, body, collider });

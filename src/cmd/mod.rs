@@ -3,6 +3,7 @@ pub mod fixtures;
 pub mod ingest;
 pub mod inspect;
 pub mod perf;
+pub mod record;
 pub mod recover;
 pub mod validate;
 pub mod sim;

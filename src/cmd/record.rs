@@ -1,0 +1,306 @@
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use clap::{Subcommand, ValueEnum};
+use cleartrace_replay::engine::{run_episode, EngineConfig};
+use cleartrace_replay::heuristic::Heuristic;
+use cleartrace_replay::source::{Cache, FaultInjection, MissPolicy, Planner, Scripted};
+use cleartrace_replay::vlm::{VlmClient, VlmConfig};
+use cleartrace_schemas::{Method, SceneConfig};
+use cleartrace_sim::bench::read_scene;
+use serde::Serialize;
+
+use crate::cli::exit;
+use crate::cmd::validate::parallel_map;
+use crate::progress::Progress;
+
+#[derive(Debug, Subcommand)]
+pub enum RecordCommand {
+    /// Convert a JSON Lines episode log (real robot, other simulators) into a recording.
+    Ingest(crate::cmd::ingest::Args),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// Closed loop with feedback, up to 5 replans.
+    Full,
+    /// One plan up front, no feedback.
+    NoReplan,
+    /// Grasp directly, no clearing.
+    NoVlm,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Method {
+        match m {
+            MethodArg::Full => Method::Full,
+            MethodArg::NoReplan => Method::NoReplan,
+            MethodArg::NoVlm => Method::NoVlm,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PlannerArg {
+    /// The offline geometric planner (no network).
+    Heuristic,
+    /// An OpenAI-compatible endpoint (`--vlm-url`, `--model`).
+    Vlm,
+    /// A fixed list of replies (`--script`).
+    Scripted,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MissArg {
+    Fail,
+    Live,
+    Sequential,
+}
+
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Option<RecordCommand>,
+    /// A scene file or a directory of them (Clutter-Bench JSON).
+    #[arg(long, default_value = "fixtures/clutter-bench")]
+    pub scenes: PathBuf,
+    #[arg(long, value_enum, default_value_t = MethodArg::Full)]
+    pub method: MethodArg,
+    #[arg(long, value_enum, default_value_t = PlannerArg::Heuristic)]
+    pub planner: PlannerArg,
+    /// Base URL of an OpenAI-compatible server, for `--planner vlm`.
+    #[arg(long)]
+    pub vlm_url: Option<String>,
+    /// Model name, for `--planner vlm`.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Environment variable holding the API key (never recorded).
+    #[arg(long, default_value = "OPENAI_API_KEY")]
+    pub api_key_env: String,
+    /// Ask the VLM for `response_format: json_object`.
+    #[arg(long)]
+    pub json_mode: bool,
+    /// Replies for `--planner scripted`, one per line.
+    #[arg(long)]
+    pub script: Option<PathBuf>,
+    /// Reply cache directory (content-addressed JSON files).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// What to do on a cache miss.
+    #[arg(long, value_enum, default_value_t = MissArg::Live)]
+    pub miss_policy: MissArg,
+    /// Corrupt this fraction of replies (malformed JSON, wrong side, unknown object).
+    #[arg(long, default_value_t = 0.0)]
+    pub fault_rate: f64,
+    #[arg(long, default_value_t = 1)]
+    pub fault_seed: u64,
+    /// Episodes recorded in parallel (default: all cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Record at most this many scenes (in file order).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Run directory (default: runs/<timestamp>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Skip episodes already recorded and valid.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct ManifestEpisode {
+    file: String,
+    episode_id: String,
+    scene_id: String,
+    target: String,
+    level: u8,
+    success: bool,
+    termination: cleartrace_schemas::Termination,
+    steps: u32,
+    replans: u32,
+    wall_time_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Manifest<'a> {
+    run: String,
+    software: cleartrace_schemas::SoftwareInfo,
+    method: Method,
+    planner: String,
+    model: Option<&'a str>,
+    scenes: String,
+    fault_rate: f64,
+    episodes: &'a [ManifestEpisode],
+    interrupted: bool,
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
+    let base: Box<dyn Planner> = match a.planner {
+        PlannerArg::Heuristic => Box::new(Heuristic::new()),
+        PlannerArg::Scripted => {
+            let path = a.script.as_ref().context("--planner scripted needs --script FILE")?;
+            Box::new(Scripted::from_file(path).map_err(anyhow::Error::msg)?)
+        }
+        PlannerArg::Vlm => {
+            let url = a.vlm_url.as_deref().context("--planner vlm needs --vlm-url URL")?;
+            let model = a.model.as_deref().context("--planner vlm needs --model NAME")?;
+            let mut c = VlmConfig::new(url, model);
+            c.api_key_env = a.api_key_env.clone();
+            c.json_mode = a.json_mode;
+            Box::new(VlmClient::new(c))
+        }
+    };
+    let base: Box<dyn Planner> = match &a.cache {
+        Some(dir) => {
+            let policy = match a.miss_policy {
+                MissArg::Fail => MissPolicy::Fail,
+                MissArg::Live => MissPolicy::Live,
+                MissArg::Sequential => MissPolicy::Sequential,
+            };
+            let request = base.request();
+            Box::new(Cache::new(policy, Some(base), request).with_dir(dir).map_err(anyhow::Error::msg)?)
+        }
+        None => base,
+    };
+    Ok(if a.fault_rate > 0.0 { Box::new(FaultInjection::new(base, a.fault_rate, a.fault_seed)) } else { base })
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+fn write_manifest(dir: &Path, m: &Manifest<'_>) -> Result<()> {
+    let tmp = dir.join("manifest.json.partial");
+    std::fs::write(&tmp, serde_json::to_string_pretty(m)? + "\n")?;
+    std::fs::rename(&tmp, dir.join("manifest.json"))?;
+    Ok(())
+}
+
+pub fn run(args: Args) -> Result<u8> {
+    if let Some(RecordCommand::Ingest(a)) = args.command {
+        return crate::cmd::ingest::run(a);
+    }
+    if !(0.0..=1.0).contains(&args.fault_rate) {
+        bail!("--fault-rate {} is not in [0, 1]", args.fault_rate);
+    }
+    make_planner(&args)?; // check the configuration before any work
+    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let mut scenes: Vec<SceneConfig> = files.iter().map(|f| read_scene(f)).collect::<std::result::Result<_, _>>()?;
+    if let Some(n) = args.limit {
+        scenes.truncate(n);
+    }
+    if scenes.is_empty() {
+        bail!("{}: no scenes", args.scenes.display());
+    }
+    let method: Method = args.method.into();
+    let run_dir = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}", now_ns() / 1_000_000_000)));
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("{}: cannot create", run_dir.display()))?;
+    let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let _ = ctrlc::set_handler(|| {
+        if INTERRUPTED.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\ninterrupted: finishing the episodes in flight (Ctrl-C again to stop at once)");
+    });
+
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
+    let done: Mutex<Vec<ManifestEpisode>> = Mutex::new(Vec::new());
+    let planner_name = format!("{:?}", args.planner).to_lowercase();
+    let manifest_of = |eps: &[ManifestEpisode], interrupted: bool| -> Result<()> {
+        let mut sorted = eps.to_vec();
+        sorted.sort_by(|a, b| a.file.cmp(&b.file));
+        write_manifest(
+            &run_dir,
+            &Manifest {
+                run: run_name.clone(),
+                software: cleartrace_schemas::SoftwareInfo::default(),
+                method,
+                planner: planner_name.clone(),
+                model: args.model.as_deref(),
+                scenes: args.scenes.display().to_string(),
+                fault_rate: args.fault_rate,
+                episodes: &sorted,
+                interrupted,
+            },
+        )
+    };
+    let progress = Progress::new("recording", scenes.len() as u64);
+    let chunks: Vec<Vec<&SceneConfig>> = {
+        let mut c: Vec<Vec<&SceneConfig>> = (0..jobs).map(|_| Vec::new()).collect();
+        for (i, s) in scenes.iter().enumerate() {
+            c[i % jobs].push(s);
+        }
+        c
+    };
+    let results: Vec<Result<(u32, u32)>> = parallel_map(&chunks, |chunk| -> Result<(u32, u32)> {
+        let mut planner = make_planner(&args)?;
+        let (mut recorded, mut skipped) = (0, 0);
+        for scene in chunk {
+            if INTERRUPTED.load(Ordering::SeqCst) {
+                break;
+            }
+            let file = format!("{}-{}.mcap", scene.scene_id, method.as_str());
+            let path = run_dir.join(&file);
+            let entry = if args.resume && path.exists() && cleartrace_record::validate_file(&path).is_valid() {
+                skipped += 1;
+                let idx = cleartrace_record::read_index(&path)?;
+                let o = idx.index.outcome.context("valid file without outcome")?;
+                ManifestEpisode { file, episode_id: idx.index.header.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: o.success, termination: o.termination, steps: o.steps, replans: o.replans, wall_time_s: o.wall_time_s }
+            } else {
+                let mut cfg = EngineConfig::new(method, format!("{run_name}/{}-{}", scene.scene_id, method.as_str()));
+                cfg.created_unix_ns = now_ns();
+                cfg.seed = scene.seed.unwrap_or(0);
+                let r = run_episode(scene, planner.as_mut(), &cfg, &path).with_context(|| format!("episode {}", scene.scene_id))?;
+                recorded += 1;
+                ManifestEpisode { file, episode_id: cfg.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps, replans: r.outcome.replans, wall_time_s: r.outcome.wall_time_s }
+            };
+            if let Ok(mut d) = done.lock() {
+                d.push(entry);
+                manifest_of(&d, false)?;
+            }
+            progress.inc();
+        }
+        Ok((recorded, skipped))
+    });
+    progress.finish();
+    let (mut recorded, mut skipped) = (0, 0);
+    for r in results {
+        let (a, b) = r?;
+        recorded += a;
+        skipped += b;
+    }
+    let eps = done.into_inner().unwrap_or_default();
+    let interrupted = INTERRUPTED.load(Ordering::SeqCst);
+    manifest_of(&eps, interrupted)?;
+    let ok = eps.iter().filter(|e| e.success).count();
+    println!(
+        "{}: {} episodes ({} recorded, {} already there), {} succeeded ({:.2}); manifest {}",
+        run_dir.display(),
+        eps.len(),
+        recorded,
+        skipped,
+        ok,
+        ok as f64 / eps.len().max(1) as f64,
+        run_dir.join("manifest.json").display()
+    );
+    for level in 1..=3u8 {
+        let cell: Vec<_> = eps.iter().filter(|e| e.level == level).collect();
+        if !cell.is_empty() {
+            let k = cell.iter().filter(|e| e.success).count() as u32;
+            let (lo, hi) = crate::cmd::sim::wilson(k, cell.len() as u32);
+            println!("  level {level}: {k}/{} = {:.2} [{lo:.2}, {hi:.2}]", cell.len(), f64::from(k) / cell.len() as f64);
+        }
+    }
+    if interrupted {
+        eprintln!("interrupted: {} of {} scenes recorded; rerun with --resume to finish", eps.len(), scenes.len());
+        return Ok(exit::FAILURE);
+    }
+    Ok(exit::OK)
+}
