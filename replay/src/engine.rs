@@ -73,6 +73,18 @@ pub struct EpisodeReport {
     pub path: PathBuf,
     pub outcome: EpisodeOutcome,
     pub summary: RecordSummary,
+    /// Wall time spent in the skills (physics and motion planning).
+    pub skill_time_s: f64,
+    /// Wall time spent waiting for the response source.
+    pub planner_time_s: f64,
+}
+
+impl EpisodeReport {
+    /// Engine overhead per planning step: everything but physics and the
+    /// planner (camera, PNG, prompt, parsing, cache key, recording).
+    pub fn overhead_per_step_s(&self) -> f64 {
+        (self.outcome.wall_time_s - self.skill_time_s - self.planner_time_s).max(0.0) / f64::from(self.outcome.steps.max(1))
+    }
 }
 
 fn detected(world: &SimWorld) -> Vec<DetectedObject> {
@@ -155,6 +167,7 @@ struct Episode<'a> {
     max_lift: f64,
     hold_s: f64,
     success: bool,
+    skill_time_s: f64,
 }
 
 impl Episode<'_> {
@@ -178,7 +191,9 @@ impl Episode<'_> {
         let start_digest = cleartrace_schemas::Digest(self.world.digest());
         let (feedback, samples) = match parsed {
             Ok(p) => {
+                let t = Instant::now();
                 let out = self.world.execute(&p.action, &self.config.skills, self.target_z0);
+                self.skill_time_s += t.elapsed().as_secs_f64();
                 self.max_lift = self.max_lift.max(out.max_target_lift_m);
                 self.hold_s = self.hold_s.max(out.hold_time_s);
                 self.success |= out.episode_success;
@@ -207,7 +222,8 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
     let header = header(scene, planner, config);
     let mut rec = RecordOptions::default().create(path, &header)?;
     let request = header.planner.request.clone();
-    let mut ep = Episode { world, camera: Camera::front(), config, target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false };
+    let mut ep = Episode { world, camera: Camera::front(), config, target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
+    let mut planner_time_s = 0.0;
     let names: Vec<String> = ep.world.objects().iter().map(|o| o.name.clone()).collect();
 
     let mut steps = 0u32;
@@ -250,6 +266,7 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
                 let t = Instant::now();
                 let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: true, cache_key: &key };
                 let mut r = planner.respond(&req);
+                planner_time_s += t.elapsed().as_secs_f64();
                 if r.latency_s == 0.0 {
                     r.latency_s = t.elapsed().as_secs_f64();
                 }
@@ -269,6 +286,7 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
                 let t = Instant::now();
                 let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: false, cache_key: &key };
                 let mut r = planner.respond(&req);
+                planner_time_s += t.elapsed().as_secs_f64();
                 if r.latency_s == 0.0 {
                     r.latency_s = t.elapsed().as_secs_f64();
                 }
@@ -362,5 +380,5 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
         message,
     };
     let summary = rec.finish(&outcome)?;
-    Ok(EpisodeReport { path: path.to_path_buf(), outcome, summary })
+    Ok(EpisodeReport { path: path.to_path_buf(), outcome, summary, skill_time_s: ep.skill_time_s, planner_time_s })
 }

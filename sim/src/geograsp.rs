@@ -42,7 +42,7 @@ impl SimWorld {
         let robot = self.robot.as_ref()?;
         let target = self.target();
         let pose = self.pose(target.body);
-        let cloud: Vec<Vector> = self.surface_points(0).iter().map(|p| pose.transform_point(*p)).collect();
+        let cloud: Vec<Vector> = self.surfaces[0].iter().map(|p| pose.transform_point(*p)).collect();
         let keypoints = robot.keypoints(&self.phys);
         let mut values = [0.0f32; OBS_DIM];
         let mut distances_m = [0.0f32; 18];
@@ -67,8 +67,8 @@ impl SimWorld {
     }
 
     /// The surface sample of object `index` in its own frame (1024 points).
-    pub fn surface_points(&self, index: usize) -> Vec<Vector> {
-        self.objects()[index].spec.surface_sample(1024).into_iter().map(Vector::from).collect()
+    pub fn surface_points(&self, index: usize) -> &[Vector] {
+        &self.surfaces[index]
     }
 }
 

@@ -645,7 +645,7 @@ impl Run<'_> {
 }
 
 /// Radius of the closed hand's footprint around the TCP, for placing it.
-pub const HAND_RADIUS_M: f64 = 0.06;
+pub const HAND_RADIUS_M: f64 = 0.05;
 
 /// Where a push or pull puts the hand and which way it moves.
 #[derive(Debug, Clone, Copy, PartialEq)]

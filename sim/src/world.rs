@@ -94,6 +94,8 @@ pub struct SimWorld {
     pub(crate) params: SimParams,
     objects: Vec<SimObject>,
     pub(crate) robot: Option<Robot>,
+    /// Each object's 1024-point surface sample in its own frame (fixed, so computed once).
+    pub(crate) surfaces: Vec<Vec<Vector>>,
     /// Control ticks stepped so far.
     tick: u64,
 }
@@ -149,7 +151,7 @@ impl SimWorld {
             .restitution(0.0);
         phys.insert(table, table_collider);
 
-        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), robot: None, tick: 0 };
+        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), robot: None, surfaces: Vec::new(), tick: 0 };
         let mut names = std::collections::BTreeSet::new();
         for (i, o) in scene.objects().enumerate() {
             let spec = catalog::lookup(&o.object_id)
@@ -201,6 +203,7 @@ impl SimWorld {
         let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(p.damping).angular_damping(p.damping + spec.rolling_damping);
         let collider = ColliderBuilder::new(spec.shape()).mass(spec.mass_kg).friction(friction).restitution(0.0);
         let (body, collider) = self.phys.insert(body, collider);
+        self.surfaces.push(spec.surface_sample(1024).into_iter().map(Vector::from).collect());
         self.objects.push(SimObject { name: name.to_string(), spec, role, body, collider });
     }
 

@@ -23,7 +23,7 @@ fn xy(w: &SimWorld, i: usize) -> [f64; 2] {
 
 #[test]
 fn push_moves_the_nearest_obstacle_away_from_the_target() {
-    let mut w = world(obj("rubiks_cube", -0.10, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.0, 0.0), obj("mug", -0.12, 0.21, 0.0)]);
+    let mut w = world(obj("rubiks_cube", -0.12, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.0, 0.0), obj("mug", -0.12, 0.21, 0.0)]);
     let (t0, o0) = (xy(&w, 0), xy(&w, 1));
     let out = w.execute(&Action::Push { side: Side::Center, dist_m: 0.06 }, &SkillParams::default(), 0.0285);
     assert!(out.feedback.success, "{:?}", out.feedback);

@@ -124,6 +124,9 @@ struct ManifestEpisode {
     steps: u32,
     replans: u32,
     wall_time_s: f64,
+    /// Engine overhead per step (camera, PNG, prompt, parsing, recording), without physics and planner.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    overhead_per_step_s: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -252,14 +255,14 @@ pub fn run(args: Args) -> Result<u8> {
                 skipped += 1;
                 let idx = cleartrace_record::read_index(&path)?;
                 let o = idx.index.outcome.context("valid file without outcome")?;
-                ManifestEpisode { file, episode_id: idx.index.header.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: o.success, termination: o.termination, steps: o.steps, replans: o.replans, wall_time_s: o.wall_time_s }
+                ManifestEpisode { file, episode_id: idx.index.header.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: o.success, termination: o.termination, steps: o.steps, replans: o.replans, wall_time_s: o.wall_time_s, overhead_per_step_s: None }
             } else {
                 let mut cfg = EngineConfig::new(method, format!("{run_name}/{}-{}", scene.scene_id, method.as_str()));
                 cfg.created_unix_ns = now_ns();
                 cfg.seed = scene.seed.unwrap_or(0);
                 let r = run_episode(scene, planner.as_mut(), &cfg, &path).with_context(|| format!("episode {}", scene.scene_id))?;
                 recorded += 1;
-                ManifestEpisode { file, episode_id: cfg.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps, replans: r.outcome.replans, wall_time_s: r.outcome.wall_time_s }
+                ManifestEpisode { file, episode_id: cfg.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps, replans: r.outcome.replans, wall_time_s: r.outcome.wall_time_s, overhead_per_step_s: Some(r.overhead_per_step_s()) }
             };
             if let Ok(mut d) = done.lock() {
                 d.push(entry);
@@ -297,6 +300,16 @@ pub fn run(args: Args) -> Result<u8> {
             let (lo, hi) = crate::cmd::sim::wilson(k, cell.len() as u32);
             println!("  level {level}: {k}/{} = {:.2} [{lo:.2}, {hi:.2}]", cell.len(), f64::from(k) / cell.len() as f64);
         }
+    }
+    let overheads: Vec<f64> = eps.iter().filter_map(|e| e.overhead_per_step_s).collect();
+    if !overheads.is_empty() {
+        let mut sorted = overheads.clone();
+        sorted.sort_by(f64::total_cmp);
+        println!(
+            "  engine overhead per step (camera, PNG, prompt, parse, record; no physics, no planner): median {:.2} ms, max {:.2} ms",
+            sorted[sorted.len() / 2] * 1e3,
+            sorted[sorted.len() - 1] * 1e3
+        );
     }
     if interrupted {
         eprintln!("interrupted: {} of {} scenes recorded; rerun with --resume to finish", eps.len(), scenes.len());
