@@ -141,3 +141,56 @@ fn sim_view_renders_a_scene_and_names_a_bad_scene_file() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("bad.json") && e.contains("unicorn") && e.contains("not in the catalog"), "{e}");
 }
+
+#[test]
+fn record_writes_valid_episodes_a_manifest_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = ["record", "--scenes", "fixtures/clutter-bench", "--method", "no-vlm", "--limit", "3", "--jobs", "2", "--out", run.to_str().unwrap()];
+    let o = cleartrace(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout(&o).contains("3 episodes (3 recorded, 0 already there)"), "{}", stdout(&o));
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["episodes"].as_array().unwrap().len(), 3);
+    assert_eq!(m["interrupted"], false);
+    assert_eq!(cleartrace(&["validate", run.to_str().unwrap()]).status.code(), Some(0));
+    let mut again = args.to_vec();
+    again.push("--resume");
+    let o = cleartrace(&again);
+    assert!(stdout(&o).contains("3 episodes (0 recorded, 3 already there)"), "{}", stdout(&o));
+    // Bad configuration is refused before any work.
+    let o = cleartrace(&["record", "--planner", "vlm", "--out", run.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--vlm-url"));
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(["record", "--method", "full", "--jobs", "1", "--out", run.to_str().unwrap()])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first episode to land, then interrupt.
+    let t = std::time::Instant::now();
+    while !run.join("manifest.json").exists() && t.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--resume"));
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["interrupted"], true);
+    let n = m["episodes"].as_array().unwrap().len();
+    assert!(n >= 1 && n < 210, "{n}");
+    // Every file on disk is a finished, valid episode.
+    let o = cleartrace(&["validate", run.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
+}

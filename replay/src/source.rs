@@ -175,6 +175,22 @@ impl Cache {
         Ok(self)
     }
 
+    /// The replies recorded in an episode: every recording is a cache.
+    pub fn add_episode(&mut self, steps: &[cleartrace_schemas::StepRecord]) {
+        for st in steps {
+            if st.vlm.source == ResponseSource::None || st.prompt.messages.is_empty() {
+                continue;
+            }
+            self.insert(CachedReply {
+                key: st.vlm.cache_key.clone(),
+                step: st.vlm.step,
+                raw_reply: st.vlm.raw_reply.clone(),
+                usage: st.vlm.usage,
+                finish_reason: st.vlm.finish_reason.clone(),
+            });
+        }
+    }
+
     pub fn insert(&mut self, r: CachedReply) {
         self.by_step.entry(r.step).or_insert_with(|| r.clone());
         self.by_key.insert(r.key.clone(), r);

@@ -121,3 +121,28 @@ fn fault_injection_is_recorded_and_recovered_from() {
     assert_eq!(ep.header.planner.settings.get("fault.rate").map(String::as_str), Some("0.5"));
     assert!(validate_file(&p).is_valid());
 }
+
+#[test]
+fn a_recording_is_a_cache_that_reproduces_the_episode() {
+    use cleartrace_replay::source::{Cache, MissPolicy, Planner};
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("rubiks_cube-l2-01.json");
+    let first = out(&dir, "first.mcap");
+    let mut h = Heuristic::new();
+    let request = h.request();
+    run_episode(&s, &mut h, &EngineConfig::new(Method::Full, "c"), &first).unwrap();
+    let ep = read_episode(&first).unwrap();
+    let mut cache = Cache::new(MissPolicy::Fail, None, request);
+    cache.add_episode(&ep.steps);
+    assert_eq!(cache.len(), ep.steps.len());
+    let second = out(&dir, "second.mcap");
+    run_episode(&s, &mut cache, &EngineConfig::new(Method::Full, "c"), &second).unwrap();
+    let again = read_episode(&second).unwrap();
+    assert_eq!(again.steps.len(), ep.steps.len());
+    for (a, b) in ep.steps.iter().zip(&again.steps) {
+        assert_eq!(b.vlm.cache, cleartrace_schemas::CacheStatus::Hit);
+        assert_eq!(a.vlm.raw_reply, b.vlm.raw_reply);
+        assert_eq!(a.prompt.sha256, b.prompt.sha256);
+        assert_eq!(a.trajectory.final_digest, b.trajectory.final_digest);
+    }
+}
