@@ -53,6 +53,12 @@ pub enum Command {
     /// Ctrl-C finishes the episodes in flight and leaves valid files;
     /// `--resume` skips episodes already recorded and valid.
     Record(cmd::record::Args),
+    /// Re-execute recorded episodes in the simulation against their own
+    /// replies and name the first step where anything diverges.
+    ///
+    /// Exit 0 identical, 1 diverged, 2 error. `--check DIR` replays every
+    /// episode below DIR in parallel and prints a table (the regression suite).
+    Replay(cmd::replay::Args),
     /// The Clutter-Bench benchmark: generate its scenes.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -97,6 +103,12 @@ pub enum FixturesCommand {
         #[arg(long, default_value = "fixtures/format")]
         out: PathBuf,
     },
+    /// Record the golden episodes that `cleartrace replay --check` replays
+    /// (all targets and levels, the three methods, rejected replies, fault injection).
+    Episodes {
+        #[arg(long, default_value = "fixtures/episodes")]
+        out: PathBuf,
+    },
     /// Record a synthetic episode step by step, printing `flushed N` after
     /// each step reaches the disk (used by the crash-safety test).
     #[command(hide = true)]
@@ -133,11 +145,13 @@ pub fn run() -> ExitCode {
         Command::Validate(a) => cmd::validate::run(a),
         Command::Recover(a) => cmd::recover::run(a),
         Command::Record(a) => cmd::record::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),
         Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
+        Command::Fixtures(FixturesCommand::Episodes { out }) => cmd::fixtures::episodes(&out),
         Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
             cmd::fixtures::synth_record(&out, steps, seed, pause_ms)
         }

@@ -194,3 +194,17 @@ fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
     let o = cleartrace(&["validate", run.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
 }
+
+#[test]
+fn replay_check_passes_on_the_golden_episodes_with_one_or_two_jobs() {
+    for jobs in ["1", "2"] {
+        let o = cleartrace(&["replay", "--check", "--jobs", jobs, "fixtures/episodes"]);
+        assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
+        assert!(stdout(&o).contains("30 identical, 0 diverged"), "{}", stdout(&o));
+    }
+    let o = cleartrace(&["replay", "--json", "fixtures/episodes/02-rubiks_cube-l2-01-full.mcap"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v[0]["verdict"]["verdict"], "identical");
+    let o = cleartrace(&["replay", "fixtures/format/truncated.mcap"]);
+    assert_eq!(o.status.code(), Some(2));
+}

@@ -15,7 +15,7 @@ use cleartrace_schemas::{
 use cleartrace_sim::camera::Camera;
 use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
 
-use crate::parse::{parse_plan, parse_reply, Parsed};
+use crate::parse::{parse_plan, Parsed};
 use crate::prompt::{self, StepInput, TEMPLATE_VERSION};
 use crate::source::{cache_key, PlanRequest, Planner, Reply};
 
@@ -46,6 +46,9 @@ pub struct EngineConfig {
     pub seed: u64,
     pub source: Source,
     pub lineage: Option<Lineage>,
+    /// An extra line for the system prompt: a changed prompt, as an experiment.
+    pub prompt_note: Option<String>,
+    pub parser: crate::parse::ParseOptions,
 }
 
 impl EngineConfig {
@@ -63,6 +66,8 @@ impl EngineConfig {
             seed: 0,
             source: Source::Sim,
             lineage: None,
+            prompt_note: None,
+            parser: crate::parse::ParseOptions::default(),
         }
     }
 }
@@ -281,7 +286,10 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
             Method::Full => {
                 let shown: Vec<(String, Feedback)> =
                     ep.history.iter().map(|(a, f)| (a.as_ref().map(|a| a.display()).unwrap_or_else(|| "invalid reply".into()), f.clone())).collect();
-                let messages = prompt::step_messages(&StepInput { step, target: &ep.target, objects: &obs.objects, image_sha256: &obs.image.sha256, history: &shown });
+                let mut messages = prompt::step_messages(&StepInput { step, target: &ep.target, objects: &obs.objects, image_sha256: &obs.image.sha256, history: &shown });
+                if let Some(note) = &config.prompt_note {
+                    messages[0].content.push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
+                }
                 let key = cache_key(&request, &messages);
                 let t = Instant::now();
                 let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: false, cache_key: &key };
@@ -290,7 +298,7 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
                 if r.latency_s == 0.0 {
                     r.latency_s = t.elapsed().as_secs_f64();
                 }
-                let parsed = parse_reply(r.raw.as_deref(), &names);
+                let parsed = crate::parse::parse_reply_with(r.raw.as_deref(), &names, &config.parser);
                 (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
             }
         };

@@ -17,5 +17,6 @@ pub mod engine;
 pub mod heuristic;
 pub mod parse;
 pub mod prompt;
+pub mod replay;
 pub mod source;
 pub mod vlm;

@@ -113,14 +113,37 @@ pub fn extract_json(raw: Option<&str>, warnings: &mut Vec<ParseWarning>) -> Resu
     }
 }
 
+/// Parser settings; the defaults are the recorded behaviour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ParseOptions {
+    /// Accept `pick` for `grasp` and the argument aliases.
+    pub accept_aliases: bool,
+}
+
+impl Default for ParseOptions {
+    fn default() -> Self {
+        ParseOptions { accept_aliases: true }
+    }
+}
+
 /// Parses one step reply. `objects` are the names `move_to` may use.
 pub fn parse_reply(raw: Option<&str>, objects: &[String]) -> Result<Parsed, StepError> {
+    parse_reply_with(raw, objects, &ParseOptions::default())
+}
+
+pub fn parse_reply_with(raw: Option<&str>, objects: &[String], opts: &ParseOptions) -> Result<Parsed, StepError> {
     let mut warnings = Vec::new();
     let v = extract_json(raw, &mut warnings)?;
     let Value::Object(map) = v else {
         return Err(err(ErrorCode::NotAnObject, format!("expected a JSON object with action, args and reason, got {}", kind_of(&v))));
     };
-    parse_object(&map, objects, warnings)
+    let parsed = parse_object(&map, objects, warnings)?;
+    if !opts.accept_aliases {
+        if let Some(w) = parsed.warnings.iter().find(|w| w.code == "alias") {
+            return Err(err(ErrorCode::UnknownAction, format!("aliases are not accepted: {}", w.message)));
+        }
+    }
+    Ok(parsed)
 }
 
 /// Parses a `no-replan` plan: a JSON list of actions (or `{"plan": [...]}`).

@@ -80,12 +80,17 @@ pub fn cache_key(request: &VlmRequest, messages: &[ChatMessage]) -> String {
 
 /// A fixed list of replies, for tests: step k gets reply k.
 pub struct Scripted {
-    replies: Vec<String>,
+    replies: Vec<Option<String>>,
     next: usize,
 }
 
 impl Scripted {
     pub fn new(replies: Vec<String>) -> Scripted {
+        Scripted { replies: replies.into_iter().map(Some).collect(), next: 0 }
+    }
+
+    /// Replies where `None` is a step at which no reply arrives.
+    pub fn with_gaps(replies: Vec<Option<String>>) -> Scripted {
         Scripted { replies, next: 0 }
     }
 
@@ -110,7 +115,8 @@ impl Planner for Scripted {
     }
     fn respond(&mut self, _req: &PlanRequest<'_>) -> Reply {
         let r = match self.replies.get(self.next) {
-            Some(r) => Reply::text(ResponseSource::Scripted, r.clone()),
+            Some(Some(r)) => Reply::text(ResponseSource::Scripted, r.clone()),
+            Some(None) => Reply::failed(ResponseSource::Scripted, format!("no reply at step {}", self.next)),
             None => Reply::failed(ResponseSource::Scripted, format!("script exhausted after {} replies", self.replies.len())),
         };
         self.next += 1;
@@ -178,7 +184,8 @@ impl Cache {
     /// The replies recorded in an episode: every recording is a cache.
     pub fn add_episode(&mut self, steps: &[cleartrace_schemas::StepRecord]) {
         for st in steps {
-            if st.vlm.source == ResponseSource::None || st.prompt.messages.is_empty() {
+            // Steps without a request, or whose request got no reply, are not cached.
+            if st.vlm.source == ResponseSource::None || st.prompt.messages.is_empty() || st.vlm.raw_reply.is_none() {
                 continue;
             }
             self.insert(CachedReply {

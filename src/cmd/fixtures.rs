@@ -104,3 +104,59 @@ pub fn synth_record(out: &Path, steps: u32, seed: u64, pause_ms: u64) -> Result<
     writeln!(stdout, "finished")?;
     Ok(exit::OK)
 }
+
+/// The golden episodes of the regression suite.
+pub fn episodes(out: &Path) -> Result<u8> {
+    use cleartrace_replay::engine::{run_episode, EngineConfig};
+    use cleartrace_replay::heuristic::Heuristic;
+    use cleartrace_replay::source::{FaultInjection, Planner, Scripted};
+    use cleartrace_schemas::Method;
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    let scenes = Path::new("fixtures/clutter-bench");
+    let targets = ["apple", "rubiks_cube", "potted_meat_can", "pear", "mug", "lego_duplo", "mini_soccer_ball"];
+    let methods = [Method::Full, Method::NoReplan, Method::NoVlm];
+    let mut jobs: Vec<(String, Method, u32, Box<dyn Fn() -> Box<dyn Planner> + Sync>)> = Vec::new();
+    for (ti, t) in targets.iter().enumerate() {
+        for level in 1..=3u32 {
+            let m = methods[(ti + level as usize) % 3];
+            jobs.push((format!("{t}-l{level}-00"), m, 0, Box::new(|| Box::new(Heuristic::new()))));
+        }
+    }
+    for (scene, idx) in [("mug-l2-04", 1), ("rubiks_cube-l2-01", 2), ("apple-l1-04", 3), ("pear-l2-06", 4), ("potted_meat_can-l1-03", 5)] {
+        jobs.push((scene.into(), Method::Full, idx, Box::new(|| Box::new(Heuristic::new()))));
+    }
+    jobs.push(("apple-l3-02".into(), Method::Full, 10, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3)))));
+    jobs.push(("mug-l3-05".into(), Method::Full, 11, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.3, 7)))));
+    jobs.push((
+        "rubiks_cube-l1-00".into(),
+        Method::Full,
+        12,
+        Box::new(|| {
+            Box::new(Scripted::new(vec![
+                "I think the cube is clear.".into(),
+                r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}, "reason": "far"}"#.into(),
+                "```json\n{\"action\": \"pick\", \"args\": {}, \"reason\": \"clear now\"}\n```".into(),
+            ]))
+        }),
+    ));
+    jobs.push((
+        "lego_duplo-l1-00".into(),
+        Method::Full,
+        13,
+        Box::new(|| Box::new(Scripted::new(vec![r#"{"action": "move_to", "args": {"name": "banana"}}"#.into(), r#"{"action": "grasp", "args": {}, "reason": "try"}"#.into()]))),
+    ));
+    let results = crate::cmd::validate::parallel_map(&jobs, |(scene, method, idx, make)| -> Result<String> {
+        let s = cleartrace_sim::bench::read_scene(&scenes.join(format!("{scene}.json")))?;
+        let mut planner = make();
+        let name = format!("{:02}-{scene}-{}", idx, method.as_str());
+        let mut cfg = EngineConfig::new(*method, format!("golden/{name}"));
+        cfg.created_unix_ns = synth::SYNTH_CREATED_UNIX_NS;
+        let path = out.join(format!("{name}.mcap"));
+        let r = run_episode(&s, planner.as_mut(), &cfg, &path)?;
+        Ok(format!("{name}: {:?} after {} steps", r.outcome.termination, r.outcome.steps))
+    });
+    for r in results {
+        println!("{}", r?);
+    }
+    Ok(exit::OK)
+}

@@ -5,5 +5,6 @@ pub mod inspect;
 pub mod perf;
 pub mod record;
 pub mod recover;
+pub mod replay;
 pub mod validate;
 pub mod sim;

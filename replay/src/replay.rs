@@ -1,0 +1,284 @@
+//! Deterministic re-execution of a recorded episode against its own
+//! replies, and the comparison that names the first step (and control tick)
+//! where anything diverges.
+
+use std::path::{Path, PathBuf};
+
+use cleartrace_record::{read_episode, Episode};
+use cleartrace_schemas::{Action, Lineage, Pose3, StepRecord};
+use serde::Serialize;
+
+use crate::engine::{run_episode, EngineConfig};
+use crate::source::{Cache, MissPolicy, Planner, Scripted};
+
+/// How replies are served during a replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplayMode {
+    /// Each reply is looked up by its content key; a miss is a divergence of the decision stream.
+    Strict,
+    /// Replies by step index, whatever the prompt.
+    Sequential,
+    /// The recorded parsed actions run open loop.
+    Actions,
+}
+
+impl ReplayMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReplayMode::Strict => "strict",
+            ReplayMode::Sequential => "sequential",
+            ReplayMode::Actions => "actions",
+        }
+    }
+}
+
+/// Which stream diverged first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stream {
+    /// What the planner was asked or answered: prompt, reply, action.
+    Decision,
+    /// What the world did: images, poses, digests, feedback.
+    State,
+}
+
+/// The first difference between a recording and its replay.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Divergence {
+    pub step: u32,
+    /// Control tick within the step (index of the trajectory sample), for state divergences.
+    pub tick: Option<usize>,
+    pub stream: Stream,
+    /// What differs, in words.
+    pub what: String,
+    /// Per-body differences at that point (name and millimetres).
+    pub bodies: Vec<(String, f64)>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "verdict", rename_all = "snake_case")]
+pub enum Verdict {
+    Identical { steps: u32 },
+    Diverged(Divergence),
+    Error { message: String },
+}
+
+impl Verdict {
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Verdict::Identical { .. } => 0,
+            Verdict::Diverged(_) => 1,
+            Verdict::Error { .. } => 2,
+        }
+    }
+}
+
+/// What to replay with, and what to change.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub mode: ReplayMode,
+    /// Object poses within this distance count as equal (m).
+    pub pose_tolerance_m: f64,
+    /// Where the replayed episode is written (a temporary file if `None`).
+    pub out: Option<PathBuf>,
+    /// Changes to the engine, applied after the recording's own settings.
+    pub configure: Option<fn(&mut EngineConfig)>,
+    /// Words for the lineage: what was changed.
+    pub changes: Vec<String>,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        ReplayOptions { mode: ReplayMode::Strict, pose_tolerance_m: 1e-6, out: None, configure: None, changes: Vec::new() }
+    }
+}
+
+/// The result of one replay.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    pub source: PathBuf,
+    pub episode_id: String,
+    pub mode: ReplayMode,
+    pub verdict: Verdict,
+    pub replayed: Option<PathBuf>,
+    pub steps_recorded: u32,
+    pub steps_replayed: u32,
+    /// Simulated seconds per wall second of the replay.
+    pub real_time_factor: f64,
+}
+
+/// The engine configuration a recording was made with.
+pub fn config_of(ep: &Episode) -> EngineConfig {
+    let h = &ep.header;
+    let mut c = EngineConfig::new(h.method, format!("{}/replay", h.episode_id));
+    c.max_steps = h.planner.max_steps;
+    c.max_replans = h.planner.max_replans;
+    c.created_unix_ns = h.created_unix_ns;
+    c.seed = h.seed;
+    c.source = h.source;
+    c
+}
+
+/// The source that serves a recording's replies in `mode`.
+pub fn source_of(ep: &Episode, mode: ReplayMode) -> Box<dyn Planner> {
+    match mode {
+        ReplayMode::Strict | ReplayMode::Sequential => {
+            let policy = if mode == ReplayMode::Strict { MissPolicy::Fail } else { MissPolicy::Sequential };
+            let mut cache = Cache::new(policy, None, ep.header.planner.request.clone());
+            cache.add_episode(&ep.steps);
+            Box::new(cache)
+        }
+        ReplayMode::Actions => {
+            // A no-replan episode's actions are its plan: serve the plan itself.
+            if ep.header.method == cleartrace_schemas::Method::NoReplan {
+                return Box::new(Scripted::new(ep.steps.first().and_then(|s| s.vlm.raw_reply.clone()).into_iter().collect()));
+            }
+            let replies = ep
+                .steps
+                .iter()
+                .map(|s| match &s.action.action {
+                    Some(a) => Some(action_json(a, &s.action.reason)),
+                    None => s.vlm.raw_reply.clone(),
+                })
+                .collect();
+            Box::new(Scripted::with_gaps(replies))
+        }
+    }
+}
+
+fn action_json(a: &Action, reason: &str) -> String {
+    let mut v = serde_json::to_value(a).unwrap_or_default();
+    v["reason"] = reason.into();
+    v.to_string()
+}
+
+fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
+    let d: f64 = (0..3).map(|i| (a.translation_m[i] - b.translation_m[i]).powi(2)).sum();
+    d.sqrt() * 1e3
+}
+
+/// The first divergence between two step lists, or `None` if they agree.
+///
+/// `compare_replies` is false for `actions` replays, whose replies are the
+/// recorded actions rather than the planner's text.
+pub fn compare(recorded: &[StepRecord], replayed: &[StepRecord], pose_tolerance_m: f64, compare_replies: bool) -> Option<Divergence> {
+    let tol_mm = pose_tolerance_m * 1e3;
+    for (k, (a, b)) in recorded.iter().zip(replayed).enumerate() {
+        let step = k as u32;
+        let div = |stream, what: String, bodies| Some(Divergence { step, tick: None, stream, what, bodies });
+        // What the world looked like at the start of the step.
+        let moved: Vec<(String, f64)> = a
+            .observation
+            .objects
+            .iter()
+            .filter_map(|o| {
+                let p = b.observation.objects.iter().find(|x| x.name == o.name)?;
+                let d = dist_mm(&o.world_from_object, &p.world_from_object);
+                (d > tol_mm).then(|| (o.name.clone(), d))
+            })
+            .collect();
+        if !moved.is_empty() {
+            return div(Stream::State, "object poses differ at the start of the step".into(), moved);
+        }
+        if a.observation.image.sha256 != b.observation.image.sha256 {
+            return div(Stream::State, "the camera image differs".into(), Vec::new());
+        }
+        if a.prompt.sha256 != b.prompt.sha256 {
+            return div(Stream::Decision, format!("the prompt differs (recorded {}, replayed {})", &a.prompt.sha256[..12], &b.prompt.sha256[..12]), Vec::new());
+        }
+        if compare_replies && a.vlm.raw_reply != b.vlm.raw_reply {
+            let why = b.vlm.transport_error.clone().unwrap_or_else(|| "another reply".into());
+            return div(Stream::Decision, format!("the reply differs ({why})"), Vec::new());
+        }
+        if a.action.action != b.action.action || a.action.error.as_ref().map(|e| e.code) != b.action.error.as_ref().map(|e| e.code) {
+            let show = |s: &StepRecord| s.action.action.as_ref().map(|x| x.display()).unwrap_or_else(|| format!("rejected ({})", s.action.error.as_ref().map(|e| e.code.as_str()).unwrap_or("?")));
+            return div(Stream::Decision, format!("the action differs: recorded {}, replayed {}", show(a), show(b)), Vec::new());
+        }
+        let (sa, sb) = (&a.trajectory.samples, &b.trajectory.samples);
+        for (t, (x, y)) in sa.iter().zip(sb).enumerate() {
+            if x.digest != y.digest {
+                let bodies = vec![("target".to_string(), dist_mm(&x.world_from_target, &y.world_from_target)), ("tcp".to_string(), dist_mm(&x.world_from_tcp, &y.world_from_tcp))];
+                return Some(Divergence { step, tick: Some(t), stream: Stream::State, what: format!("state digest differs ({} vs {})", x.digest, y.digest), bodies });
+            }
+        }
+        if sa.len() != sb.len() {
+            return Some(Divergence { step, tick: Some(sa.len().min(sb.len())), stream: Stream::State, what: format!("the skill ran {} ticks, recorded {}", sb.len(), sa.len()), bodies: Vec::new() });
+        }
+        let (fa, fb) = (&a.outcome.feedback, &b.outcome.feedback);
+        // A missing reply's message names its cause (script, cache, network): compare the code only.
+        let transport = fa.error == Some(cleartrace_schemas::ErrorCode::TransportError);
+        if (fa.action.as_str(), fa.success, fa.error) != (fb.action.as_str(), fb.success, fb.error) || (!transport && fa.message != fb.message) {
+            return div(Stream::State, format!("the feedback differs: recorded {:?}, replayed {:?}", a.outcome.feedback.message, b.outcome.feedback.message), Vec::new());
+        }
+    }
+    if recorded.len() != replayed.len() {
+        let step = recorded.len().min(replayed.len()) as u32;
+        return Some(Divergence { step, tick: None, stream: Stream::Decision, what: format!("the episode has {} steps, recorded {}", replayed.len(), recorded.len()), bodies: Vec::new() });
+    }
+    None
+}
+
+/// Replays one recording and compares.
+pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
+    let mut report = ReplayReport {
+        source: path.to_path_buf(),
+        episode_id: String::new(),
+        mode: opts.mode,
+        verdict: Verdict::Error { message: String::new() },
+        replayed: None,
+        steps_recorded: 0,
+        steps_replayed: 0,
+        real_time_factor: 0.0,
+    };
+    let ep = match read_episode(path) {
+        Ok(ep) => ep,
+        Err(e) => {
+            report.verdict = Verdict::Error { message: e.to_string() };
+            return report;
+        }
+    };
+    report.episode_id = ep.header.episode_id.clone();
+    report.steps_recorded = ep.steps.len() as u32;
+    if ep.is_damaged() {
+        report.verdict = Verdict::Error { message: format!("{}: the recording is damaged; recover it first", path.display()) };
+        return report;
+    }
+    let mut config = config_of(&ep);
+    config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: opts.mode.as_str().into(), changes: opts.changes.clone() });
+    if let Some(f) = opts.configure {
+        f(&mut config);
+    }
+    let mut source = source_of(&ep, opts.mode);
+    let tmp = tempdir_path(path);
+    let out = opts.out.clone().unwrap_or_else(|| tmp.clone());
+    let t = std::time::Instant::now();
+    let result = run_episode(&ep.header.scene, source.as_mut(), &config, &out);
+    let wall = t.elapsed().as_secs_f64();
+    match result.and_then(|r| read_episode(&r.path).map_err(Into::into)) {
+        Ok(replayed) => {
+            report.steps_replayed = replayed.steps.len() as u32;
+            let sim_s = replayed.outcome.as_ref().map(|o| o.episode_time_s).unwrap_or(0.0);
+            report.real_time_factor = sim_s / wall.max(1e-9);
+            report.verdict = match compare(&ep.steps, &replayed.steps, opts.pose_tolerance_m, opts.mode != ReplayMode::Actions) {
+                None => Verdict::Identical { steps: report.steps_recorded },
+                Some(d) => Verdict::Diverged(d),
+            };
+            if opts.out.is_some() {
+                report.replayed = Some(out.clone());
+            }
+        }
+        Err(e) => report.verdict = Verdict::Error { message: e.to_string() },
+    }
+    if opts.out.is_none() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    report
+}
+
+fn tempdir_path(path: &Path) -> PathBuf {
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "episode.mcap".into());
+    std::env::temp_dir().join(format!("cleartrace-replay-{}-{n}-{name}", std::process::id()))
+}
