@@ -282,3 +282,178 @@ fn tempdir_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "episode.mcap".into());
     std::env::temp_dir().join(format!("cleartrace-replay-{}-{n}-{name}", std::process::id()))
 }
+
+/// A what-if replay: the recorded scene under another method, planner or
+/// perturbed initial poses, over several trials.
+pub struct WhatIf {
+    pub method: Option<cleartrace_schemas::Method>,
+    /// Builds the planner for each trial (default: the heuristic planner).
+    pub planner: Option<fn() -> Box<dyn Planner>>,
+    pub planner_name: String,
+    /// Standard deviation of Gaussian noise on each object's x and y (m).
+    pub pose_sigma_m: f64,
+    pub trials: u32,
+    pub seed: u64,
+    /// Where each trial is recorded (with lineage).
+    pub out_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Trial {
+    pub trial: u32,
+    pub path: PathBuf,
+    pub success: bool,
+    pub termination: cleartrace_schemas::Termination,
+    pub steps: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct WhatIfReport {
+    pub source: PathBuf,
+    pub recorded_success: Option<bool>,
+    pub trials: Vec<Trial>,
+    pub successes: u32,
+    /// Wilson 95% interval of the success rate.
+    pub interval: (f64, f64),
+}
+
+/// Wilson 95% interval of k successes in n.
+pub fn wilson(k: u32, n: u32) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (n, p, z) = (f64::from(n), f64::from(k) / f64::from(n), 1.96f64);
+    let denom = 1.0 + z * z / n;
+    let centre = p + z * z / (2.0 * n);
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    (((centre - half) / denom).max(0.0), ((centre + half) / denom).min(1.0))
+}
+
+fn perturbed(scene: &cleartrace_schemas::SceneConfig, sigma: f64, rng: &mut cleartrace_sim::SplitMix64) -> cleartrace_schemas::SceneConfig {
+    let mut s = scene.clone();
+    for o in std::iter::once(&mut s.target).chain(s.obstacles.iter_mut()) {
+        let (dx, dy) = (sigma * rng.gaussian(), sigma * rng.gaussian());
+        o.pose.x_m += dx;
+        o.pose.y_m += dy;
+        if let Some(p) = o.settled.as_mut() {
+            p.translation_m[0] += dx;
+            p.translation_m[1] += dy;
+        }
+    }
+    s
+}
+
+/// Runs the what-if trials of one recording.
+pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::EngineError> {
+    let ep = read_episode(path)?;
+    std::fs::create_dir_all(&w.out_dir).map_err(|e| cleartrace_record::RecordError::Io { path: w.out_dir.clone(), source: e })?;
+    let scene = scene_of(&ep);
+    let mut rng = cleartrace_sim::SplitMix64::new(w.seed);
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "episode".into());
+    let mut trials = Vec::new();
+    for trial in 0..w.trials.max(1) {
+        let s = if w.pose_sigma_m > 0.0 { perturbed(&scene, w.pose_sigma_m, &mut rng) } else { scene.clone() };
+        let mut config = config_of(&ep);
+        if let Some(m) = w.method {
+            config.method = m;
+        }
+        let mut changes = Vec::new();
+        if let Some(m) = w.method {
+            changes.push(format!("method={}", m.as_str()));
+        }
+        changes.push(format!("planner={}", w.planner_name));
+        if w.pose_sigma_m > 0.0 {
+            changes.push(format!("poses:sigma={} seed={} trial={trial}", w.pose_sigma_m, w.seed));
+        }
+        config.episode_id = format!("{}/what-if-{trial}", ep.header.episode_id);
+        config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: "what-if".into(), changes });
+        let mut planner: Box<dyn Planner> = match w.planner {
+            Some(make) => make(),
+            None => Box::new(crate::heuristic::Heuristic::new()),
+        };
+        let out = w.out_dir.join(format!("{stem}-what-if-{trial:03}.mcap"));
+        let r = run_episode(&s, planner.as_mut(), &config, &out)?;
+        trials.push(Trial { trial, path: out, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps });
+    }
+    let k = trials.iter().filter(|t| t.success).count() as u32;
+    Ok(WhatIfReport {
+        source: path.to_path_buf(),
+        recorded_success: ep.outcome.as_ref().map(|o| o.success),
+        interval: wilson(k, trials.len() as u32),
+        successes: k,
+        trials,
+    })
+}
+
+/// The scene to simulate: the recorded scene, or for real and external
+/// episodes the poses of the first observation (what the robot saw).
+pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
+    let mut scene = ep.header.scene.clone();
+    if ep.header.source == cleartrace_schemas::Source::Sim {
+        return scene;
+    }
+    let Some(first) = ep.steps.first() else { return scene };
+    for o in std::iter::once(&mut scene.target).chain(scene.obstacles.iter_mut()) {
+        if let Some(d) = first.observation.objects.iter().find(|d| d.name == o.name) {
+            let [x, y, z] = d.world_from_object.translation_m;
+            let [qx, qy, qz, qw] = d.world_from_object.rotation_xyzw;
+            o.pose = cleartrace_schemas::PlanarPose { x_m: x, y_m: y, yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)) };
+            o.settled = Some(Pose3 { translation_m: [x, y, z], rotation_xyzw: [qx, qy, qz, qw] });
+        }
+    }
+    scene
+}
+
+/// One step of a sim-to-real comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct GapStep {
+    pub step: u32,
+    pub action: String,
+    pub real_success: bool,
+    pub real_error: Option<cleartrace_schemas::ErrorCode>,
+    pub sim_success: bool,
+    pub sim_error: Option<cleartrace_schemas::ErrorCode>,
+    /// Target position, simulated against recorded, at the end of the step (mm).
+    pub target_gap_mm: Option<f64>,
+    pub agree: bool,
+}
+
+/// Re-runs a real or external episode's actions in the simulation from its
+/// first observed poses and reports, step by step, where the outcomes differ.
+pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engine::EngineError> {
+    let ep = read_episode(path)?;
+    let scene = scene_of(&ep);
+    let mut config = config_of(&ep);
+    config.source = cleartrace_schemas::Source::Sim;
+    config.max_replans = u32::MAX / 2;
+    config.max_steps = ep.steps.len() as u32;
+    config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: "sim-to-real".into(), changes: vec![] });
+    config.method = cleartrace_schemas::Method::Full;
+    let mut source = source_of(&ep, ReplayMode::Actions);
+    let r = run_episode(&scene, source.as_mut(), &config, out)?;
+    let sim = read_episode(&r.path)?;
+    Ok(ep
+        .steps
+        .iter()
+        .enumerate()
+        .map(|(k, real)| {
+            let s = sim.steps.get(k);
+            let fr = &real.outcome.feedback;
+            let (ss, se) = s.map(|s| (s.outcome.feedback.success, s.outcome.feedback.error)).unwrap_or((false, None));
+            let gap = match (real.trajectory.samples.last(), s.and_then(|s| s.trajectory.samples.last())) {
+                (Some(a), Some(b)) => Some(dist_mm(&a.world_from_target, &b.world_from_target)),
+                _ => None,
+            };
+            GapStep {
+                step: k as u32,
+                action: real.action.action.as_ref().map(|a| a.display()).unwrap_or_else(|| "rejected".into()),
+                real_success: fr.success,
+                real_error: fr.error,
+                sim_success: ss,
+                sim_error: se,
+                target_gap_mm: gap,
+                agree: fr.success == ss && fr.error == se,
+            }
+        })
+        .collect())
+}

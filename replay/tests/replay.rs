@@ -103,3 +103,45 @@ fn a_damaged_or_missing_recording_is_an_error_verdict() {
     let r = replay_file(&PathBuf::from("no/such.mcap"), &ReplayOptions::default());
     assert!(matches!(r.verdict, Verdict::Error { .. }));
 }
+
+#[test]
+fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
+    use cleartrace_replay::replay::{what_if, WhatIf};
+    let dir = tempfile::tempdir().unwrap();
+    let run = |sub: &str| {
+        let w = WhatIf { method: None, planner: None, planner_name: "heuristic".into(), pose_sigma_m: 0.005, trials: 3, seed: 9, out_dir: dir.path().join(sub) };
+        what_if(&fixture("02-rubiks_cube-l2-01"), &w).unwrap()
+    };
+    let a = run("a");
+    let b = run("b");
+    assert_eq!(a.trials.len(), 3);
+    assert_eq!(a.trials.iter().map(|t| (t.success, t.steps)).collect::<Vec<_>>(), b.trials.iter().map(|t| (t.success, t.steps)).collect::<Vec<_>>());
+    assert!(a.interval.0 <= a.interval.1);
+    for t in &a.trials {
+        let ep = cleartrace_record::read_episode(&t.path).unwrap();
+        let l = ep.header.lineage.unwrap();
+        assert_eq!(l.mode, "what-if");
+        assert!(l.changes.iter().any(|c| c.starts_with("poses:sigma=0.005")), "{:?}", l.changes);
+        // The noise moved the scene.
+        assert_ne!(ep.header.scene, cleartrace_record::read_episode(&fixture("02-rubiks_cube-l2-01")).unwrap().header.scene);
+    }
+    let w = WhatIf { method: Some(cleartrace_schemas::Method::NoVlm), planner: None, planner_name: "heuristic".into(), pose_sigma_m: 0.0, trials: 1, seed: 0, out_dir: dir.path().join("m") };
+    let r = what_if(&fixture("05-potted_meat_can"), &w).unwrap();
+    assert_eq!(r.trials[0].steps, 1);
+}
+
+#[test]
+fn an_external_episode_is_compared_with_the_simulation_step_by_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/ingest");
+    let real = dir.path().join("real.mcap");
+    let opts = cleartrace_record::IngestOptions { images_dir: Some(root.join("images")), max_line_bytes: None };
+    cleartrace_record::ingest_jsonl(root.join("episode.jsonl"), &real, &opts).unwrap();
+    let gap = cleartrace_replay::replay::sim_to_real(&real, &dir.path().join("sim.mcap")).unwrap();
+    assert_eq!(gap.len(), 4);
+    assert!(gap.iter().all(|g| g.real_success));
+    assert_eq!(gap[3].action, "grasp()");
+    let sim = cleartrace_record::read_episode(dir.path().join("sim.mcap")).unwrap();
+    assert_eq!(sim.header.lineage.unwrap().mode, "sim-to-real");
+    assert_eq!(sim.header.source, cleartrace_schemas::Source::Sim);
+}

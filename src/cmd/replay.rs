@@ -18,6 +18,11 @@ pub enum ModeArg {
     Actions,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WhatIfPlanner {
+    Heuristic,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Episode files or directories.
@@ -37,13 +42,117 @@ pub struct Args {
     /// Episodes replayed in parallel (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// What-if: replay the scene under this method (with the heuristic planner).
+    #[arg(long, value_enum)]
+    pub method: Option<crate::cmd::record::MethodArg>,
+    /// What-if: replay the scene with this planner instead of the recorded replies.
+    #[arg(long, value_enum)]
+    pub planner: Option<WhatIfPlanner>,
+    /// What-if: Gaussian noise on the initial object poses, `poses:sigma=0.005` (metres).
+    #[arg(long)]
+    pub perturb: Option<String>,
+    /// What-if trials per episode.
+    #[arg(long, default_value_t = 1)]
+    pub trials: u32,
+    /// Seed of the what-if noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Object poses closer than this count as equal (metres).
     #[arg(long, default_value_t = 1e-6)]
     pub tolerance_m: f64,
 }
 
+fn parse_perturb(spec: &str) -> Result<f64> {
+    let sigma = spec
+        .strip_prefix("poses:sigma=")
+        .and_then(|v| v.parse::<f64>().ok())
+        .filter(|v| v.is_finite() && *v >= 0.0 && *v <= 0.1)
+        .ok_or_else(|| anyhow::anyhow!("--perturb {spec:?}: expected poses:sigma=METRES with 0 <= METRES <= 0.1"))?;
+    Ok(sigma)
+}
+
+fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
+    use cleartrace_replay::replay::{what_if, WhatIf};
+    let sigma = args.perturb.as_deref().map(parse_perturb).transpose()?.unwrap_or(0.0);
+    let out_dir = args.out.clone().unwrap_or_else(|| PathBuf::from("runs/what-if"));
+    let w = WhatIf {
+        method: args.method.map(Into::into),
+        planner: None,
+        planner_name: "heuristic".into(),
+        pose_sigma_m: sigma,
+        trials: args.trials.max(1),
+        seed: args.seed,
+        out_dir: out_dir.clone(),
+    };
+    let mut reports = Vec::new();
+    for f in files {
+        let r = what_if(f, &w).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+        if !args.json {
+            let n = r.trials.len() as u32;
+            println!(
+                "{}: recorded {}; what-if {}/{n} = {:.2} [{:.2}, {:.2}] succeeded ({} trials in {})",
+                f.display(),
+                match r.recorded_success {
+                    Some(true) => "success",
+                    Some(false) => "failure",
+                    None => "no outcome",
+                },
+                r.successes,
+                f64::from(r.successes) / f64::from(n.max(1)),
+                r.interval.0,
+                r.interval.1,
+                n,
+                out_dir.display()
+            );
+        }
+        reports.push(r);
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&reports)?);
+    }
+    Ok(0)
+}
+
+fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
+    let dir = args.out.clone().unwrap_or_else(std::env::temp_dir);
+    std::fs::create_dir_all(&dir)?;
+    let out = dir.join(format!("{}-sim.mcap", f.file_stem().unwrap_or_default().to_string_lossy()));
+    let gap = cleartrace_replay::replay::sim_to_real(f, &out).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&gap)?);
+    } else {
+        println!("{}: recorded outside the simulation; its actions re-run from the first observed poses", f.display());
+        println!("  step  action                      real             sim              target gap");
+        for g in &gap {
+            let show = |ok: bool, e: Option<cleartrace_schemas::ErrorCode>| if ok { "ok".to_string() } else { e.map(|e| e.as_str().to_string()).unwrap_or_else(|| "failed".into()) };
+            println!(
+                "  {:>4}  {:<26}  {:<15}  {:<15}  {}{}",
+                g.step,
+                g.action,
+                show(g.real_success, g.real_error),
+                show(g.sim_success, g.sim_error),
+                g.target_gap_mm.map(|m| format!("{m:.1} mm")).unwrap_or_else(|| "-".into()),
+                if g.agree { "" } else { "  <- differs" }
+            );
+        }
+        let agree = gap.iter().filter(|g| g.agree).count();
+        println!("  {agree} of {} steps agree", gap.len());
+    }
+    Ok(if gap.iter().all(|g| g.agree) { 0 } else { 1 })
+}
+
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
+    if args.method.is_some() || args.planner.is_some() || args.perturb.is_some() || args.trials > 1 {
+        return what_if(&args, &files);
+    }
+    if files.len() == 1 && !args.check {
+        if let Ok(idx) = cleartrace_record::read_index(&files[0]) {
+            if idx.index.header.source != cleartrace_schemas::Source::Sim {
+                return sim_to_real(&args, &files[0]);
+            }
+        }
+    }
     let mode = match args.mode {
         ModeArg::Strict => ReplayMode::Strict,
         ModeArg::Sequential => ReplayMode::Sequential,
