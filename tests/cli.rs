@@ -200,7 +200,7 @@ fn replay_check_passes_on_the_golden_episodes_with_one_or_two_jobs() {
     for jobs in ["1", "2"] {
         let o = cleartrace(&["replay", "--check", "--jobs", jobs, "fixtures/episodes"]);
         assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
-        assert!(stdout(&o).contains("30 identical, 0 diverged"), "{}", stdout(&o));
+        assert!(stdout(&o).contains("33 identical, 0 diverged"), "{}", stdout(&o));
     }
     let o = cleartrace(&["replay", "--json", "fixtures/episodes/02-rubiks_cube-l2-01-full.mcap"]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

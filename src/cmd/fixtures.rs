@@ -125,6 +125,15 @@ pub fn episodes(out: &Path) -> Result<u8> {
     for (scene, idx) in [("mug-l2-04", 1), ("rubiks_cube-l2-01", 2), ("apple-l1-04", 3), ("pear-l2-06", 4), ("potted_meat_can-l1-03", 5)] {
         jobs.push((scene.into(), Method::Full, idx, Box::new(|| Box::new(Heuristic::new()))));
     }
+    // Failure kinds the runs above do not cover.
+    jobs.push(("apple-l1-00".into(), Method::Full, 6, Box::new(|| Box::new(Heuristic::new())))); // target knocked out
+    jobs.push(("lego_duplo-l1-02".into(), Method::Full, 7, Box::new(|| Box::new(Heuristic::new())))); // replan budget
+    jobs.push((
+        "pear-l1-00".into(),
+        Method::Full,
+        8,
+        Box::new(|| Box::new(Scripted::new(vec!["{".into(), "[]".into(), "grasp".into(), r#"{"action": "fly"}"#.into(), "null".into()]))),
+    )); // planner format failure
     jobs.push(("apple-l3-02".into(), Method::Full, 10, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3)))));
     jobs.push(("mug-l3-05".into(), Method::Full, 11, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.3, 7)))));
     jobs.push((
