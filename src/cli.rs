@@ -59,6 +59,9 @@ pub enum Command {
     /// Exit 0 identical, 1 diverged, 2 error. `--check DIR` replays every
     /// episode below DIR in parallel and prints a table (the regression suite).
     Replay(cmd::replay::Args),
+    /// Serve the skills to agents.
+    #[command(subcommand)]
+    Serve(ServeCommand),
     /// The Clutter-Bench benchmark: generate its scenes.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -80,6 +83,14 @@ pub enum BenchCommand {
     /// the paper's protocol, as JSON files and a manifest. The same seed gives
     /// byte-identical files.
     Generate(cmd::bench::GenerateArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ServeCommand {
+    /// A Model Context Protocol server on stdio: observe, push, pull, move_to,
+    /// lift, lower, grasp, initarm, inithand and reset as tools; every call is
+    /// recorded as a planning step (docs/MCP.md).
+    Mcp(cmd::serve::McpArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -147,6 +158,7 @@ pub fn run() -> ExitCode {
         Command::Record(a) => cmd::record::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
+        Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),

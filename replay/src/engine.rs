@@ -162,10 +162,10 @@ fn step_action(step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>
     }
 }
 
-struct Episode<'a> {
+struct Episode {
     world: SimWorld,
     camera: Camera,
-    config: &'a EngineConfig,
+    config: EngineConfig,
     target: String,
     target_z0: f64,
     history: Vec<(Option<Action>, Feedback)>,
@@ -175,7 +175,7 @@ struct Episode<'a> {
     skill_time_s: f64,
 }
 
-impl Episode<'_> {
+impl Episode {
     fn observe(&self, step: u32) -> (Observation, Image) {
         let frame = self.camera.render(&self.world);
         let png = encode_png_rgb(&frame.rgb, frame.width, frame.height);
@@ -227,7 +227,7 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
     let header = header(scene, planner, config);
     let mut rec = RecordOptions::default().create(path, &header)?;
     let request = header.planner.request.clone();
-    let mut ep = Episode { world, camera: Camera::front(), config, target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
+    let mut ep = Episode { world, camera: Camera::front(), config: config.clone(), target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
     let mut planner_time_s = 0.0;
     let names: Vec<String> = ep.world.objects().iter().map(|o| o.name.clone()).collect();
 
@@ -389,4 +389,103 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
     };
     let summary = rec.finish(&outcome)?;
     Ok(EpisodeReport { path: path.to_path_buf(), outcome, summary, skill_time_s: ep.skill_time_s, planner_time_s })
+}
+
+/// An episode driven from outside, one action at a time (the MCP server):
+/// each call is observed, executed and recorded as a planning step.
+pub struct Session {
+    ep: Episode,
+    rec: Option<cleartrace_record::Recorder>,
+    request: VlmRequest,
+    steps: u32,
+    failures: u32,
+    wall: Instant,
+    finished: bool,
+}
+
+impl Session {
+    pub fn start(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig, path: &Path) -> Result<Session, EngineError> {
+        let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
+        let target = world.target().name.clone();
+        let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+        let header = header(scene, planner, config);
+        let rec = RecordOptions::default().create(path, &header)?;
+        let ep = Episode { world, camera: Camera::front(), config: config.clone(), target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
+        Ok(Session { ep, rec: Some(rec), request: header.planner.request, steps: 0, failures: 0, wall: Instant::now(), finished: false })
+    }
+
+    /// The camera image (PNG) and the detected objects, as the planner would see them.
+    pub fn observe(&self) -> (Observation, Image) {
+        self.ep.observe(self.steps)
+    }
+
+    pub fn object_names(&self) -> Vec<String> {
+        self.ep.world.objects().iter().map(|o| o.name.clone()).collect()
+    }
+
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// The target was lifted and held: the episode succeeded.
+    pub fn succeeded(&self) -> bool {
+        self.ep.success
+    }
+
+    /// Runs one call (already parsed, or rejected) and records it as a step.
+    pub fn act(&mut self, parsed: Result<Parsed, cleartrace_schemas::StepError>, raw: String) -> Result<StepOutcome, EngineError> {
+        let step = self.steps;
+        let (obs, image) = self.ep.observe(step);
+        let prompt = Prompt::new(step, format!("{TEMPLATE_VERSION}/mcp"), Vec::new());
+        let key = cache_key(&self.request, &prompt.messages);
+        let reply = Reply { attempts: 1, ..Reply::text(ResponseSource::Mcp, raw) };
+        let action = step_action(step, &parsed);
+        let (trajectory, outcome) = self.ep.act(step, &parsed);
+        let vlm = exchange(step, &self.request, &key, &reply);
+        let record = StepRecord { observation: obs, image, depth: None, prompt, vlm, action, trajectory, outcome: outcome.clone() };
+        if let Some(rec) = self.rec.as_mut() {
+            rec.write_step(&record)?;
+        }
+        self.steps += 1;
+        if !outcome.feedback.success {
+            self.failures += 1;
+        }
+        self.ep.history.push((parsed.ok().map(|p| p.action), outcome.feedback.clone()));
+        Ok(outcome)
+    }
+
+    /// Writes the episode outcome and closes the file.
+    pub fn finish(mut self, reason: &str) -> Result<Option<RecordSummary>, EngineError> {
+        self.finished = true;
+        let Some(rec) = self.rec.take() else { return Ok(None) };
+        let knocked = self.ep.world.knocked_out();
+        let termination = if self.ep.success {
+            Termination::Success
+        } else if knocked.contains(&self.ep.target) {
+            Termination::TargetKnockedOut
+        } else if !knocked.is_empty() {
+            Termination::ObstacleKnockedOut
+        } else {
+            Termination::Interrupted
+        };
+        let outcome = EpisodeOutcome {
+            success: self.ep.success,
+            termination,
+            root_cause: match termination {
+                Termination::Success => None,
+                Termination::TargetKnockedOut => Some(RootCause::TargetKnockedOut),
+                Termination::ObstacleKnockedOut => Some(RootCause::ObstacleKnockedOut),
+                _ => Some(RootCause::BudgetExhausted),
+            },
+            steps: self.steps,
+            replans: self.failures,
+            final_target_lift_m: f64::from(self.ep.world.pose(self.ep.world.target().body).translation.z) - self.ep.target_z0,
+            max_target_lift_m: self.ep.max_lift,
+            hold_time_s: self.ep.hold_s,
+            episode_time_s: self.ep.world.time_ns() as f64 * 1e-9,
+            wall_time_s: self.wall.elapsed().as_secs_f64(),
+            message: reason.to_string(),
+        };
+        Ok(Some(rec.finish(&outcome)?))
+    }
 }

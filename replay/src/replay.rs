@@ -160,8 +160,8 @@ fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
 
 /// The first divergence between two step lists, or `None` if they agree.
 ///
-/// `compare_replies` is false for `actions` replays, whose replies are the
-/// recorded actions rather than the planner's text.
+/// `compare_replies` is false for `actions` replays, which ask no planner:
+/// their prompts and replies are not the recording's, their actions are.
 pub fn compare(recorded: &[StepRecord], replayed: &[StepRecord], pose_tolerance_m: f64, compare_replies: bool) -> Option<Divergence> {
     let tol_mm = pose_tolerance_m * 1e3;
     for (k, (a, b)) in recorded.iter().zip(replayed).enumerate() {
@@ -184,7 +184,7 @@ pub fn compare(recorded: &[StepRecord], replayed: &[StepRecord], pose_tolerance_
         if a.observation.image.sha256 != b.observation.image.sha256 {
             return div(Stream::State, "the camera image differs".into(), Vec::new());
         }
-        if a.prompt.sha256 != b.prompt.sha256 {
+        if compare_replies && a.prompt.sha256 != b.prompt.sha256 {
             return div(Stream::Decision, format!("the prompt differs (recorded {}, replayed {})", &a.prompt.sha256[..12], &b.prompt.sha256[..12]), Vec::new());
         }
         if compare_replies && a.vlm.raw_reply != b.vlm.raw_reply {
@@ -246,6 +246,11 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
     }
     let mut config = config_of(&ep);
     config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: opts.mode.as_str().into(), changes: opts.changes.clone() });
+    if opts.mode == ReplayMode::Actions {
+        // Open loop: exactly the recorded steps.
+        config.max_steps = ep.steps.len() as u32;
+        config.max_replans = u32::MAX / 2;
+    }
     if let Some(f) = opts.configure {
         f(&mut config);
     }

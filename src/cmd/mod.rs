@@ -7,4 +7,5 @@ pub mod record;
 pub mod recover;
 pub mod replay;
 pub mod validate;
+pub mod serve;
 pub mod sim;
