@@ -169,7 +169,7 @@ fn record_writes_valid_episodes_a_manifest_and_resumes() {
 fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+    let child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
         .args(["record", "--method", "full", "--jobs", "1", "--out", run.to_str().unwrap()])
         .current_dir(root())
         .stdout(std::process::Stdio::piped())

@@ -84,9 +84,8 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
     let mut rng = Rng(spec.seed);
     let n = spec.objects.clamp(1, POOL.len());
     let mut objects: Vec<(SceneObject, [f64; 3])> = Vec::new();
-    for (i, (name, id, size)) in POOL.iter().take(n).enumerate() {
+    for (name, id, size) in POOL.iter().take(n) {
         let pose = PlanarPose { x_m: rng.range(-0.1, 0.1), y_m: rng.range(-0.1, 0.1), yaw_rad: rng.range(-3.1, 3.1) };
-        let _ = i;
         objects.push((SceneObject { name: name.to_string(), object_id: id.to_string(), pose, settled: None }, *size));
     }
     let scene = SceneConfig {

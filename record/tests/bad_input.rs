@@ -1,6 +1,5 @@
 //! Untrusted files get specific errors that name the file, never a panic.
 
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -257,5 +256,4 @@ fn a_message_that_does_not_match_its_schema_is_named() {
         "{:?}",
         v.problems
     );
-    let _ = Cow::<[u8]>::Borrowed(&[]);
 }

@@ -2,7 +2,7 @@
 //! the physics, each returning structured feedback and the control-rate
 //! trajectory. Every threshold is a named field of [`SkillParams`].
 
-use cleartrace_schemas::{Action, Digest, ErrorCode, Feedback, ObjectRole, Side, TrajectorySample};
+use cleartrace_schemas::{Action, Digest, ErrorCode, Feedback, Side, TrajectorySample};
 use rapier3d::prelude::*;
 
 use crate::kinematics::{self, Mat4};
@@ -713,9 +713,4 @@ fn wrap(a: f64) -> f64 {
         a += 2.0 * pi;
     }
     a
-}
-
-/// Which objects are the target and which obstacles.
-pub fn role_of(world: &SimWorld, name: &str) -> Option<ObjectRole> {
-    world.object(name).map(|o| o.role)
 }

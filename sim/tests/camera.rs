@@ -1,6 +1,5 @@
 use cleartrace_sim::camera::{Camera, SEG_OBJECT0, SEG_TABLE};
 use cleartrace_sim::{bench, SimParams, SimWorld};
-use rapier3d::prelude::Vector;
 
 #[test]
 fn the_target_appears_where_its_pose_projects() {
@@ -40,5 +39,4 @@ fn the_target_appears_where_its_pose_projects() {
     // The colour at the target is the apple's red, shaded.
     let px = &frame.rgb[(v * 128 + u) * 3..(v * 128 + u) * 3 + 3];
     assert!(px[0] > px[1] && px[0] > px[2], "{px:?}");
-    let _ = Vector::ZERO;
 }

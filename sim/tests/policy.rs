@@ -56,7 +56,7 @@ fn the_forward_pass_matches_numpy() {
     std::fs::write(&obs_file, serde_json::to_string(&obs_json).unwrap()).unwrap();
     let out = Command::new(&python).arg(root().join("interop/policy_reference.py")).arg("eval").arg(&weights).arg(&obs_file).output();
     let out = out.unwrap_or_else(|e| panic!("cannot run {python}: {e} (pip install -r interop/requirements.txt)"));
-    assert!(out.status.success(), "numpy reference failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "numpy reference failed (pip install -r interop/requirements.txt, or set CLEARTRACE_PYTHON): {}", String::from_utf8_lossy(&out.stderr));
     let reference: Vec<Vec<f64>> = serde_json::from_slice(&out.stdout).unwrap();
     for (o, r) in obs.iter().zip(&reference) {
         let a = p.forward(o);
