@@ -462,3 +462,16 @@ pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engin
         })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn wilson_intervals_match_known_values() {
+        let (lo, hi) = super::wilson(7, 10);
+        assert!((lo - 0.397).abs() < 5e-4 && (hi - 0.892).abs() < 5e-4, "{lo} {hi}");
+        let (lo, hi) = super::wilson(147, 210);
+        assert!((lo - 0.635).abs() < 5e-3 && (hi - 0.758).abs() < 5e-3, "{lo} {hi}");
+        assert_eq!(super::wilson(0, 10).0, 0.0);
+        assert_eq!(super::wilson(10, 10).1, 1.0);
+    }
+}

@@ -297,7 +297,7 @@ pub fn run(args: Args) -> Result<u8> {
         let cell: Vec<_> = eps.iter().filter(|e| e.level == level).collect();
         if !cell.is_empty() {
             let k = cell.iter().filter(|e| e.success).count() as u32;
-            let (lo, hi) = crate::cmd::sim::wilson(k, cell.len() as u32);
+            let (lo, hi) = cleartrace_replay::replay::wilson(k, cell.len() as u32);
             println!("  level {level}: {k}/{} = {:.2} [{lo:.2}, {hi:.2}]", cell.len(), f64::from(k) / cell.len() as f64);
         }
     }

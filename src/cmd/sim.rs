@@ -55,20 +55,8 @@ pub struct ValidateArgs {
     pub seed: u64,
 }
 
-/// Wilson 95% interval.
-pub fn wilson(k: u32, n: u32) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let (n, p, z) = (f64::from(n), f64::from(k) / f64::from(n), 1.96f64);
-    let denom = 1.0 + z * z / n;
-    let centre = p + z * z / (2.0 * n);
-    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
-    ((centre - half) / denom, (centre + half) / denom)
-}
-
 fn cell(k: u32, n: u32) -> String {
-    let (lo, hi) = wilson(k, n);
+    let (lo, hi) = cleartrace_replay::replay::wilson(k, n);
     format!("{k}/{n} = {:.2} [{lo:.2}, {hi:.2}]", f64::from(k) / f64::from(n.max(1)))
 }
 
