@@ -218,6 +218,40 @@ impl Episode {
     }
 }
 
+/// One request to the planner.
+struct Ask<'a> {
+    step: u32,
+    messages: &'a [cleartrace_schemas::ChatMessage],
+    obs: &'a Observation,
+    image: &'a Image,
+    target: &'a str,
+    history: &'a [(Option<Action>, Feedback)],
+    whole_plan: bool,
+}
+
+/// Asks the planner, timing the wait (also as the latency when the source does not measure its own).
+fn ask(planner: &mut dyn Planner, request: &VlmRequest, a: &Ask<'_>, planner_time_s: &mut f64) -> Reply {
+    let key = cache_key(request, a.messages);
+    let t = Instant::now();
+    let req = PlanRequest {
+        step: a.step,
+        messages: a.messages,
+        image_png: &a.image.data,
+        objects: &a.obs.objects,
+        target: a.target,
+        history: a.history,
+        whole_plan: a.whole_plan,
+        cache_key: &key,
+    };
+    let mut r = planner.respond(&req);
+    let waited = t.elapsed().as_secs_f64();
+    *planner_time_s += waited;
+    if r.latency_s == 0.0 {
+        r.latency_s = waited;
+    }
+    r
+}
+
 /// Runs one episode of `scene` and records it to `path`.
 pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &EngineConfig, path: &Path) -> Result<EpisodeReport, EngineError> {
     let wall = Instant::now();
@@ -267,14 +301,8 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
             }
             Method::NoReplan => {
                 let messages = prompt::plan_messages(&ep.target, &obs.objects, &obs.image.sha256);
-                let key = cache_key(&request, &messages);
-                let t = Instant::now();
-                let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: true, cache_key: &key };
-                let mut r = planner.respond(&req);
-                planner_time_s += t.elapsed().as_secs_f64();
-                if r.latency_s == 0.0 {
-                    r.latency_s = t.elapsed().as_secs_f64();
-                }
+                let req = Ask { step, messages: &messages, obs: &obs, image: &image, target: &ep.target, history: &ep.history, whole_plan: true };
+                let r = ask(planner, &request, &req, &mut planner_time_s);
                 let mut items: std::collections::VecDeque<_> = match parse_plan(r.raw.as_deref(), &names) {
                     Ok(list) => list.into(),
                     Err(e) => vec![Err(e)].into(),
@@ -290,14 +318,8 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
                 if let Some(note) = &config.prompt_note {
                     messages[0].content.push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
                 }
-                let key = cache_key(&request, &messages);
-                let t = Instant::now();
-                let req = PlanRequest { step, messages: &messages, image_png: &image.data, objects: &obs.objects, target: &ep.target, history: &ep.history, whole_plan: false, cache_key: &key };
-                let mut r = planner.respond(&req);
-                planner_time_s += t.elapsed().as_secs_f64();
-                if r.latency_s == 0.0 {
-                    r.latency_s = t.elapsed().as_secs_f64();
-                }
+                let req = Ask { step, messages: &messages, obs: &obs, image: &image, target: &ep.target, history: &ep.history, whole_plan: false };
+                let r = ask(planner, &request, &req, &mut planner_time_s);
                 let parsed = crate::parse::parse_reply_with(r.raw.as_deref(), &names, &config.parser);
                 (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
             }
