@@ -62,9 +62,19 @@ pub enum Command {
     /// Serve the skills to agents.
     #[command(subcommand)]
     Serve(ServeCommand),
-    /// The Clutter-Bench benchmark: generate its scenes.
+    /// Run the Clutter-Bench benchmark end to end: the three methods with the
+    /// built-in heuristic planner on the bundled scenes (no network), then
+    /// the Parquet dataset and the report.
+    ///
+    /// `cleartrace bench` records to runs/<UTC timestamp>/episodes/<method>/,
+    /// exports runs/<...>/dataset/ and writes runs/<...>/report/report.html,
+    /// then prints Table I. `cleartrace bench generate` regenerates the scenes.
+    Bench(cmd::bench::BenchArgs),
+    /// Turn recordings into answers: a Parquet dataset, reports with
+    /// intervals and exact tests, and run-to-run diffs (docs/DATASET.md,
+    /// docs/TAXONOMY.md).
     #[command(subcommand)]
-    Bench(BenchCommand),
+    Analyze(AnalyzeCommand),
     /// Look at the simulation.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -83,6 +93,27 @@ pub enum BenchCommand {
     /// the paper's protocol, as JSON files and a manifest. The same seed gives
     /// byte-identical files.
     Generate(cmd::bench::GenerateArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum AnalyzeCommand {
+    /// Read episode files (in parallel) into a Parquet dataset: `episodes`
+    /// and `steps` tables, zstd, hive-partitioned by run, with a root cause
+    /// for every failed episode and error labels for every step.
+    ///
+    /// `cleartrace analyze export runs/a runs/b -o dataset/`. Unreadable
+    /// files are skipped and listed; truncated files contribute their
+    /// complete steps.
+    Export(cmd::analyze::ExportArgs),
+    /// Write report.md and a self-contained report.html (SVG charts) from a
+    /// dataset: Table I, the ablation with exact tests, per-object grasp
+    /// rates, root causes, step errors, cumulative success, recovery, planner cost.
+    Report(cmd::analyze::ReportArgs),
+    /// Compare two datasets cell by cell (target x level x method) with exact
+    /// tests, paired on scenes where both ran the same scenes, Holm-corrected.
+    ///
+    /// Exit 0, or 1 with --fail-on-regression when a regression is significant.
+    Diff(cmd::analyze::DiffArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -120,6 +151,21 @@ pub enum FixturesCommand {
         #[arg(long, default_value = "fixtures/episodes")]
         out: PathBuf,
     },
+    /// Write a synthetic dataset (drawn rows, not physics) for trying the
+    /// analysis at scale; `--success-scale` below 1 makes a known regression.
+    #[command(hide = true)]
+    SynthDataset {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 3000)]
+        episodes: u64,
+        #[arg(long, default_value_t = 10)]
+        mean_steps: u32,
+        #[arg(long, default_value_t = 1.0)]
+        success_scale: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Record a synthetic episode step by step, printing `flushed N` after
     /// each step reaches the disk (used by the crash-safety test).
     #[command(hide = true)]
@@ -140,6 +186,10 @@ pub enum FixturesCommand {
 pub enum PerfCommand {
     /// Recording and reading throughput against zstd alone and the Python mcap library.
     Io(cmd::perf::IoArgs),
+    /// Export throughput, report wall time and peak memory on a synthetic
+    /// corpus (100k episodes, 4M step rows), next to DuckDB running the same
+    /// aggregations over the same Parquet.
+    Analyze(cmd::perf::AnalyzeArgs),
 }
 
 pub fn run() -> ExitCode {
@@ -157,17 +207,29 @@ pub fn run() -> ExitCode {
         Command::Recover(a) => cmd::recover::run(a),
         Command::Record(a) => cmd::record::run(a),
         Command::Replay(a) => cmd::replay::run(a),
-        Command::Bench(BenchCommand::Generate(a)) => cmd::bench::generate(a),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::Analyze(AnalyzeCommand::Export(a)) => cmd::analyze::export(a),
+        Command::Analyze(AnalyzeCommand::Report(a)) => cmd::analyze::report(a),
+        Command::Analyze(AnalyzeCommand::Diff(a)) => cmd::analyze::diff(a),
         Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),
         Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
         Command::Fixtures(FixturesCommand::Episodes { out }) => cmd::fixtures::episodes(&out),
+        Command::Fixtures(FixturesCommand::SynthDataset { out, episodes, mean_steps, success_scale, seed }) => {
+            cleartrace_analyze::synth::write_scaled(&out, episodes, mean_steps, 1, seed, success_scale, || {})
+                .map(|m| {
+                    println!("{}: {} episodes, {} steps", out.display(), m.episodes(), m.steps());
+                    exit::OK
+                })
+                .map_err(Into::into)
+        }
         Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
             cmd::fixtures::synth_record(&out, steps, seed, pause_ms)
         }
         Command::Perf(PerfCommand::Io(a)) => cmd::perf::run_io(a),
+        Command::Perf(PerfCommand::Analyze(a)) => cmd::perf::run_analyze(a),
     };
     match result {
         Ok(code) => ExitCode::from(code),

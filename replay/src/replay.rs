@@ -322,17 +322,7 @@ pub struct WhatIfReport {
     pub interval: (f64, f64),
 }
 
-/// Wilson 95% interval of k successes in n.
-pub fn wilson(k: u32, n: u32) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let (n, p, z) = (f64::from(n), f64::from(k) / f64::from(n), 1.96f64);
-    let denom = 1.0 + z * z / n;
-    let centre = p + z * z / (2.0 * n);
-    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
-    (((centre - half) / denom).max(0.0), ((centre + half) / denom).min(1.0))
-}
+pub use cleartrace_schemas::wilson;
 
 fn perturbed(scene: &cleartrace_schemas::SceneConfig, sigma: f64, rng: &mut cleartrace_sim::SplitMix64) -> cleartrace_schemas::SceneConfig {
     let mut s = scene.clone();
@@ -461,17 +451,4 @@ pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engin
             }
         })
         .collect())
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn wilson_intervals_match_known_values() {
-        let (lo, hi) = super::wilson(7, 10);
-        assert!((lo - 0.397).abs() < 5e-4 && (hi - 0.892).abs() < 5e-4, "{lo} {hi}");
-        let (lo, hi) = super::wilson(147, 210);
-        assert!((lo - 0.635).abs() < 5e-3 && (hi - 0.758).abs() < 5e-3, "{lo} {hi}");
-        assert_eq!(super::wilson(0, 10).0, 0.0);
-        assert_eq!(super::wilson(10, 10).1, 1.0);
-    }
 }

@@ -25,6 +25,7 @@ pub mod ingest;
 mod robot;
 mod scene;
 pub mod schema;
+mod stats;
 mod step;
 pub mod topics;
 mod version;
@@ -44,6 +45,7 @@ pub use step::{
     ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, Trajectory,
     TrajectorySample, VlmExchange, VlmRequest,
 };
+pub use stats::wilson;
 pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
 
 /// Checks that a value holds only finite numbers. JSON cannot carry NaN or

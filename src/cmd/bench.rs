@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use cleartrace_sim::bench::{self, Manifest, ManifestEntry, Protocol};
 use cleartrace_sim::SimParams;
 
@@ -61,4 +61,126 @@ pub fn generate(args: GenerateArgs) -> Result<u8> {
         f64::from(attempts) / manifest.scenes.len().max(1) as f64
     );
     Ok(exit::OK)
+}
+
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub command: Option<crate::cli::BenchCommand>,
+    /// Scene files or a directory of them.
+    #[arg(long, default_value = "fixtures/clutter-bench")]
+    pub scenes: PathBuf,
+    /// Run at most this many scenes per method (in file order).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Methods to run.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [
+        crate::cmd::record::MethodArg::Full,
+        crate::cmd::record::MethodArg::NoReplan,
+        crate::cmd::record::MethodArg::NoVlm,
+    ])]
+    pub methods: Vec<crate::cmd::record::MethodArg>,
+    /// Episodes run in parallel (default: all cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Run directory (default: runs/<UTC timestamp>). The dataset and the
+    /// report are written inside it.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Taxonomy thresholds for the export (JSON, see docs/TAXONOMY.md).
+    #[arg(long)]
+    pub taxonomy_config: Option<PathBuf>,
+}
+
+/// `20261213T104500Z` for a time in seconds since the Unix epoch (UTC).
+pub fn utc_stamp(unix_s: u64) -> String {
+    let (days, secs) = ((unix_s / 86_400) as i64, unix_s % 86_400);
+    // Civil-from-days (H. Hinnant).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
+/// `cleartrace bench`: every method on the bundled scenes, then the
+/// dataset and the report.
+pub fn run(args: BenchArgs) -> Result<u8> {
+    if let Some(crate::cli::BenchCommand::Generate(g)) = args.command {
+        return generate(g);
+    }
+    if args.methods.is_empty() {
+        bail!("--methods is empty");
+    }
+    let taxonomy = match &args.taxonomy_config {
+        Some(p) => cleartrace_analyze::taxonomy::TaxonomyConfig::load(p)?,
+        None => cleartrace_analyze::taxonomy::TaxonomyConfig::default(),
+    };
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(utc_stamp(now)));
+    if out.join("episodes").exists() || out.join("dataset").exists() {
+        bail!("{}: already holds a benchmark run; choose another --out", out.display());
+    }
+    let start = std::time::Instant::now();
+    let mut dirs = Vec::new();
+    for &method in &args.methods {
+        let m: cleartrace_schemas::Method = method.into();
+        let dir = out.join("episodes").join(m.as_str());
+        eprintln!("recording {} on {}", m.as_str(), args.scenes.display());
+        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args.scenes, method, args.jobs, args.limit, dir.clone()))?;
+        if code != exit::OK {
+            eprintln!("stopped: the episodes recorded so far are in {}", out.display());
+            return Ok(code);
+        }
+        dirs.push(dir);
+    }
+    let run_name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
+    let files = crate::files::expand_mcap_paths(&[out.join("episodes")])?;
+    let runs = vec![cleartrace_analyze::dataset::RunInput { name: run_name, root: out.join("episodes"), files }];
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let dataset = out.join("dataset");
+    crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
+    let (report, html) = crate::cmd::analyze::write_report(&dataset, &out.join("report"), &[cleartrace_analyze::render::Format::Csv])?;
+    print_table1(&report);
+    crate::cmd::analyze::print_summary(&report);
+    println!("episodes: {}", out.join("episodes").display());
+    println!("dataset:  {}", dataset.display());
+    println!("report:   {}", html.display());
+    println!("total {:.0} s", start.elapsed().as_secs_f64());
+    Ok(exit::OK)
+}
+
+/// Table I, compact: successes/episodes per (target, level, method).
+fn print_table1(r: &cleartrace_analyze::report::Report) {
+    let mut header = format!("{:<18}", "target");
+    for l in &r.levels {
+        for m in &r.methods {
+            header.push_str(&format!(" {:>10}", format!("L{l} {}", short(m))));
+        }
+    }
+    println!("\nTable I: successes/episodes (intervals in the report)\n{header}");
+    for t in r.targets.iter().map(String::as_str).chain(["all"]) {
+        let mut line = format!("{t:<18}");
+        for &l in &r.levels {
+            for m in &r.methods {
+                let rate = if t == "all" { r.level_rate(Some(l), m) } else { r.cell(t, l, m) };
+                line.push_str(&format!(" {:>10}", rate.map_or("-".to_string(), |x| format!("{}/{}", x.k, x.n))));
+            }
+        }
+        println!("{line}");
+    }
+}
+
+fn short(method: &str) -> &str {
+    match method {
+        "no-replan" => "norepl",
+        "no-vlm" => "novlm",
+        m => m,
+    }
 }

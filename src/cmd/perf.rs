@@ -187,3 +187,154 @@ fn inspect_scaling(dir: &Path, total_mb: u64) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct AnalyzeArgs {
+    /// Episodes of the synthetic dataset the report runs on.
+    #[arg(long, default_value_t = 100_000)]
+    pub episodes: u64,
+    /// Mean planning steps per synthetic episode (100k x 40 = 4M step rows).
+    #[arg(long, default_value_t = 40)]
+    pub mean_steps: u32,
+    /// Synthetic MCAP episodes (40 steps each) for the export throughput.
+    #[arg(long, default_value_t = 200)]
+    pub mcap_episodes: u32,
+    /// Repetitions of the report and of the DuckDB peer; the best time is reported.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: u32,
+    /// Python interpreter with `duckdb`, for the peer measurement.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// The DuckDB peer script.
+    #[arg(long, default_value = "bench/analyze_duckdb.py")]
+    pub script: PathBuf,
+    /// Working directory (default: a temporary one).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+}
+
+/// Peak resident memory of the finished child processes, in MB.
+fn children_peak_rss_mb() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
+    if rc == 0 {
+        u.ru_maxrss as f64 / 1024.0
+    } else {
+        f64::NAN
+    }
+}
+
+/// `cleartrace perf analyze`: export throughput, report wall time and peak
+/// memory on a synthetic corpus, and DuckDB running the same aggregations
+/// over the same Parquet in the same run.
+pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
+    use cleartrace_analyze::{dataset, query::Dataset, report::Report, taxonomy::TaxonomyConfig};
+    let tmp = tempfile::tempdir()?;
+    let dir = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
+    std::fs::create_dir_all(&dir)?;
+    let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+
+    // 1. Export from MCAP: read, derive the rows and the taxonomy, write Parquet.
+    let run_dir = dir.join("mcap-run");
+    std::fs::create_dir_all(&run_dir)?;
+    let mut files = Vec::new();
+    for i in 0..args.mcap_episodes {
+        let spec = SynthSpec {
+            episode_id: format!("perf-{i:05}"),
+            steps: 40,
+            objects: 7,
+            samples_per_step: 60,
+            success: i % 3 != 0,
+            invalid_reply_at: (i % 5 == 0).then_some(3),
+            seed: u64::from(i),
+        };
+        let (h, steps, o) = synth::episode(&spec);
+        let path = run_dir.join(format!("perf-{i:05}.mcap"));
+        record(&path, &h, &steps, &o)?;
+        files.push(path);
+    }
+    let bytes: u64 = files.iter().filter_map(|f| std::fs::metadata(f).ok()).map(|m| m.len()).sum();
+    let runs = vec![dataset::RunInput { name: "mcap-run".into(), root: run_dir.clone(), files }];
+    let t = Instant::now();
+    let m = dataset::export(&runs, &dir.join("mcap-dataset"), &dataset::ExportOptions { jobs, taxonomy: TaxonomyConfig::default(), on_file: None })?;
+    let export_s = t.elapsed().as_secs_f64();
+    let export_rows = m.steps() + m.episodes();
+    println!(
+        "export from MCAP: {} episodes, {} step rows, {} in {:.2} s: {:.0} rows/s ({:.0} MB/s of MCAP), {jobs} threads",
+        m.episodes(),
+        m.steps(),
+        crate::files::human_bytes(bytes),
+        export_s,
+        export_rows as f64 / export_s,
+        bytes as f64 / 1e6 / export_s
+    );
+
+    // 2. The large synthetic dataset, through the same Parquet writer.
+    let ds_path = dir.join("dataset");
+    let progress = crate::progress::Progress::new("writing synthetic dataset", args.episodes);
+    let t = Instant::now();
+    let m = cleartrace_analyze::synth::write(&ds_path, args.episodes, args.mean_steps, 10, 2026, || progress.inc())?;
+    progress.finish();
+    let write_s = t.elapsed().as_secs_f64();
+    let parquet_bytes = dir_bytes(&ds_path);
+    println!(
+        "parquet write: {} episodes, {} step rows, {} in {:.2} s: {:.0} rows/s",
+        m.episodes(),
+        m.steps(),
+        crate::files::human_bytes(parquet_bytes),
+        write_s,
+        (m.steps() + m.episodes()) as f64 / write_s
+    );
+
+    // 3. The report: in process (queries and tests), and the whole CLI.
+    let build_s = best(args.repeat, || {
+        let ds = Dataset::open(&ds_path)?;
+        Report::build(&ds)?;
+        Ok(())
+    })?;
+    let exe = std::env::current_exe()?;
+    let report_dir = dir.join("report");
+    let cli_s = best(args.repeat, || {
+        let out = Command::new(&exe).arg("analyze").arg("report").arg(&ds_path).arg("-o").arg(&report_dir).output()?;
+        anyhow::ensure!(out.status.success(), "analyze report failed: {}", String::from_utf8_lossy(&out.stderr));
+        Ok(())
+    })?;
+    let peak = children_peak_rss_mb();
+    println!("report: queries and tests {build_s:.2} s; `analyze report` end to end {cli_s:.2} s (goal < 5 s), peak memory {peak:.0} MB");
+
+    // 4. The peer: DuckDB, the same aggregations over the same files.
+    let out = Command::new(&args.python)
+        .arg(&args.script)
+        .arg(&ds_path)
+        .arg(args.repeat.to_string())
+        .output()
+        .with_context(|| format!("running {} {}", args.python, args.script.display()))?;
+    if !out.status.success() {
+        anyhow::bail!(
+            "the DuckDB peer failed (is `duckdb` installed for {}? pip install -r interop/requirements.txt): {}",
+            args.python,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let peer: serde_json::Value = serde_json::from_slice(&out.stdout).context("DuckDB peer output")?;
+    let duck_s = peer["seconds"].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "duckdb {}: the same aggregations {duck_s:.2} s, peak memory {:.0} MB",
+        peer["duckdb"].as_str().unwrap_or("?"),
+        peer["peak_rss_mb"].as_f64().unwrap_or(f64::NAN)
+    );
+    println!("ratio: cleartrace queries / duckdb = {:.2} (below 1 is faster than DuckDB)", build_s / duck_s);
+    Ok(exit::OK)
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    let mut total = 0;
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            total += if p.is_dir() { dir_bytes(&p) } else { e.metadata().map(|m| m.len()).unwrap_or(0) };
+        }
+    }
+    total
+}

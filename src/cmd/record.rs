@@ -112,6 +112,31 @@ pub struct Args {
     pub resume: bool,
 }
 
+impl Args {
+    /// Heuristic planner, no faults, no cache: what `cleartrace bench` runs.
+    pub fn for_bench(scenes: &std::path::Path, method: MethodArg, jobs: Option<usize>, limit: Option<usize>, out: PathBuf) -> Args {
+        Args {
+            command: None,
+            scenes: scenes.to_path_buf(),
+            method,
+            planner: PlannerArg::Heuristic,
+            vlm_url: None,
+            model: None,
+            api_key_env: "OPENAI_API_KEY".into(),
+            json_mode: false,
+            script: None,
+            cache: None,
+            miss_policy: MissArg::Live,
+            fault_rate: 0.0,
+            fault_seed: 1,
+            jobs,
+            limit,
+            out: Some(out),
+            resume: false,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 struct ManifestEpisode {
     file: String,

@@ -1,0 +1,545 @@
+//! The Parquet dataset: `episodes/run=NAME/part-0.parquet` and
+//! `steps/run=NAME/part-0.parquet` (hive partitioning, zstd), and
+//! `dataset.json` with the counts, the skipped files and the taxonomy used.
+//!
+//! The `run` column lives in the directory names only, as hive partitioning
+//! expects: DuckDB, pyarrow and Polars add it when they read the dataset.
+
+use std::fs::{self, File};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, BooleanBuilder, Float64Builder, Int32Builder, Int64Builder, ListBuilder, RecordBatch, StringBuilder,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{AnalyzeError, Result};
+use crate::rows::{episode_rows, EpisodeRow, StepRow};
+use crate::taxonomy::TaxonomyConfig;
+
+/// Version of the dataset layout, in `dataset.json`.
+pub const DATASET_VERSION: u32 = 1;
+const MANIFEST: &str = "dataset.json";
+const EPISODE_BATCH: usize = 16 * 1024;
+const STEP_BATCH: usize = 64 * 1024;
+
+fn field(name: &str, t: DataType, nullable: bool) -> Field {
+    Field::new(name, t, nullable)
+}
+
+fn list_of_strings(name: &str) -> Field {
+    Field::new(name, DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false)
+}
+
+/// The `episodes` table (without the `run` partition column).
+pub fn episodes_schema() -> SchemaRef {
+    use DataType::*;
+    Arc::new(Schema::new(vec![
+        field("episode_id", Utf8, false),
+        field("file", Utf8, false),
+        field("method", Utf8, false),
+        field("planner", Utf8, false),
+        field("model", Utf8, true),
+        field("target", Utf8, false),
+        field("level", Int32, false),
+        field("scene", Utf8, false),
+        field("source", Utf8, false),
+        field("lineage", Utf8, true),
+        field("complete", Boolean, false),
+        field("success", Boolean, false),
+        field("termination", Utf8, true),
+        field("root_cause", Utf8, true),
+        field("root_cause_detail", Utf8, true),
+        field("steps", Int32, false),
+        field("replans", Int32, false),
+        field("clearing_actions", Int32, false),
+        field("grasp_attempts", Int32, false),
+        field("invalid_replies", Int32, false),
+        field("first_failure_step", Int32, true),
+        field("max_lift_m", Float64, false),
+        field("hold_time_s", Float64, false),
+        field("episode_time_s", Float64, false),
+        field("vlm_calls", Int32, false),
+        field("vlm_latency_total_s", Float64, false),
+        field("vlm_latency_median_s", Float64, true),
+        field("vlm_latency_max_s", Float64, true),
+        field("prompt_tokens", Int64, false),
+        field("completion_tokens", Int64, false),
+        field("total_tokens", Int64, false),
+        field("cache_hits", Int32, false),
+        field("wall_time_s", Float64, false),
+    ]))
+}
+
+/// The `steps` table (without the `run` partition column).
+pub fn steps_schema() -> SchemaRef {
+    use DataType::*;
+    Arc::new(Schema::new(vec![
+        field("episode_id", Utf8, false),
+        field("method", Utf8, false),
+        field("target", Utf8, false),
+        field("level", Int32, false),
+        field("scene", Utf8, false),
+        field("step", Int32, false),
+        field("action", Utf8, true),
+        field("args", Utf8, true),
+        field("valid", Boolean, false),
+        field("error_code", Utf8, true),
+        field("feedback_code", Utf8, true),
+        field("success", Boolean, false),
+        list_of_strings("labels"),
+        field("target_displacement_m", Float64, true),
+        field("obstacle_displacement_m", Float64, true),
+        field("obstacle_rise_m", Float64, true),
+        field("clearance_before_m", Float64, true),
+        field("clearance_after_m", Float64, true),
+        field("target_lift_m", Float64, false),
+        field("finger_contacts_max", Int32, false),
+        list_of_strings("knocked_out"),
+        field("vlm_called", Boolean, false),
+        field("latency_s", Float64, false),
+        field("prompt_tokens", Int64, true),
+        field("completion_tokens", Int64, true),
+        field("total_tokens", Int64, true),
+        field("cache", Utf8, false),
+        field("response_source", Utf8, false),
+        field("duration_s", Float64, false),
+    ]))
+}
+
+fn strs<'a>(v: impl Iterator<Item = &'a str>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    v.for_each(|s| b.append_value(s));
+    Arc::new(b.finish())
+}
+fn opt_strs<'a>(v: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    v.for_each(|s| b.append_option(s));
+    Arc::new(b.finish())
+}
+fn i32s(v: impl Iterator<Item = Option<i32>>) -> ArrayRef {
+    let mut b = Int32Builder::new();
+    v.for_each(|x| b.append_option(x));
+    Arc::new(b.finish())
+}
+fn i64s(v: impl Iterator<Item = Option<i64>>) -> ArrayRef {
+    let mut b = Int64Builder::new();
+    v.for_each(|x| b.append_option(x));
+    Arc::new(b.finish())
+}
+fn f64s(v: impl Iterator<Item = Option<f64>>) -> ArrayRef {
+    let mut b = Float64Builder::new();
+    v.for_each(|x| b.append_option(x));
+    Arc::new(b.finish())
+}
+fn bools(v: impl Iterator<Item = bool>) -> ArrayRef {
+    let mut b = BooleanBuilder::new();
+    v.for_each(|x| b.append_value(x));
+    Arc::new(b.finish())
+}
+fn lists<'a>(v: impl Iterator<Item = &'a [String]>) -> ArrayRef {
+    let mut b = ListBuilder::new(StringBuilder::new());
+    for items in v {
+        for s in items {
+            b.values().append_value(s);
+        }
+        b.append(true);
+    }
+    Arc::new(b.finish())
+}
+
+fn episodes_batch(rows: &[EpisodeRow]) -> std::result::Result<RecordBatch, arrow::error::ArrowError> {
+    let r = || rows.iter();
+    RecordBatch::try_new(
+        episodes_schema(),
+        vec![
+            strs(r().map(|e| e.episode_id.as_str())),
+            strs(r().map(|e| e.file.as_str())),
+            strs(r().map(|e| e.method.as_str())),
+            strs(r().map(|e| e.planner.as_str())),
+            opt_strs(r().map(|e| e.model.as_deref())),
+            strs(r().map(|e| e.target.as_str())),
+            i32s(r().map(|e| Some(e.level))),
+            strs(r().map(|e| e.scene.as_str())),
+            strs(r().map(|e| e.source.as_str())),
+            opt_strs(r().map(|e| e.lineage.as_deref())),
+            bools(r().map(|e| e.complete)),
+            bools(r().map(|e| e.success)),
+            opt_strs(r().map(|e| e.termination.as_deref())),
+            opt_strs(r().map(|e| e.root_cause.as_deref())),
+            opt_strs(r().map(|e| e.root_cause_detail.as_deref())),
+            i32s(r().map(|e| Some(e.steps))),
+            i32s(r().map(|e| Some(e.replans))),
+            i32s(r().map(|e| Some(e.clearing_actions))),
+            i32s(r().map(|e| Some(e.grasp_attempts))),
+            i32s(r().map(|e| Some(e.invalid_replies))),
+            i32s(r().map(|e| e.first_failure_step)),
+            f64s(r().map(|e| Some(e.max_lift_m))),
+            f64s(r().map(|e| Some(e.hold_time_s))),
+            f64s(r().map(|e| Some(e.episode_time_s))),
+            i32s(r().map(|e| Some(e.vlm_calls))),
+            f64s(r().map(|e| Some(e.vlm_latency_total_s))),
+            f64s(r().map(|e| e.vlm_latency_median_s)),
+            f64s(r().map(|e| e.vlm_latency_max_s)),
+            i64s(r().map(|e| Some(e.prompt_tokens))),
+            i64s(r().map(|e| Some(e.completion_tokens))),
+            i64s(r().map(|e| Some(e.total_tokens))),
+            i32s(r().map(|e| Some(e.cache_hits))),
+            f64s(r().map(|e| Some(e.wall_time_s))),
+        ],
+    )
+}
+
+fn steps_batch(rows: &[StepRow]) -> std::result::Result<RecordBatch, arrow::error::ArrowError> {
+    let r = || rows.iter();
+    RecordBatch::try_new(
+        steps_schema(),
+        vec![
+            strs(r().map(|s| s.episode_id.as_str())),
+            strs(r().map(|s| s.method.as_str())),
+            strs(r().map(|s| s.target.as_str())),
+            i32s(r().map(|s| Some(s.level))),
+            strs(r().map(|s| s.scene.as_str())),
+            i32s(r().map(|s| Some(s.step))),
+            opt_strs(r().map(|s| s.action.as_deref())),
+            opt_strs(r().map(|s| s.args.as_deref())),
+            bools(r().map(|s| s.valid)),
+            opt_strs(r().map(|s| s.error_code.as_deref())),
+            opt_strs(r().map(|s| s.feedback_code.as_deref())),
+            bools(r().map(|s| s.success)),
+            lists(r().map(|s| s.labels.as_slice())),
+            f64s(r().map(|s| s.target_displacement_m)),
+            f64s(r().map(|s| s.obstacle_displacement_m)),
+            f64s(r().map(|s| s.obstacle_rise_m)),
+            f64s(r().map(|s| s.clearance_before_m)),
+            f64s(r().map(|s| s.clearance_after_m)),
+            f64s(r().map(|s| Some(s.target_lift_m))),
+            i32s(r().map(|s| Some(s.finger_contacts_max))),
+            lists(r().map(|s| s.knocked_out.as_slice())),
+            bools(r().map(|s| s.vlm_called)),
+            f64s(r().map(|s| Some(s.latency_s))),
+            i64s(r().map(|s| s.prompt_tokens)),
+            i64s(r().map(|s| s.completion_tokens)),
+            i64s(r().map(|s| s.total_tokens)),
+            strs(r().map(|s| s.cache.as_str())),
+            strs(r().map(|s| s.response_source.as_str())),
+            f64s(r().map(|s| Some(s.duration_s))),
+        ],
+    )
+}
+
+/// A file left out of the dataset and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Skipped {
+    pub file: PathBuf,
+    pub reason: String,
+}
+
+/// What `dataset.json` records about one run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub name: String,
+    pub episodes: u64,
+    pub steps: u64,
+    /// Episodes without an outcome, or with damage (truncated files).
+    pub incomplete: u64,
+    pub skipped: Vec<Skipped>,
+}
+
+/// `dataset.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetManifest {
+    pub format: String,
+    pub version: u32,
+    pub created_by: String,
+    pub taxonomy: TaxonomyConfig,
+    pub runs: Vec<RunSummary>,
+}
+
+impl DatasetManifest {
+    pub fn episodes(&self) -> u64 {
+        self.runs.iter().map(|r| r.episodes).sum()
+    }
+    pub fn steps(&self) -> u64 {
+        self.runs.iter().map(|r| r.steps).sum()
+    }
+}
+
+/// Reads `DATASET/dataset.json`, with a clear error when DATASET is not a dataset.
+pub fn read_manifest(dataset: &Path) -> Result<DatasetManifest> {
+    let path = dataset.join(MANIFEST);
+    let text = fs::read_to_string(&path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            AnalyzeError::Input {
+                path: dataset.to_path_buf(),
+                message: "not a cleartrace dataset (no dataset.json); create one with `cleartrace analyze export RUNS... -o DATASET`".into(),
+            }
+        } else {
+            AnalyzeError::io(&path, e)
+        }
+    })?;
+    let m: DatasetManifest = serde_json::from_str(&text)
+        .map_err(|e| AnalyzeError::Input { path: path.clone(), message: format!("invalid dataset manifest: {e}") })?;
+    if m.format != "cleartrace-dataset" || m.version > DATASET_VERSION {
+        return Err(AnalyzeError::Input {
+            path,
+            message: format!("dataset format {} version {} is not readable by this build (reads version {DATASET_VERSION})", m.format, m.version),
+        });
+    }
+    Ok(m)
+}
+
+/// A run directory name that is a safe hive partition value.
+pub fn partition_name(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' })
+        .collect();
+    if s.is_empty() || s.starts_with('.') {
+        format!("run_{s}")
+    } else {
+        s
+    }
+}
+
+struct Table {
+    path: PathBuf,
+    writer: Option<ArrowWriter<File>>,
+    schema: SchemaRef,
+}
+
+impl Table {
+    fn create(dir: &Path, schema: SchemaRef) -> Result<Table> {
+        fs::create_dir_all(dir).map_err(|e| AnalyzeError::io(dir, e))?;
+        let path = dir.join("part-0.parquet");
+        let file = File::create(&path).map_err(|e| AnalyzeError::io(&path, e))?;
+        let props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 is valid")))
+            .set_created_by(format!("cleartrace {}", env!("CARGO_PKG_VERSION")))
+            .build();
+        let writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| AnalyzeError::parquet(&path, e))?;
+        Ok(Table { path, writer: Some(writer), schema })
+    }
+
+    fn write(&mut self, batch: std::result::Result<RecordBatch, arrow::error::ArrowError>) -> Result<()> {
+        let batch = batch.map_err(|e| AnalyzeError::parquet(&self.path, e))?;
+        debug_assert_eq!(batch.schema(), self.schema);
+        let w = self.writer.as_mut().expect("table is open");
+        w.write(&batch).map_err(|e| AnalyzeError::parquet(&self.path, e))
+    }
+
+    fn close(&mut self) -> Result<()> {
+        if let Some(w) = self.writer.take() {
+            w.close().map_err(|e| AnalyzeError::parquet(&self.path, e))?;
+        }
+        Ok(())
+    }
+}
+
+/// Writes a dataset run by run. Rows are buffered into batches; memory stays
+/// bounded by the batch sizes whatever the corpus size. The dataset appears
+/// at its path only when [`DatasetWriter::finish`] succeeds; until then it is
+/// built in a sibling directory, so an interrupted export never leaves a
+/// half-written dataset where a good one was.
+pub struct DatasetWriter {
+    out: PathBuf,
+    staging: PathBuf,
+    taxonomy: TaxonomyConfig,
+    runs: Vec<RunSummary>,
+    current: Option<(Table, Table)>,
+    episodes: Vec<EpisodeRow>,
+    steps: Vec<StepRow>,
+}
+
+impl DatasetWriter {
+    /// Prepares to write a dataset at `out`. An existing directory is only
+    /// replaced if it is a cleartrace dataset (it has `dataset.json`) or empty.
+    pub fn create(out: &Path, taxonomy: TaxonomyConfig) -> Result<DatasetWriter> {
+        if out.exists() {
+            let is_dataset = out.join(MANIFEST).is_file();
+            let empty = fs::read_dir(out).map_err(|e| AnalyzeError::io(out, e))?.next().is_none();
+            if !is_dataset && !empty {
+                return Err(AnalyzeError::Input {
+                    path: out.to_path_buf(),
+                    message: "exists and is not a cleartrace dataset; refusing to replace it (choose another -o)".into(),
+                });
+            }
+        }
+        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into());
+        let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+        if staging.exists() {
+            fs::remove_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
+        }
+        fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
+        Ok(DatasetWriter { out: out.to_path_buf(), staging, taxonomy, runs: Vec::new(), current: None, episodes: Vec::new(), steps: Vec::new() })
+    }
+
+    /// Starts a new run (a hive partition). Two runs may not share a name.
+    pub fn begin_run(&mut self, name: &str) -> Result<()> {
+        self.end_run()?;
+        let part = partition_name(name);
+        if self.runs.iter().any(|r| r.name == part) {
+            return Err(AnalyzeError::Input {
+                path: PathBuf::from(name),
+                message: format!("two runs are named `{part}`; run names (directory names) must be unique in a dataset"),
+            });
+        }
+        let episodes = Table::create(&self.staging.join("episodes").join(format!("run={part}")), episodes_schema())?;
+        let steps = Table::create(&self.staging.join("steps").join(format!("run={part}")), steps_schema())?;
+        self.current = Some((episodes, steps));
+        self.runs.push(RunSummary { name: part, episodes: 0, steps: 0, incomplete: 0, skipped: Vec::new() });
+        Ok(())
+    }
+
+    /// Adds one episode and its steps to the current run.
+    pub fn push(&mut self, episode: EpisodeRow, steps: Vec<StepRow>) -> Result<()> {
+        let run = self.runs.last_mut().expect("begin_run before push");
+        run.episodes += 1;
+        run.steps += steps.len() as u64;
+        run.incomplete += u64::from(!episode.complete);
+        self.episodes.push(episode);
+        self.steps.extend(steps);
+        if self.episodes.len() >= EPISODE_BATCH {
+            self.flush_episodes()?;
+        }
+        if self.steps.len() >= STEP_BATCH {
+            self.flush_steps()?;
+        }
+        Ok(())
+    }
+
+    /// Records a file that could not be read.
+    pub fn skip(&mut self, file: PathBuf, reason: String) {
+        if let Some(run) = self.runs.last_mut() {
+            run.skipped.push(Skipped { file, reason });
+        }
+    }
+
+    fn flush_episodes(&mut self) -> Result<()> {
+        if let (Some((t, _)), false) = (self.current.as_mut(), self.episodes.is_empty()) {
+            t.write(episodes_batch(&self.episodes))?;
+            self.episodes.clear();
+        }
+        Ok(())
+    }
+
+    fn flush_steps(&mut self) -> Result<()> {
+        if let (Some((_, t)), false) = (self.current.as_mut(), self.steps.is_empty()) {
+            t.write(steps_batch(&self.steps))?;
+            self.steps.clear();
+        }
+        Ok(())
+    }
+
+    fn end_run(&mut self) -> Result<()> {
+        self.flush_episodes()?;
+        self.flush_steps()?;
+        if let Some((mut e, mut s)) = self.current.take() {
+            e.close()?;
+            s.close()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the tables, writes `dataset.json` and moves the dataset into place.
+    pub fn finish(mut self) -> Result<DatasetManifest> {
+        self.end_run()?;
+        let manifest = DatasetManifest {
+            format: "cleartrace-dataset".into(),
+            version: DATASET_VERSION,
+            created_by: format!("cleartrace {}", env!("CARGO_PKG_VERSION")),
+            taxonomy: self.taxonomy.clone(),
+            runs: std::mem::take(&mut self.runs),
+        };
+        let path = self.staging.join(MANIFEST);
+        let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
+        fs::write(&path, text + "\n").map_err(|e| AnalyzeError::io(&path, e))?;
+        if self.out.exists() {
+            fs::remove_dir_all(&self.out).map_err(|e| AnalyzeError::io(&self.out, e))?;
+        }
+        fs::rename(&self.staging, &self.out).map_err(|e| AnalyzeError::io(&self.out, e))?;
+        Ok(manifest)
+    }
+}
+
+impl Drop for DatasetWriter {
+    fn drop(&mut self) {
+        // Not finished: nothing of this export may remain.
+        if self.staging.exists() {
+            let _ = fs::remove_dir_all(&self.staging);
+        }
+    }
+}
+
+/// One run to export: its name (the partition value) and its episode files.
+#[derive(Debug, Clone)]
+pub struct RunInput {
+    pub name: String,
+    /// Directory the `file` column is relative to.
+    pub root: PathBuf,
+    pub files: Vec<PathBuf>,
+}
+
+/// How to export.
+pub struct ExportOptions<'a> {
+    pub jobs: usize,
+    pub taxonomy: TaxonomyConfig,
+    /// Called once per file read (for progress bars).
+    pub on_file: Option<&'a (dyn Fn() + Sync)>,
+}
+
+/// Reads every episode of every run (in parallel, `jobs` files at a time, in
+/// file order) and writes the dataset. Files that are not readable episodes
+/// are skipped and listed in `dataset.json`; truncated files contribute
+/// their complete steps and are marked `complete = false`.
+pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result<DatasetManifest> {
+    let mut writer = DatasetWriter::create(out, opts.taxonomy.clone())?;
+    let jobs = opts.jobs.max(1);
+    for run in runs {
+        writer.begin_run(&run.name)?;
+        // Windows of files keep memory bounded and the output in file order.
+        for window in run.files.chunks(jobs * 4) {
+            let results = parallel_rows(window, &run.root, jobs, &opts.taxonomy, opts.on_file);
+            for (file, r) in window.iter().zip(results) {
+                match r {
+                    Ok((e, s)) => writer.push(e, s)?,
+                    Err(reason) => writer.skip(file.clone(), reason),
+                }
+            }
+        }
+    }
+    writer.finish()
+}
+
+type Rows = std::result::Result<(EpisodeRow, Vec<StepRow>), String>;
+
+fn parallel_rows(files: &[PathBuf], root: &Path, jobs: usize, cfg: &TaxonomyConfig, on_file: Option<&(dyn Fn() + Sync)>) -> Vec<Rows> {
+    let next = AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<Rows>>> = files.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.min(files.len()) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(path) = files.get(i) else { break };
+                let r = cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
+                    let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
+                    episode_rows(&ep, &rel, cfg)
+                });
+                *slots[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
+                if let Some(f) = on_file {
+                    f();
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .map(|m| m.into_inner().unwrap_or_else(|p| p.into_inner()).unwrap_or_else(|| Err("not read".into())))
+        .collect()
+}

@@ -1,0 +1,28 @@
+use std::path::{Path, PathBuf};
+
+/// Errors of the analysis. Each names the file or directory it is about.
+#[derive(Debug, thiserror::Error)]
+pub enum AnalyzeError {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: {message}", path.display())]
+    Input { path: PathBuf, message: String },
+    #[error("{}: writing Parquet: {message}", path.display())]
+    Parquet { path: PathBuf, message: String },
+    #[error("{}: query failed: {message}", path.display())]
+    Query { path: PathBuf, message: String },
+}
+
+impl AnalyzeError {
+    pub fn io(path: &Path, source: std::io::Error) -> AnalyzeError {
+        AnalyzeError::Io { path: path.to_path_buf(), source }
+    }
+    pub fn parquet(path: &Path, e: impl std::fmt::Display) -> AnalyzeError {
+        AnalyzeError::Parquet { path: path.to_path_buf(), message: e.to_string() }
+    }
+    pub fn query(path: &Path, e: impl std::fmt::Display) -> AnalyzeError {
+        AnalyzeError::Query { path: path.to_path_buf(), message: e.to_string() }
+    }
+}
+
+pub type Result<T> = std::result::Result<T, AnalyzeError>;

@@ -1,0 +1,278 @@
+//! The aggregations behind a report, as Polars lazy queries over the
+//! dataset's Parquet files. Each query returns plain rows; the statistics and
+//! the rendering work on those.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use polars::prelude::*;
+
+use crate::dataset::{read_manifest, DatasetManifest};
+use crate::error::{AnalyzeError, Result};
+
+/// An opened dataset: its manifest and lazy scans of its two tables.
+pub struct Dataset {
+    pub path: PathBuf,
+    pub manifest: DatasetManifest,
+}
+
+fn scan(dir: &Path) -> PolarsResult<LazyFrame> {
+    let mut hive = HiveOptions::new_enabled();
+    // Run names such as `20261213T101500Z` must stay strings.
+    hive.schema = Some(Arc::new(Schema::from_iter([Field::new("run".into(), DataType::String)])));
+    let args = ScanArgsParquet { hive_options: hive, ..Default::default() };
+    let glob = format!("{}/**/*.parquet", dir.to_string_lossy());
+    LazyFrame::scan_parquet(PlRefPath::new(glob.as_str()), args)
+}
+
+impl Dataset {
+    pub fn open(path: &Path) -> Result<Dataset> {
+        let manifest = read_manifest(path)?;
+        Ok(Dataset { path: path.to_path_buf(), manifest })
+    }
+
+    fn err(&self, e: PolarsError) -> AnalyzeError {
+        AnalyzeError::query(&self.path, e)
+    }
+
+    /// A lazy scan of `episodes` (with the `run` column).
+    pub fn episodes(&self) -> Result<LazyFrame> {
+        scan(&self.path.join("episodes")).map_err(|e| self.err(e))
+    }
+
+    /// A lazy scan of `steps` (with the `run` column).
+    pub fn steps(&self) -> Result<LazyFrame> {
+        scan(&self.path.join("steps")).map_err(|e| self.err(e))
+    }
+
+    fn collect(&self, lf: LazyFrame) -> Result<DataFrame> {
+        lf.collect().map_err(|e| self.err(e))
+    }
+
+    /// Episode counts and successes by (target, level, method).
+    pub fn success_cells(&self) -> Result<Vec<Cell>> {
+        let df = self.collect(
+            self.episodes()?
+                .group_by([col("target"), col("level"), col("method")])
+                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+        )?;
+        let (t, l, m, n, k) = (strs(&df, "target")?, ints(&df, "level")?, strs(&df, "method")?, ints(&df, "n")?, ints(&df, "k")?);
+        let mut out: Vec<Cell> = (0..df.height())
+            .map(|i| Cell { target: t[i].clone(), level: l[i] as i32, method: m[i].clone(), n: n[i] as u64, k: k[i] as u64 })
+            .collect();
+        out.sort_by(|a, b| (&a.target, a.level, &a.method).cmp(&(&b.target, b.level, &b.method)));
+        Ok(out)
+    }
+
+    /// Per-episode outcomes for pairing: (method, level, target, scene, run, episode, success).
+    pub fn outcomes(&self) -> Result<Vec<Outcome>> {
+        let df = self.collect(
+            self.episodes()?
+                .select([col("method"), col("level").cast(DataType::Int64), col("target"), col("scene"), col("run"), col("episode_id"), col("success")])
+                .sort(["method", "scene", "run", "episode_id"], SortMultipleOptions::default()),
+        )?;
+        let (m, l, t, s, r, e) = (strs(&df, "method")?, ints(&df, "level")?, strs(&df, "target")?, strs(&df, "scene")?, strs(&df, "run")?, strs(&df, "episode_id")?);
+        let ok = bools(&df, "success")?;
+        Ok((0..df.height())
+            .map(|i| Outcome {
+                method: m[i].clone(),
+                level: l[i] as i32,
+                target: t[i].clone(),
+                scene: s[i].clone(),
+                run: r[i].clone(),
+                episode_id: e[i].clone(),
+                success: ok[i],
+            })
+            .collect())
+    }
+
+    /// Failed episodes by (method, level, root cause).
+    pub fn root_causes(&self) -> Result<Vec<(String, i32, String, u64)>> {
+        let df = self.collect(
+            self.episodes()?
+                .filter(col("success").not())
+                .with_column(col("root_cause").fill_null(lit("unclassified")))
+                .group_by([col("method"), col("level"), col("root_cause")])
+                .agg([len().cast(DataType::Int64).alias("n")]),
+        )?;
+        let (m, l, c, n) = (strs(&df, "method")?, ints(&df, "level")?, strs(&df, "root_cause")?, ints(&df, "n")?);
+        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i] as i32, c[i].clone(), n[i] as u64)).collect();
+        out.sort();
+        Ok(out)
+    }
+
+    /// Step-error label counts by method: (method, label, on steps with a
+    /// VLM call, on all steps).
+    pub fn step_labels(&self) -> Result<Vec<(String, String, u64, u64)>> {
+        let df = self.collect(
+            self.steps()?
+                .select([col("method"), col("labels"), col("vlm_called")])
+                .explode(cols(["labels"]), ExplodeOptions { empty_as_null: false, keep_nulls: false })
+                .filter(col("labels").is_not_null())
+                .group_by([col("method"), col("labels")])
+                .agg([
+                    col("vlm_called").cast(DataType::Int64).sum().alias("with_call"),
+                    len().cast(DataType::Int64).alias("n"),
+                ]),
+        )?;
+        let (m, l, w, n) = (strs(&df, "method")?, strs(&df, "labels")?, ints(&df, "with_call")?, ints(&df, "n")?);
+        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i].clone(), w[i] as u64, n[i] as u64)).collect();
+        out.sort();
+        Ok(out)
+    }
+
+    /// Per method: planning steps, VLM calls, latency (median, p95, max,
+    /// total) and tokens over the steps with a call.
+    pub fn planner_costs(&self) -> Result<Vec<Costs>> {
+        let steps = self.collect(
+            self.steps()?
+                .group_by([col("method")])
+                .agg([
+                    len().cast(DataType::Int64).alias("steps"),
+                    col("vlm_called").cast(DataType::Int64).sum().alias("calls"),
+                    col("latency_s").filter(col("vlm_called")).median().alias("median"),
+                    col("latency_s").filter(col("vlm_called")).quantile(lit(0.95), QuantileMethod::Linear).alias("p95"),
+                    col("latency_s").filter(col("vlm_called")).max().alias("max"),
+                    col("latency_s").filter(col("vlm_called")).sum().alias("total"),
+                    col("total_tokens").sum().cast(DataType::Int64).alias("tokens"),
+                    col("total_tokens").is_not_null().cast(DataType::Int64).sum().alias("with_usage"),
+                    (col("cache").eq(lit("hit"))).cast(DataType::Int64).sum().alias("cache_hits"),
+                ]),
+        )?;
+        let m = strs(&steps, "method")?;
+        let (s, c, tok, wu, ch) = (ints(&steps, "steps")?, ints(&steps, "calls")?, ints(&steps, "tokens")?, ints(&steps, "with_usage")?, ints(&steps, "cache_hits")?);
+        let (med, p95, max, tot) = (floats(&steps, "median")?, floats(&steps, "p95")?, floats(&steps, "max")?, floats(&steps, "total")?);
+        let mut out: Vec<Costs> = (0..steps.height())
+            .map(|i| Costs {
+                method: m[i].clone(),
+                steps: s[i] as u64,
+                calls: c[i] as u64,
+                latency_median_s: med[i],
+                latency_p95_s: p95[i],
+                latency_max_s: max[i],
+                latency_total_s: tot[i].unwrap_or(0.0),
+                tokens: tok[i] as u64,
+                calls_with_usage: wu[i] as u64,
+                cache_hits: ch[i] as u64,
+            })
+            .collect();
+        out.sort_by(|a, b| a.method.cmp(&b.method));
+        Ok(out)
+    }
+
+    /// Successful episodes by (method, number of steps taken), and episodes per method.
+    pub fn steps_to_success(&self) -> Result<(BTreeMap<String, BTreeMap<i32, u64>>, BTreeMap<String, u64>)> {
+        let df = self.collect(
+            self.episodes()?
+                .group_by([col("method"), col("steps"), col("success")])
+                .agg([len().cast(DataType::Int64).alias("n")]),
+        )?;
+        let (m, s, ok, n) = (strs(&df, "method")?, ints(&df, "steps")?, bools(&df, "success")?, ints(&df, "n")?);
+        let mut by_step: BTreeMap<String, BTreeMap<i32, u64>> = BTreeMap::new();
+        let mut totals: BTreeMap<String, u64> = BTreeMap::new();
+        for i in 0..df.height() {
+            *totals.entry(m[i].clone()).or_default() += n[i] as u64;
+            if ok[i] {
+                *by_step.entry(m[i].clone()).or_default().entry(s[i] as i32).or_default() += n[i] as u64;
+            }
+        }
+        Ok((by_step, totals))
+    }
+
+    /// Episodes with a failure feedback, and how many still succeeded, by (method, level).
+    pub fn recovery(&self) -> Result<Vec<(String, i32, u64, u64)>> {
+        let df = self.collect(
+            self.episodes()?
+                .filter(col("first_failure_step").is_not_null())
+                .group_by([col("method"), col("level")])
+                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+        )?;
+        let (m, l, n, k) = (strs(&df, "method")?, ints(&df, "level")?, ints(&df, "n")?, ints(&df, "k")?);
+        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i] as i32, n[i] as u64, k[i] as u64)).collect();
+        out.sort();
+        Ok(out)
+    }
+
+    /// Grasp attempts and successful grasps by (target, method).
+    pub fn grasps(&self) -> Result<Vec<(String, String, u64, u64)>> {
+        let df = self.collect(
+            self.steps()?
+                .filter(col("action").eq(lit("grasp")).and(col("valid")))
+                .group_by([col("target"), col("method")])
+                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+        )?;
+        let (t, m, n, k) = (strs(&df, "target")?, strs(&df, "method")?, ints(&df, "n")?, ints(&df, "k")?);
+        let mut out: Vec<_> = (0..df.height()).map(|i| (t[i].clone(), m[i].clone(), n[i] as u64, k[i] as u64)).collect();
+        out.sort();
+        Ok(out)
+    }
+}
+
+/// Episodes and successes of one (target, level, method) cell.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Cell {
+    pub target: String,
+    pub level: i32,
+    pub method: String,
+    pub n: u64,
+    pub k: u64,
+}
+
+/// One episode's outcome, for pairing methods on scenes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outcome {
+    pub method: String,
+    pub level: i32,
+    pub target: String,
+    pub scene: String,
+    pub run: String,
+    pub episode_id: String,
+    pub success: bool,
+}
+
+/// Planner cost of one method.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Costs {
+    pub method: String,
+    pub steps: u64,
+    pub calls: u64,
+    pub latency_median_s: Option<f64>,
+    pub latency_p95_s: Option<f64>,
+    pub latency_max_s: Option<f64>,
+    pub latency_total_s: f64,
+    pub tokens: u64,
+    pub calls_with_usage: u64,
+    pub cache_hits: u64,
+}
+
+fn column<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Column> {
+    df.column(name)
+}
+
+fn strs(df: &DataFrame, name: &str) -> Result<Vec<String>> {
+    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
+    let c = column(df, name).and_then(|c| c.cast(&DataType::String)).map_err(wrap)?.rechunk();
+    let ca = c.str().map_err(wrap)?;
+    Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or("").to_string()).collect())
+}
+
+fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {
+    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
+    let c = column(df, name).and_then(|c| c.cast(&DataType::Int64)).map_err(wrap)?.rechunk();
+    let ca = c.i64().map_err(wrap)?;
+    Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(0)).collect())
+}
+
+fn floats(df: &DataFrame, name: &str) -> Result<Vec<Option<f64>>> {
+    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
+    let c = column(df, name).and_then(|c| c.cast(&DataType::Float64)).map_err(wrap)?.rechunk();
+    let ca = c.f64().map_err(wrap)?;
+    Ok((0..ca.len()).map(|i| ca.get(i)).collect())
+}
+
+fn bools(df: &DataFrame, name: &str) -> Result<Vec<bool>> {
+    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
+    let c = column(df, name).map_err(wrap)?.rechunk();
+    let ca = c.bool().map_err(wrap)?;
+    Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(false)).collect())
+}

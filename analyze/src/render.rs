@@ -1,0 +1,521 @@
+//! Renders a [`Report`]: `report.md`, a self-contained `report.html` with
+//! inline SVG charts, one CSV per table, and `report.json`.
+
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use crate::error::{AnalyzeError, Result};
+use crate::report::Report;
+use crate::stats::{Rate, TestKind};
+use crate::svg;
+
+/// A table as shown: a title, a note, a header and rows of text.
+#[derive(Debug, Clone)]
+pub struct Table {
+    pub name: &'static str,
+    pub title: String,
+    pub note: String,
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<String>>,
+}
+
+fn level_name(l: Option<i32>) -> String {
+    l.map_or("all".to_string(), |l| format!("L{l}"))
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".to_string(), |v| format!("{v:.digits$}"))
+}
+
+fn p_value(p: f64) -> String {
+    if p < 0.001 {
+        "<0.001".to_string()
+    } else {
+        format!("{p:.3}")
+    }
+}
+
+impl Report {
+    /// Table I of the paper: one row per target, one column per (level, method).
+    pub fn table1_view(&self) -> Table {
+        let mut header = vec!["target".to_string()];
+        for l in &self.levels {
+            for m in &self.methods {
+                header.push(format!("L{l} {m}"));
+            }
+        }
+        let mut rows = Vec::new();
+        for t in &self.targets {
+            let mut row = vec![t.clone()];
+            for &l in &self.levels {
+                for m in &self.methods {
+                    row.push(self.cell(t, l, m).map_or("-".to_string(), Rate::cell));
+                }
+            }
+            rows.push(row);
+        }
+        let mut all = vec!["all".to_string()];
+        for &l in &self.levels {
+            for m in &self.methods {
+                all.push(self.level_rate(Some(l), m).map_or("-".to_string(), Rate::cell));
+            }
+        }
+        rows.push(all);
+        Table {
+            name: "table1",
+            title: "Success by target, clutter level and method (Table I)".into(),
+            note: "Each cell: successes/episodes, rate, [Wilson 95% interval].".into(),
+            header,
+            rows,
+        }
+    }
+
+    /// One row per method, one column per level and `all`.
+    fn by_level(&self, name: &'static str, title: &str, note: &str, rate: impl Fn(Option<i32>, &str) -> Option<Rate>) -> Table {
+        let mut header = vec!["method".to_string()];
+        header.extend(self.levels.iter().map(|l| format!("L{l}")));
+        header.push("all".into());
+        let rows = self
+            .methods
+            .iter()
+            .map(|m| {
+                let mut row = vec![m.clone()];
+                for l in self.levels.iter().copied().map(Some).chain([None]) {
+                    row.push(rate(l, m).as_ref().map_or("-".to_string(), Rate::cell));
+                }
+                row
+            })
+            .collect();
+        Table { name, title: title.into(), note: note.into(), header, rows }
+    }
+
+    pub fn ablation_view(&self) -> Table {
+        self.by_level(
+            "ablation",
+            "Success by clutter level (the ablation)",
+            "Successes/episodes, rate, [Wilson 95% interval].",
+            |l, m| self.level_rate(l, m).copied(),
+        )
+    }
+
+    pub fn comparisons_view(&self) -> Table {
+        let header = ["level", "baseline", "candidate", "test", "baseline rate", "candidate rate", "change", "only baseline", "only candidate", "p", "p (Holm)"]
+            .map(String::from)
+            .to_vec();
+        let rows = self
+            .comparisons
+            .iter()
+            .map(|c| {
+                let x = &c.comparison;
+                vec![
+                    level_name(c.level),
+                    c.baseline.clone(),
+                    c.candidate.clone(),
+                    match x.test {
+                        TestKind::McNemar => "McNemar (exact, paired)".into(),
+                        TestKind::Fisher => "Fisher (exact)".into(),
+                    },
+                    x.baseline.cell(),
+                    x.candidate.cell(),
+                    opt(x.delta(), 2),
+                    x.baseline_only.map_or("-".into(), |v| v.to_string()),
+                    x.candidate_only.map_or("-".into(), |v| v.to_string()),
+                    p_value(x.p_value),
+                    p_value(x.p_adjusted),
+                ]
+            })
+            .collect();
+        Table {
+            name: "comparisons",
+            title: "Methods compared with the baseline".into(),
+            note: "Exact McNemar test on the discordant pairs when both methods ran the same scenes, \
+                   Fisher's exact test otherwise; p-values Holm-corrected across every row of this table."
+                .into(),
+            header,
+            rows,
+        }
+    }
+
+    pub fn objects_view(&self) -> Table {
+        let header = ["target", "method", "grasp success (per attempt)", "episode success"].map(String::from).to_vec();
+        let rows = self
+            .objects
+            .iter()
+            .map(|o| vec![o.target.clone(), o.method.clone(), o.grasps.cell(), o.episodes.cell()])
+            .collect();
+        Table {
+            name: "objects",
+            title: "Per-object grasp rates".into(),
+            note: "Grasp success: grasp steps whose feedback reported success, over grasp steps executed.".into(),
+            header,
+            rows,
+        }
+    }
+
+    pub fn root_causes_view(&self) -> Table {
+        let header = ["method", "level", "root cause", "episodes", "share of failures", "share of episodes"].map(String::from).to_vec();
+        let rows = self
+            .root_causes
+            .iter()
+            .map(|r| {
+                vec![
+                    r.method.clone(),
+                    format!("L{}", r.level),
+                    r.root_cause.clone(),
+                    r.count.to_string(),
+                    Rate::new(r.count, r.failures).cell(),
+                    Rate::new(r.count, r.episodes).cell(),
+                ]
+            })
+            .collect();
+        Table {
+            name: "root_causes",
+            title: "Root causes of failed episodes".into(),
+            note: "One root cause per failed episode, first matching rule of docs/TAXONOMY.md.".into(),
+            header,
+            rows,
+        }
+    }
+
+    pub fn step_errors_view(&self) -> Table {
+        let header = ["method", "label", "per 100 VLM calls", "per VLM call", "per planning step"].map(String::from).to_vec();
+        let rows = self
+            .step_errors
+            .iter()
+            .map(|s| vec![s.method.clone(), s.label.clone(), opt(s.per_100_calls, 1), s.per_call.cell(), s.per_step.cell()])
+            .collect();
+        Table {
+            name: "step_errors",
+            title: "Step errors".into(),
+            note: "Multi-label: a step can carry several labels. Per VLM call counts labelled steps that called the planner.".into(),
+            header,
+            rows,
+        }
+    }
+
+    pub fn cumulative_view(&self) -> Table {
+        let mut header = vec!["method".to_string()];
+        header.extend(crate::report::CUMULATIVE_STEPS.iter().map(|s| format!("<= {s} steps")));
+        let rows = self
+            .methods
+            .iter()
+            .map(|m| {
+                let mut row = vec![m.clone()];
+                row.extend(self.cumulative.iter().filter(|c| &c.method == m).map(|c| c.rate.cell()));
+                row
+            })
+            .collect();
+        Table {
+            name: "cumulative",
+            title: "Cumulative success by planning step".into(),
+            note: "Episodes that succeeded within the given number of planning steps, over all episodes of the method.".into(),
+            header,
+            rows,
+        }
+    }
+
+    pub fn recovery_view(&self) -> Table {
+        self.by_level(
+            "recovery",
+            "Recovery after the first failure feedback",
+            "Episodes that still succeeded, among episodes with at least one failed step.",
+            |l, m| self.recovery.iter().find(|r| r.method == m && r.level == l).map(|r| r.rate),
+        )
+    }
+
+    pub fn costs_view(&self) -> Table {
+        let header = ["method", "planning steps", "VLM calls", "latency median (s)", "latency p95 (s)", "latency max (s)", "latency total (s)", "tokens", "tokens per call", "cache hits"]
+            .map(String::from)
+            .to_vec();
+        let rows = self
+            .costs
+            .iter()
+            .map(|c| {
+                vec![
+                    c.method.clone(),
+                    c.steps.to_string(),
+                    c.vlm_calls.to_string(),
+                    opt(c.latency_median_s, 4),
+                    opt(c.latency_p95_s, 4),
+                    opt(c.latency_max_s, 4),
+                    format!("{:.2}", c.latency_total_s),
+                    c.tokens.to_string(),
+                    opt(c.tokens_per_call, 1),
+                    c.cache_hits.to_string(),
+                ]
+            })
+            .collect();
+        Table {
+            name: "costs",
+            title: "Planner latency and tokens".into(),
+            note: "Over the steps that called the planner. Tokens come from the usage the endpoint reported (none for the heuristic).".into(),
+            header,
+            rows,
+        }
+    }
+
+    /// Every table, in report order.
+    pub fn tables(&self) -> Vec<Table> {
+        vec![
+            self.table1_view(),
+            self.ablation_view(),
+            self.comparisons_view(),
+            self.objects_view(),
+            self.root_causes_view(),
+            self.step_errors_view(),
+            self.cumulative_view(),
+            self.recovery_view(),
+            self.costs_view(),
+        ]
+    }
+
+    fn summary_line(&self) -> String {
+        let s = &self.summary;
+        let mut line = format!(
+            "{} episodes, {} planning steps, {} run(s): {}.",
+            s.episodes,
+            s.steps,
+            s.runs.len(),
+            s.runs.join(", ")
+        );
+        if s.incomplete > 0 {
+            let _ = write!(line, " {} episode(s) are incomplete (no outcome or damaged) and count as infrastructure errors.", s.incomplete);
+        }
+        if s.skipped > 0 {
+            let _ = write!(line, " {} file(s) could not be read and are not included (see dataset.json).", s.skipped);
+        }
+        line
+    }
+
+    /// `report.md`.
+    pub fn markdown(&self) -> String {
+        let mut out = String::from("# cleartrace report\n\n");
+        let _ = writeln!(out, "{}\n", self.summary_line());
+        for t in self.tables() {
+            let _ = writeln!(out, "## {}\n\n{}\n", t.title, t.note);
+            out.push_str(&markdown_table(&t));
+            out.push('\n');
+        }
+        out
+    }
+
+    /// `report.html`: the same tables and the charts, with no external resources.
+    pub fn html(&self) -> String {
+        let mut out = String::new();
+        out.push_str("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>cleartrace report</title>\n<style>\n");
+        out.push_str(CSS);
+        out.push_str("</style>\n</head>\n<body>\n<h1>cleartrace report</h1>\n");
+        let _ = writeln!(out, "<p>{}</p>", escape(&self.summary_line()));
+        let charts = svg::charts(self);
+        for t in self.tables() {
+            let _ = writeln!(out, "<section id=\"{}\">\n<h2>{}</h2>\n<p class=\"note\">{}</p>", t.name, escape(&t.title), escape(&t.note));
+            for (name, chart) in &charts {
+                if *name == t.name {
+                    out.push_str(chart);
+                    out.push('\n');
+                }
+            }
+            out.push_str(&html_table(&t));
+            out.push_str("</section>\n");
+        }
+        out.push_str("</body>\n</html>\n");
+        out
+    }
+
+    /// One CSV per table, in tidy form (one observation per row).
+    pub fn csv_tables(&self) -> Vec<(&'static str, String)> {
+        let mut out = Vec::new();
+        let rate_cols = "k,n,rate,lo,hi";
+        let rate = |r: &Rate| format!("{},{},{},{:.6},{:.6}", r.k, r.n, r.rate.map_or(String::new(), |v| format!("{v:.6}")), r.lo, r.hi);
+        let lvl = |l: Option<i32>| l.map_or("all".to_string(), |l| l.to_string());
+
+        let mut s = format!("target,level,method,{rate_cols}\n");
+        for c in &self.table1 {
+            let _ = writeln!(s, "{},{},{},{}", csv(&c.target), c.level, csv(&c.method), rate(&c.rate));
+        }
+        out.push(("table1", s));
+
+        let mut s = format!("level,method,{rate_cols}\n");
+        for r in &self.ablation {
+            let _ = writeln!(s, "{},{},{}", lvl(r.level), csv(&r.method), rate(&r.rate));
+        }
+        out.push(("ablation", s));
+
+        let mut s = String::from("level,baseline,candidate,test,baseline_k,baseline_n,candidate_k,candidate_n,delta,only_baseline,only_candidate,p,p_holm\n");
+        for c in &self.comparisons {
+            let x = &c.comparison;
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{},{},{:.6e},{:.6e}",
+                lvl(c.level),
+                csv(&c.baseline),
+                csv(&c.candidate),
+                match x.test {
+                    TestKind::McNemar => "mcnemar",
+                    TestKind::Fisher => "fisher",
+                },
+                x.baseline.k,
+                x.baseline.n,
+                x.candidate.k,
+                x.candidate.n,
+                x.delta().map_or(String::new(), |d| format!("{d:.6}")),
+                x.baseline_only.map_or(String::new(), |v| v.to_string()),
+                x.candidate_only.map_or(String::new(), |v| v.to_string()),
+                x.p_value,
+                x.p_adjusted
+            );
+        }
+        out.push(("comparisons", s));
+
+        let mut s = String::from("target,method,grasp_k,grasp_n,grasp_rate,grasp_lo,grasp_hi,episode_k,episode_n,episode_rate,episode_lo,episode_hi\n");
+        for o in &self.objects {
+            let _ = writeln!(s, "{},{},{},{}", csv(&o.target), csv(&o.method), rate(&o.grasps), rate(&o.episodes));
+        }
+        out.push(("objects", s));
+
+        let mut s = String::from("method,level,root_cause,count,failures,episodes\n");
+        for r in &self.root_causes {
+            let _ = writeln!(s, "{},{},{},{},{},{}", csv(&r.method), r.level, csv(&r.root_cause), r.count, r.failures, r.episodes);
+        }
+        out.push(("root_causes", s));
+
+        let mut s = String::from("method,label,per_100_calls,call_k,call_n,call_rate,call_lo,call_hi,step_k,step_n,step_rate,step_lo,step_hi\n");
+        for e in &self.step_errors {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{}",
+                csv(&e.method),
+                csv(&e.label),
+                e.per_100_calls.map_or(String::new(), |v| format!("{v:.6}")),
+                rate(&e.per_call),
+                rate(&e.per_step)
+            );
+        }
+        out.push(("step_errors", s));
+
+        let mut s = format!("method,step,{rate_cols}\n");
+        for c in &self.cumulative_curve {
+            let _ = writeln!(s, "{},{},{}", csv(&c.method), c.step, rate(&c.rate));
+        }
+        out.push(("cumulative", s));
+
+        let mut s = format!("level,method,{rate_cols}\n");
+        for r in &self.recovery {
+            let _ = writeln!(s, "{},{},{}", lvl(r.level), csv(&r.method), rate(&r.rate));
+        }
+        out.push(("recovery", s));
+
+        let mut s = String::from("method,steps,vlm_calls,latency_median_s,latency_p95_s,latency_max_s,latency_total_s,tokens,tokens_per_call,cache_hits\n");
+        let f = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
+        for c in &self.costs {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{:.6},{},{},{}",
+                csv(&c.method),
+                c.steps,
+                c.vlm_calls,
+                f(c.latency_median_s),
+                f(c.latency_p95_s),
+                f(c.latency_max_s),
+                c.latency_total_s,
+                c.tokens,
+                f(c.tokens_per_call),
+                c.cache_hits
+            );
+        }
+        out.push(("costs", s));
+        out
+    }
+
+    /// `report.json`: every table as data.
+    pub fn json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("report serialises") + "\n"
+    }
+}
+
+/// Output formats besides the always-written `report.md` and `report.html`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Csv,
+    Json,
+}
+
+/// Writes the report into `dir`; returns the files written.
+pub fn write_report(report: &Report, dir: &Path, formats: &[Format]) -> Result<Vec<PathBuf>> {
+    fs::create_dir_all(dir).map_err(|e| AnalyzeError::io(dir, e))?;
+    let mut written = Vec::new();
+    let mut put = |path: PathBuf, text: &str| -> Result<()> {
+        fs::write(&path, text).map_err(|e| AnalyzeError::io(&path, e))?;
+        written.push(path);
+        Ok(())
+    };
+    put(dir.join("report.md"), &report.markdown())?;
+    put(dir.join("report.html"), &report.html())?;
+    if formats.contains(&Format::Csv) {
+        let csv_dir = dir.join("csv");
+        fs::create_dir_all(&csv_dir).map_err(|e| AnalyzeError::io(&csv_dir, e))?;
+        for (name, text) in report.csv_tables() {
+            put(csv_dir.join(format!("{name}.csv")), &text)?;
+        }
+    }
+    if formats.contains(&Format::Json) {
+        put(dir.join("report.json"), &report.json())?;
+    }
+    Ok(written)
+}
+
+pub fn markdown_table(t: &Table) -> String {
+    let mut out = String::new();
+    let cell = |s: &str| s.replace('|', "\\|");
+    let _ = writeln!(out, "| {} |", t.header.iter().map(|h| cell(h)).collect::<Vec<_>>().join(" | "));
+    let _ = writeln!(out, "|{}|", t.header.iter().enumerate().map(|(i, _)| if i == 0 { "---" } else { "---:" }).collect::<Vec<_>>().join("|"));
+    for r in &t.rows {
+        let _ = writeln!(out, "| {} |", r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | "));
+    }
+    out
+}
+
+fn html_table(t: &Table) -> String {
+    let mut out = String::from("<table>\n<thead><tr>");
+    for h in &t.header {
+        let _ = write!(out, "<th>{}</th>", escape(h));
+    }
+    out.push_str("</tr></thead>\n<tbody>\n");
+    for r in &t.rows {
+        out.push_str("<tr>");
+        for (i, c) in r.iter().enumerate() {
+            if i == 0 {
+                let _ = write!(out, "<th scope=\"row\">{}</th>", escape(c));
+            } else {
+                let _ = write!(out, "<td>{}</td>", escape(c));
+            }
+        }
+        out.push_str("</tr>\n");
+    }
+    out.push_str("</tbody>\n</table>\n");
+    out
+}
+
+pub fn escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+fn csv(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+const CSS: &str = "body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:13px}
+th,td{border:1px solid #ccc;padding:3px 6px;text-align:right;white-space:nowrap}
+thead th{background:#f3f3f3}
+tbody th{text-align:left;font-weight:normal}
+.note{color:#555;font-size:14px}
+section{margin-bottom:2.5em;overflow-x:auto}
+svg{display:block;margin:0.5em 0}
+svg text{font-family:system-ui,sans-serif}
+";

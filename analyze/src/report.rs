@@ -1,0 +1,367 @@
+//! The report: every table of `report.md` / `report.html` as data, computed
+//! from a dataset by the Polars queries in [`crate::query`] and the tests in
+//! [`crate::stats`].
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::Serialize;
+
+use crate::error::Result;
+use crate::query::{Costs, Dataset, Outcome};
+use crate::stats::{adjust_family, Comparison, Rate};
+use crate::taxonomy::ROOT_CAUSES;
+
+/// The planning steps at which cumulative success is tabulated.
+pub const CUMULATIVE_STEPS: [i32; 8] = [1, 2, 3, 5, 10, 15, 20, 40];
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub runs: Vec<String>,
+    pub episodes: u64,
+    pub steps: u64,
+    pub incomplete: u64,
+    pub skipped: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CellRate {
+    pub target: String,
+    pub level: i32,
+    pub method: String,
+    #[serde(flatten)]
+    pub rate: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LevelRate {
+    /// `None`: all levels.
+    pub level: Option<i32>,
+    pub method: String,
+    #[serde(flatten)]
+    pub rate: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodComparison {
+    /// `None`: all levels.
+    pub level: Option<i32>,
+    pub baseline: String,
+    pub candidate: String,
+    #[serde(flatten)]
+    pub comparison: Comparison,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ObjectRate {
+    pub target: String,
+    pub method: String,
+    /// Grasp steps whose feedback reported success.
+    pub grasps: Rate,
+    /// Episodes that succeeded.
+    pub episodes: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RootCauseCount {
+    pub method: String,
+    pub level: i32,
+    pub root_cause: String,
+    pub count: u64,
+    /// Failed episodes of the (method, level) group.
+    pub failures: u64,
+    /// Episodes of the group, failed or not.
+    pub episodes: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepErrorRate {
+    pub method: String,
+    pub label: String,
+    /// Steps with the label among steps with a VLM call, over the VLM calls.
+    pub per_call: Rate,
+    /// `per_call` as a rate per 100 VLM calls (absent without calls).
+    pub per_100_calls: Option<f64>,
+    /// Steps with the label among all planning steps.
+    pub per_step: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CumulativeRate {
+    pub method: String,
+    /// Success within this many planning steps.
+    pub step: i32,
+    #[serde(flatten)]
+    pub rate: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RecoveryRate {
+    /// `None`: all levels.
+    pub level: Option<i32>,
+    pub method: String,
+    /// Episodes that succeeded among those that received a failure feedback.
+    #[serde(flatten)]
+    pub rate: Rate,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CostRow {
+    pub method: String,
+    pub steps: u64,
+    pub vlm_calls: u64,
+    pub latency_median_s: Option<f64>,
+    pub latency_p95_s: Option<f64>,
+    pub latency_max_s: Option<f64>,
+    pub latency_total_s: f64,
+    pub tokens: u64,
+    pub tokens_per_call: Option<f64>,
+    pub calls_with_usage: u64,
+    pub cache_hits: u64,
+}
+
+/// Everything a report shows.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub summary: Summary,
+    pub methods: Vec<String>,
+    pub levels: Vec<i32>,
+    pub targets: Vec<String>,
+    /// The method the others are compared with (`full` when present).
+    pub baseline: Option<String>,
+    pub table1: Vec<CellRate>,
+    pub ablation: Vec<LevelRate>,
+    pub comparisons: Vec<MethodComparison>,
+    pub objects: Vec<ObjectRate>,
+    pub root_causes: Vec<RootCauseCount>,
+    pub step_errors: Vec<StepErrorRate>,
+    pub cumulative: Vec<CumulativeRate>,
+    pub cumulative_curve: Vec<CumulativeRate>,
+    pub recovery: Vec<RecoveryRate>,
+    pub costs: Vec<CostRow>,
+}
+
+/// Methods in the paper's order, then any others alphabetically.
+pub fn order_methods(set: impl IntoIterator<Item = String>) -> Vec<String> {
+    let known = ["full", "no-replan", "no-vlm"];
+    let mut v: Vec<String> = set.into_iter().collect::<BTreeSet<_>>().into_iter().collect();
+    v.sort_by_key(|m| (known.iter().position(|k| k == m).unwrap_or(known.len()), m.clone()));
+    v
+}
+
+/// Pairs two methods' episodes on scenes. Returns the pairs when the two
+/// sides hold exactly the same scenes (the k-th episode of a scene on one
+/// side with the k-th on the other, in run and episode order), else `None`.
+pub fn pair_on_scenes(a: &[&Outcome], b: &[&Outcome]) -> Option<Vec<(bool, bool)>> {
+    fn group<'a>(v: &[&'a Outcome]) -> BTreeMap<&'a str, Vec<bool>> {
+        let mut m: BTreeMap<&str, Vec<bool>> = BTreeMap::new();
+        for o in v {
+            m.entry(o.scene.as_str()).or_default().push(o.success);
+        }
+        m
+    }
+    let (ga, gb) = (group(a), group(b));
+    if ga.len() != gb.len() || ga.iter().any(|(s, v)| gb.get(s).map(Vec::len) != Some(v.len())) {
+        return None;
+    }
+    Some(ga.iter().flat_map(|(s, va)| va.iter().copied().zip(gb[s].iter().copied())).collect())
+}
+
+/// Compares `candidate` with `baseline` on the same scenes when possible
+/// (exact McNemar), else with Fisher's exact test.
+pub fn compare(baseline: &[&Outcome], candidate: &[&Outcome]) -> Comparison {
+    match pair_on_scenes(baseline, candidate) {
+        Some(pairs) if !pairs.is_empty() => Comparison::paired(&pairs),
+        _ => {
+            let rate = |v: &[&Outcome]| Rate::new(v.iter().filter(|o| o.success).count() as u64, v.len() as u64);
+            Comparison::unpaired(rate(baseline), rate(candidate))
+        }
+    }
+}
+
+impl Report {
+    /// Runs every query and test over the dataset.
+    pub fn build(ds: &Dataset) -> Result<Report> {
+        let m = &ds.manifest;
+        let summary = Summary {
+            runs: m.runs.iter().map(|r| r.name.clone()).collect(),
+            episodes: m.episodes(),
+            steps: m.steps(),
+            incomplete: m.runs.iter().map(|r| r.incomplete).sum(),
+            skipped: m.runs.iter().map(|r| r.skipped.len() as u64).sum(),
+        };
+        let cells = ds.success_cells()?;
+        let outcomes = ds.outcomes()?;
+        let methods = order_methods(cells.iter().map(|c| c.method.clone()));
+        let levels: Vec<i32> = cells.iter().map(|c| c.level).collect::<BTreeSet<_>>().into_iter().collect();
+        let targets: Vec<String> = cells.iter().map(|c| c.target.clone()).collect::<BTreeSet<_>>().into_iter().collect();
+        let baseline = methods.first().cloned();
+
+        let table1 = cells
+            .iter()
+            .map(|c| CellRate { target: c.target.clone(), level: c.level, method: c.method.clone(), rate: Rate::new(c.k, c.n) })
+            .collect();
+
+        let mut ablation = Vec::new();
+        let mut comparisons = Vec::new();
+        let select = |method: &str, level: Option<i32>| -> Vec<&Outcome> {
+            outcomes.iter().filter(|o| o.method == method && level.is_none_or(|l| o.level == l)).collect()
+        };
+        for level in levels.iter().copied().map(Some).chain([None]) {
+            for method in &methods {
+                let v = select(method, level);
+                let k = v.iter().filter(|o| o.success).count() as u64;
+                ablation.push(LevelRate { level, method: method.clone(), rate: Rate::new(k, v.len() as u64) });
+            }
+            if let Some(base) = &baseline {
+                let b = select(base, level);
+                for method in methods.iter().skip(1) {
+                    let c = select(method, level);
+                    if b.is_empty() || c.is_empty() {
+                        continue;
+                    }
+                    comparisons.push(MethodComparison {
+                        level,
+                        baseline: base.clone(),
+                        candidate: method.clone(),
+                        comparison: compare(&b, &c),
+                    });
+                }
+            }
+        }
+        adjust_family(&mut comparisons.iter_mut().map(|c| &mut c.comparison).collect::<Vec<_>>());
+
+        let grasps = ds.grasps()?;
+        let mut objects = Vec::new();
+        for target in &targets {
+            for method in &methods {
+                let eps: Vec<&Outcome> = outcomes.iter().filter(|o| &o.target == target && &o.method == method).collect();
+                if eps.is_empty() {
+                    continue;
+                }
+                let (n, k) = grasps.iter().find(|g| &g.0 == target && &g.1 == method).map_or((0, 0), |g| (g.2, g.3));
+                let ek = eps.iter().filter(|o| o.success).count() as u64;
+                objects.push(ObjectRate {
+                    target: target.clone(),
+                    method: method.clone(),
+                    grasps: Rate::new(k, n),
+                    episodes: Rate::new(ek, eps.len() as u64),
+                });
+            }
+        }
+
+        let mut root_causes = Vec::new();
+        let rc = ds.root_causes()?;
+        for method in &methods {
+            for &level in &levels {
+                let group: Vec<&(String, i32, String, u64)> = rc.iter().filter(|r| &r.0 == method && r.1 == level).collect();
+                let failures: u64 = group.iter().map(|r| r.3).sum();
+                let episodes = select(method, Some(level)).len() as u64;
+                let mut causes: Vec<&str> = ROOT_CAUSES.to_vec();
+                for r in &group {
+                    if !causes.contains(&r.2.as_str()) {
+                        causes.push(r.2.as_str());
+                    }
+                }
+                for cause in causes {
+                    let count = group.iter().find(|r| r.2 == cause).map_or(0, |r| r.3);
+                    if count > 0 {
+                        root_causes.push(RootCauseCount { method: method.clone(), level, root_cause: cause.to_string(), count, failures, episodes });
+                    }
+                }
+            }
+        }
+
+        let costs_raw: Vec<Costs> = ds.planner_costs()?;
+        let mut step_errors = Vec::new();
+        for (method, label, with_call, all) in ds.step_labels()? {
+            let c = costs_raw.iter().find(|c| c.method == method);
+            let (calls, steps) = c.map_or((0, 0), |c| (c.calls, c.steps));
+            step_errors.push(StepErrorRate {
+                per_call: Rate::new(with_call.min(calls), calls),
+                per_100_calls: (calls > 0).then(|| 100.0 * with_call as f64 / calls as f64),
+                per_step: Rate::new(all.min(steps), steps),
+                method,
+                label,
+            });
+        }
+        step_errors.sort_by(|a, b| {
+            let pos = |m: &str| methods.iter().position(|x| x == m);
+            (pos(&a.method), &a.label).cmp(&(pos(&b.method), &b.label))
+        });
+
+        let (by_step, totals) = ds.steps_to_success()?;
+        let mut cumulative = Vec::new();
+        let mut cumulative_curve = Vec::new();
+        for method in &methods {
+            let n = totals.get(method).copied().unwrap_or(0);
+            let hist = by_step.get(method).cloned().unwrap_or_default();
+            let max_step = hist.keys().copied().max().unwrap_or(1).max(1);
+            let within = |s: i32| hist.range(..=s).map(|(_, v)| *v).sum::<u64>();
+            for s in CUMULATIVE_STEPS {
+                cumulative.push(CumulativeRate { method: method.clone(), step: s, rate: Rate::new(within(s), n) });
+            }
+            for s in 1..=max_step {
+                cumulative_curve.push(CumulativeRate { method: method.clone(), step: s, rate: Rate::new(within(s), n) });
+            }
+        }
+
+        let rec = ds.recovery()?;
+        let mut recovery = Vec::new();
+        for method in &methods {
+            let mine: Vec<_> = rec.iter().filter(|r| &r.0 == method).collect();
+            for &level in &levels {
+                if let Some(r) = mine.iter().find(|r| r.1 == level) {
+                    recovery.push(RecoveryRate { level: Some(level), method: method.clone(), rate: Rate::new(r.3, r.2) });
+                }
+            }
+            let (n, k) = mine.iter().fold((0, 0), |(n, k), r| (n + r.2, k + r.3));
+            recovery.push(RecoveryRate { level: None, method: method.clone(), rate: Rate::new(k, n) });
+        }
+
+        let costs = methods
+            .iter()
+            .filter_map(|m| costs_raw.iter().find(|c| &c.method == m))
+            .map(|c| CostRow {
+                method: c.method.clone(),
+                steps: c.steps,
+                vlm_calls: c.calls,
+                latency_median_s: c.latency_median_s,
+                latency_p95_s: c.latency_p95_s,
+                latency_max_s: c.latency_max_s,
+                latency_total_s: c.latency_total_s,
+                tokens: c.tokens,
+                tokens_per_call: (c.calls_with_usage > 0).then(|| c.tokens as f64 / c.calls_with_usage as f64),
+                calls_with_usage: c.calls_with_usage,
+                cache_hits: c.cache_hits,
+            })
+            .collect();
+
+        Ok(Report {
+            summary,
+            methods,
+            levels,
+            targets,
+            baseline,
+            table1,
+            ablation,
+            comparisons,
+            objects,
+            root_causes,
+            step_errors,
+            cumulative,
+            cumulative_curve,
+            recovery,
+            costs,
+        })
+    }
+
+    /// The rate of one Table I cell.
+    pub fn cell(&self, target: &str, level: i32, method: &str) -> Option<&Rate> {
+        self.table1.iter().find(|c| c.target == target && c.level == level && c.method == method).map(|c| &c.rate)
+    }
+
+    /// The success rate of a method at a level (`None`: all levels).
+    pub fn level_rate(&self, level: Option<i32>, method: &str) -> Option<&Rate> {
+        self.ablation.iter().find(|r| r.level == level && r.method == method).map(|r| &r.rate)
+    }
+}

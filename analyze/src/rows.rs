@@ -1,0 +1,299 @@
+//! One recorded episode becomes one `episodes` row and one `steps` row per
+//! planning step. Everything here is derived from logged fields; the column
+//! meanings are documented in `docs/DATASET.md`.
+
+use cleartrace_record::Episode;
+use cleartrace_schemas::{Action, ActionKind, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord};
+use serde::Serialize;
+
+use crate::taxonomy::{root_cause, step_labels, TaxonomyConfig};
+
+/// One row of the `episodes` table. The `run` column is the hive partition.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeRow {
+    pub episode_id: String,
+    /// File name relative to the run directory.
+    pub file: String,
+    pub method: String,
+    pub planner: String,
+    pub model: Option<String>,
+    pub target: String,
+    pub level: i32,
+    pub scene: String,
+    pub source: String,
+    /// `mode:source_episode_id` and the changes, for replays and what-ifs.
+    pub lineage: Option<String>,
+    /// The file holds an outcome and no damage.
+    pub complete: bool,
+    pub success: bool,
+    pub termination: Option<String>,
+    pub root_cause: Option<String>,
+    pub root_cause_detail: Option<String>,
+    pub steps: i32,
+    pub replans: i32,
+    pub clearing_actions: i32,
+    pub grasp_attempts: i32,
+    pub invalid_replies: i32,
+    /// First step whose feedback reported a failure.
+    pub first_failure_step: Option<i32>,
+    pub max_lift_m: f64,
+    pub hold_time_s: f64,
+    pub episode_time_s: f64,
+    pub vlm_calls: i32,
+    pub vlm_latency_total_s: f64,
+    pub vlm_latency_median_s: Option<f64>,
+    pub vlm_latency_max_s: Option<f64>,
+    pub prompt_tokens: i64,
+    pub completion_tokens: i64,
+    pub total_tokens: i64,
+    pub cache_hits: i32,
+    pub wall_time_s: f64,
+}
+
+/// One row of the `steps` table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StepRow {
+    pub episode_id: String,
+    pub method: String,
+    pub target: String,
+    pub level: i32,
+    pub scene: String,
+    pub step: i32,
+    /// Action name, absent when the reply was rejected.
+    pub action: Option<String>,
+    /// The action's arguments as compact JSON.
+    pub args: Option<String>,
+    pub valid: bool,
+    /// Why the reply was rejected (a parse or transport code).
+    pub error_code: Option<String>,
+    /// The skill's error code in the feedback.
+    pub feedback_code: Option<String>,
+    pub success: bool,
+    /// Step-error labels (taxonomy).
+    pub labels: Vec<String>,
+    /// Distance the target moved during the step.
+    pub target_displacement_m: Option<f64>,
+    /// Largest displacement of any obstacle during the step.
+    pub obstacle_displacement_m: Option<f64>,
+    /// Largest rise of any obstacle during the step.
+    pub obstacle_rise_m: Option<f64>,
+    /// Smallest planar gap between the target and an obstacle, before and after.
+    pub clearance_before_m: Option<f64>,
+    pub clearance_after_m: Option<f64>,
+    pub target_lift_m: f64,
+    /// Most finger links in contact with the target at any tick.
+    pub finger_contacts_max: i32,
+    pub knocked_out: Vec<String>,
+    pub vlm_called: bool,
+    pub latency_s: f64,
+    pub prompt_tokens: Option<i64>,
+    pub completion_tokens: Option<i64>,
+    pub total_tokens: Option<i64>,
+    pub cache: String,
+    pub response_source: String,
+    pub duration_s: f64,
+}
+
+impl StepRow {
+    pub fn is_clearing(&self) -> bool {
+        matches!(self.action.as_deref(), Some("push" | "pull"))
+    }
+    pub fn is_grasp(&self) -> bool {
+        self.action.as_deref() == Some("grasp")
+    }
+    /// Actions meant to move the target: the grasp, and raising, lowering or
+    /// homing the arm (which carries a held target).
+    pub fn moves_target_by_design(&self) -> bool {
+        matches!(self.action.as_deref(), Some("grasp" | "lift" | "lower" | "initarm" | "inithand"))
+    }
+}
+
+/// Serialises a unit-like enum to its serde name (`step_budget`, `no-vlm`).
+pub fn serde_name<T: Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        Ok(other) => other.to_string(),
+        Err(_) => String::new(),
+    }
+}
+
+fn kind_name(k: ActionKind) -> String {
+    k.as_str().to_string()
+}
+
+fn args_json(a: &Action) -> Option<String> {
+    let v = serde_json::to_value(a).ok()?;
+    let args = v.get("args").cloned().unwrap_or(serde_json::Value::Object(Default::default()));
+    Some(args.to_string())
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Footprint radius: half the larger horizontal extent, 0 when unknown.
+fn radius(o: &DetectedObject) -> f64 {
+    o.size_m.map_or(0.0, |s| s[0].max(s[1]) / 2.0)
+}
+
+/// Smallest planar gap between the target and any obstacle (negative when
+/// footprints overlap). `None` without a target or obstacles.
+fn clearance(objects: &[DetectedObject]) -> Option<f64> {
+    let t = objects.iter().find(|o| o.role == ObjectRole::Target)?;
+    let tp = t.world_from_object.translation_m;
+    objects
+        .iter()
+        .filter(|o| o.role == ObjectRole::Obstacle)
+        .map(|o| {
+            let p = o.world_from_object.translation_m;
+            ((p[0] - tp[0]).powi(2) + (p[1] - tp[1]).powi(2)).sqrt() - radius(t) - radius(o)
+        })
+        .reduce(f64::min)
+}
+
+fn median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 { v[m] } else { (v[m - 1] + v[m]) / 2.0 })
+}
+
+/// Builds the rows of one episode, labels and root cause included.
+pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeRow, Vec<StepRow>) {
+    let h = &ep.header;
+    let method = h.method.as_str().to_string();
+    let target = h.scene.target.name.clone();
+    let level = i32::from(h.scene.level);
+    let scene = h.scene.scene_id.clone();
+
+    let mut steps: Vec<StepRow> = Vec::with_capacity(ep.steps.len());
+    for (i, s) in ep.steps.iter().enumerate() {
+        let next = ep.steps.get(i + 1);
+        let mut row = step_row(s, next, &ep.header.episode_id, &method, &target, level, &scene);
+        row.labels = step_labels(&row, steps.last(), cfg);
+        steps.push(row);
+    }
+
+    let outcome = ep.outcome.as_ref();
+    let vlm: Vec<&StepRow> = steps.iter().filter(|s| s.vlm_called).collect();
+    let mut latencies: Vec<f64> = vlm.iter().map(|s| s.latency_s).collect();
+    let sum_tokens = |f: fn(&StepRow) -> Option<i64>| steps.iter().filter_map(f).sum::<i64>();
+    let lineage = h.lineage.as_ref().map(|l| {
+        let mut s = format!("{}:{}", l.mode, l.source_episode_id);
+        if !l.changes.is_empty() {
+            s.push_str(&format!(" [{}]", l.changes.join(", ")));
+        }
+        s
+    });
+    let max_lift_traj = steps.iter().map(|s| s.target_lift_m).fold(0.0f64, f64::max);
+    let mut row = EpisodeRow {
+        episode_id: h.episode_id.clone(),
+        file: file.to_string(),
+        method,
+        planner: serde_name(&h.planner.kind),
+        model: h.planner.request.model.clone(),
+        target,
+        level,
+        scene,
+        source: serde_name(&h.source),
+        lineage,
+        complete: outcome.is_some() && !ep.is_damaged(),
+        success: outcome.is_some_and(|o| o.success),
+        termination: outcome.map(|o| serde_name(&o.termination)),
+        root_cause: None,
+        root_cause_detail: None,
+        steps: steps.len() as i32,
+        replans: outcome.map_or(0, |o| o.replans as i32),
+        clearing_actions: steps.iter().filter(|s| s.valid && s.is_clearing()).count() as i32,
+        grasp_attempts: steps.iter().filter(|s| s.valid && s.is_grasp()).count() as i32,
+        invalid_replies: steps.iter().filter(|s| s.error_code.is_some()).count() as i32,
+        first_failure_step: steps.iter().find(|s| !s.success).map(|s| s.step),
+        max_lift_m: outcome.map_or(max_lift_traj, |o| o.max_target_lift_m),
+        hold_time_s: outcome.map_or(0.0, |o| o.hold_time_s),
+        episode_time_s: outcome.map_or(0.0, |o| o.episode_time_s),
+        vlm_calls: vlm.len() as i32,
+        vlm_latency_total_s: latencies.iter().sum(),
+        vlm_latency_median_s: median(&mut latencies),
+        vlm_latency_max_s: latencies.iter().copied().reduce(f64::max),
+        prompt_tokens: sum_tokens(|s| s.prompt_tokens),
+        completion_tokens: sum_tokens(|s| s.completion_tokens),
+        total_tokens: sum_tokens(|s| s.total_tokens),
+        cache_hits: steps.iter().filter(|s| s.cache == "hit").count() as i32,
+        wall_time_s: outcome.map_or(0.0, |o| o.wall_time_s),
+    };
+    if let Some(d) = root_cause(&row, &steps, cfg) {
+        row.root_cause = Some(d.root_cause.to_string());
+        row.root_cause_detail = d.detail.map(str::to_string);
+    }
+    (row, steps)
+}
+
+fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, target: &str, level: i32, scene: &str) -> StepRow {
+    let before = &s.observation.objects;
+    let after = next.map(|n| &n.observation.objects);
+    let target_before = before.iter().find(|o| o.role == ObjectRole::Target).map(|o| o.world_from_object.translation_m);
+    // The target's pose after the step: the next observation, else the last
+    // trajectory sample, else (nothing ran) where it was.
+    let target_after = after
+        .and_then(|objs| objs.iter().find(|o| o.role == ObjectRole::Target).map(|o| o.world_from_object.translation_m))
+        .or_else(|| s.trajectory.samples.last().map(|t| t.world_from_target.translation_m))
+        .or(target_before);
+    let target_displacement_m = match (target_before, target_after) {
+        (Some(b), Some(a)) => Some(dist(a, b)),
+        _ => None,
+    };
+    // Obstacles are only observed at step starts: the last step has no "after".
+    let (mut obstacle_displacement_m, mut obstacle_rise_m) = (None, None);
+    if let Some(after) = after {
+        for o in before.iter().filter(|o| o.role == ObjectRole::Obstacle) {
+            if let Some(a) = after.iter().find(|a| a.name == o.name) {
+                let (p, q) = (o.world_from_object.translation_m, a.world_from_object.translation_m);
+                let d = dist(p, q);
+                obstacle_displacement_m = Some(obstacle_displacement_m.map_or(d, |m: f64| m.max(d)));
+                let r = q[2] - p[2];
+                obstacle_rise_m = Some(obstacle_rise_m.map_or(r, |m: f64| m.max(r)));
+            }
+        }
+    }
+    let fb = &s.outcome.feedback;
+    let usage = s.vlm.usage;
+    let t0 = s.observation.t_ns;
+    StepRow {
+        episode_id: id.to_string(),
+        method: method.to_string(),
+        target: target.to_string(),
+        level,
+        scene: scene.to_string(),
+        step: s.step() as i32,
+        action: s.action.kind().map(kind_name),
+        args: s.action.action.as_ref().and_then(args_json),
+        valid: s.action.action.is_some(),
+        error_code: s.action.error.as_ref().map(|e| e.code.as_str().to_string()),
+        feedback_code: if s.action.action.is_some() { fb.error.map(|c| c.as_str().to_string()) } else { None },
+        success: fb.success,
+        labels: Vec::new(),
+        target_displacement_m,
+        obstacle_displacement_m,
+        obstacle_rise_m,
+        clearance_before_m: clearance(before),
+        clearance_after_m: after.and_then(|a| clearance(a)),
+        target_lift_m: s.outcome.target_lift_m,
+        finger_contacts_max: s.trajectory.samples.iter().map(|t| t.finger_contacts).max().unwrap_or(0) as i32,
+        knocked_out: s.outcome.knocked_out.clone(),
+        vlm_called: s.vlm.source != ResponseSource::None,
+        latency_s: s.vlm.latency_s,
+        prompt_tokens: usage.map(|u| i64::from(u.prompt_tokens)),
+        completion_tokens: usage.map(|u| i64::from(u.completion_tokens)),
+        total_tokens: usage.map(|u| i64::from(u.total_tokens)),
+        cache: match s.vlm.cache {
+            CacheStatus::Hit => "hit",
+            CacheStatus::Miss => "miss",
+            CacheStatus::Bypass => "bypass",
+        }
+        .to_string(),
+        response_source: serde_name(&s.vlm.source),
+        duration_s: s.outcome.t_end_ns.saturating_sub(t0) as f64 * 1e-9,
+    }
+}

@@ -1,0 +1,571 @@
+//! The failure taxonomy: one root cause per failed episode from ordered rules
+//! (first match wins), and multi-label step errors. Every rule reads fields of
+//! the exported rows only, so the same definitions hold for simulated, real
+//! and ingested episodes. `docs/TAXONOMY.md` states each rule in words; the
+//! thresholds are in [`TaxonomyConfig`].
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{AnalyzeError, Result};
+use crate::rows::{EpisodeRow, StepRow};
+
+/// Thresholds of the taxonomy. Every field has a documented default; a
+/// config file (`--taxonomy-config FILE.json`) may set any subset of them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TaxonomyConfig {
+    /// Lift height of a successful grasp (the paper: 15 cm).
+    pub success_height_m: f64,
+    /// Hold time of a successful grasp (the paper: 2 s).
+    pub hold_s: f64,
+    /// Consecutive rejected replies that make a planner format failure.
+    pub format_failure_run: u32,
+    /// Identical consecutive actions that make an oscillation.
+    pub oscillation_repeats: u32,
+    /// Clearing actions that moved nothing, within one episode, that make an oscillation.
+    pub oscillation_ineffective_clearing: u32,
+    /// A clearing action is ineffective when the obstacle it moved most moved less than this.
+    pub clearing_min_move_m: f64,
+    /// A non-grasp action that moves the target more than this is a collateral disturbance.
+    pub collateral_target_move_m: f64,
+    /// The target counts as lifted above this height.
+    pub lift_min_m: f64,
+    /// During a grasp, an obstacle displaced more than this was touched by the hand.
+    pub obstacle_touch_move_m: f64,
+    /// An obstacle raised more than this during a grasp was lifted instead of the target.
+    pub wrong_object_lift_m: f64,
+}
+
+impl Default for TaxonomyConfig {
+    fn default() -> Self {
+        TaxonomyConfig {
+            success_height_m: 0.15,
+            hold_s: 2.0,
+            format_failure_run: 3,
+            oscillation_repeats: 3,
+            oscillation_ineffective_clearing: 3,
+            clearing_min_move_m: 0.02,
+            collateral_target_move_m: 0.03,
+            lift_min_m: 0.02,
+            obstacle_touch_move_m: 0.01,
+            wrong_object_lift_m: 0.05,
+        }
+    }
+}
+
+impl TaxonomyConfig {
+    /// Reads a JSON config; unknown keys are refused so a typo cannot
+    /// silently fall back to a default.
+    pub fn load(path: &Path) -> Result<TaxonomyConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| AnalyzeError::io(path, e))?;
+        let cfg: TaxonomyConfig = serde_json::from_str(&text)
+            .map_err(|e| AnalyzeError::Input { path: path.to_path_buf(), message: format!("taxonomy config: {e}") })?;
+        cfg.check().map_err(|message| AnalyzeError::Input { path: path.to_path_buf(), message })?;
+        Ok(cfg)
+    }
+
+    fn check(&self) -> std::result::Result<(), String> {
+        let metres = [
+            ("success_height_m", self.success_height_m),
+            ("hold_s", self.hold_s),
+            ("clearing_min_move_m", self.clearing_min_move_m),
+            ("collateral_target_move_m", self.collateral_target_move_m),
+            ("lift_min_m", self.lift_min_m),
+            ("obstacle_touch_move_m", self.obstacle_touch_move_m),
+            ("wrong_object_lift_m", self.wrong_object_lift_m),
+        ];
+        for (name, v) in metres {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("taxonomy config: {name} must be a finite number >= 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("format_failure_run", self.format_failure_run),
+            ("oscillation_repeats", self.oscillation_repeats),
+            ("oscillation_ineffective_clearing", self.oscillation_ineffective_clearing),
+        ] {
+            if v == 0 {
+                return Err(format!("taxonomy config: {name} must be at least 1"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Root causes in rule order.
+pub const ROOT_CAUSES: [&str; 11] = [
+    "infrastructure_error",
+    "target_knocked_out",
+    "obstacle_knocked_out",
+    "planner_format_failure",
+    "no_grasp_attempt",
+    "grasp_miss",
+    "lift_failure",
+    "slip_or_drop",
+    "hold_failure",
+    "wrong_object",
+    "budget_exhausted",
+];
+
+/// Step-error labels that are categories (the feedback codes are labels too).
+pub const STEP_LABELS: [&str; 8] = [
+    "invalid_json",
+    "invalid_schema",
+    "unknown_object",
+    "precondition_violation",
+    "transport_error",
+    "ineffective_clearing",
+    "collateral_disturbance",
+    "repeat_after_failure",
+];
+
+const JSON_CODES: [&str; 5] = ["empty_reply", "invalid_json", "not_an_object", "multiple_objects", "too_large"];
+const SCHEMA_CODES: [&str; 5] = ["unknown_action", "missing_argument", "wrong_type", "out_of_range", "unexpected_argument"];
+
+/// The labels of one step. `prev` is the step before it in the same episode.
+pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let mut add = |s: &str| {
+        if !out.iter().any(|l| l == s) {
+            out.push(s.to_string());
+        }
+    };
+    if let Some(code) = step.error_code.as_deref() {
+        if JSON_CODES.contains(&code) {
+            add("invalid_json");
+        } else if SCHEMA_CODES.contains(&code) {
+            add("invalid_schema");
+        } else if code == "unknown_object" {
+            add("unknown_object");
+        } else if code == "transport_error" {
+            add("transport_error");
+        }
+    }
+    if let Some(code) = step.feedback_code.as_deref() {
+        match code {
+            "no_such_object" => add("unknown_object"),
+            "precondition_failed" | "invalid_args" => add("precondition_violation"),
+            _ => {}
+        }
+        // Every feedback error code is a label of its own as well.
+        add(code);
+    }
+    if step.is_clearing() && step.valid {
+        let moved_little = step.obstacle_displacement_m.is_some_and(|d| d < cfg.clearing_min_move_m);
+        let no_room = match (step.clearance_before_m, step.clearance_after_m) {
+            (Some(b), Some(a)) => a <= b,
+            _ => false,
+        };
+        if moved_little || no_room {
+            add("ineffective_clearing");
+        }
+    }
+    let collateral = step.target_displacement_m.is_some_and(|d| d > cfg.collateral_target_move_m);
+    if step.valid && !step.moves_target_by_design() && collateral {
+        add("collateral_disturbance");
+    }
+    if let Some(p) = prev {
+        if !p.success && step.valid && p.valid && p.action == step.action && p.args == step.args {
+            add("repeat_after_failure");
+        }
+    }
+    out
+}
+
+/// The root cause of an episode and an optional subtype or tag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Diagnosis {
+    pub root_cause: &'static str,
+    /// `oscillation` for `no_grasp_attempt`, `hand_touched_obstacle` for `grasp_miss`.
+    pub detail: Option<&'static str>,
+}
+
+/// Classifies a failed episode: the first rule that matches wins. Successful
+/// episodes have no root cause. `steps` must be the episode's steps in order
+/// with their labels filled in.
+pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> Option<Diagnosis> {
+    if ep.success {
+        return None;
+    }
+    let d = |root_cause, detail| Some(Diagnosis { root_cause, detail });
+    let termination = ep.termination.as_deref();
+
+    // 1. Infrastructure: the episode did not run to a verdict.
+    if !ep.complete || matches!(termination, Some("infrastructure_error" | "interrupted")) {
+        return d("infrastructure_error", None);
+    }
+    // 2-3. Knock-outs, the target first.
+    let knocked = |target: bool| steps.iter().any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target));
+    if knocked(true) || termination == Some("target_knocked_out") {
+        return d("target_knocked_out", None);
+    }
+    if knocked(false) || termination == Some("obstacle_knocked_out") {
+        return d("obstacle_knocked_out", None);
+    }
+    // 4. Planner format failure.
+    let mut run = 0u32;
+    let mut longest = 0u32;
+    for s in steps {
+        run = if s.error_code.is_some() { run + 1 } else { 0 };
+        longest = longest.max(run);
+    }
+    if termination == Some("planner_failure") || longest >= cfg.format_failure_run {
+        return d("planner_format_failure", None);
+    }
+    // 5. No grasp attempted.
+    let grasps: Vec<&StepRow> = steps.iter().filter(|s| s.valid && s.is_grasp()).collect();
+    if grasps.is_empty() {
+        return d("no_grasp_attempt", oscillating(steps, cfg).then_some("oscillation"));
+    }
+    // 6. Grasp miss: no grasp touched the target and nothing else was lifted.
+    let contact = grasps.iter().any(|s| s.finger_contacts_max > 0);
+    let lifted_other = grasps.iter().any(|s| s.obstacle_rise_m.is_some_and(|r| r > cfg.wrong_object_lift_m));
+    if !contact && !lifted_other {
+        let touched = grasps.iter().any(|s| {
+            s.feedback_code.as_deref() == Some("collision_detected")
+                || s.obstacle_displacement_m.is_some_and(|m| m > cfg.obstacle_touch_move_m)
+        });
+        return d("grasp_miss", touched.then_some("hand_touched_obstacle"));
+    }
+    // 7-9. The target was touched: how far did it get?
+    if contact {
+        if ep.max_lift_m < cfg.lift_min_m {
+            return d("lift_failure", None);
+        }
+        if ep.max_lift_m < cfg.success_height_m {
+            return d("slip_or_drop", None);
+        }
+        if ep.hold_time_s < cfg.hold_s {
+            return d("hold_failure", None);
+        }
+    }
+    // 10. Something other than the target went up.
+    if lifted_other {
+        return d("wrong_object", None);
+    }
+    // 11. Everything else: the budget ran out.
+    d("budget_exhausted", None)
+}
+
+/// Repeated identical actions, or clearing that keeps moving nothing.
+fn oscillating(steps: &[StepRow], cfg: &TaxonomyConfig) -> bool {
+    let mut run = 1u32;
+    for w in steps.windows(2) {
+        let same = w[0].valid && w[1].valid && w[0].action == w[1].action && w[0].args == w[1].args;
+        run = if same { run + 1 } else { 1 };
+        if run >= cfg.oscillation_repeats {
+            return true;
+        }
+    }
+    let ineffective = steps.iter().filter(|s| s.labels.iter().any(|l| l == "ineffective_clearing")).count() as u32;
+    ineffective >= cfg.oscillation_ineffective_clearing
+}
+
+#[cfg(test)]
+mod tests {
+    //! One test per rule and per label, on hand-built episodes.
+    use super::*;
+
+    fn step(i: i32, action: Option<&str>) -> StepRow {
+        StepRow {
+            episode_id: "e".into(),
+            method: "full".into(),
+            target: "mug".into(),
+            level: 2,
+            scene: "mug-l2-00".into(),
+            step: i,
+            action: action.map(str::to_string),
+            args: action.map(|_| "{}".to_string()),
+            valid: action.is_some(),
+            error_code: if action.is_none() { Some("invalid_json".into()) } else { None },
+            feedback_code: None,
+            success: action.is_some(),
+            labels: Vec::new(),
+            target_displacement_m: Some(0.0),
+            obstacle_displacement_m: Some(0.05),
+            obstacle_rise_m: Some(0.0),
+            clearance_before_m: Some(0.01),
+            clearance_after_m: Some(0.04),
+            target_lift_m: 0.0,
+            finger_contacts_max: 0,
+            knocked_out: Vec::new(),
+            vlm_called: true,
+            latency_s: 0.1,
+            prompt_tokens: None,
+            completion_tokens: None,
+            total_tokens: None,
+            cache: "bypass".into(),
+            response_source: "heuristic".into(),
+            duration_s: 1.0,
+        }
+    }
+
+    fn failed_episode() -> EpisodeRow {
+        EpisodeRow {
+            episode_id: "e".into(),
+            file: "e.mcap".into(),
+            method: "full".into(),
+            planner: "heuristic".into(),
+            model: None,
+            target: "mug".into(),
+            level: 2,
+            scene: "mug-l2-00".into(),
+            source: "sim".into(),
+            lineage: None,
+            complete: true,
+            success: false,
+            termination: Some("step_budget".into()),
+            root_cause: None,
+            root_cause_detail: None,
+            steps: 0,
+            replans: 0,
+            clearing_actions: 0,
+            grasp_attempts: 0,
+            invalid_replies: 0,
+            first_failure_step: None,
+            max_lift_m: 0.0,
+            hold_time_s: 0.0,
+            episode_time_s: 10.0,
+            vlm_calls: 0,
+            vlm_latency_total_s: 0.0,
+            vlm_latency_median_s: None,
+            vlm_latency_max_s: None,
+            prompt_tokens: 0,
+            completion_tokens: 0,
+            total_tokens: 0,
+            cache_hits: 0,
+            wall_time_s: 1.0,
+        }
+    }
+
+    /// A grasp that touched the target.
+    fn grasp(i: i32, contacts: i32) -> StepRow {
+        let mut s = step(i, Some("grasp"));
+        s.finger_contacts_max = contacts;
+        s.obstacle_displacement_m = Some(0.0);
+        s
+    }
+
+    fn labelled(mut steps: Vec<StepRow>) -> Vec<StepRow> {
+        let cfg = TaxonomyConfig::default();
+        for i in 0..steps.len() {
+            let prev = if i > 0 { Some(steps[i - 1].clone()) } else { None };
+            steps[i].labels = step_labels(&steps[i], prev.as_ref(), &cfg);
+        }
+        steps
+    }
+
+    fn cause(ep: &EpisodeRow, steps: Vec<StepRow>) -> Option<(&'static str, Option<&'static str>)> {
+        let steps = labelled(steps);
+        root_cause(ep, &steps, &TaxonomyConfig::default()).map(|d| (d.root_cause, d.detail))
+    }
+
+    #[test]
+    fn success_has_no_root_cause() {
+        let mut ep = failed_episode();
+        ep.success = true;
+        assert_eq!(cause(&ep, vec![grasp(0, 3)]), None);
+    }
+
+    #[test]
+    fn rule_infrastructure_error() {
+        let mut ep = failed_episode();
+        ep.termination = Some("infrastructure_error".into());
+        assert_eq!(cause(&ep, vec![grasp(0, 3)]), Some(("infrastructure_error", None)));
+        let mut cut = failed_episode();
+        cut.complete = false;
+        cut.termination = None;
+        assert_eq!(cause(&cut, vec![]), Some(("infrastructure_error", None)));
+    }
+
+    #[test]
+    fn rule_target_knocked_out_comes_before_obstacles() {
+        let ep = failed_episode();
+        let mut s = step(0, Some("push"));
+        s.knocked_out = vec!["apple".into(), "mug".into()];
+        assert_eq!(cause(&ep, vec![s]), Some(("target_knocked_out", None)));
+    }
+
+    #[test]
+    fn rule_obstacle_knocked_out() {
+        let ep = failed_episode();
+        let mut s = step(0, Some("push"));
+        s.knocked_out = vec!["apple".into()];
+        assert_eq!(cause(&ep, vec![s, grasp(1, 3)]), Some(("obstacle_knocked_out", None)));
+    }
+
+    #[test]
+    fn rule_planner_format_failure_needs_a_run_of_rejections() {
+        let ep = failed_episode();
+        let three = vec![step(0, None), step(1, None), step(2, None), grasp(3, 0)];
+        assert_eq!(cause(&ep, three), Some(("planner_format_failure", None)));
+        // Two rejections, then a grasp miss: not a format failure.
+        let two = vec![step(0, None), step(1, None), grasp(2, 0)];
+        assert_eq!(cause(&ep, two).map(|c| c.0), Some("grasp_miss"));
+        let mut term = failed_episode();
+        term.termination = Some("planner_failure".into());
+        assert_eq!(cause(&term, vec![step(0, None)]), Some(("planner_format_failure", None)));
+    }
+
+    #[test]
+    fn rule_no_grasp_attempt() {
+        let ep = failed_episode();
+        assert_eq!(cause(&ep, vec![step(0, Some("push")), step(1, Some("pull"))]), Some(("no_grasp_attempt", None)));
+    }
+
+    #[test]
+    fn rule_no_grasp_attempt_oscillation_by_repeats() {
+        let ep = failed_episode();
+        let steps = (0..3).map(|i| step(i, Some("push"))).collect();
+        assert_eq!(cause(&ep, steps), Some(("no_grasp_attempt", Some("oscillation"))));
+    }
+
+    #[test]
+    fn rule_no_grasp_attempt_oscillation_by_ineffective_clearing() {
+        let ep = failed_episode();
+        let steps = (0..3)
+            .map(|i| {
+                let mut s = step(i, Some(if i % 2 == 0 { "push" } else { "pull" }));
+                s.obstacle_displacement_m = Some(0.005);
+                s
+            })
+            .collect();
+        assert_eq!(cause(&ep, steps), Some(("no_grasp_attempt", Some("oscillation"))));
+    }
+
+    #[test]
+    fn rule_grasp_miss_and_its_obstacle_tag() {
+        let ep = failed_episode();
+        assert_eq!(cause(&ep, vec![grasp(0, 0)]), Some(("grasp_miss", None)));
+        let mut g = grasp(0, 0);
+        g.obstacle_displacement_m = Some(0.03);
+        assert_eq!(cause(&ep, vec![g]), Some(("grasp_miss", Some("hand_touched_obstacle"))));
+        let mut g = grasp(0, 0);
+        g.feedback_code = Some("collision_detected".into());
+        assert_eq!(cause(&ep, vec![g]), Some(("grasp_miss", Some("hand_touched_obstacle"))));
+    }
+
+    #[test]
+    fn rule_lift_failure() {
+        let mut ep = failed_episode();
+        ep.max_lift_m = 0.01;
+        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("lift_failure", None)));
+    }
+
+    #[test]
+    fn rule_slip_or_drop() {
+        let mut ep = failed_episode();
+        ep.max_lift_m = 0.08;
+        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("slip_or_drop", None)));
+    }
+
+    #[test]
+    fn rule_hold_failure() {
+        let mut ep = failed_episode();
+        ep.max_lift_m = 0.16;
+        ep.hold_time_s = 1.2;
+        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("hold_failure", None)));
+    }
+
+    #[test]
+    fn rule_wrong_object() {
+        let ep = failed_episode();
+        let mut g = grasp(0, 0);
+        g.obstacle_rise_m = Some(0.12);
+        assert_eq!(cause(&ep, vec![g]), Some(("wrong_object", None)));
+    }
+
+    #[test]
+    fn rule_budget_exhausted() {
+        // Lifted and held long enough, yet not a success (for example a
+        // budget that ran out during the hold): nothing else explains it.
+        let mut ep = failed_episode();
+        ep.max_lift_m = 0.2;
+        ep.hold_time_s = 2.5;
+        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("budget_exhausted", None)));
+    }
+
+    fn labels_of(s: StepRow, prev: Option<StepRow>) -> Vec<String> {
+        step_labels(&s, prev.as_ref(), &TaxonomyConfig::default())
+    }
+
+    #[test]
+    fn label_invalid_json_and_schema_and_unknown_object() {
+        let s = step(0, None);
+        assert_eq!(labels_of(s, None), ["invalid_json"]);
+        let mut s = step(0, None);
+        s.error_code = Some("out_of_range".into());
+        assert_eq!(labels_of(s, None), ["invalid_schema"]);
+        let mut s = step(0, None);
+        s.error_code = Some("unknown_object".into());
+        assert_eq!(labels_of(s, None), ["unknown_object"]);
+        let mut s = step(0, None);
+        s.error_code = Some("transport_error".into());
+        assert_eq!(labels_of(s, None), ["transport_error"]);
+    }
+
+    #[test]
+    fn label_precondition_and_feedback_codes() {
+        let mut s = step(0, Some("lift"));
+        s.success = false;
+        s.feedback_code = Some("precondition_failed".into());
+        assert_eq!(labels_of(s, None), ["precondition_violation", "precondition_failed"]);
+        let mut s = step(0, Some("push"));
+        s.success = false;
+        s.feedback_code = Some("stuck_detected".into());
+        assert_eq!(labels_of(s, None), ["stuck_detected"]);
+    }
+
+    #[test]
+    fn label_ineffective_clearing() {
+        let mut s = step(0, Some("push"));
+        s.obstacle_displacement_m = Some(0.01);
+        assert_eq!(labels_of(s, None), ["ineffective_clearing"]);
+        // Moved enough, but the gap to the target did not grow.
+        let mut s = step(0, Some("pull"));
+        s.clearance_after_m = Some(0.005);
+        assert_eq!(labels_of(s, None), ["ineffective_clearing"]);
+        // Moved and made room: fine.
+        assert!(labels_of(step(0, Some("push")), None).is_empty());
+    }
+
+    #[test]
+    fn label_collateral_disturbance() {
+        let mut s = step(0, Some("push"));
+        s.target_displacement_m = Some(0.05);
+        assert_eq!(labels_of(s, None), ["collateral_disturbance"]);
+        // A grasp is meant to move the target.
+        let mut g = grasp(0, 3);
+        g.target_displacement_m = Some(0.15);
+        assert!(labels_of(g, None).is_empty());
+    }
+
+    #[test]
+    fn label_repeat_after_failure() {
+        let mut prev = step(0, Some("push"));
+        prev.success = false;
+        prev.feedback_code = Some("stuck_detected".into());
+        assert!(labels_of(step(1, Some("push")), Some(prev.clone())).contains(&"repeat_after_failure".to_string()));
+        // Repeating a success is not a repeat after failure.
+        assert!(!labels_of(step(1, Some("push")), Some(step(0, Some("push")))).contains(&"repeat_after_failure".to_string()));
+        // A different action after the failure is not either.
+        assert!(!labels_of(step(1, Some("pull")), Some(prev)).contains(&"repeat_after_failure".to_string()));
+    }
+
+    #[test]
+    fn config_files_are_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.json");
+        std::fs::write(&p, r#"{"lift_min_m": 0.03}"#).unwrap();
+        let c = TaxonomyConfig::load(&p).unwrap();
+        assert_eq!(c.lift_min_m, 0.03);
+        assert_eq!(c.hold_s, 2.0);
+        std::fs::write(&p, r#"{"lift_mni_m": 0.03}"#).unwrap();
+        let e = TaxonomyConfig::load(&p).unwrap_err().to_string();
+        assert!(e.contains("t.json") && e.contains("lift_mni_m"), "{e}");
+        std::fs::write(&p, r#"{"format_failure_run": 0}"#).unwrap();
+        assert!(TaxonomyConfig::load(&p).unwrap_err().to_string().contains("at least 1"));
+    }
+}

@@ -1,0 +1,63 @@
+"""The peer of `cleartrace perf analyze`: the aggregations of a report, run
+by DuckDB over the same Parquet dataset. Prints one JSON line with the wall
+time of the queries, the process's peak memory and the row counts it saw.
+
+Usage: python analyze_duckdb.py DATASET [REPEAT]
+"""
+
+import json
+import resource
+import sys
+import time
+
+import duckdb
+
+
+def queries(root: str) -> list[str]:
+    ep = f"read_parquet('{root}/episodes/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
+    st = f"read_parquet('{root}/steps/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
+    return [
+        # Table I cells.
+        f"SELECT target, level, method, count(*) AS n, sum(success::BIGINT) AS k FROM {ep} GROUP BY ALL",
+        # Outcomes for pairing, sorted.
+        f"SELECT method, level, target, scene, run, episode_id, success FROM {ep} ORDER BY method, scene, run, episode_id",
+        # Root causes.
+        f"SELECT method, level, coalesce(root_cause, 'unclassified') AS root_cause, count(*) AS n FROM {ep} WHERE NOT success GROUP BY ALL",
+        # Step-error labels.
+        f"SELECT method, label, sum(vlm_called::BIGINT) AS with_call, count(*) AS n FROM (SELECT method, unnest(labels) AS label, vlm_called FROM {st}) GROUP BY ALL",
+        # Planner cost.
+        f"""SELECT method, count(*) AS steps, sum(vlm_called::BIGINT) AS calls,
+                   median(latency_s) FILTER (WHERE vlm_called) AS median,
+                   quantile_cont(latency_s, 0.95) FILTER (WHERE vlm_called) AS p95,
+                   max(latency_s) FILTER (WHERE vlm_called) AS max,
+                   sum(latency_s) FILTER (WHERE vlm_called) AS total,
+                   sum(total_tokens) AS tokens, count(total_tokens) AS with_usage,
+                   sum((cache = 'hit')::BIGINT) AS cache_hits
+            FROM {st} GROUP BY method""",
+        # Steps to success.
+        f"SELECT method, steps, success, count(*) AS n FROM {ep} GROUP BY ALL",
+        # Recovery.
+        f"SELECT method, level, count(*) AS n, sum(success::BIGINT) AS k FROM {ep} WHERE first_failure_step IS NOT NULL GROUP BY ALL",
+        # Grasps per object.
+        f"SELECT target, method, count(*) AS n, sum(success::BIGINT) AS k FROM {st} WHERE action = 'grasp' AND valid GROUP BY ALL",
+    ]
+
+
+def main() -> int:
+    root = sys.argv[1]
+    repeat = int(sys.argv[2]) if len(sys.argv) > 2 else 3
+    best = float("inf")
+    rows = 0
+    for _ in range(repeat):
+        con = duckdb.connect()
+        t = time.perf_counter()
+        rows = sum(len(con.execute(q).fetchall()) for q in queries(root))
+        best = min(best, time.perf_counter() - t)
+        con.close()
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"seconds": best, "peak_rss_mb": peak_kb / 1024.0, "result_rows": rows, "duckdb": duckdb.__version__}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
