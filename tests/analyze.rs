@@ -186,3 +186,21 @@ fn bench_runs_end_to_end_on_a_subset() {
     let o = cleartrace(&["bench", "--limit", "1", "--out", p(&out)]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn export_is_byte_identical_across_runs_and_job_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut digests = Vec::new();
+    for (i, jobs) in ["1", "2", "2"].iter().enumerate() {
+        let ds = dir.path().join(format!("ds{i}"));
+        let o = cleartrace(&["analyze", "export", "fixtures/episodes", "-o", p(&ds), "--jobs", jobs]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let mut bytes = Vec::new();
+        for t in ["episodes", "steps"] {
+            bytes.extend(std::fs::read(ds.join(t).join("run=episodes/part-0.parquet")).unwrap());
+        }
+        bytes.extend(std::fs::read(ds.join("dataset.json")).unwrap());
+        digests.push(cleartrace_schemas::sha256_hex(&bytes));
+    }
+    assert!(digests.windows(2).all(|w| w[0] == w[1]), "{digests:?}");
+}

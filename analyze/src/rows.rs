@@ -297,3 +297,117 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, t
         duration_s: s.outcome.t_end_ns.saturating_sub(t0) as f64 * 1e-9,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! The derived quantities on whole recorded episodes, built by hand from
+    //! a synthetic episode.
+    use cleartrace_record::synth::{self, SynthSpec};
+    use cleartrace_record::{Episode, ReadReport};
+    use cleartrace_schemas::{Action, ErrorCode, Side, StepAction};
+
+    use super::*;
+
+    fn episode(steps: u32) -> Episode {
+        let spec = SynthSpec { episode_id: "hand-built".into(), steps, objects: 3, success: false, ..Default::default() };
+        let (header, mut steps, outcome) = synth::episode(&spec);
+        // A still world: every step observes the poses of step 0.
+        let first = steps[0].observation.objects.clone();
+        for s in &mut steps {
+            s.observation.objects = first.clone();
+        }
+        Episode { path: "hand-built.mcap".into(), header, steps, outcome: Some(outcome), report: ReadReport::default() }
+    }
+
+    fn set_action(ep: &mut Episode, k: usize, a: Action) {
+        ep.steps[k].action = StepAction::valid(k as u32, a, "test");
+        ep.steps[k].outcome.feedback.success = true;
+        ep.steps[k].outcome.feedback.error = None;
+    }
+
+    /// Moves an obstacle between the observation of step `k` and the next one.
+    fn move_obstacle(ep: &mut Episode, k: usize, name: &str, dx: f64, dz: f64) {
+        for later in ep.steps.iter_mut().skip(k + 1) {
+            let o = later.observation.objects.iter_mut().find(|o| o.name == name).unwrap();
+            o.world_from_object.translation_m[0] += dx;
+            o.world_from_object.translation_m[2] += dz;
+        }
+    }
+
+    #[test]
+    fn displacements_clearances_and_labels_come_from_the_observations() {
+        let mut ep = episode(3);
+        let obstacle = ep.steps[0].observation.objects[1].name.clone();
+        // Step 0 pushes the obstacle 5 cm along x; step 1 pushes and moves nothing.
+        set_action(&mut ep, 0, Action::Push { side: Side::Left, dist_m: 0.05 });
+        set_action(&mut ep, 1, Action::Push { side: Side::Left, dist_m: 0.05 });
+        move_obstacle(&mut ep, 0, &obstacle, 0.05, 0.0);
+        let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert_eq!(row.clearing_actions, 2);
+        let d0 = steps[0].obstacle_displacement_m.unwrap();
+        assert!((d0 - 0.05).abs() < 1e-9, "{d0}");
+        assert_eq!(steps[1].obstacle_displacement_m, Some(0.0));
+        assert!(steps[1].labels.contains(&"ineffective_clearing".to_string()), "{:?}", steps[1].labels);
+        // The same push after a success is no repeat after failure.
+        assert!(!steps[1].labels.contains(&"repeat_after_failure".to_string()));
+        assert!(steps[0].clearance_before_m.is_some() && steps[0].clearance_after_m.is_some());
+        // The last step has no next observation.
+        assert_eq!(steps[2].obstacle_displacement_m, None);
+        assert_eq!(steps[2].clearance_after_m, None);
+        let args: serde_json::Value = serde_json::from_str(steps[1].args.as_deref().unwrap()).unwrap();
+        assert_eq!(args, serde_json::json!({"side": "left", "dist_m": 0.05}));
+    }
+
+    #[test]
+    fn a_knocked_out_obstacle_is_the_root_cause() {
+        let mut ep = episode(3);
+        let obstacle = ep.steps[0].observation.objects[2].name.clone();
+        ep.steps[1].outcome.knocked_out = vec![obstacle];
+        let (row, _) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert!(!row.success);
+        assert_eq!(row.root_cause.as_deref(), Some("obstacle_knocked_out"));
+    }
+
+    #[test]
+    fn rejected_replies_count_and_name_their_code() {
+        let mut ep = episode(4);
+        for k in 0..3 {
+            ep.steps[k].action = StepAction::invalid(k as u32, ErrorCode::InvalidJson, "not JSON");
+            ep.steps[k].outcome.feedback.success = false;
+        }
+        let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert_eq!(row.invalid_replies, 3);
+        assert_eq!(steps[0].error_code.as_deref(), Some("invalid_json"));
+        assert_eq!(steps[0].labels, ["invalid_json"]);
+        assert_eq!(row.first_failure_step, Some(0));
+        assert_eq!(row.root_cause.as_deref(), Some("planner_format_failure"));
+    }
+
+    #[test]
+    fn a_wrong_object_lifted_during_a_grasp() {
+        let mut ep = episode(3);
+        let obstacle = ep.steps[0].observation.objects[1].name.clone();
+        for k in 0..2 {
+            set_action(&mut ep, k, Action::Grasp {});
+            for s in &mut ep.steps[k].trajectory.samples {
+                s.finger_contacts = 0;
+            }
+        }
+        ep.steps[2].action = StepAction::invalid(2, ErrorCode::InvalidJson, "x");
+        move_obstacle(&mut ep, 0, &obstacle, 0.0, 0.12);
+        let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert!((steps[0].obstacle_rise_m.unwrap() - 0.12).abs() < 1e-9);
+        assert_eq!(row.grasp_attempts, 2);
+        assert_eq!(row.root_cause.as_deref(), Some("wrong_object"));
+    }
+
+    #[test]
+    fn a_file_without_outcome_is_incomplete() {
+        let mut ep = episode(2);
+        ep.outcome = None;
+        let (row, _) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert!(!row.complete && !row.success);
+        assert_eq!(row.termination, None);
+        assert_eq!(row.root_cause.as_deref(), Some("infrastructure_error"));
+    }
+}
