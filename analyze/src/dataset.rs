@@ -460,10 +460,16 @@ impl DatasetWriter {
         let path = self.staging.join(MANIFEST);
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
         fs::write(&path, text + "\n").map_err(|e| AnalyzeError::io(&path, e))?;
+        // Swap: the old dataset is moved aside first, so that at every
+        // moment one complete dataset exists.
+        let old = self.staging.with_extension("old");
         if self.out.exists() {
-            fs::remove_dir_all(&self.out).map_err(|e| AnalyzeError::io(&self.out, e))?;
+            fs::rename(&self.out, &old).map_err(|e| AnalyzeError::io(&self.out, e))?;
         }
         fs::rename(&self.staging, &self.out).map_err(|e| AnalyzeError::io(&self.out, e))?;
+        if old.exists() {
+            fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
+        }
         Ok(manifest)
     }
 }
