@@ -42,6 +42,14 @@ def main() -> int:
         GROUP BY method ORDER BY method
     """
     out["duckdb_success_by_method"] = {m: [k, n] for m, k, n in con.execute(q).fetchall()}
+    # As the report counts them: infrastructure errors left out.
+    q = f"""
+        SELECT method, sum(success::INT) AS k, count(*) AS n
+        FROM read_parquet('{root}/episodes/*/*.parquet', hive_partitioning = true)
+        WHERE root_cause IS DISTINCT FROM 'infrastructure_error'
+        GROUP BY method ORDER BY method
+    """
+    out["duckdb_counted_success_by_method"] = {m: [k, n] for m, k, n in con.execute(q).fetchall()}
     out["duckdb_steps"] = con.execute(
         f"SELECT count(*) FROM read_parquet('{root}/steps/*/*.parquet', hive_partitioning = true)"
     ).fetchone()[0]

@@ -60,7 +60,7 @@ fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
     let o = cleartrace(&["analyze", "report", p(&ds), "-o", p(&report), "--format", "json"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap()).unwrap();
-    for (method, kn) in v["duckdb_success_by_method"].as_object().unwrap() {
+    for (method, kn) in v["duckdb_counted_success_by_method"].as_object().unwrap() {
         let row = r["ablation"].as_array().unwrap().iter().find(|a| a["level"].is_null() && a["method"] == *method).unwrap();
         assert_eq!([&row["k"], &row["n"]], [&kn[0], &kn[1]], "{method}");
     }
@@ -153,6 +153,15 @@ fn bad_input_gets_a_clear_error() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with('.')).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+    // Nothing readable: an error, and the dataset already there is kept.
+    let junk = dir.path().join("junk");
+    std::fs::create_dir_all(&junk).unwrap();
+    std::fs::write(junk.join("x.mcap"), b"junk").unwrap();
+    let o = cleartrace(&["analyze", "export", p(&junk), "-o", p(&ds)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("no readable episodes"), "{}", text(&o));
+    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(kept["runs"][0]["episodes"], 2);
     // Refuses to replace a directory that is not a dataset.
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&run)]);
     assert_eq!(o.status.code(), Some(2));

@@ -371,7 +371,12 @@ impl DatasetWriter {
                 });
             }
         }
-        let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "dataset".into());
+        let Some(name) = out.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+            return Err(AnalyzeError::Input {
+                path: out.to_path_buf(),
+                message: "the dataset needs a directory of its own (for example -o dataset)".into(),
+            });
+        };
         let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
         if staging.exists() {
             fs::remove_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
@@ -384,7 +389,8 @@ impl DatasetWriter {
     pub fn begin_run(&mut self, name: &str) -> Result<()> {
         self.end_run()?;
         let part = partition_name(name);
-        if self.runs.iter().any(|r| r.name == part) {
+        // Case-insensitive file systems would put `Run` and `run` in one directory.
+        if self.runs.iter().any(|r| r.name.eq_ignore_ascii_case(&part)) {
             return Err(AnalyzeError::Input {
                 path: PathBuf::from(name),
                 message: format!("two runs are named `{part}`; run names (directory names) must be unique in a dataset"),
@@ -462,12 +468,21 @@ impl DatasetWriter {
         fs::write(&path, text + "\n").map_err(|e| AnalyzeError::io(&path, e))?;
         // Swap: the old dataset is moved aside first, so that at every
         // moment one complete dataset exists.
-        let old = self.staging.with_extension("old");
-        if self.out.exists() {
+        let old = PathBuf::from(format!("{}.old", self.staging.display()));
+        if old.exists() {
+            fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
+        }
+        let had_old = self.out.exists();
+        if had_old {
             fs::rename(&self.out, &old).map_err(|e| AnalyzeError::io(&self.out, e))?;
         }
-        fs::rename(&self.staging, &self.out).map_err(|e| AnalyzeError::io(&self.out, e))?;
-        if old.exists() {
+        if let Err(e) = fs::rename(&self.staging, &self.out) {
+            if had_old {
+                let _ = fs::rename(&old, &self.out);
+            }
+            return Err(AnalyzeError::io(&self.out, e));
+        }
+        if had_old {
             fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
         }
         Ok(manifest)
@@ -520,6 +535,15 @@ pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result
             }
         }
     }
+    // Nothing readable: keep whatever dataset is at `out` (the staging
+    // directory is removed on drop).
+    if writer.runs.iter().all(|r| r.episodes == 0) {
+        let skipped: Vec<String> = writer.runs.iter().flat_map(|r| r.skipped.iter()).take(3).map(|s| format!("{}: {}", s.file.display(), s.reason)).collect();
+        return Err(AnalyzeError::Input {
+            path: runs.first().map(|r| r.root.clone()).unwrap_or_default(),
+            message: format!("no readable episodes; nothing was written{}", if skipped.is_empty() { String::new() } else { format!(" ({})", skipped.join("; ")) }),
+        });
+    }
     writer.finish()
 }
 
@@ -533,10 +557,14 @@ fn parallel_rows(files: &[PathBuf], root: &Path, jobs: usize, cfg: &TaxonomyConf
             scope.spawn(|| loop {
                 let i = next.fetch_add(1, Ordering::Relaxed);
                 let Some(path) = files.get(i) else { break };
-                let r = cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
-                    let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
-                    episode_rows(&ep, &rel, cfg)
-                });
+                // A bug triggered by one file must not take the export down.
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
+                        let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
+                        episode_rows(&ep, &rel, cfg)
+                    })
+                }))
+                .unwrap_or_else(|_| Err("internal error while reading this file (please report it)".into()));
                 *slots[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
                 if let Some(f) = on_file {
                     f();

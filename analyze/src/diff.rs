@@ -52,7 +52,8 @@ impl Diff {
     /// Compares every cell present on both sides.
     pub fn build(baseline: &Dataset, candidate: &Dataset, alpha: f64) -> Result<Diff> {
         let (a, b) = (baseline.outcomes()?, candidate.outcomes()?);
-        let methods = order_methods(a.iter().map(|o| o.method.clone()).filter(|m| b.iter().any(|o| &o.method == m)));
+        let in_b: BTreeSet<&str> = b.iter().map(|o| o.method.as_str()).collect();
+        let methods = order_methods(a.iter().map(|o| o.method.clone()).filter(|m| in_b.contains(m.as_str())));
         let mut rows = Vec::new();
         for method in &methods {
             let pick = |v: &'_ [Outcome], level: Option<i32>, target: Option<&str>| -> Vec<Outcome> {

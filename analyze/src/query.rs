@@ -25,6 +25,11 @@ fn scan(dir: &Path) -> PolarsResult<LazyFrame> {
     LazyFrame::scan_parquet(PlRefPath::new(glob.as_str()), args)
 }
 
+/// Episodes that count in success rates: all but infrastructure errors.
+fn counted() -> Expr {
+    col("root_cause").is_null().or(col("root_cause").neq(lit("infrastructure_error")))
+}
+
 impl Dataset {
     pub fn open(path: &Path) -> Result<Dataset> {
         let manifest = read_manifest(path)?;
@@ -53,6 +58,7 @@ impl Dataset {
     pub fn success_cells(&self) -> Result<Vec<Cell>> {
         let df = self.collect(
             self.episodes()?
+                .filter(counted())
                 .group_by([col("target"), col("level"), col("method")])
                 .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
         )?;
@@ -68,6 +74,7 @@ impl Dataset {
     pub fn outcomes(&self) -> Result<Vec<Outcome>> {
         let df = self.collect(
             self.episodes()?
+                .filter(counted())
                 .select([col("method"), col("level").cast(DataType::Int64), col("target"), col("scene"), col("run"), col("episode_id"), col("success")])
                 .sort(["method", "scene", "run", "episode_id"], SortMultipleOptions::default()),
         )?;
@@ -84,6 +91,12 @@ impl Dataset {
                 success: ok[i],
             })
             .collect())
+    }
+
+    /// Episodes left out of the success rates.
+    pub fn infrastructure_errors(&self) -> Result<u64> {
+        let df = self.collect(self.episodes()?.filter(counted().not()).select([len().cast(DataType::Int64).alias("n")]))?;
+        Ok(ints(&df, "n")?.first().copied().unwrap_or(0) as u64)
     }
 
     /// Failed episodes by (method, level, root cause).
@@ -164,6 +177,7 @@ impl Dataset {
     pub fn steps_to_success(&self) -> Result<(BTreeMap<String, BTreeMap<i32, u64>>, BTreeMap<String, u64>)> {
         let df = self.collect(
             self.episodes()?
+                .filter(counted())
                 .group_by([col("method"), col("steps"), col("success")])
                 .agg([len().cast(DataType::Int64).alias("n")]),
         )?;
@@ -183,7 +197,7 @@ impl Dataset {
     pub fn recovery(&self) -> Result<Vec<(String, i32, u64, u64)>> {
         let df = self.collect(
             self.episodes()?
-                .filter(col("first_failure_step").is_not_null())
+                .filter(col("first_failure_step").is_not_null().and(counted()))
                 .group_by([col("method"), col("level")])
                 .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
         )?;

@@ -112,9 +112,10 @@ impl Report {
                     level_name(c.level),
                     c.baseline.clone(),
                     c.candidate.clone(),
-                    match x.test {
-                        TestKind::McNemar => "McNemar (exact, paired)".into(),
-                        TestKind::Fisher => "Fisher (exact)".into(),
+                    match (x.test, x.unpaired) {
+                        (TestKind::McNemar, 0) => "McNemar (exact, paired)".into(),
+                        (TestKind::McNemar, u) => format!("McNemar (exact, paired; {u} unpaired left out)"),
+                        (TestKind::Fisher, _) => "Fisher (exact)".into(),
                     },
                     x.baseline.cell(),
                     x.candidate.cell(),
@@ -129,8 +130,10 @@ impl Report {
         Table {
             name: "comparisons",
             title: "Methods compared with the baseline".into(),
-            note: "Exact McNemar test on the discordant pairs when both methods ran the same scenes, \
-                   Fisher's exact test otherwise; p-values Holm-corrected across every row of this table."
+            note: "Exact McNemar test on the discordant pairs when both methods ran the same scenes (episodes paired on \
+                   target, level and scene; when at least half of the smaller side pairs up, the rates shown are those of \
+                   the pairs and the rest is counted as left out), Fisher's exact test on all episodes otherwise. \
+                   p-values Holm-corrected across every row of this table."
                 .into(),
             header,
             rows,
@@ -279,8 +282,16 @@ impl Report {
             s.runs.len(),
             s.runs.join(", ")
         );
+        if s.excluded > 0 {
+            let _ = write!(
+                line,
+                " {} episode(s) ended in an infrastructure error (an incomplete file, an unreachable VLM, an interruption): \
+                 they say nothing about the method and are left out of every success rate and test; they are counted under root causes.",
+                s.excluded
+            );
+        }
         if s.incomplete > 0 {
-            let _ = write!(line, " {} episode(s) are incomplete (no outcome or damaged) and count as infrastructure errors.", s.incomplete);
+            let _ = write!(line, " {} of them are incomplete files (no outcome or damaged).", s.incomplete);
         }
         if s.skipped > 0 {
             let _ = write!(line, " {} file(s) could not be read and are not included (see dataset.json).", s.skipped);
@@ -342,12 +353,12 @@ impl Report {
         }
         out.push(("ablation", s));
 
-        let mut s = String::from("level,baseline,candidate,test,baseline_k,baseline_n,candidate_k,candidate_n,delta,only_baseline,only_candidate,p,p_holm\n");
+        let mut s = String::from("level,baseline,candidate,test,baseline_k,baseline_n,candidate_k,candidate_n,delta,only_baseline,only_candidate,unpaired,p,p_holm\n");
         for c in &self.comparisons {
             let x = &c.comparison;
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{:.6e},{:.6e}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{:.6e},{:.6e}",
                 lvl(c.level),
                 csv(&c.baseline),
                 csv(&c.candidate),
@@ -362,6 +373,7 @@ impl Report {
                 x.delta().map_or(String::new(), |d| format!("{d:.6}")),
                 x.baseline_only.map_or(String::new(), |v| v.to_string()),
                 x.candidate_only.map_or(String::new(), |v| v.to_string()),
+                x.unpaired,
                 x.p_value,
                 x.p_adjusted
             );

@@ -18,6 +18,9 @@ pub const CUMULATIVE_STEPS: [i32; 8] = [1, 2, 3, 5, 10, 15, 20, 40];
 pub struct Summary {
     pub runs: Vec<String>,
     pub episodes: u64,
+    /// Episodes whose root cause is `infrastructure_error`: left out of
+    /// every success rate and test.
+    pub excluded: u64,
     pub steps: u64,
     pub incomplete: u64,
     pub skipped: u64,
@@ -148,34 +151,42 @@ pub fn order_methods(set: impl IntoIterator<Item = String>) -> Vec<String> {
     v
 }
 
-/// Pairs two methods' episodes on scenes. Returns the pairs when the two
-/// sides hold exactly the same scenes (the k-th episode of a scene on one
-/// side with the k-th on the other, in run and episode order), else `None`.
-pub fn pair_on_scenes(a: &[&Outcome], b: &[&Outcome]) -> Option<Vec<(bool, bool)>> {
-    fn group<'a>(v: &[&'a Outcome]) -> BTreeMap<&'a str, Vec<bool>> {
-        let mut m: BTreeMap<&str, Vec<bool>> = BTreeMap::new();
+/// Pairs two sides' episodes on (target, level, scene): the k-th episode of
+/// a scene on one side with the k-th on the other, in run and episode
+/// order. Returns the pairs and the number of episodes left without a partner.
+pub fn pair_on_scenes(a: &[&Outcome], b: &[&Outcome]) -> (Vec<(bool, bool)>, u64) {
+    type Key<'a> = (&'a str, i32, &'a str);
+    fn group<'a>(v: &[&'a Outcome]) -> BTreeMap<Key<'a>, Vec<bool>> {
+        let mut m: BTreeMap<Key<'a>, Vec<bool>> = BTreeMap::new();
         for o in v {
-            m.entry(o.scene.as_str()).or_default().push(o.success);
+            m.entry((o.target.as_str(), o.level, o.scene.as_str())).or_default().push(o.success);
         }
         m
     }
     let (ga, gb) = (group(a), group(b));
-    if ga.len() != gb.len() || ga.iter().any(|(s, v)| gb.get(s).map(Vec::len) != Some(v.len())) {
-        return None;
-    }
-    Some(ga.iter().flat_map(|(s, va)| va.iter().copied().zip(gb[s].iter().copied())).collect())
-}
-
-/// Compares `candidate` with `baseline` on the same scenes when possible
-/// (exact McNemar), else with Fisher's exact test.
-pub fn compare(baseline: &[&Outcome], candidate: &[&Outcome]) -> Comparison {
-    match pair_on_scenes(baseline, candidate) {
-        Some(pairs) if !pairs.is_empty() => Comparison::paired(&pairs),
-        _ => {
-            let rate = |v: &[&Outcome]| Rate::new(v.iter().filter(|o| o.success).count() as u64, v.len() as u64);
-            Comparison::unpaired(rate(baseline), rate(candidate))
+    let mut pairs = Vec::new();
+    for (key, va) in &ga {
+        if let Some(vb) = gb.get(key) {
+            pairs.extend(va.iter().copied().zip(vb.iter().copied()));
         }
     }
+    let unpaired = (a.len() + b.len() - 2 * pairs.len()) as u64;
+    (pairs, unpaired)
+}
+
+/// Compares `candidate` with `baseline`: the exact McNemar test on the
+/// episodes paired on scenes when at least half of the smaller side is
+/// paired (the unpaired ones are left out and counted), else Fisher's exact
+/// test on all episodes.
+pub fn compare(baseline: &[&Outcome], candidate: &[&Outcome]) -> Comparison {
+    let (pairs, unpaired) = pair_on_scenes(baseline, candidate);
+    if !pairs.is_empty() && 2 * pairs.len() >= baseline.len().min(candidate.len()) {
+        let mut c = Comparison::paired(&pairs);
+        c.unpaired = unpaired;
+        return c;
+    }
+    let rate = |v: &[&Outcome]| Rate::new(v.iter().filter(|o| o.success).count() as u64, v.len() as u64);
+    Comparison::unpaired(rate(baseline), rate(candidate))
 }
 
 impl Report {
@@ -185,6 +196,7 @@ impl Report {
         let summary = Summary {
             runs: m.runs.iter().map(|r| r.name.clone()).collect(),
             episodes: m.episodes(),
+            excluded: ds.infrastructure_errors()?,
             steps: m.steps(),
             incomplete: m.runs.iter().map(|r| r.incomplete).sum(),
             skipped: m.runs.iter().map(|r| r.skipped.len() as u64).sum(),
@@ -255,7 +267,8 @@ impl Report {
             for &level in &levels {
                 let group: Vec<&(String, i32, String, u64)> = rc.iter().filter(|r| &r.0 == method && r.1 == level).collect();
                 let failures: u64 = group.iter().map(|r| r.3).sum();
-                let episodes = select(method, Some(level)).len() as u64;
+                // Every episode of the group, infrastructure errors included.
+                let episodes = failures + select(method, Some(level)).iter().filter(|o| o.success).count() as u64;
                 let mut causes: Vec<&str> = ROOT_CAUSES.to_vec();
                 for r in &group {
                     if !causes.contains(&r.2.as_str()) {
@@ -363,5 +376,61 @@ impl Report {
     /// The success rate of a method at a level (`None`: all levels).
     pub fn level_rate(&self, level: Option<i32>, method: &str) -> Option<&Rate> {
         self.ablation.iter().find(|r| r.level == level && r.method == method).map(|r| &r.rate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stats::TestKind;
+
+    fn o(scene: &str, success: bool) -> Outcome {
+        Outcome {
+            method: "m".into(),
+            level: 1,
+            target: "mug".into(),
+            scene: scene.into(),
+            run: "r".into(),
+            episode_id: scene.into(),
+            success,
+        }
+    }
+
+    #[test]
+    fn identical_scenes_pair_and_partial_overlap_leaves_the_rest_out() {
+        let a = [o("s1", true), o("s2", true), o("s3", false), o("s4", true)];
+        let b = [o("s1", false), o("s2", true), o("s3", false), o("s5", true)];
+        let (ra, rb): (Vec<&Outcome>, Vec<&Outcome>) = (a.iter().collect(), b.iter().collect());
+        let c = compare(&ra, &rb);
+        assert_eq!(c.test, TestKind::McNemar);
+        assert_eq!((c.baseline_only, c.candidate_only, c.unpaired), (Some(1), Some(0), 2));
+        assert_eq!((c.baseline.n, c.candidate.n), (3, 3));
+    }
+
+    #[test]
+    fn different_scenes_fall_back_to_fisher() {
+        let a = [o("s1", true), o("s2", true)];
+        let b = [o("t1", false), o("t2", false)];
+        let (ra, rb): (Vec<&Outcome>, Vec<&Outcome>) = (a.iter().collect(), b.iter().collect());
+        let c = compare(&ra, &rb);
+        assert_eq!(c.test, TestKind::Fisher);
+        assert_eq!((c.baseline.k, c.baseline.n, c.candidate.k, c.candidate.n), (2, 2, 0, 2));
+    }
+
+    #[test]
+    fn the_same_scene_id_under_another_target_is_another_scene() {
+        let a = [o("s1", true)];
+        let mut other = o("s1", false);
+        other.target = "apple".into();
+        let b = [other];
+        let (pairs, unpaired) = pair_on_scenes(&a.iter().collect::<Vec<_>>(), &b.iter().collect::<Vec<_>>());
+        assert!(pairs.is_empty());
+        assert_eq!(unpaired, 2);
+    }
+
+    #[test]
+    fn methods_follow_the_paper_order() {
+        let m = order_methods(["no-vlm", "custom", "full", "no-replan"].map(String::from));
+        assert_eq!(m, ["full", "no-replan", "no-vlm", "custom"]);
     }
 }

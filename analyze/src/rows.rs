@@ -98,6 +98,10 @@ impl StepRow {
     pub fn is_clearing(&self) -> bool {
         matches!(self.action.as_deref(), Some("push" | "pull"))
     }
+    /// A reply arrived and was rejected (a transport error is no reply).
+    pub fn is_rejected_reply(&self) -> bool {
+        self.error_code.as_deref().is_some_and(|c| c != "transport_error")
+    }
     pub fn is_grasp(&self) -> bool {
         self.action.as_deref() == Some("grasp")
     }
@@ -170,9 +174,12 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
 
     let mut steps: Vec<StepRow> = Vec::with_capacity(ep.steps.len());
     for (i, s) in ep.steps.iter().enumerate() {
-        let next = ep.steps.get(i + 1);
+        // A damaged file can have a hole in its steps: neighbours across it
+        // are not "before" and "after".
+        let next = ep.steps.get(i + 1).filter(|n| n.step() == s.step() + 1);
         let mut row = step_row(s, next, &ep.header.episode_id, &method, &target, level, &scene);
-        row.labels = step_labels(&row, steps.last(), cfg);
+        let prev = steps.last().filter(|p: &&StepRow| p.step + 1 == row.step);
+        row.labels = step_labels(&row, prev, cfg);
         steps.push(row);
     }
 
@@ -208,7 +215,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         replans: outcome.map_or(0, |o| o.replans as i32),
         clearing_actions: steps.iter().filter(|s| s.valid && s.is_clearing()).count() as i32,
         grasp_attempts: steps.iter().filter(|s| s.valid && s.is_grasp()).count() as i32,
-        invalid_replies: steps.iter().filter(|s| s.error_code.is_some()).count() as i32,
+        invalid_replies: steps.iter().filter(|s| s.is_rejected_reply()).count() as i32,
         first_failure_step: steps.iter().find(|s| !s.success).map(|s| s.step),
         max_lift_m: outcome.map_or(max_lift_traj, |o| o.max_target_lift_m),
         hold_time_s: outcome.map_or(0.0, |o| o.hold_time_s),

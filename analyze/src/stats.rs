@@ -156,6 +156,8 @@ pub struct Comparison {
     pub baseline_only: Option<u64>,
     /// Pairs where only the candidate succeeded (McNemar only).
     pub candidate_only: Option<u64>,
+    /// Episodes without a counterpart on the other side, left out of a paired test.
+    pub unpaired: u64,
     pub p_value: f64,
     /// Holm-adjusted across the family the comparison was part of.
     pub p_adjusted: f64,
@@ -181,6 +183,7 @@ impl Comparison {
             candidate: Rate::new(kc, n),
             baseline_only: Some(b),
             candidate_only: Some(c),
+            unpaired: 0,
             p_value: p,
             p_adjusted: p,
         }
@@ -189,7 +192,7 @@ impl Comparison {
     /// Compares independent samples.
     pub fn unpaired(baseline: Rate, candidate: Rate) -> Comparison {
         let p = fisher_exact(baseline.k, baseline.n - baseline.k, candidate.k, candidate.n - candidate.k);
-        Comparison { test: TestKind::Fisher, baseline, candidate, baseline_only: None, candidate_only: None, p_value: p, p_adjusted: p }
+        Comparison { test: TestKind::Fisher, baseline, candidate, baseline_only: None, candidate_only: None, unpaired: 0, p_value: p, p_adjusted: p }
     }
 }
 

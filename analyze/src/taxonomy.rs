@@ -81,13 +81,13 @@ impl TaxonomyConfig {
                 return Err(format!("taxonomy config: {name} must be a finite number >= 0, got {v}"));
             }
         }
-        for (name, v) in [
-            ("format_failure_run", self.format_failure_run),
-            ("oscillation_repeats", self.oscillation_repeats),
-            ("oscillation_ineffective_clearing", self.oscillation_ineffective_clearing),
+        for (name, v, min) in [
+            ("format_failure_run", self.format_failure_run, 1),
+            ("oscillation_repeats", self.oscillation_repeats, 2),
+            ("oscillation_ineffective_clearing", self.oscillation_ineffective_clearing, 1),
         ] {
-            if v == 0 {
-                return Err(format!("taxonomy config: {name} must be at least 1"));
+            if v < min {
+                return Err(format!("taxonomy config: {name} must be at least {min}"));
             }
         }
         Ok(())
@@ -162,8 +162,9 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
             add("ineffective_clearing");
         }
     }
+    // A target the hand holds moves with the arm: that is no disturbance.
     let collateral = step.target_displacement_m.is_some_and(|d| d > cfg.collateral_target_move_m);
-    if step.valid && !step.moves_target_by_design() && collateral {
+    if step.valid && !step.moves_target_by_design() && step.finger_contacts_max == 0 && collateral {
         add("collateral_disturbance");
     }
     if let Some(p) = prev {
@@ -207,9 +208,12 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     // 4. Planner format failure.
     let mut run = 0u32;
     let mut longest = 0u32;
+    let mut prev_step = None;
     for s in steps {
-        run = if s.error_code.is_some() { run + 1 } else { 0 };
+        let adjacent = prev_step.is_some_and(|p: i32| p + 1 == s.step);
+        run = if s.is_rejected_reply() { if adjacent { run + 1 } else { 1 } } else { 0 };
         longest = longest.max(run);
+        prev_step = Some(s.step);
     }
     if termination == Some("planner_failure") || longest >= cfg.format_failure_run {
         return d("planner_format_failure", None);
@@ -253,7 +257,7 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
 fn oscillating(steps: &[StepRow], cfg: &TaxonomyConfig) -> bool {
     let mut run = 1u32;
     for w in steps.windows(2) {
-        let same = w[0].valid && w[1].valid && w[0].action == w[1].action && w[0].args == w[1].args;
+        let same = w[0].valid && w[1].valid && w[0].step + 1 == w[1].step && w[0].action == w[1].action && w[0].args == w[1].args;
         run = if same { run + 1 } else { 1 };
         if run >= cfg.oscillation_repeats {
             return true;

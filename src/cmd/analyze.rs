@@ -88,10 +88,10 @@ pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
         } else {
             (p.parent().map(Path::to_path_buf).unwrap_or_default(), vec![p.clone()])
         };
-        let name = std::fs::canonicalize(&root)
-            .ok()
-            .and_then(|c| c.file_name().map(|n| n.to_string_lossy().into_owned()))
-            .unwrap_or_else(|| "run".into());
+        // `./runs/x` and `runs/x/a.mcap` are the same run.
+        let root = std::fs::canonicalize(&root).unwrap_or(root);
+        let files: Vec<PathBuf> = files.into_iter().map(|f| std::fs::canonicalize(&f).unwrap_or(f)).collect();
+        let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
         if let Some(r) = runs.iter_mut().find(|r| r.root == root) {
             r.files.extend(files);
         } else {
@@ -140,10 +140,7 @@ pub fn export(args: ExportArgs) -> Result<u8> {
         None => TaxonomyConfig::default(),
     };
     let runs = runs_of(&args.runs)?;
-    let manifest = export_runs(&runs, &args.out, default_jobs(args.jobs), taxonomy)?;
-    if manifest.episodes() == 0 {
-        bail!("no readable episodes in {}", args.runs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
-    }
+    export_runs(&runs, &args.out, default_jobs(args.jobs), taxonomy)?;
     Ok(exit::OK)
 }
 
