@@ -6,7 +6,6 @@ Usage: python analyze_duckdb.py DATASET [REPEAT]
 """
 
 import json
-import resource
 import sys
 import time
 
@@ -43,6 +42,16 @@ def queries(root: str) -> list[str]:
     ]
 
 
+def peak_memory_kb() -> float:
+    """VmHWM of this process. Unlike ru_maxrss, it is not inherited from
+    the parent across fork and exec."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1])
+    return float("nan")
+
+
 def main() -> int:
     root = sys.argv[1]
     repeat = int(sys.argv[2]) if len(sys.argv) > 2 else 3
@@ -54,7 +63,7 @@ def main() -> int:
         rows = sum(len(con.execute(q).fetchall()) for q in queries(root))
         best = min(best, time.perf_counter() - t)
         con.close()
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kb = peak_memory_kb()
     print(json.dumps({"seconds": best, "peak_rss_mb": peak_kb / 1024.0, "result_rows": rows, "duckdb": duckdb.__version__}))
     return 0
 

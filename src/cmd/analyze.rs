@@ -172,6 +172,10 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         html.display(),
         start.elapsed().as_secs_f64()
     );
+    if std::env::var_os("CLEARTRACE_PRINT_PEAK_MEMORY").is_some() {
+        // For `perf analyze`: the high-water mark of this process alone.
+        eprintln!("peak_memory_kb {}", peak_memory_kb().unwrap_or(0));
+    }
     Ok(exit::OK)
 }
 
@@ -212,4 +216,11 @@ pub fn diff(args: DiffArgs) -> Result<u8> {
         return Ok(exit::FAILURE);
     }
     Ok(exit::OK)
+}
+
+/// `VmHWM` of this process (Linux), in kB.
+pub fn peak_memory_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }

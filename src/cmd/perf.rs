@@ -213,18 +213,6 @@ pub struct AnalyzeArgs {
     pub dir: Option<PathBuf>,
 }
 
-/// Peak resident memory of the finished child processes, in MB.
-fn children_peak_rss_mb() -> f64 {
-    // SAFETY: getrusage only writes the struct it is given.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
-    if rc == 0 {
-        u.ru_maxrss as f64 / 1024.0
-    } else {
-        f64::NAN
-    }
-}
-
 /// `cleartrace perf analyze`: export throughput, report wall time and peak
 /// memory on a synthetic corpus, and DuckDB running the same aggregations
 /// over the same Parquet in the same run.
@@ -295,12 +283,24 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
     })?;
     let exe = std::env::current_exe()?;
     let report_dir = dir.join("report");
+    let mut peak_kb = 0u64;
     let cli_s = best(args.repeat, || {
-        let out = Command::new(&exe).arg("analyze").arg("report").arg(&ds_path).arg("-o").arg(&report_dir).output()?;
+        let out = Command::new(&exe)
+            .arg("analyze")
+            .arg("report")
+            .arg(&ds_path)
+            .arg("-o")
+            .arg(&report_dir)
+            .env("CLEARTRACE_PRINT_PEAK_MEMORY", "1")
+            .output()?;
         anyhow::ensure!(out.status.success(), "analyze report failed: {}", String::from_utf8_lossy(&out.stderr));
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        if let Some(kb) = stderr.lines().find_map(|l| l.strip_prefix("peak_memory_kb ")).and_then(|v| v.trim().parse::<u64>().ok()) {
+            peak_kb = peak_kb.max(kb);
+        }
         Ok(())
     })?;
-    let peak = children_peak_rss_mb();
+    let peak = peak_kb as f64 / 1024.0;
     println!("report: queries and tests {build_s:.2} s; `analyze report` end to end {cli_s:.2} s (goal < 5 s), peak memory {peak:.0} MB");
 
     // 4. The peer: DuckDB, the same aggregations over the same files.
