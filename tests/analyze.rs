@@ -93,6 +93,16 @@ fn report_tables_match_the_snapshot() {
     let html = std::fs::read_to_string(report.join("report.html")).unwrap();
     assert!(html.contains("<svg") && html.matches("<svg").count() >= 5, "charts missing");
     assert!(!html.contains("http://") || html.matches("http://").count() == html.matches("xmlns=\"http://www.w3.org/2000/svg\"").count(), "external resources in report.html");
+    // Every chart is well-formed SVG (checked with Python's XML parser).
+    if std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_none() {
+        let check = "import re, sys, xml.etree.ElementTree as ET\n\
+                     svgs = re.findall(r'<svg.*?</svg>', open(sys.argv[1]).read(), re.S)\n\
+                     [ET.fromstring(s) for s in svgs]\n\
+                     print(len(svgs))";
+        let out = Command::new(python()).args(["-c", check]).arg(report.join("report.html")).output().unwrap();
+        assert!(out.status.success(), "{}", text(&out));
+        assert!(String::from_utf8_lossy(&out.stdout).trim().parse::<u32>().unwrap() >= 5);
+    }
     for t in ["table1", "ablation", "comparisons", "objects", "root_causes", "step_errors", "cumulative", "recovery", "costs"] {
         let csv = std::fs::read_to_string(report.join(format!("csv/{t}.csv"))).unwrap();
         assert!(csv.lines().count() >= 2, "{t}.csv is empty");

@@ -75,18 +75,22 @@ fn y_axis(out: &mut String, f: &Frame, max: f64, label: &str) {
     );
 }
 
+/// One legend entry: a swatch in series colour `i` and the name, baseline at `y`.
+fn legend_item(out: &mut String, x: f64, y: f64, i: usize, name: &str) {
+    let _ = write!(
+        out,
+        "<rect x=\"{x:.1}\" y=\"{ry:.1}\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{tx:.1}\" y=\"{y:.1}\" font-size=\"11\">{n}</text>",
+        ry = y - 9.0,
+        c = colour(i),
+        tx = x + 14.0,
+        n = escape(name)
+    );
+}
+
 fn legend(out: &mut String, f: &Frame, names: &[String]) {
     let mut x = f.left;
-    let y = f.height - 10.0;
     for (i, n) in names.iter().enumerate() {
-        let _ = write!(
-            out,
-            "<rect x=\"{x:.1}\" y=\"{ry:.1}\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{tx:.1}\" y=\"{y:.1}\" font-size=\"11\">{n}</text>",
-            ry = y - 9.0,
-            c = colour(i),
-            tx = x + 14.0,
-            n = escape(n)
-        );
+        legend_item(out, x, f.height - 10.0, i, n);
         x += 24.0 + 6.5 * n.len() as f64;
     }
 }
@@ -204,14 +208,7 @@ fn stacked_bars(title: &str, y_label: &str, bars: &[String], parts: &[String], v
     for (i, p) in parts.iter().enumerate() {
         let x = f.left + 170.0 * (i % cols) as f64;
         let y = f.height - 8.0 - 16.0 * (rows - 1.0 - (i / cols) as f64);
-        let _ = write!(
-            out,
-            "<rect x=\"{x:.1}\" y=\"{ry:.1}\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{tx:.1}\" y=\"{y:.1}\" font-size=\"11\">{p}</text>",
-            ry = y - 9.0,
-            c = colour(i),
-            tx = x + 14.0,
-            p = escape(p)
-        );
+        legend_item(&mut out, x, y, i, p);
     }
     out.push_str("</svg>");
     out
