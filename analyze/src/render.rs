@@ -258,6 +258,20 @@ impl Report {
         }
     }
 
+    pub fn taxonomy_view(&self) -> Table {
+        let rows = match serde_json::to_value(&self.taxonomy) {
+            Ok(serde_json::Value::Object(m)) => m.into_iter().map(|(k, v)| vec![k, v.to_string()]).collect(),
+            _ => Vec::new(),
+        };
+        Table {
+            name: "taxonomy",
+            title: "Taxonomy thresholds".into(),
+            note: "The thresholds the root causes and step labels of this dataset were derived with (docs/TAXONOMY.md).".into(),
+            header: vec!["threshold".into(), "value".into()],
+            rows,
+        }
+    }
+
     /// Every table, in report order.
     pub fn tables(&self) -> Vec<Table> {
         vec![
@@ -270,6 +284,7 @@ impl Report {
             self.cumulative_view(),
             self.recovery_view(),
             self.costs_view(),
+            self.taxonomy_view(),
         ]
     }
 
@@ -319,6 +334,11 @@ impl Report {
         out.push_str("</style>\n</head>\n<body>\n<h1>cleartrace report</h1>\n");
         let _ = writeln!(out, "<p>{}</p>", escape(&self.summary_line()));
         let charts = svg::charts(self);
+        out.push_str("<nav><ul>\n");
+        for t in self.tables() {
+            let _ = writeln!(out, "<li><a href=\"#{}\">{}</a></li>", t.name, escape(&t.title));
+        }
+        out.push_str("</ul></nav>\n");
         for t in self.tables() {
             let _ = writeln!(out, "<section id=\"{}\">\n<h2>{}</h2>\n<p class=\"note\">{}</p>", t.name, escape(&t.title), escape(&t.note));
             for (name, chart) in &charts {

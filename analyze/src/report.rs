@@ -126,6 +126,8 @@ pub struct CostRow {
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub summary: Summary,
+    /// The thresholds the dataset's root causes and labels were derived with.
+    pub taxonomy: crate::taxonomy::TaxonomyConfig,
     pub methods: Vec<String>,
     pub levels: Vec<i32>,
     pub targets: Vec<String>,
@@ -351,6 +353,7 @@ impl Report {
 
         Ok(Report {
             summary,
+            taxonomy: m.taxonomy.clone(),
             methods,
             levels,
             targets,
