@@ -158,7 +158,9 @@ fn bad_input_gets_a_clear_error() {
     assert_eq!(m["runs"][0]["episodes"], 2);
     assert_eq!(m["runs"][0]["incomplete"], 1);
     assert_eq!(m["runs"][0]["skipped"].as_array().unwrap().len(), 1);
-    // Replaces a dataset, and leaves nothing of the old one or of the staging behind.
+    // Replaces a dataset, and leaves nothing of the old one or of the staging
+    // behind, nor what a killed export left.
+    std::fs::create_dir_all(dir.path().join(".ds.partial-999999/episodes")).unwrap();
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&ds)]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with('.')).collect();

@@ -378,8 +378,16 @@ impl DatasetWriter {
             });
         };
         let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-        if staging.exists() {
-            fs::remove_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
+        // Left by an export that was killed (Ctrl-C, out of power): never a dataset.
+        let prefix = format!(".{name}.partial-");
+        let parent = staging.parent().map(Path::to_path_buf).unwrap_or_default();
+        let parent = if parent.as_os_str().is_empty() { PathBuf::from(".") } else { parent };
+        if let Ok(rd) = fs::read_dir(&parent) {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) && e.file_type().is_ok_and(|t| t.is_dir()) {
+                    fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
+                }
+            }
         }
         fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
         Ok(DatasetWriter { out: out.to_path_buf(), staging, taxonomy, runs: Vec::new(), current: None, episodes: Vec::new(), steps: Vec::new() })

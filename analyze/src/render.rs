@@ -228,7 +228,7 @@ impl Report {
     }
 
     pub fn costs_view(&self) -> Table {
-        let header = ["method", "planning steps", "VLM calls", "latency median (s)", "latency p95 (s)", "latency max (s)", "latency total (s)", "tokens", "tokens per call", "cache hits"]
+        let header = ["method", "planning steps", "VLM calls", "latency median (ms)", "latency p95 (ms)", "latency max (ms)", "latency total (s)", "tokens", "tokens per call", "cache hits"]
             .map(String::from)
             .to_vec();
         let rows = self
@@ -239,9 +239,9 @@ impl Report {
                     c.method.clone(),
                     c.steps.to_string(),
                     c.vlm_calls.to_string(),
-                    opt(c.latency_median_s, 4),
-                    opt(c.latency_p95_s, 4),
-                    opt(c.latency_max_s, 4),
+                    opt(c.latency_median_s.map(|v| v * 1e3), 3),
+                    opt(c.latency_p95_s.map(|v| v * 1e3), 3),
+                    opt(c.latency_max_s.map(|v| v * 1e3), 3),
                     format!("{:.2}", c.latency_total_s),
                     c.tokens.to_string(),
                     opt(c.tokens_per_call, 1),
