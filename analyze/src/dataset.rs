@@ -7,7 +7,6 @@
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use arrow::array::{
@@ -558,30 +557,18 @@ pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result
 type Rows = std::result::Result<(EpisodeRow, Vec<StepRow>), String>;
 
 fn parallel_rows(files: &[PathBuf], root: &Path, jobs: usize, cfg: &TaxonomyConfig, on_file: Option<&(dyn Fn() + Sync)>) -> Vec<Rows> {
-    let next = AtomicUsize::new(0);
-    let slots: Vec<std::sync::Mutex<Option<Rows>>> = files.iter().map(|_| std::sync::Mutex::new(None)).collect();
-    std::thread::scope(|scope| {
-        for _ in 0..jobs.min(files.len()) {
-            scope.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(path) = files.get(i) else { break };
-                // A bug triggered by one file must not take the export down.
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
-                        let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
-                        episode_rows(&ep, &rel, cfg)
-                    })
-                }))
-                .unwrap_or_else(|_| Err("internal error while reading this file (please report it)".into()));
-                *slots[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
-                if let Some(f) = on_file {
-                    f();
-                }
-            });
+    cleartrace_record::parallel::map(files, jobs, |path| -> Rows {
+        // A bug triggered by one file must not take the export down.
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
+                let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
+                episode_rows(&ep, &rel, cfg)
+            })
+        }))
+        .unwrap_or_else(|_| Err("internal error while reading this file (please report it)".into()));
+        if let Some(f) = on_file {
+            f();
         }
-    });
-    slots
-        .into_iter()
-        .map(|m| m.into_inner().unwrap_or_else(|p| p.into_inner()).unwrap_or_else(|| Err("not read".into())))
-        .collect()
+        r
+    })
 }

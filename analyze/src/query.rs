@@ -259,34 +259,38 @@ pub struct Costs {
     pub cache_hits: u64,
 }
 
-fn column<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Column> {
+/// A result column cast to `dtype`, in one chunk (so that `get` is O(1)).
+fn column(df: &DataFrame, name: &str, dtype: DataType) -> Result<Column> {
     df.column(name)
+        .and_then(|c| c.cast(&dtype))
+        .map(|c| c.rechunk())
+        .map_err(|e| wrong_type(name, e))
+}
+
+fn wrong_type(name: &str, e: PolarsError) -> AnalyzeError {
+    AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() }
 }
 
 fn strs(df: &DataFrame, name: &str) -> Result<Vec<String>> {
-    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
-    let c = column(df, name).and_then(|c| c.cast(&DataType::String)).map_err(wrap)?.rechunk();
-    let ca = c.str().map_err(wrap)?;
+    let c = column(df, name, DataType::String)?;
+    let ca = c.str().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or("").to_string()).collect())
 }
 
 fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {
-    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
-    let c = column(df, name).and_then(|c| c.cast(&DataType::Int64)).map_err(wrap)?.rechunk();
-    let ca = c.i64().map_err(wrap)?;
+    let c = column(df, name, DataType::Int64)?;
+    let ca = c.i64().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(0)).collect())
 }
 
 fn floats(df: &DataFrame, name: &str) -> Result<Vec<Option<f64>>> {
-    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
-    let c = column(df, name).and_then(|c| c.cast(&DataType::Float64)).map_err(wrap)?.rechunk();
-    let ca = c.f64().map_err(wrap)?;
+    let c = column(df, name, DataType::Float64)?;
+    let ca = c.f64().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i)).collect())
 }
 
 fn bools(df: &DataFrame, name: &str) -> Result<Vec<bool>> {
-    let wrap = |e: PolarsError| AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() };
-    let c = column(df, name).map_err(wrap)?.rechunk();
-    let ca = c.bool().map_err(wrap)?;
+    let c = column(df, name, DataType::Boolean)?;
+    let ca = c.bool().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(false)).collect())
 }

@@ -3,7 +3,7 @@
 //! meanings are documented in `docs/DATASET.md`.
 
 use cleartrace_record::Episode;
-use cleartrace_schemas::{Action, ActionKind, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord};
+use cleartrace_schemas::{Action, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord};
 use serde::Serialize;
 
 use crate::taxonomy::{root_cause, step_labels, TaxonomyConfig};
@@ -119,10 +119,6 @@ pub fn serde_name<T: Serialize>(v: &T) -> String {
         Ok(other) => other.to_string(),
         Err(_) => String::new(),
     }
-}
-
-fn kind_name(k: ActionKind) -> String {
-    k.as_str().to_string()
 }
 
 fn args_json(a: &Action) -> Option<String> {
@@ -274,7 +270,7 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, t
         level,
         scene: scene.to_string(),
         step: s.step() as i32,
-        action: s.action.kind().map(kind_name),
+        action: s.action.kind().map(|k| k.as_str().to_string()),
         args: s.action.action.as_ref().and_then(args_json),
         valid: s.action.action.is_some(),
         error_code: s.action.error.as_ref().map(|e| e.code.as_str().to_string()),

@@ -20,6 +20,7 @@ mod error;
 mod foxglove_view;
 mod ingest;
 mod read;
+pub mod parallel;
 mod recover;
 pub mod synth;
 mod validate;

@@ -73,10 +73,6 @@ pub struct DiffArgs {
     pub json: bool,
 }
 
-fn default_jobs(jobs: Option<usize>) -> usize {
-    jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1)
-}
-
 /// Groups path arguments into runs: a directory is a run; files go to the
 /// run of their parent directory.
 pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
@@ -140,7 +136,7 @@ pub fn export(args: ExportArgs) -> Result<u8> {
         None => TaxonomyConfig::default(),
     };
     let runs = runs_of(&args.runs)?;
-    export_runs(&runs, &args.out, default_jobs(args.jobs), taxonomy)?;
+    export_runs(&runs, &args.out, cleartrace_record::parallel::jobs_or_all_cores(args.jobs), taxonomy)?;
     Ok(exit::OK)
 }
 

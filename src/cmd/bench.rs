@@ -128,22 +128,20 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         bail!("{}: already holds a benchmark run; choose another --out", out.display());
     }
     let start = std::time::Instant::now();
-    let mut dirs = Vec::new();
     for &method in &args.methods {
         let m: cleartrace_schemas::Method = method.into();
         let dir = out.join("episodes").join(m.as_str());
         eprintln!("recording {} on {}", m.as_str(), args.scenes.display());
-        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args.scenes, method, args.jobs, args.limit, dir.clone()))?;
+        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args.scenes, method, args.jobs, args.limit, dir))?;
         if code != exit::OK {
             eprintln!("stopped: the episodes recorded so far are in {}", out.display());
             return Ok(code);
         }
-        dirs.push(dir);
     }
     let run_name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
     let files = crate::files::expand_mcap_paths(&[out.join("episodes")])?;
     let runs = vec![cleartrace_analyze::dataset::RunInput { name: run_name, root: out.join("episodes"), files }];
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let dataset = out.join("dataset");
     crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
     let (report, html) = crate::cmd::analyze::write_report(&dataset, &out.join("report"), &[cleartrace_analyze::render::Format::Csv])?;

@@ -238,7 +238,7 @@ pub fn run(args: Args) -> Result<u8> {
         eprintln!("\ninterrupted: finishing the episodes in flight (Ctrl-C again to stop at once)");
     });
 
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
+    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let done: Mutex<Vec<ManifestEpisode>> = Mutex::new(Vec::new());
     let planner_name = format!("{:?}", args.planner).to_lowercase();
     let manifest_of = |eps: &[ManifestEpisode], interrupted: bool| -> Result<()> {

@@ -163,7 +163,7 @@ pub fn run(args: Args) -> Result<u8> {
     }
     let progress = Progress::new("replaying", files.len() as u64);
     let t = std::time::Instant::now();
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let reports = parallel_map_jobs(&files, jobs, |f| {
         let out = args.out.as_ref().map(|d| d.join(f.file_name().unwrap_or_default()));
         let opts = ReplayOptions { mode, pose_tolerance_m: args.tolerance_m, out, ..ReplayOptions::default() };

@@ -50,28 +50,7 @@ pub fn run(args: Args) -> Result<u8> {
 
 /// Maps `f` over `items` on all cores, keeping the input order.
 pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    parallel_map_jobs(items, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), f)
+    parallel_map_jobs(items, jobs_or_all_cores(None), f)
 }
 
-/// [`parallel_map`] on `jobs` threads.
-pub fn parallel_map_jobs<T: Sync, R: Send>(items: &[T], jobs: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    let jobs = jobs.max(1).min(items.len().max(1));
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let mut slots: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
-    let results = std::sync::Mutex::new(&mut slots);
-    std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                if i >= items.len() {
-                    break;
-                }
-                let r = f(&items[i]);
-                if let Ok(mut g) = results.lock() {
-                    g[i] = Some(r);
-                }
-            });
-        }
-    });
-    slots.into_iter().flatten().collect()
-}
+pub use cleartrace_record::parallel::{jobs_or_all_cores, map as parallel_map_jobs};
