@@ -86,7 +86,6 @@ pub enum Command {
     Perf(PerfCommand),
 }
 
-
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Generate the 210 Clutter-Bench scenes (7 targets x 3 levels x 10) by
@@ -196,7 +195,11 @@ pub fn run() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
-            let code = if e.use_stderr() { exit::USAGE } else { exit::OK };
+            let code = if e.use_stderr() {
+                exit::USAGE
+            } else {
+                exit::OK
+            };
             let _ = e.print();
             return ExitCode::from(code);
         }
@@ -217,17 +220,37 @@ pub fn run() -> ExitCode {
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),
         Command::Fixtures(FixturesCommand::Format { out }) => cmd::fixtures::run(&out),
         Command::Fixtures(FixturesCommand::Episodes { out }) => cmd::fixtures::episodes(&out),
-        Command::Fixtures(FixturesCommand::SynthDataset { out, episodes, mean_steps, success_scale, seed }) => {
-            cleartrace_analyze::synth::write_scaled(&out, episodes, mean_steps, 1, seed, success_scale, || {})
-                .map(|m| {
-                    println!("{}: {} episodes, {} steps", out.display(), m.episodes(), m.steps());
-                    exit::OK
-                })
-                .map_err(Into::into)
-        }
-        Command::Fixtures(FixturesCommand::SynthRecord { out, steps, seed, pause_ms }) => {
-            cmd::fixtures::synth_record(&out, steps, seed, pause_ms)
-        }
+        Command::Fixtures(FixturesCommand::SynthDataset {
+            out,
+            episodes,
+            mean_steps,
+            success_scale,
+            seed,
+        }) => cleartrace_analyze::synth::write_scaled(
+            &out,
+            episodes,
+            mean_steps,
+            1,
+            seed,
+            success_scale,
+            || {},
+        )
+        .map(|m| {
+            println!(
+                "{}: {} episodes, {} steps",
+                out.display(),
+                m.episodes(),
+                m.steps()
+            );
+            exit::OK
+        })
+        .map_err(Into::into),
+        Command::Fixtures(FixturesCommand::SynthRecord {
+            out,
+            steps,
+            seed,
+            pause_ms,
+        }) => cmd::fixtures::synth_record(&out, steps, seed, pause_ms),
         Command::Perf(PerfCommand::Io(a)) => cmd::perf::run_io(a),
         Command::Perf(PerfCommand::Analyze(a)) => cmd::perf::run_analyze(a),
     };

@@ -16,7 +16,14 @@ pub fn expand_mcap_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         }
     }
     if out.is_empty() {
-        bail!("no .mcap files found in {}", paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
+        bail!(
+            "no .mcap files found in {}",
+            paths
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     Ok(out)
 }
@@ -25,7 +32,10 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     // Directory symlinks are not followed, so a link loop cannot recurse forever.
     let mut entries: Vec<(PathBuf, bool)> = std::fs::read_dir(dir)
         .with_context(|| format!("{}: cannot list directory", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| (e.path(), e.file_type().is_ok_and(|t| t.is_dir()))))
+        .filter_map(|e| {
+            e.ok()
+                .map(|e| (e.path(), e.file_type().is_ok_and(|t| t.is_dir())))
+        })
         .collect();
     entries.sort();
     for (e, is_dir) in entries {
@@ -54,14 +64,18 @@ pub fn human_bytes(n: u64) -> String {
 
 /// The scene files of a directory (`*.json` except `manifest.json`), or the file itself, sorted.
 pub fn expand_json_paths(path: &Path) -> Result<Vec<PathBuf>> {
-    let meta = std::fs::metadata(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let meta =
+        std::fs::metadata(path).with_context(|| format!("{}: cannot read", path.display()))?;
     if !meta.is_dir() {
         return Ok(vec![path.to_path_buf()]);
     }
     let mut out: Vec<PathBuf> = std::fs::read_dir(path)
         .with_context(|| format!("{}: cannot list directory", path.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "json") && p.file_name().is_some_and(|n| n != "manifest.json"))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "json")
+                && p.file_name().is_some_and(|n| n != "manifest.json")
+        })
         .collect();
     out.sort();
     Ok(out)

@@ -44,12 +44,23 @@ impl Progress {
         let width = 30usize;
         let filled = (width as u64 * done / self.total.max(1)) as usize;
         let bar: String = "#".repeat(filled) + &"-".repeat(width - filled);
-        let _ = write!(std::io::stderr(), "\r{} [{bar}] {done}/{} {rate:.1}/s ETA {eta:.0}s ", self.label, self.total);
+        let _ = write!(
+            std::io::stderr(),
+            "\r{} [{bar}] {done}/{} {rate:.1}/s ETA {eta:.0}s ",
+            self.label,
+            self.total
+        );
     }
 
     pub fn finish(&self) {
         if self.enabled {
-            let _ = writeln!(std::io::stderr(), "\r{} done in {:.1}s{}", self.label, self.start.elapsed().as_secs_f64(), " ".repeat(40));
+            let _ = writeln!(
+                std::io::stderr(),
+                "\r{} done in {:.1}s{}",
+                self.label,
+                self.start.elapsed().as_secs_f64(),
+                " ".repeat(40)
+            );
         }
     }
 }

@@ -10,11 +10,19 @@ fn root() -> PathBuf {
 }
 
 fn cleartrace(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cleartrace")).args(args).current_dir(root()).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap()
 }
 
 fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 fn python() -> String {
@@ -28,7 +36,15 @@ fn p(path: &Path) -> &str {
 /// The golden episodes as a dataset.
 fn golden_dataset(dir: &Path) -> PathBuf {
     let ds = dir.join("dataset");
-    let o = cleartrace(&["analyze", "export", "fixtures/episodes", "-o", p(&ds), "--jobs", "2"]);
+    let o = cleartrace(&[
+        "analyze",
+        "export",
+        "fixtures/episodes",
+        "-o",
+        p(&ds),
+        "--jobs",
+        "2",
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     ds
 }
@@ -37,7 +53,8 @@ fn golden_dataset(dir: &Path) -> PathBuf {
 fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
     let dir = tempfile::tempdir().unwrap();
     let ds = golden_dataset(dir.path());
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
     assert_eq!(m["runs"][0]["name"], "episodes");
     assert_eq!(m["runs"][0]["episodes"], 33);
     assert!(ds.join("episodes/run=episodes/part-0.parquet").is_file());
@@ -46,27 +63,64 @@ fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
     if std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_some() {
         return;
     }
-    let out = Command::new(python()).arg(root().join("interop/read_dataset.py")).arg(&ds).output().unwrap();
+    let out = Command::new(python())
+        .arg(root().join("interop/read_dataset.py"))
+        .arg(&ds)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["pyarrow_episodes"], 33);
     assert_eq!(v["pyarrow_runs"], serde_json::json!(["episodes"]));
     assert_eq!(v["duckdb_runs"], serde_json::json!(["episodes"]));
-    assert!(v["pyarrow_episodes_columns"].as_array().unwrap().iter().any(|c| c == "root_cause"));
-    assert!(v["pyarrow_steps_columns"].as_array().unwrap().iter().any(|c| c == "labels"));
+    assert!(v["pyarrow_episodes_columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|c| c == "root_cause"));
+    assert!(v["pyarrow_steps_columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|c| c == "labels"));
 
     // Our own report must agree with the three readers.
     let report = dir.path().join("report");
-    let o = cleartrace(&["analyze", "report", p(&ds), "-o", p(&report), "--format", "json"]);
+    let o = cleartrace(&[
+        "analyze",
+        "report",
+        p(&ds),
+        "-o",
+        p(&report),
+        "--format",
+        "json",
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap()).unwrap();
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).unwrap())
+            .unwrap();
     for (method, kn) in v["duckdb_counted_success_by_method"].as_object().unwrap() {
-        let row = r["ablation"].as_array().unwrap().iter().find(|a| a["level"].is_null() && a["method"] == *method).unwrap();
+        let row = r["ablation"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["level"].is_null() && a["method"] == *method)
+            .unwrap();
         assert_eq!([&row["k"], &row["n"]], [&kn[0], &kn[1]], "{method}");
     }
     // Labels counted by DuckDB's unnest equal ours.
-    let ours: u64 = r["step_errors"].as_array().unwrap().iter().map(|e| e["per_step"]["k"].as_u64().unwrap()).sum();
-    let theirs: u64 = v["duckdb_labels"].as_object().unwrap().values().map(|c| c.as_u64().unwrap()).sum();
+    let ours: u64 = r["step_errors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["per_step"]["k"].as_u64().unwrap())
+        .sum();
+    let theirs: u64 = v["duckdb_labels"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|c| c.as_u64().unwrap())
+        .sum();
     assert_eq!(ours, theirs);
 }
 
@@ -77,7 +131,15 @@ fn report_tables_match_the_snapshot() {
     let dir = tempfile::tempdir().unwrap();
     let ds = golden_dataset(dir.path());
     let report = dir.path().join("report");
-    let o = cleartrace(&["analyze", "report", p(&ds), "-o", p(&report), "--format", "csv,json"]);
+    let o = cleartrace(&[
+        "analyze",
+        "report",
+        p(&ds),
+        "-o",
+        p(&report),
+        "--format",
+        "csv,json",
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     let snapshot = root().join("tests/snapshots/golden-report.md");
@@ -85,25 +147,57 @@ fn report_tables_match_the_snapshot() {
         std::fs::create_dir_all(snapshot.parent().unwrap()).unwrap();
         std::fs::write(&snapshot, &md).unwrap();
     }
-    let want = std::fs::read_to_string(&snapshot).expect("snapshot missing: run with CLEARTRACE_BLESS=1");
-    assert_eq!(md, want, "report.md differs from tests/snapshots/golden-report.md (CLEARTRACE_BLESS=1 to accept)");
+    let want =
+        std::fs::read_to_string(&snapshot).expect("snapshot missing: run with CLEARTRACE_BLESS=1");
+    assert_eq!(
+        md, want,
+        "report.md differs from tests/snapshots/golden-report.md (CLEARTRACE_BLESS=1 to accept)"
+    );
 
     // Uncertainty is visible: every rate cell has an interval.
     assert!(md.contains("## Success by target, clutter level and method (Table I)"));
     let html = std::fs::read_to_string(report.join("report.html")).unwrap();
-    assert!(html.contains("<svg") && html.matches("<svg").count() >= 5, "charts missing");
-    assert!(!html.contains("http://") || html.matches("http://").count() == html.matches("xmlns=\"http://www.w3.org/2000/svg\"").count(), "external resources in report.html");
+    assert!(
+        html.contains("<svg") && html.matches("<svg").count() >= 5,
+        "charts missing"
+    );
+    assert!(
+        !html.contains("http://")
+            || html.matches("http://").count()
+                == html.matches("xmlns=\"http://www.w3.org/2000/svg\"").count(),
+        "external resources in report.html"
+    );
     // Every chart is well-formed SVG (checked with Python's XML parser).
     if std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_none() {
         let check = "import re, sys, xml.etree.ElementTree as ET\n\
                      svgs = re.findall(r'<svg.*?</svg>', open(sys.argv[1]).read(), re.S)\n\
                      [ET.fromstring(s) for s in svgs]\n\
                      print(len(svgs))";
-        let out = Command::new(python()).args(["-c", check]).arg(report.join("report.html")).output().unwrap();
+        let out = Command::new(python())
+            .args(["-c", check])
+            .arg(report.join("report.html"))
+            .output()
+            .unwrap();
         assert!(out.status.success(), "{}", text(&out));
-        assert!(String::from_utf8_lossy(&out.stdout).trim().parse::<u32>().unwrap() >= 5);
+        assert!(
+            String::from_utf8_lossy(&out.stdout)
+                .trim()
+                .parse::<u32>()
+                .unwrap()
+                >= 5
+        );
     }
-    for t in ["table1", "ablation", "comparisons", "objects", "root_causes", "step_errors", "cumulative", "recovery", "costs"] {
+    for t in [
+        "table1",
+        "ablation",
+        "comparisons",
+        "objects",
+        "root_causes",
+        "step_errors",
+        "cumulative",
+        "recovery",
+        "costs",
+    ] {
         let csv = std::fs::read_to_string(report.join(format!("csv/{t}.csv"))).unwrap();
         assert!(csv.lines().count() >= 2, "{t}.csv is empty");
     }
@@ -114,12 +208,25 @@ fn diff_finds_a_known_regression_and_not_one_in_a_copy() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     for (path, scale) in [(&a, "1.0"), (&b, "0.6")] {
-        let o = cleartrace(&["fixtures", "synth-dataset", "--out", p(path), "--episodes", "3000", "--success-scale", scale]);
+        let o = cleartrace(&[
+            "fixtures",
+            "synth-dataset",
+            "--out",
+            p(path),
+            "--episodes",
+            "3000",
+            "--success-scale",
+            scale,
+        ]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     }
     let o = cleartrace(&["analyze", "diff", p(&a), p(&a), "--fail-on-regression"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    assert!(text(&o).contains("0 significant regression(s)"), "{}", text(&o));
+    assert!(
+        text(&o).contains("0 significant regression(s)"),
+        "{}",
+        text(&o)
+    );
 
     let o = cleartrace(&["analyze", "diff", p(&a), p(&b), "--fail-on-regression"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
@@ -128,10 +235,17 @@ fn diff_finds_a_known_regression_and_not_one_in_a_copy() {
     let o = cleartrace(&["analyze", "diff", p(&a), p(&b), "--json"]);
     assert_eq!(o.status.code(), Some(0));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let overall = v["rows"].as_array().unwrap().iter().find(|r| r["method"] == "full" && r["level"].is_null() && r["target"].is_null()).unwrap();
+    let overall = v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["method"] == "full" && r["level"].is_null() && r["target"].is_null())
+        .unwrap();
     assert_eq!(overall["verdict"], "regression");
     assert_eq!(overall["test"], "mcnemar");
-    assert!(overall["baseline_only"].as_u64().unwrap() > overall["candidate_only"].as_u64().unwrap());
+    assert!(
+        overall["baseline_only"].as_u64().unwrap() > overall["candidate_only"].as_u64().unwrap()
+    );
 }
 
 #[test]
@@ -140,13 +254,25 @@ fn bad_input_gets_a_clear_error() {
     // Not a dataset.
     let o = cleartrace(&["analyze", "report", p(dir.path())]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(text(&o).contains("not a cleartrace dataset"), "{}", text(&o));
+    assert!(
+        text(&o).contains("not a cleartrace dataset"),
+        "{}",
+        text(&o)
+    );
     // A run with one good and one garbage file: the good one is exported,
     // the bad one is named.
     let run = dir.path().join("run");
     std::fs::create_dir_all(&run).unwrap();
-    std::fs::copy(root().join("fixtures/format/success.mcap"), run.join("good.mcap")).unwrap();
-    std::fs::copy(root().join("fixtures/format/truncated.mcap"), run.join("cut.mcap")).unwrap();
+    std::fs::copy(
+        root().join("fixtures/format/success.mcap"),
+        run.join("good.mcap"),
+    )
+    .unwrap();
+    std::fs::copy(
+        root().join("fixtures/format/truncated.mcap"),
+        run.join("cut.mcap"),
+    )
+    .unwrap();
     std::fs::write(run.join("garbage.mcap"), b"definitely not an mcap file").unwrap();
     let ds = dir.path().join("ds");
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&ds)]);
@@ -154,7 +280,8 @@ fn bad_input_gets_a_clear_error() {
     let s = text(&o);
     assert!(s.contains("skipped") && s.contains("garbage.mcap"), "{s}");
     assert!(s.contains("incomplete"), "{s}");
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
     assert_eq!(m["runs"][0]["episodes"], 2);
     assert_eq!(m["runs"][0]["incomplete"], 1);
     assert_eq!(m["runs"][0]["skipped"].as_array().unwrap().len(), 1);
@@ -163,7 +290,11 @@ fn bad_input_gets_a_clear_error() {
     std::fs::create_dir_all(dir.path().join(".ds.partial-999999/episodes")).unwrap();
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&ds)]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with('.')).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     // Nothing readable: an error, and the dataset already there is kept.
     let junk = dir.path().join("junk");
@@ -172,19 +303,36 @@ fn bad_input_gets_a_clear_error() {
     let o = cleartrace(&["analyze", "export", p(&junk), "-o", p(&ds)]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).contains("no readable episodes"), "{}", text(&o));
-    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
+    let kept: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
     assert_eq!(kept["runs"][0]["episodes"], 2);
     // Refuses to replace a directory that is not a dataset.
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&run)]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(text(&o).contains("not a cleartrace dataset; refusing"), "{}", text(&o));
+    assert!(
+        text(&o).contains("not a cleartrace dataset; refusing"),
+        "{}",
+        text(&o)
+    );
     assert!(run.join("good.mcap").is_file());
     // A bad taxonomy config names the file and the key.
     let cfg = dir.path().join("taxonomy.json");
     std::fs::write(&cfg, r#"{"hold_seconds": 2}"#).unwrap();
-    let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&ds), "--taxonomy-config", p(&cfg)]);
+    let o = cleartrace(&[
+        "analyze",
+        "export",
+        p(&run),
+        "-o",
+        p(&ds),
+        "--taxonomy-config",
+        p(&cfg),
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(text(&o).contains("taxonomy.json") && text(&o).contains("hold_seconds"), "{}", text(&o));
+    assert!(
+        text(&o).contains("taxonomy.json") && text(&o).contains("hold_seconds"),
+        "{}",
+        text(&o)
+    );
     // Diff against a non-dataset.
     let o = cleartrace(&["analyze", "diff", p(&ds), p(&run)]);
     assert_eq!(o.status.code(), Some(2));
@@ -201,13 +349,21 @@ fn bench_runs_end_to_end_on_a_subset() {
     assert!(s.contains("Table I"), "{s}");
     assert!(s.contains("report:") && s.contains("report.html"), "{s}");
     for m in ["full", "no-replan", "no-vlm"] {
-        let files: Vec<_> = std::fs::read_dir(out.join("episodes").join(m)).unwrap().flatten().filter(|e| e.path().extension().is_some_and(|x| x == "mcap")).collect();
+        let files: Vec<_> = std::fs::read_dir(out.join("episodes").join(m))
+            .unwrap()
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+            .collect();
         assert_eq!(files.len(), 2, "{m}");
     }
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("dataset/dataset.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dataset/dataset.json")).unwrap())
+            .unwrap();
     assert_eq!(m["runs"][0]["name"], "20261213T000000Z");
     assert_eq!(m["runs"][0]["episodes"], 6);
-    assert!(out.join("report/report.html").is_file() && out.join("report/csv/table1.csv").is_file());
+    assert!(
+        out.join("report/report.html").is_file() && out.join("report/csv/table1.csv").is_file()
+    );
     // A second bench into the same directory is refused, not merged.
     let o = cleartrace(&["bench", "--limit", "1", "--out", p(&out)]);
     assert_eq!(o.status.code(), Some(2));
@@ -219,7 +375,15 @@ fn export_is_byte_identical_across_runs_and_job_counts() {
     let mut digests = Vec::new();
     for (i, jobs) in ["1", "2", "2"].iter().enumerate() {
         let ds = dir.path().join(format!("ds{i}"));
-        let o = cleartrace(&["analyze", "export", "fixtures/episodes", "-o", p(&ds), "--jobs", jobs]);
+        let o = cleartrace(&[
+            "analyze",
+            "export",
+            "fixtures/episodes",
+            "-o",
+            p(&ds),
+            "--jobs",
+            jobs,
+        ]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
         let mut bytes = Vec::new();
         for t in ["episodes", "steps"] {

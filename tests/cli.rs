@@ -8,7 +8,11 @@ fn root() -> PathBuf {
 }
 
 fn cleartrace(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cleartrace")).args(args).current_dir(root()).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap()
 }
 
 fn stdout(o: &Output) -> String {
@@ -20,7 +24,13 @@ fn inspect_prints_the_episode_and_reads_only_the_summary() {
     let o = cleartrace(&["inspect", "fixtures/format/parse-error.mcap"]);
     assert_eq!(o.status.code(), Some(0));
     let s = stdout(&o);
-    for want in ["episode   format-parse-error", "target apple, level 2", "SUCCESS (success) after 4 steps", "1  invalid", "failed (invalid_json)"] {
+    for want in [
+        "episode   format-parse-error",
+        "target apple, level 2",
+        "SUCCESS (success) after 4 steps",
+        "1  invalid",
+        "failed (invalid_json)",
+    ] {
         assert!(s.contains(want), "{want:?} not in:\n{s}");
     }
     assert!(!s.contains("read in full"));
@@ -28,7 +38,10 @@ fn inspect_prints_the_episode_and_reads_only_the_summary() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let files = v.as_array().unwrap();
     assert_eq!(files.len(), 4);
-    let truncated = files.iter().find(|f| f["episode_id"] == "format-truncated").unwrap();
+    let truncated = files
+        .iter()
+        .find(|f| f["episode_id"] == "format-truncated")
+        .unwrap();
     assert_eq!(truncated["from_summary"], false);
     assert!(truncated["damage"].as_str().unwrap().contains("truncated"));
     assert_eq!(truncated["steps"].as_array().unwrap().len(), 3);
@@ -36,7 +49,11 @@ fn inspect_prints_the_episode_and_reads_only_the_summary() {
 
 #[test]
 fn validate_exit_code_and_problem_list() {
-    let o = cleartrace(&["validate", "fixtures/format/success.mcap", "fixtures/format/failure.mcap"]);
+    let o = cleartrace(&[
+        "validate",
+        "fixtures/format/success.mcap",
+        "fixtures/format/failure.mcap",
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
     let o = cleartrace(&["validate", "fixtures/format"]);
     assert_eq!(o.status.code(), Some(1));
@@ -72,15 +89,34 @@ fn ingest_from_the_command_line() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("i.mcap");
     let o = cleartrace(&[
-        "record", "ingest", "fixtures/format/ingest/episode.jsonl", "--images", "fixtures/format/ingest/images", "-o",
+        "record",
+        "ingest",
+        "fixtures/format/ingest/episode.jsonl",
+        "--images",
+        "fixtures/format/ingest/images",
+        "-o",
         out.to_str().unwrap(),
     ]);
-    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(stdout(&o).contains("4 steps"));
-    let o = cleartrace(&["record", "ingest", "fixtures/format/ingest/episode.jsonl", "-o", out.to_str().unwrap()]);
+    let o = cleartrace(&[
+        "record",
+        "ingest",
+        "fixtures/format/ingest/episode.jsonl",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("episode.jsonl: line 2") && e.contains("no --images directory"), "{e}");
+    assert!(
+        e.contains("episode.jsonl: line 2") && e.contains("no --images directory"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -90,7 +126,10 @@ fn usage_errors_exit_2_and_help_explains() {
     let o = cleartrace(&["--help"]);
     assert_eq!(o.status.code(), Some(0));
     let s = stdout(&o);
-    assert!(s.contains("Exit codes") && s.contains("validate") && s.contains("recover"), "{s}");
+    assert!(
+        s.contains("Exit codes") && s.contains("validate") && s.contains("recover"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -98,10 +137,20 @@ fn the_committed_format_fixtures_regenerate_byte_for_byte() {
     let dir = tempfile::tempdir().unwrap();
     let o = cleartrace(&["fixtures", "format", "--out", dir.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0));
-    for f in ["success.mcap", "failure.mcap", "parse-error.mcap", "truncated.mcap", "ingest/episode.jsonl", "ingest/images/step-000.png"] {
+    for f in [
+        "success.mcap",
+        "failure.mcap",
+        "parse-error.mcap",
+        "truncated.mcap",
+        "ingest/episode.jsonl",
+        "ingest/images/step-000.png",
+    ] {
         let fresh = std::fs::read(dir.path().join(f)).unwrap();
         let committed = std::fs::read(root().join("fixtures/format").join(f)).unwrap();
-        assert!(fresh == committed, "fixtures/format/{f} differs from `cleartrace fixtures format`; regenerate and commit");
+        assert!(
+            fresh == committed,
+            "fixtures/format/{f} differs from `cleartrace fixtures format`; regenerate and commit"
+        );
     }
 }
 
@@ -110,16 +159,35 @@ fn bench_generate_is_byte_identical_and_matches_the_committed_scenes() {
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     for d in [&a, &b] {
-        let o = cleartrace(&["bench", "generate", "--scenes-per-cell", "1", "--seed", "2026", "--out", d.path().to_str().unwrap()]);
-        assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+        let o = cleartrace(&[
+            "bench",
+            "generate",
+            "--scenes-per-cell",
+            "1",
+            "--seed",
+            "2026",
+            "--out",
+            d.path().to_str().unwrap(),
+        ]);
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
     let mut n = 0;
     for e in std::fs::read_dir(a.path()).unwrap() {
         let name = e.unwrap().file_name();
         let x = std::fs::read(a.path().join(&name)).unwrap();
-        assert_eq!(x, std::fs::read(b.path().join(&name)).unwrap(), "{name:?} differs between two runs");
+        assert_eq!(
+            x,
+            std::fs::read(b.path().join(&name)).unwrap(),
+            "{name:?} differs between two runs"
+        );
         if name != "manifest.json" {
-            let committed = std::fs::read(root().join("fixtures/clutter-bench").join(&name)).unwrap();
+            let committed =
+                std::fs::read(root().join("fixtures/clutter-bench").join(&name)).unwrap();
             assert!(x == committed, "{name:?} differs from fixtures/clutter-bench: regenerate with `cleartrace bench generate`");
             n += 1;
         }
@@ -131,33 +199,79 @@ fn bench_generate_is_byte_identical_and_matches_the_committed_scenes() {
 fn sim_view_renders_a_scene_and_names_a_bad_scene_file() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("v.png");
-    let o = cleartrace(&["sim", "view", "fixtures/clutter-bench/apple-l2-00.json", "-o", out.to_str().unwrap()]);
+    let o = cleartrace(&[
+        "sim",
+        "view",
+        "fixtures/clutter-bench/apple-l2-00.json",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(0));
     assert!(std::fs::read(&out).unwrap().starts_with(b"\x89PNG"));
     let bad = dir.path().join("bad.json");
     std::fs::write(&bad, r#"{"benchmark": "x", "scene_id": "x", "target": {"name": "unicorn", "object_id": "999_unicorn", "pose": {"x_m": 0, "y_m": 0, "yaw_rad": 0}}, "obstacles": [], "level": 1, "scene_index": 0}"#).unwrap();
-    let o = cleartrace(&["sim", "view", bad.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    let o = cleartrace(&[
+        "sim",
+        "view",
+        bad.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("bad.json") && e.contains("unicorn") && e.contains("not in the catalog"), "{e}");
+    assert!(
+        e.contains("bad.json") && e.contains("unicorn") && e.contains("not in the catalog"),
+        "{e}"
+    );
 }
 
 #[test]
 fn record_writes_valid_episodes_a_manifest_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let args = ["record", "--scenes", "fixtures/clutter-bench", "--method", "no-vlm", "--limit", "3", "--jobs", "2", "--out", run.to_str().unwrap()];
+    let args = [
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench",
+        "--method",
+        "no-vlm",
+        "--limit",
+        "3",
+        "--jobs",
+        "2",
+        "--out",
+        run.to_str().unwrap(),
+    ];
     let o = cleartrace(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(stdout(&o).contains("3 episodes (3 recorded, 0 already there)"), "{}", stdout(&o));
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout(&o).contains("3 episodes (3 recorded, 0 already there)"),
+        "{}",
+        stdout(&o)
+    );
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["episodes"].as_array().unwrap().len(), 3);
     assert_eq!(m["interrupted"], false);
-    assert_eq!(cleartrace(&["validate", run.to_str().unwrap()]).status.code(), Some(0));
+    assert_eq!(
+        cleartrace(&["validate", run.to_str().unwrap()])
+            .status
+            .code(),
+        Some(0)
+    );
     let mut again = args.to_vec();
     again.push("--resume");
     let o = cleartrace(&again);
-    assert!(stdout(&o).contains("3 episodes (0 recorded, 3 already there)"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("3 episodes (0 recorded, 3 already there)"),
+        "{}",
+        stdout(&o)
+    );
     // Bad configuration is refused before any work.
     let o = cleartrace(&["record", "--planner", "vlm", "--out", run.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
@@ -170,7 +284,15 @@ fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-        .args(["record", "--method", "full", "--jobs", "1", "--out", run.to_str().unwrap()])
+        .args([
+            "record",
+            "--method",
+            "full",
+            "--jobs",
+            "1",
+            "--out",
+            run.to_str().unwrap(),
+        ])
         .current_dir(root())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -181,12 +303,21 @@ fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
     while !run.join("manifest.json").exists() && t.elapsed().as_secs() < 120 {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(status.success());
     let out = child.wait_with_output().unwrap();
-    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stderr).contains("--resume"));
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["interrupted"], true);
     let n = m["episodes"].as_array().unwrap().len();
     assert!(n >= 1 && n < 210, "{n}");
@@ -200,9 +331,17 @@ fn replay_check_passes_on_the_golden_episodes_with_one_or_two_jobs() {
     for jobs in ["1", "2"] {
         let o = cleartrace(&["replay", "--check", "--jobs", jobs, "fixtures/episodes"]);
         assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
-        assert!(stdout(&o).contains("33 identical, 0 diverged"), "{}", stdout(&o));
+        assert!(
+            stdout(&o).contains("33 identical, 0 diverged"),
+            "{}",
+            stdout(&o)
+        );
     }
-    let o = cleartrace(&["replay", "--json", "fixtures/episodes/02-rubiks_cube-l2-01-full.mcap"]);
+    let o = cleartrace(&[
+        "replay",
+        "--json",
+        "fixtures/episodes/02-rubiks_cube-l2-01-full.mcap",
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v[0]["verdict"]["verdict"], "identical");
     let o = cleartrace(&["replay", "fixtures/format/truncated.mcap"]);

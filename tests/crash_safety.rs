@@ -29,7 +29,17 @@ fn sigkill_at_random_points_loses_at_most_the_step_in_progress() {
         let seed = 100 + trial;
         let out = dir.path().join(format!("kill-{trial}.mcap"));
         let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-            .args(["fixtures", "synth-record", "--steps", &steps.to_string(), "--seed", &seed.to_string(), "--pause-ms", "2", "--out"])
+            .args([
+                "fixtures",
+                "synth-record",
+                "--steps",
+                &steps.to_string(),
+                "--seed",
+                &seed.to_string(),
+                "--pause-ms",
+                "2",
+                "--out",
+            ])
             .arg(&out)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -64,12 +74,23 @@ fn sigkill_at_random_points_loses_at_most_the_step_in_progress() {
 
         let (_, expected, _) = synth::episode(&SynthSpec::streaming(steps, seed));
         let recovered = dir.path().join(format!("kill-{trial}.recovered.mcap"));
-        let report = recover(&out, &recovered).unwrap_or_else(|e| panic!("trial {trial}: recover failed: {e}"));
+        let report = recover(&out, &recovered)
+            .unwrap_or_else(|e| panic!("trial {trial}: recover failed: {e}"));
         let n = report.steps_recovered as usize;
-        assert!(n >= reported, "trial {trial}: {reported} steps were flushed but only {n} recovered");
-        assert!(n <= reported + 1, "trial {trial}: recovered {n} steps, more than were written ({reported}+1)");
+        assert!(
+            n >= reported,
+            "trial {trial}: {reported} steps were flushed but only {n} recovered"
+        );
+        assert!(
+            n <= reported + 1,
+            "trial {trial}: recovered {n} steps, more than were written ({reported}+1)"
+        );
         let back = read_episode(&recovered).unwrap();
-        assert_eq!(back.steps[..], expected[..n], "trial {trial}: recovered steps differ from what was recorded");
+        assert_eq!(
+            back.steps[..],
+            expected[..n],
+            "trial {trial}: recovered steps differ from what was recorded"
+        );
         let v = validate_file(&recovered);
         assert!(v.is_valid(), "trial {trial}: {:?}", v.problems);
     }

@@ -23,7 +23,10 @@ fn require_python() -> bool {
         eprintln!("CLEARTRACE_SKIP_INTEROP is set: skipping");
         return false;
     }
-    let ok = Command::new(python()).args(["-c", "import mcap, jsonschema, zstandard"]).status().is_ok_and(|s| s.success());
+    let ok = Command::new(python())
+        .args(["-c", "import mcap, jsonschema, zstandard"])
+        .status()
+        .is_ok_and(|s| s.success());
     assert!(ok, "the Python interop packages are missing: pip install -r interop/requirements.txt (or set CLEARTRACE_SKIP_INTEROP=1)");
     true
 }
@@ -41,7 +44,9 @@ fn require_node() -> bool {
 }
 
 fn run(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
     assert!(
         out.status.success(),
         "{cmd:?} failed:\n{}\n{}",
@@ -52,14 +57,25 @@ fn run(cmd: &mut Command) -> String {
 }
 
 fn fixture_files() -> Vec<PathBuf> {
-    ["success", "failure", "parse-error"].iter().map(|n| root().join(format!("fixtures/format/{n}.mcap"))).collect()
+    ["success", "failure", "parse-error"]
+        .iter()
+        .map(|n| root().join(format!("fixtures/format/{n}.mcap")))
+        .collect()
 }
 
 /// A freshly ingested episode too, so that the check covers today's writer.
 fn ingested(dir: &Path) -> PathBuf {
     let out = dir.join("ingested.mcap");
-    let opts = cleartrace_record::IngestOptions { images_dir: Some(root().join("fixtures/format/ingest/images")), max_line_bytes: None };
-    cleartrace_record::ingest_jsonl(root().join("fixtures/format/ingest/episode.jsonl"), &out, &opts).unwrap();
+    let opts = cleartrace_record::IngestOptions {
+        images_dir: Some(root().join("fixtures/format/ingest/images")),
+        max_line_bytes: None,
+    };
+    cleartrace_record::ingest_jsonl(
+        root().join("fixtures/format/ingest/episode.jsonl"),
+        &out,
+        &opts,
+    )
+    .unwrap();
     out
 }
 
@@ -71,8 +87,14 @@ fn python_mcap_reads_our_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let mut files = fixture_files();
     files.push(ingested(dir.path()));
-    let out = run(Command::new(python()).arg(root().join("interop/read_episode.py")).arg(root().join("schemas/json")).args(&files));
-    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let out = run(Command::new(python())
+        .arg(root().join("interop/read_episode.py"))
+        .arg(root().join("schemas/json"))
+        .args(&files));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), files.len());
     for (l, f) in lines.iter().zip(&files) {
         let ep = cleartrace_record::read_episode(f).unwrap();
@@ -89,8 +111,14 @@ fn an_episode_written_by_python_from_the_docs_is_accepted() {
     }
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("python.mcap");
-    run(Command::new(python()).arg(root().join("interop/write_episode.py")).arg(root().join("schemas/json")).arg(&file).arg("4"));
-    let out = run(Command::new(env!("CARGO_BIN_EXE_cleartrace")).arg("validate").arg(&file));
+    run(Command::new(python())
+        .arg(root().join("interop/write_episode.py"))
+        .arg(root().join("schemas/json"))
+        .arg(&file)
+        .arg("4"));
+    let out = run(Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .arg("validate")
+        .arg(&file));
     assert!(out.contains("1 valid, 0 with problems"), "{out}");
     let ep = cleartrace_record::read_episode(&file).unwrap();
     assert_eq!(ep.steps.len(), 4);
@@ -108,13 +136,21 @@ fn node_mcap_reads_our_episodes_and_foxglove_messages_match_the_official_schemas
     let dir = tempfile::tempdir().unwrap();
     let mut files = fixture_files();
     files.push(ingested(dir.path()));
-    let out = run(Command::new("node").arg(root().join("interop/check_episode.mjs")).args(&files));
-    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let out = run(Command::new("node")
+        .arg(root().join("interop/check_episode.mjs"))
+        .args(&files));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), files.len());
     for l in &lines {
         assert!(l["foxgloveMessages"].as_u64().unwrap() > 10, "{l}");
         for topic in ["/camera/rgb", "/tf", "/scene", "/log"] {
-            assert!(l["topics"][topic].as_u64().unwrap_or(0) > 0, "{topic} missing: {l}");
+            assert!(
+                l["topics"][topic].as_u64().unwrap_or(0) > 0,
+                "{topic} missing: {l}"
+            );
         }
     }
 }
@@ -126,14 +162,33 @@ fn the_node_check_rejects_a_foxglove_message_that_breaks_its_schema() {
     }
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("badlog.mcap");
-    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(std::fs::File::create(&file).unwrap())).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::BufWriter::new(
+            std::fs::File::create(&file).unwrap(),
+        ))
+        .unwrap();
     let sid = w.add_schema("foxglove.Log", "jsonschema", b"{}").unwrap();
-    let cid = w.add_channel(sid, "/log", "json", &Default::default()).unwrap();
+    let cid = w
+        .add_channel(sid, "/log", "json", &Default::default())
+        .unwrap();
     let msg = br#"{"timestamp": {"sec": 1, "nsec": 0}, "level": "loud", "message": "x", "name": "n", "file": "", "line": 0}"#;
-    w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: cid, sequence: 0, log_time: 1, publish_time: 1 }, msg).unwrap();
+    w.write_to_known_channel(
+        &mcap::records::MessageHeader {
+            channel_id: cid,
+            sequence: 0,
+            log_time: 1,
+            publish_time: 1,
+        },
+        msg,
+    )
+    .unwrap();
     w.finish().unwrap();
     drop(w);
-    let out = Command::new("node").arg(root().join("interop/check_episode.mjs")).arg(&file).output().unwrap();
+    let out = Command::new("node")
+        .arg(root().join("interop/check_episode.mjs"))
+        .arg(&file)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not match foxglove.Log"));
 }

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, BooleanBuilder, Float64Builder, Int32Builder, Int64Builder, ListBuilder, RecordBatch, StringBuilder,
+    ArrayRef, BooleanBuilder, Float64Builder, Int32Builder, Int64Builder, ListBuilder, RecordBatch,
+    StringBuilder,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -33,7 +34,11 @@ fn field(name: &str, t: DataType, nullable: bool) -> Field {
 }
 
 fn list_of_strings(name: &str) -> Field {
-    Field::new(name, DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false)
+    Field::new(
+        name,
+        DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))),
+        false,
+    )
 }
 
 /// The `episodes` table (without the `run` partition column).
@@ -153,7 +158,9 @@ fn lists<'a>(v: impl Iterator<Item = &'a [String]>) -> ArrayRef {
     Arc::new(b.finish())
 }
 
-fn episodes_batch(rows: &[EpisodeRow]) -> std::result::Result<RecordBatch, arrow::error::ArrowError> {
+fn episodes_batch(
+    rows: &[EpisodeRow],
+) -> std::result::Result<RecordBatch, arrow::error::ArrowError> {
     let r = || rows.iter();
     RecordBatch::try_new(
         episodes_schema(),
@@ -283,8 +290,10 @@ pub fn read_manifest(dataset: &Path) -> Result<DatasetManifest> {
             AnalyzeError::io(&path, e)
         }
     })?;
-    let m: DatasetManifest = serde_json::from_str(&text)
-        .map_err(|e| AnalyzeError::Input { path: path.clone(), message: format!("invalid dataset manifest: {e}") })?;
+    let m: DatasetManifest = serde_json::from_str(&text).map_err(|e| AnalyzeError::Input {
+        path: path.clone(),
+        message: format!("invalid dataset manifest: {e}"),
+    })?;
     if m.format != "cleartrace-dataset" || m.version > DATASET_VERSION {
         return Err(AnalyzeError::Input {
             path,
@@ -298,7 +307,13 @@ pub fn read_manifest(dataset: &Path) -> Result<DatasetManifest> {
 pub fn partition_name(name: &str) -> String {
     let s: String = name
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect();
     if s.is_empty() || s.starts_with('.') {
         format!("run_{s}")
@@ -319,23 +334,35 @@ impl Table {
         let path = dir.join("part-0.parquet");
         let file = File::create(&path).map_err(|e| AnalyzeError::io(&path, e))?;
         let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("zstd level 3 is valid")))
+            .set_compression(Compression::ZSTD(
+                ZstdLevel::try_new(3).expect("zstd level 3 is valid"),
+            ))
             .set_created_by(format!("cleartrace {}", env!("CARGO_PKG_VERSION")))
             .build();
-        let writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| AnalyzeError::parquet(&path, e))?;
-        Ok(Table { path, writer: Some(writer), schema })
+        let writer = ArrowWriter::try_new(file, schema.clone(), Some(props))
+            .map_err(|e| AnalyzeError::parquet(&path, e))?;
+        Ok(Table {
+            path,
+            writer: Some(writer),
+            schema,
+        })
     }
 
-    fn write(&mut self, batch: std::result::Result<RecordBatch, arrow::error::ArrowError>) -> Result<()> {
+    fn write(
+        &mut self,
+        batch: std::result::Result<RecordBatch, arrow::error::ArrowError>,
+    ) -> Result<()> {
         let batch = batch.map_err(|e| AnalyzeError::parquet(&self.path, e))?;
         debug_assert_eq!(batch.schema(), self.schema);
         let w = self.writer.as_mut().expect("table is open");
-        w.write(&batch).map_err(|e| AnalyzeError::parquet(&self.path, e))
+        w.write(&batch)
+            .map_err(|e| AnalyzeError::parquet(&self.path, e))
     }
 
     fn close(&mut self) -> Result<()> {
         if let Some(w) = self.writer.take() {
-            w.close().map_err(|e| AnalyzeError::parquet(&self.path, e))?;
+            w.close()
+                .map_err(|e| AnalyzeError::parquet(&self.path, e))?;
         }
         Ok(())
     }
@@ -362,7 +389,10 @@ impl DatasetWriter {
     pub fn create(out: &Path, taxonomy: TaxonomyConfig) -> Result<DatasetWriter> {
         if out.exists() {
             let is_dataset = out.join(MANIFEST).is_file();
-            let empty = fs::read_dir(out).map_err(|e| AnalyzeError::io(out, e))?.next().is_none();
+            let empty = fs::read_dir(out)
+                .map_err(|e| AnalyzeError::io(out, e))?
+                .next()
+                .is_none();
             if !is_dataset && !empty {
                 return Err(AnalyzeError::Input {
                     path: out.to_path_buf(),
@@ -380,16 +410,30 @@ impl DatasetWriter {
         // Left by an export that was killed (Ctrl-C, out of power): never a dataset.
         let prefix = format!(".{name}.partial-");
         let parent = staging.parent().map(Path::to_path_buf).unwrap_or_default();
-        let parent = if parent.as_os_str().is_empty() { PathBuf::from(".") } else { parent };
+        let parent = if parent.as_os_str().is_empty() {
+            PathBuf::from(".")
+        } else {
+            parent
+        };
         if let Ok(rd) = fs::read_dir(&parent) {
             for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix) && e.file_type().is_ok_and(|t| t.is_dir()) {
+                if e.file_name().to_string_lossy().starts_with(&prefix)
+                    && e.file_type().is_ok_and(|t| t.is_dir())
+                {
                     fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
                 }
             }
         }
         fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
-        Ok(DatasetWriter { out: out.to_path_buf(), staging, taxonomy, runs: Vec::new(), current: None, episodes: Vec::new(), steps: Vec::new() })
+        Ok(DatasetWriter {
+            out: out.to_path_buf(),
+            staging,
+            taxonomy,
+            runs: Vec::new(),
+            current: None,
+            episodes: Vec::new(),
+            steps: Vec::new(),
+        })
     }
 
     /// Starts a new run (a hive partition). Two runs may not share a name.
@@ -403,10 +447,22 @@ impl DatasetWriter {
                 message: format!("two runs are named `{part}`; run names (directory names) must be unique in a dataset"),
             });
         }
-        let episodes = Table::create(&self.staging.join("episodes").join(format!("run={part}")), episodes_schema())?;
-        let steps = Table::create(&self.staging.join("steps").join(format!("run={part}")), steps_schema())?;
+        let episodes = Table::create(
+            &self.staging.join("episodes").join(format!("run={part}")),
+            episodes_schema(),
+        )?;
+        let steps = Table::create(
+            &self.staging.join("steps").join(format!("run={part}")),
+            steps_schema(),
+        )?;
         self.current = Some((episodes, steps));
-        self.runs.push(RunSummary { name: part, episodes: 0, steps: 0, incomplete: 0, skipped: Vec::new() });
+        self.runs.push(RunSummary {
+            name: part,
+            episodes: 0,
+            steps: 0,
+            incomplete: 0,
+            skipped: Vec::new(),
+        });
         Ok(())
     }
 
@@ -545,10 +601,23 @@ pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result
     // Nothing readable: keep whatever dataset is at `out` (the staging
     // directory is removed on drop).
     if writer.runs.iter().all(|r| r.episodes == 0) {
-        let skipped: Vec<String> = writer.runs.iter().flat_map(|r| r.skipped.iter()).take(3).map(|s| format!("{}: {}", s.file.display(), s.reason)).collect();
+        let skipped: Vec<String> = writer
+            .runs
+            .iter()
+            .flat_map(|r| r.skipped.iter())
+            .take(3)
+            .map(|s| format!("{}: {}", s.file.display(), s.reason))
+            .collect();
         return Err(AnalyzeError::Input {
             path: runs.first().map(|r| r.root.clone()).unwrap_or_default(),
-            message: format!("no readable episodes; nothing was written{}", if skipped.is_empty() { String::new() } else { format!(" ({})", skipped.join("; ")) }),
+            message: format!(
+                "no readable episodes; nothing was written{}",
+                if skipped.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", skipped.join("; "))
+                }
+            ),
         });
     }
     writer.finish()
@@ -556,16 +625,30 @@ pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result
 
 type Rows = std::result::Result<(EpisodeRow, Vec<StepRow>), String>;
 
-fn parallel_rows(files: &[PathBuf], root: &Path, jobs: usize, cfg: &TaxonomyConfig, on_file: Option<&(dyn Fn() + Sync)>) -> Vec<Rows> {
+fn parallel_rows(
+    files: &[PathBuf],
+    root: &Path,
+    jobs: usize,
+    cfg: &TaxonomyConfig,
+    on_file: Option<&(dyn Fn() + Sync)>,
+) -> Vec<Rows> {
     cleartrace_record::parallel::map(files, jobs, |path| -> Rows {
         // A bug triggered by one file must not take the export down.
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            cleartrace_record::read_episode(path).map_err(|e| e.to_string()).map(|ep| {
-                let rel = path.strip_prefix(root).unwrap_or(path).to_string_lossy().replace('\\', "/");
-                episode_rows(&ep, &rel, cfg)
-            })
+            cleartrace_record::read_episode(path)
+                .map_err(|e| e.to_string())
+                .map(|ep| {
+                    let rel = path
+                        .strip_prefix(root)
+                        .unwrap_or(path)
+                        .to_string_lossy()
+                        .replace('\\', "/");
+                    episode_rows(&ep, &rel, cfg)
+                })
         }))
-        .unwrap_or_else(|_| Err("internal error while reading this file (please report it)".into()));
+        .unwrap_or_else(|_| {
+            Err("internal error while reading this file (please report it)".into())
+        });
         if let Some(f) = on_file {
             f();
         }

@@ -4,7 +4,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum AnalyzeError {
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: {message}", path.display())]
     Input { path: PathBuf, message: String },
     #[error("{}: writing Parquet: {message}", path.display())]
@@ -15,13 +18,22 @@ pub enum AnalyzeError {
 
 impl AnalyzeError {
     pub fn io(path: &Path, source: std::io::Error) -> AnalyzeError {
-        AnalyzeError::Io { path: path.to_path_buf(), source }
+        AnalyzeError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
     pub fn parquet(path: &Path, e: impl std::fmt::Display) -> AnalyzeError {
-        AnalyzeError::Parquet { path: path.to_path_buf(), message: e.to_string() }
+        AnalyzeError::Parquet {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
     }
     pub fn query(path: &Path, e: impl std::fmt::Display) -> AnalyzeError {
-        AnalyzeError::Query { path: path.to_path_buf(), message: e.to_string() }
+        AnalyzeError::Query {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
     }
 }
 

@@ -19,21 +19,32 @@ pub struct Dataset {
 fn scan(dir: &Path) -> PolarsResult<LazyFrame> {
     let mut hive = HiveOptions::new_enabled();
     // Run names such as `20261213T101500Z` must stay strings.
-    hive.schema = Some(Arc::new(Schema::from_iter([Field::new("run".into(), DataType::String)])));
-    let args = ScanArgsParquet { hive_options: hive, ..Default::default() };
+    hive.schema = Some(Arc::new(Schema::from_iter([Field::new(
+        "run".into(),
+        DataType::String,
+    )])));
+    let args = ScanArgsParquet {
+        hive_options: hive,
+        ..Default::default()
+    };
     let glob = format!("{}/**/*.parquet", dir.to_string_lossy());
     LazyFrame::scan_parquet(PlRefPath::new(glob.as_str()), args)
 }
 
 /// Episodes that count in success rates: all but infrastructure errors.
 fn counted() -> Expr {
-    col("root_cause").is_null().or(col("root_cause").neq(lit("infrastructure_error")))
+    col("root_cause")
+        .is_null()
+        .or(col("root_cause").neq(lit("infrastructure_error")))
 }
 
 impl Dataset {
     pub fn open(path: &Path) -> Result<Dataset> {
         let manifest = read_manifest(path)?;
-        Ok(Dataset { path: path.to_path_buf(), manifest })
+        Ok(Dataset {
+            path: path.to_path_buf(),
+            manifest,
+        })
     }
 
     fn err(&self, e: PolarsError) -> AnalyzeError {
@@ -60,11 +71,26 @@ impl Dataset {
             self.episodes()?
                 .filter(counted())
                 .group_by([col("target"), col("level"), col("method")])
-                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+                .agg([
+                    len().cast(DataType::Int64).alias("n"),
+                    col("success").cast(DataType::Int64).sum().alias("k"),
+                ]),
         )?;
-        let (t, l, m, n, k) = (strs(&df, "target")?, ints(&df, "level")?, strs(&df, "method")?, ints(&df, "n")?, ints(&df, "k")?);
+        let (t, l, m, n, k) = (
+            strs(&df, "target")?,
+            ints(&df, "level")?,
+            strs(&df, "method")?,
+            ints(&df, "n")?,
+            ints(&df, "k")?,
+        );
         let mut out: Vec<Cell> = (0..df.height())
-            .map(|i| Cell { target: t[i].clone(), level: l[i] as i32, method: m[i].clone(), n: n[i] as u64, k: k[i] as u64 })
+            .map(|i| Cell {
+                target: t[i].clone(),
+                level: l[i] as i32,
+                method: m[i].clone(),
+                n: n[i] as u64,
+                k: k[i] as u64,
+            })
             .collect();
         out.sort_by(|a, b| (&a.target, a.level, &a.method).cmp(&(&b.target, b.level, &b.method)));
         Ok(out)
@@ -75,10 +101,28 @@ impl Dataset {
         let df = self.collect(
             self.episodes()?
                 .filter(counted())
-                .select([col("method"), col("level").cast(DataType::Int64), col("target"), col("scene"), col("run"), col("episode_id"), col("success")])
-                .sort(["method", "scene", "run", "episode_id"], SortMultipleOptions::default()),
+                .select([
+                    col("method"),
+                    col("level").cast(DataType::Int64),
+                    col("target"),
+                    col("scene"),
+                    col("run"),
+                    col("episode_id"),
+                    col("success"),
+                ])
+                .sort(
+                    ["method", "scene", "run", "episode_id"],
+                    SortMultipleOptions::default(),
+                ),
         )?;
-        let (m, l, t, s, r, e) = (strs(&df, "method")?, ints(&df, "level")?, strs(&df, "target")?, strs(&df, "scene")?, strs(&df, "run")?, strs(&df, "episode_id")?);
+        let (m, l, t, s, r, e) = (
+            strs(&df, "method")?,
+            ints(&df, "level")?,
+            strs(&df, "target")?,
+            strs(&df, "scene")?,
+            strs(&df, "run")?,
+            strs(&df, "episode_id")?,
+        );
         let ok = bools(&df, "success")?;
         Ok((0..df.height())
             .map(|i| Outcome {
@@ -95,7 +139,11 @@ impl Dataset {
 
     /// Episodes left out of the success rates.
     pub fn infrastructure_errors(&self) -> Result<u64> {
-        let df = self.collect(self.episodes()?.filter(counted().not()).select([len().cast(DataType::Int64).alias("n")]))?;
+        let df = self.collect(
+            self.episodes()?
+                .filter(counted().not())
+                .select([len().cast(DataType::Int64).alias("n")]),
+        )?;
         Ok(ints(&df, "n")?.first().copied().unwrap_or(0) as u64)
     }
 
@@ -108,8 +156,15 @@ impl Dataset {
                 .group_by([col("method"), col("level"), col("root_cause")])
                 .agg([len().cast(DataType::Int64).alias("n")]),
         )?;
-        let (m, l, c, n) = (strs(&df, "method")?, ints(&df, "level")?, strs(&df, "root_cause")?, ints(&df, "n")?);
-        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i] as i32, c[i].clone(), n[i] as u64)).collect();
+        let (m, l, c, n) = (
+            strs(&df, "method")?,
+            ints(&df, "level")?,
+            strs(&df, "root_cause")?,
+            ints(&df, "n")?,
+        );
+        let mut out: Vec<_> = (0..df.height())
+            .map(|i| (m[i].clone(), l[i] as i32, c[i].clone(), n[i] as u64))
+            .collect();
         out.sort();
         Ok(out)
     }
@@ -120,16 +175,32 @@ impl Dataset {
         let df = self.collect(
             self.steps()?
                 .select([col("method"), col("labels"), col("vlm_called")])
-                .explode(cols(["labels"]), ExplodeOptions { empty_as_null: false, keep_nulls: false })
+                .explode(
+                    cols(["labels"]),
+                    ExplodeOptions {
+                        empty_as_null: false,
+                        keep_nulls: false,
+                    },
+                )
                 .filter(col("labels").is_not_null())
                 .group_by([col("method"), col("labels")])
                 .agg([
-                    col("vlm_called").cast(DataType::Int64).sum().alias("with_call"),
+                    col("vlm_called")
+                        .cast(DataType::Int64)
+                        .sum()
+                        .alias("with_call"),
                     len().cast(DataType::Int64).alias("n"),
                 ]),
         )?;
-        let (m, l, w, n) = (strs(&df, "method")?, strs(&df, "labels")?, ints(&df, "with_call")?, ints(&df, "n")?);
-        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i].clone(), w[i] as u64, n[i] as u64)).collect();
+        let (m, l, w, n) = (
+            strs(&df, "method")?,
+            strs(&df, "labels")?,
+            ints(&df, "with_call")?,
+            ints(&df, "n")?,
+        );
+        let mut out: Vec<_> = (0..df.height())
+            .map(|i| (m[i].clone(), l[i].clone(), w[i] as u64, n[i] as u64))
+            .collect();
         out.sort();
         Ok(out)
     }
@@ -138,23 +209,54 @@ impl Dataset {
     /// total) and tokens over the steps with a call.
     pub fn planner_costs(&self) -> Result<Vec<Costs>> {
         let steps = self.collect(
-            self.steps()?
-                .group_by([col("method")])
-                .agg([
-                    len().cast(DataType::Int64).alias("steps"),
-                    col("vlm_called").cast(DataType::Int64).sum().alias("calls"),
-                    col("latency_s").filter(col("vlm_called")).median().alias("median"),
-                    col("latency_s").filter(col("vlm_called")).quantile(lit(0.95), QuantileMethod::Linear).alias("p95"),
-                    col("latency_s").filter(col("vlm_called")).max().alias("max"),
-                    col("latency_s").filter(col("vlm_called")).sum().alias("total"),
-                    col("total_tokens").sum().cast(DataType::Int64).alias("tokens"),
-                    col("total_tokens").is_not_null().cast(DataType::Int64).sum().alias("with_usage"),
-                    (col("cache").eq(lit("hit"))).cast(DataType::Int64).sum().alias("cache_hits"),
-                ]),
+            self.steps()?.group_by([col("method")]).agg([
+                len().cast(DataType::Int64).alias("steps"),
+                col("vlm_called").cast(DataType::Int64).sum().alias("calls"),
+                col("latency_s")
+                    .filter(col("vlm_called"))
+                    .median()
+                    .alias("median"),
+                col("latency_s")
+                    .filter(col("vlm_called"))
+                    .quantile(lit(0.95), QuantileMethod::Linear)
+                    .alias("p95"),
+                col("latency_s")
+                    .filter(col("vlm_called"))
+                    .max()
+                    .alias("max"),
+                col("latency_s")
+                    .filter(col("vlm_called"))
+                    .sum()
+                    .alias("total"),
+                col("total_tokens")
+                    .sum()
+                    .cast(DataType::Int64)
+                    .alias("tokens"),
+                col("total_tokens")
+                    .is_not_null()
+                    .cast(DataType::Int64)
+                    .sum()
+                    .alias("with_usage"),
+                (col("cache").eq(lit("hit")))
+                    .cast(DataType::Int64)
+                    .sum()
+                    .alias("cache_hits"),
+            ]),
         )?;
         let m = strs(&steps, "method")?;
-        let (s, c, tok, wu, ch) = (ints(&steps, "steps")?, ints(&steps, "calls")?, ints(&steps, "tokens")?, ints(&steps, "with_usage")?, ints(&steps, "cache_hits")?);
-        let (med, p95, max, tot) = (floats(&steps, "median")?, floats(&steps, "p95")?, floats(&steps, "max")?, floats(&steps, "total")?);
+        let (s, c, tok, wu, ch) = (
+            ints(&steps, "steps")?,
+            ints(&steps, "calls")?,
+            ints(&steps, "tokens")?,
+            ints(&steps, "with_usage")?,
+            ints(&steps, "cache_hits")?,
+        );
+        let (med, p95, max, tot) = (
+            floats(&steps, "median")?,
+            floats(&steps, "p95")?,
+            floats(&steps, "max")?,
+            floats(&steps, "total")?,
+        );
         let mut out: Vec<Costs> = (0..steps.height())
             .map(|i| Costs {
                 method: m[i].clone(),
@@ -174,20 +276,31 @@ impl Dataset {
     }
 
     /// Successful episodes by (method, number of steps taken), and episodes per method.
-    pub fn steps_to_success(&self) -> Result<(BTreeMap<String, BTreeMap<i32, u64>>, BTreeMap<String, u64>)> {
+    pub fn steps_to_success(
+        &self,
+    ) -> Result<(BTreeMap<String, BTreeMap<i32, u64>>, BTreeMap<String, u64>)> {
         let df = self.collect(
             self.episodes()?
                 .filter(counted())
                 .group_by([col("method"), col("steps"), col("success")])
                 .agg([len().cast(DataType::Int64).alias("n")]),
         )?;
-        let (m, s, ok, n) = (strs(&df, "method")?, ints(&df, "steps")?, bools(&df, "success")?, ints(&df, "n")?);
+        let (m, s, ok, n) = (
+            strs(&df, "method")?,
+            ints(&df, "steps")?,
+            bools(&df, "success")?,
+            ints(&df, "n")?,
+        );
         let mut by_step: BTreeMap<String, BTreeMap<i32, u64>> = BTreeMap::new();
         let mut totals: BTreeMap<String, u64> = BTreeMap::new();
         for i in 0..df.height() {
             *totals.entry(m[i].clone()).or_default() += n[i] as u64;
             if ok[i] {
-                *by_step.entry(m[i].clone()).or_default().entry(s[i] as i32).or_default() += n[i] as u64;
+                *by_step
+                    .entry(m[i].clone())
+                    .or_default()
+                    .entry(s[i] as i32)
+                    .or_default() += n[i] as u64;
             }
         }
         Ok((by_step, totals))
@@ -199,10 +312,20 @@ impl Dataset {
             self.episodes()?
                 .filter(col("first_failure_step").is_not_null().and(counted()))
                 .group_by([col("method"), col("level")])
-                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+                .agg([
+                    len().cast(DataType::Int64).alias("n"),
+                    col("success").cast(DataType::Int64).sum().alias("k"),
+                ]),
         )?;
-        let (m, l, n, k) = (strs(&df, "method")?, ints(&df, "level")?, ints(&df, "n")?, ints(&df, "k")?);
-        let mut out: Vec<_> = (0..df.height()).map(|i| (m[i].clone(), l[i] as i32, n[i] as u64, k[i] as u64)).collect();
+        let (m, l, n, k) = (
+            strs(&df, "method")?,
+            ints(&df, "level")?,
+            ints(&df, "n")?,
+            ints(&df, "k")?,
+        );
+        let mut out: Vec<_> = (0..df.height())
+            .map(|i| (m[i].clone(), l[i] as i32, n[i] as u64, k[i] as u64))
+            .collect();
         out.sort();
         Ok(out)
     }
@@ -213,10 +336,20 @@ impl Dataset {
             self.steps()?
                 .filter(col("action").eq(lit("grasp")).and(col("valid")))
                 .group_by([col("target"), col("method")])
-                .agg([len().cast(DataType::Int64).alias("n"), col("success").cast(DataType::Int64).sum().alias("k")]),
+                .agg([
+                    len().cast(DataType::Int64).alias("n"),
+                    col("success").cast(DataType::Int64).sum().alias("k"),
+                ]),
         )?;
-        let (t, m, n, k) = (strs(&df, "target")?, strs(&df, "method")?, ints(&df, "n")?, ints(&df, "k")?);
-        let mut out: Vec<_> = (0..df.height()).map(|i| (t[i].clone(), m[i].clone(), n[i] as u64, k[i] as u64)).collect();
+        let (t, m, n, k) = (
+            strs(&df, "target")?,
+            strs(&df, "method")?,
+            ints(&df, "n")?,
+            ints(&df, "k")?,
+        );
+        let mut out: Vec<_> = (0..df.height())
+            .map(|i| (t[i].clone(), m[i].clone(), n[i] as u64, k[i] as u64))
+            .collect();
         out.sort();
         Ok(out)
     }
@@ -268,13 +401,18 @@ fn column(df: &DataFrame, name: &str, dtype: DataType) -> Result<Column> {
 }
 
 fn wrong_type(name: &str, e: PolarsError) -> AnalyzeError {
-    AnalyzeError::Query { path: PathBuf::from(name), message: e.to_string() }
+    AnalyzeError::Query {
+        path: PathBuf::from(name),
+        message: e.to_string(),
+    }
 }
 
 fn strs(df: &DataFrame, name: &str) -> Result<Vec<String>> {
     let c = column(df, name, DataType::String)?;
     let ca = c.str().map_err(|e| wrong_type(name, e))?;
-    Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or("").to_string()).collect())
+    Ok((0..ca.len())
+        .map(|i| ca.get(i).unwrap_or("").to_string())
+        .collect())
 }
 
 fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {

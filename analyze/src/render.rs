@@ -58,7 +58,10 @@ impl Report {
         let mut all = vec!["all".to_string()];
         for &l in &self.levels {
             for m in &self.methods {
-                all.push(self.level_rate(Some(l), m).map_or("-".to_string(), Rate::cell));
+                all.push(
+                    self.level_rate(Some(l), m)
+                        .map_or("-".to_string(), Rate::cell),
+                );
             }
         }
         rows.push(all);
@@ -72,7 +75,13 @@ impl Report {
     }
 
     /// One row per method, one column per level and `all`.
-    fn by_level(&self, name: &'static str, title: &str, note: &str, rate: impl Fn(Option<i32>, &str) -> Option<Rate>) -> Table {
+    fn by_level(
+        &self,
+        name: &'static str,
+        title: &str,
+        note: &str,
+        rate: impl Fn(Option<i32>, &str) -> Option<Rate>,
+    ) -> Table {
         let mut header = vec!["method".to_string()];
         header.extend(self.levels.iter().map(|l| format!("L{l}")));
         header.push("all".into());
@@ -87,7 +96,13 @@ impl Report {
                 row
             })
             .collect();
-        Table { name, title: title.into(), note: note.into(), header, rows }
+        Table {
+            name,
+            title: title.into(),
+            note: note.into(),
+            header,
+            rows,
+        }
     }
 
     pub fn ablation_view(&self) -> Table {
@@ -100,9 +115,21 @@ impl Report {
     }
 
     pub fn comparisons_view(&self) -> Table {
-        let header = ["level", "baseline", "candidate", "test", "baseline rate", "candidate rate", "change", "only baseline", "only candidate", "p", "p (Holm)"]
-            .map(String::from)
-            .to_vec();
+        let header = [
+            "level",
+            "baseline",
+            "candidate",
+            "test",
+            "baseline rate",
+            "candidate rate",
+            "change",
+            "only baseline",
+            "only candidate",
+            "p",
+            "p (Holm)",
+        ]
+        .map(String::from)
+        .to_vec();
         let rows = self
             .comparisons
             .iter()
@@ -114,7 +141,9 @@ impl Report {
                     c.candidate.clone(),
                     match (x.test, x.unpaired) {
                         (TestKind::McNemar, 0) => "McNemar (exact, paired)".into(),
-                        (TestKind::McNemar, u) => format!("McNemar (exact, paired; {u} unpaired left out)"),
+                        (TestKind::McNemar, u) => {
+                            format!("McNemar (exact, paired; {u} unpaired left out)")
+                        }
                         (TestKind::Fisher, _) => "Fisher (exact)".into(),
                     },
                     x.baseline.cell(),
@@ -141,11 +170,25 @@ impl Report {
     }
 
     pub fn objects_view(&self) -> Table {
-        let header = ["target", "method", "grasp success (per attempt)", "episode success"].map(String::from).to_vec();
+        let header = [
+            "target",
+            "method",
+            "grasp success (per attempt)",
+            "episode success",
+        ]
+        .map(String::from)
+        .to_vec();
         let rows = self
             .objects
             .iter()
-            .map(|o| vec![o.target.clone(), o.method.clone(), o.grasps.cell(), o.episodes.cell()])
+            .map(|o| {
+                vec![
+                    o.target.clone(),
+                    o.method.clone(),
+                    o.grasps.cell(),
+                    o.episodes.cell(),
+                ]
+            })
             .collect();
         Table {
             name: "objects",
@@ -157,7 +200,16 @@ impl Report {
     }
 
     pub fn root_causes_view(&self) -> Table {
-        let header = ["method", "level", "root cause", "episodes", "share of failures", "share of episodes"].map(String::from).to_vec();
+        let header = [
+            "method",
+            "level",
+            "root cause",
+            "episodes",
+            "share of failures",
+            "share of episodes",
+        ]
+        .map(String::from)
+        .to_vec();
         let rows = self
             .root_causes
             .iter()
@@ -175,18 +227,35 @@ impl Report {
         Table {
             name: "root_causes",
             title: "Root causes of failed episodes".into(),
-            note: "One root cause per failed episode, first matching rule of docs/TAXONOMY.md.".into(),
+            note: "One root cause per failed episode, first matching rule of docs/TAXONOMY.md."
+                .into(),
             header,
             rows,
         }
     }
 
     pub fn step_errors_view(&self) -> Table {
-        let header = ["method", "label", "per 100 VLM calls", "per VLM call", "per planning step"].map(String::from).to_vec();
+        let header = [
+            "method",
+            "label",
+            "per 100 VLM calls",
+            "per VLM call",
+            "per planning step",
+        ]
+        .map(String::from)
+        .to_vec();
         let rows = self
             .step_errors
             .iter()
-            .map(|s| vec![s.method.clone(), s.label.clone(), opt(s.per_100_calls, 1), s.per_call.cell(), s.per_step.cell()])
+            .map(|s| {
+                vec![
+                    s.method.clone(),
+                    s.label.clone(),
+                    opt(s.per_100_calls, 1),
+                    s.per_call.cell(),
+                    s.per_step.cell(),
+                ]
+            })
             .collect();
         Table {
             name: "step_errors",
@@ -199,13 +268,22 @@ impl Report {
 
     pub fn cumulative_view(&self) -> Table {
         let mut header = vec!["method".to_string()];
-        header.extend(crate::report::CUMULATIVE_STEPS.iter().map(|s| format!("<= {s} steps")));
+        header.extend(
+            crate::report::CUMULATIVE_STEPS
+                .iter()
+                .map(|s| format!("<= {s} steps")),
+        );
         let rows = self
             .methods
             .iter()
             .map(|m| {
                 let mut row = vec![m.clone()];
-                row.extend(self.cumulative.iter().filter(|c| &c.method == m).map(|c| c.rate.cell()));
+                row.extend(
+                    self.cumulative
+                        .iter()
+                        .filter(|c| &c.method == m)
+                        .map(|c| c.rate.cell()),
+                );
                 row
             })
             .collect();
@@ -223,14 +301,30 @@ impl Report {
             "recovery",
             "Recovery after the first failure feedback",
             "Episodes that still succeeded, among episodes with at least one failed step.",
-            |l, m| self.recovery.iter().find(|r| r.method == m && r.level == l).map(|r| r.rate),
+            |l, m| {
+                self.recovery
+                    .iter()
+                    .find(|r| r.method == m && r.level == l)
+                    .map(|r| r.rate)
+            },
         )
     }
 
     pub fn costs_view(&self) -> Table {
-        let header = ["method", "planning steps", "VLM calls", "latency median (ms)", "latency p95 (ms)", "latency max (ms)", "latency total (s)", "tokens", "tokens per call", "cache hits"]
-            .map(String::from)
-            .to_vec();
+        let header = [
+            "method",
+            "planning steps",
+            "VLM calls",
+            "latency median (ms)",
+            "latency p95 (ms)",
+            "latency max (ms)",
+            "latency total (s)",
+            "tokens",
+            "tokens per call",
+            "cache hits",
+        ]
+        .map(String::from)
+        .to_vec();
         let rows = self
             .costs
             .iter()
@@ -260,7 +354,9 @@ impl Report {
 
     pub fn taxonomy_view(&self) -> Table {
         let rows = match serde_json::to_value(&self.taxonomy) {
-            Ok(serde_json::Value::Object(m)) => m.into_iter().map(|(k, v)| vec![k, v.to_string()]).collect(),
+            Ok(serde_json::Value::Object(m)) => {
+                m.into_iter().map(|(k, v)| vec![k, v.to_string()]).collect()
+            }
             _ => Vec::new(),
         };
         Table {
@@ -306,10 +402,18 @@ impl Report {
             );
         }
         if s.incomplete > 0 {
-            let _ = write!(line, " {} of them are incomplete files (no outcome or damaged).", s.incomplete);
+            let _ = write!(
+                line,
+                " {} of them are incomplete files (no outcome or damaged).",
+                s.incomplete
+            );
         }
         if s.skipped > 0 {
-            let _ = write!(line, " {} file(s) could not be read and are not included (see dataset.json).", s.skipped);
+            let _ = write!(
+                line,
+                " {} file(s) could not be read and are not included (see dataset.json).",
+                s.skipped
+            );
         }
         line
     }
@@ -336,11 +440,22 @@ impl Report {
         let charts = svg::charts(self);
         out.push_str("<nav><ul>\n");
         for t in self.tables() {
-            let _ = writeln!(out, "<li><a href=\"#{}\">{}</a></li>", t.name, escape(&t.title));
+            let _ = writeln!(
+                out,
+                "<li><a href=\"#{}\">{}</a></li>",
+                t.name,
+                escape(&t.title)
+            );
         }
         out.push_str("</ul></nav>\n");
         for t in self.tables() {
-            let _ = writeln!(out, "<section id=\"{}\">\n<h2>{}</h2>\n<p class=\"note\">{}</p>", t.name, escape(&t.title), escape(&t.note));
+            let _ = writeln!(
+                out,
+                "<section id=\"{}\">\n<h2>{}</h2>\n<p class=\"note\">{}</p>",
+                t.name,
+                escape(&t.title),
+                escape(&t.note)
+            );
             for (name, chart) in &charts {
                 if *name == t.name {
                     out.push_str(chart);
@@ -358,12 +473,28 @@ impl Report {
     pub fn csv_tables(&self) -> Vec<(&'static str, String)> {
         let mut out = Vec::new();
         let rate_cols = "k,n,rate,lo,hi";
-        let rate = |r: &Rate| format!("{},{},{},{:.6},{:.6}", r.k, r.n, r.rate.map_or(String::new(), |v| format!("{v:.6}")), r.lo, r.hi);
+        let rate = |r: &Rate| {
+            format!(
+                "{},{},{},{:.6},{:.6}",
+                r.k,
+                r.n,
+                r.rate.map_or(String::new(), |v| format!("{v:.6}")),
+                r.lo,
+                r.hi
+            )
+        };
         let lvl = |l: Option<i32>| l.map_or("all".to_string(), |l| l.to_string());
 
         let mut s = format!("target,level,method,{rate_cols}\n");
         for c in &self.table1 {
-            let _ = writeln!(s, "{},{},{},{}", csv(&c.target), c.level, csv(&c.method), rate(&c.rate));
+            let _ = writeln!(
+                s,
+                "{},{},{},{}",
+                csv(&c.target),
+                c.level,
+                csv(&c.method),
+                rate(&c.rate)
+            );
         }
         out.push(("table1", s));
 
@@ -402,13 +533,29 @@ impl Report {
 
         let mut s = String::from("target,method,grasp_k,grasp_n,grasp_rate,grasp_lo,grasp_hi,episode_k,episode_n,episode_rate,episode_lo,episode_hi\n");
         for o in &self.objects {
-            let _ = writeln!(s, "{},{},{},{}", csv(&o.target), csv(&o.method), rate(&o.grasps), rate(&o.episodes));
+            let _ = writeln!(
+                s,
+                "{},{},{},{}",
+                csv(&o.target),
+                csv(&o.method),
+                rate(&o.grasps),
+                rate(&o.episodes)
+            );
         }
         out.push(("objects", s));
 
         let mut s = String::from("method,level,root_cause,count,failures,episodes\n");
         for r in &self.root_causes {
-            let _ = writeln!(s, "{},{},{},{},{},{}", csv(&r.method), r.level, csv(&r.root_cause), r.count, r.failures, r.episodes);
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{}",
+                csv(&r.method),
+                r.level,
+                csv(&r.root_cause),
+                r.count,
+                r.failures,
+                r.episodes
+            );
         }
         out.push(("root_causes", s));
 
@@ -500,10 +647,31 @@ pub fn write_report(report: &Report, dir: &Path, formats: &[Format]) -> Result<V
 pub fn markdown_table(t: &Table) -> String {
     let mut out = String::new();
     let cell = |s: &str| s.replace('|', "\\|");
-    let _ = writeln!(out, "| {} |", t.header.iter().map(|h| cell(h)).collect::<Vec<_>>().join(" | "));
-    let _ = writeln!(out, "|{}|", t.header.iter().enumerate().map(|(i, _)| if i == 0 { "---" } else { "---:" }).collect::<Vec<_>>().join("|"));
+    let _ = writeln!(
+        out,
+        "| {} |",
+        t.header
+            .iter()
+            .map(|h| cell(h))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(
+        out,
+        "|{}|",
+        t.header
+            .iter()
+            .enumerate()
+            .map(|(i, _)| if i == 0 { "---" } else { "---:" })
+            .collect::<Vec<_>>()
+            .join("|")
+    );
     for r in &t.rows {
-        let _ = writeln!(out, "| {} |", r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | "));
+        let _ = writeln!(
+            out,
+            "| {} |",
+            r.iter().map(|c| cell(c)).collect::<Vec<_>>().join(" | ")
+        );
     }
     out
 }
@@ -530,7 +698,10 @@ fn html_table(t: &Table) -> String {
 }
 
 pub fn escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 fn csv(s: &str) -> String {

@@ -148,8 +148,17 @@ pub struct Report {
 /// Methods in the paper's order, then any others alphabetically.
 pub fn order_methods(set: impl IntoIterator<Item = String>) -> Vec<String> {
     let known = ["full", "no-replan", "no-vlm"];
-    let mut v: Vec<String> = set.into_iter().collect::<BTreeSet<_>>().into_iter().collect();
-    v.sort_by_key(|m| (known.iter().position(|k| k == m).unwrap_or(known.len()), m.clone()));
+    let mut v: Vec<String> = set
+        .into_iter()
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    v.sort_by_key(|m| {
+        (
+            known.iter().position(|k| k == m).unwrap_or(known.len()),
+            m.clone(),
+        )
+    });
     v
 }
 
@@ -161,7 +170,9 @@ pub fn pair_on_scenes(a: &[&Outcome], b: &[&Outcome]) -> (Vec<(bool, bool)>, u64
     fn group<'a>(v: &[&'a Outcome]) -> BTreeMap<Key<'a>, Vec<bool>> {
         let mut m: BTreeMap<Key<'a>, Vec<bool>> = BTreeMap::new();
         for o in v {
-            m.entry((o.target.as_str(), o.level, o.scene.as_str())).or_default().push(o.success);
+            m.entry((o.target.as_str(), o.level, o.scene.as_str()))
+                .or_default()
+                .push(o.success);
         }
         m
     }
@@ -187,7 +198,12 @@ pub fn compare(baseline: &[&Outcome], candidate: &[&Outcome]) -> Comparison {
         c.unpaired = unpaired;
         return c;
     }
-    let rate = |v: &[&Outcome]| Rate::new(v.iter().filter(|o| o.success).count() as u64, v.len() as u64);
+    let rate = |v: &[&Outcome]| {
+        Rate::new(
+            v.iter().filter(|o| o.success).count() as u64,
+            v.len() as u64,
+        )
+    };
     Comparison::unpaired(rate(baseline), rate(candidate))
 }
 
@@ -206,25 +222,47 @@ impl Report {
         let cells = ds.success_cells()?;
         let outcomes = ds.outcomes()?;
         let methods = order_methods(cells.iter().map(|c| c.method.clone()));
-        let levels: Vec<i32> = cells.iter().map(|c| c.level).collect::<BTreeSet<_>>().into_iter().collect();
-        let targets: Vec<String> = cells.iter().map(|c| c.target.clone()).collect::<BTreeSet<_>>().into_iter().collect();
+        let levels: Vec<i32> = cells
+            .iter()
+            .map(|c| c.level)
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let targets: Vec<String> = cells
+            .iter()
+            .map(|c| c.target.clone())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
         let baseline = methods.first().cloned();
 
         let table1 = cells
             .iter()
-            .map(|c| CellRate { target: c.target.clone(), level: c.level, method: c.method.clone(), rate: Rate::new(c.k, c.n) })
+            .map(|c| CellRate {
+                target: c.target.clone(),
+                level: c.level,
+                method: c.method.clone(),
+                rate: Rate::new(c.k, c.n),
+            })
             .collect();
 
         let mut ablation = Vec::new();
         let mut comparisons = Vec::new();
         let select = |method: &str, level: Option<i32>| -> Vec<&Outcome> {
-            outcomes.iter().filter(|o| o.method == method && level.is_none_or(|l| o.level == l)).collect()
+            outcomes
+                .iter()
+                .filter(|o| o.method == method && level.is_none_or(|l| o.level == l))
+                .collect()
         };
         for level in levels.iter().copied().map(Some).chain([None]) {
             for method in &methods {
                 let v = select(method, level);
                 let k = v.iter().filter(|o| o.success).count() as u64;
-                ablation.push(LevelRate { level, method: method.clone(), rate: Rate::new(k, v.len() as u64) });
+                ablation.push(LevelRate {
+                    level,
+                    method: method.clone(),
+                    rate: Rate::new(k, v.len() as u64),
+                });
             }
             if let Some(base) = &baseline {
                 let b = select(base, level);
@@ -242,17 +280,28 @@ impl Report {
                 }
             }
         }
-        adjust_family(&mut comparisons.iter_mut().map(|c| &mut c.comparison).collect::<Vec<_>>());
+        adjust_family(
+            &mut comparisons
+                .iter_mut()
+                .map(|c| &mut c.comparison)
+                .collect::<Vec<_>>(),
+        );
 
         let grasps = ds.grasps()?;
         let mut objects = Vec::new();
         for target in &targets {
             for method in &methods {
-                let eps: Vec<&Outcome> = outcomes.iter().filter(|o| &o.target == target && &o.method == method).collect();
+                let eps: Vec<&Outcome> = outcomes
+                    .iter()
+                    .filter(|o| &o.target == target && &o.method == method)
+                    .collect();
                 if eps.is_empty() {
                     continue;
                 }
-                let (n, k) = grasps.iter().find(|g| &g.0 == target && &g.1 == method).map_or((0, 0), |g| (g.2, g.3));
+                let (n, k) = grasps
+                    .iter()
+                    .find(|g| &g.0 == target && &g.1 == method)
+                    .map_or((0, 0), |g| (g.2, g.3));
                 let ek = eps.iter().filter(|o| o.success).count() as u64;
                 objects.push(ObjectRate {
                     target: target.clone(),
@@ -267,10 +316,17 @@ impl Report {
         let rc = ds.root_causes()?;
         for method in &methods {
             for &level in &levels {
-                let group: Vec<&(String, i32, String, u64)> = rc.iter().filter(|r| &r.0 == method && r.1 == level).collect();
+                let group: Vec<&(String, i32, String, u64)> = rc
+                    .iter()
+                    .filter(|r| &r.0 == method && r.1 == level)
+                    .collect();
                 let failures: u64 = group.iter().map(|r| r.3).sum();
                 // Every episode of the group, infrastructure errors included.
-                let episodes = failures + select(method, Some(level)).iter().filter(|o| o.success).count() as u64;
+                let episodes = failures
+                    + select(method, Some(level))
+                        .iter()
+                        .filter(|o| o.success)
+                        .count() as u64;
                 let mut causes: Vec<&str> = ROOT_CAUSES.to_vec();
                 for r in &group {
                     if !causes.contains(&r.2.as_str()) {
@@ -280,7 +336,14 @@ impl Report {
                 for cause in causes {
                     let count = group.iter().find(|r| r.2 == cause).map_or(0, |r| r.3);
                     if count > 0 {
-                        root_causes.push(RootCauseCount { method: method.clone(), level, root_cause: cause.to_string(), count, failures, episodes });
+                        root_causes.push(RootCauseCount {
+                            method: method.clone(),
+                            level,
+                            root_cause: cause.to_string(),
+                            count,
+                            failures,
+                            episodes,
+                        });
                     }
                 }
             }
@@ -313,10 +376,18 @@ impl Report {
             let max_step = hist.keys().copied().max().unwrap_or(1).max(1);
             let within = |s: i32| hist.range(..=s).map(|(_, v)| *v).sum::<u64>();
             for s in CUMULATIVE_STEPS {
-                cumulative.push(CumulativeRate { method: method.clone(), step: s, rate: Rate::new(within(s), n) });
+                cumulative.push(CumulativeRate {
+                    method: method.clone(),
+                    step: s,
+                    rate: Rate::new(within(s), n),
+                });
             }
             for s in 1..=max_step {
-                cumulative_curve.push(CumulativeRate { method: method.clone(), step: s, rate: Rate::new(within(s), n) });
+                cumulative_curve.push(CumulativeRate {
+                    method: method.clone(),
+                    step: s,
+                    rate: Rate::new(within(s), n),
+                });
             }
         }
 
@@ -326,11 +397,19 @@ impl Report {
             let mine: Vec<_> = rec.iter().filter(|r| &r.0 == method).collect();
             for &level in &levels {
                 if let Some(r) = mine.iter().find(|r| r.1 == level) {
-                    recovery.push(RecoveryRate { level: Some(level), method: method.clone(), rate: Rate::new(r.3, r.2) });
+                    recovery.push(RecoveryRate {
+                        level: Some(level),
+                        method: method.clone(),
+                        rate: Rate::new(r.3, r.2),
+                    });
                 }
             }
             let (n, k) = mine.iter().fold((0, 0), |(n, k), r| (n + r.2, k + r.3));
-            recovery.push(RecoveryRate { level: None, method: method.clone(), rate: Rate::new(k, n) });
+            recovery.push(RecoveryRate {
+                level: None,
+                method: method.clone(),
+                rate: Rate::new(k, n),
+            });
         }
 
         let costs = methods
@@ -345,7 +424,8 @@ impl Report {
                 latency_max_s: c.latency_max_s,
                 latency_total_s: c.latency_total_s,
                 tokens: c.tokens,
-                tokens_per_call: (c.calls_with_usage > 0).then(|| c.tokens as f64 / c.calls_with_usage as f64),
+                tokens_per_call: (c.calls_with_usage > 0)
+                    .then(|| c.tokens as f64 / c.calls_with_usage as f64),
                 calls_with_usage: c.calls_with_usage,
                 cache_hits: c.cache_hits,
             })
@@ -373,12 +453,18 @@ impl Report {
 
     /// The rate of one Table I cell.
     pub fn cell(&self, target: &str, level: i32, method: &str) -> Option<&Rate> {
-        self.table1.iter().find(|c| c.target == target && c.level == level && c.method == method).map(|c| &c.rate)
+        self.table1
+            .iter()
+            .find(|c| c.target == target && c.level == level && c.method == method)
+            .map(|c| &c.rate)
     }
 
     /// The success rate of a method at a level (`None`: all levels).
     pub fn level_rate(&self, level: Option<i32>, method: &str) -> Option<&Rate> {
-        self.ablation.iter().find(|r| r.level == level && r.method == method).map(|r| &r.rate)
+        self.ablation
+            .iter()
+            .find(|r| r.level == level && r.method == method)
+            .map(|r| &r.rate)
     }
 }
 
@@ -406,7 +492,10 @@ mod tests {
         let (ra, rb): (Vec<&Outcome>, Vec<&Outcome>) = (a.iter().collect(), b.iter().collect());
         let c = compare(&ra, &rb);
         assert_eq!(c.test, TestKind::McNemar);
-        assert_eq!((c.baseline_only, c.candidate_only, c.unpaired), (Some(1), Some(0), 2));
+        assert_eq!(
+            (c.baseline_only, c.candidate_only, c.unpaired),
+            (Some(1), Some(0), 2)
+        );
         assert_eq!((c.baseline.n, c.candidate.n), (3, 3));
     }
 
@@ -417,7 +506,10 @@ mod tests {
         let (ra, rb): (Vec<&Outcome>, Vec<&Outcome>) = (a.iter().collect(), b.iter().collect());
         let c = compare(&ra, &rb);
         assert_eq!(c.test, TestKind::Fisher);
-        assert_eq!((c.baseline.k, c.baseline.n, c.candidate.k, c.candidate.n), (2, 2, 0, 2));
+        assert_eq!(
+            (c.baseline.k, c.baseline.n, c.candidate.k, c.candidate.n),
+            (2, 2, 0, 2)
+        );
     }
 
     #[test]
@@ -426,7 +518,8 @@ mod tests {
         let mut other = o("s1", false);
         other.target = "apple".into();
         let b = [other];
-        let (pairs, unpaired) = pair_on_scenes(&a.iter().collect::<Vec<_>>(), &b.iter().collect::<Vec<_>>());
+        let (pairs, unpaired) =
+            pair_on_scenes(&a.iter().collect::<Vec<_>>(), &b.iter().collect::<Vec<_>>());
         assert!(pairs.is_empty());
         assert_eq!(unpaired, 2);
     }

@@ -3,7 +3,9 @@
 //! meanings are documented in `docs/DATASET.md`.
 
 use cleartrace_record::Episode;
-use cleartrace_schemas::{Action, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord};
+use cleartrace_schemas::{
+    Action, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord,
+};
 use serde::Serialize;
 
 use crate::taxonomy::{root_cause, step_labels, TaxonomyConfig};
@@ -100,7 +102,9 @@ impl StepRow {
     }
     /// A reply arrived and was rejected (a transport error is no reply).
     pub fn is_rejected_reply(&self) -> bool {
-        self.error_code.as_deref().is_some_and(|c| c != "transport_error")
+        self.error_code
+            .as_deref()
+            .is_some_and(|c| c != "transport_error")
     }
     pub fn is_grasp(&self) -> bool {
         self.action.as_deref() == Some("grasp")
@@ -108,7 +112,10 @@ impl StepRow {
     /// Actions meant to move the target: the grasp, and raising, lowering or
     /// homing the arm (which carries a held target).
     pub fn moves_target_by_design(&self) -> bool {
-        matches!(self.action.as_deref(), Some("grasp" | "lift" | "lower" | "initarm" | "inithand"))
+        matches!(
+            self.action.as_deref(),
+            Some("grasp" | "lift" | "lower" | "initarm" | "inithand")
+        )
     }
 }
 
@@ -123,7 +130,10 @@ pub fn serde_name<T: Serialize>(v: &T) -> String {
 
 fn args_json(a: &Action) -> Option<String> {
     let v = serde_json::to_value(a).ok()?;
-    let args = v.get("args").cloned().unwrap_or(serde_json::Value::Object(Default::default()));
+    let args = v
+        .get("args")
+        .cloned()
+        .unwrap_or(serde_json::Value::Object(Default::default()));
     Some(args.to_string())
 }
 
@@ -157,7 +167,11 @@ fn median(v: &mut [f64]) -> Option<f64> {
     }
     v.sort_by(f64::total_cmp);
     let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 { v[m] } else { (v[m - 1] + v[m]) / 2.0 })
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        (v[m - 1] + v[m]) / 2.0
+    })
 }
 
 /// Builds the rows of one episode, labels and root cause included.
@@ -173,7 +187,15 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         // A damaged file can have a hole in its steps: neighbours across it
         // are not "before" and "after".
         let next = ep.steps.get(i + 1).filter(|n| n.step() == s.step() + 1);
-        let mut row = step_row(s, next, &ep.header.episode_id, &method, &target, level, &scene);
+        let mut row = step_row(
+            s,
+            next,
+            &ep.header.episode_id,
+            &method,
+            &target,
+            level,
+            &scene,
+        );
         let prev = steps.last().filter(|p: &&StepRow| p.step + 1 == row.step);
         row.labels = step_labels(&row, prev, cfg);
         steps.push(row);
@@ -233,15 +255,35 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
     (row, steps)
 }
 
-fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, target: &str, level: i32, scene: &str) -> StepRow {
+fn step_row(
+    s: &StepRecord,
+    next: Option<&StepRecord>,
+    id: &str,
+    method: &str,
+    target: &str,
+    level: i32,
+    scene: &str,
+) -> StepRow {
     let before = &s.observation.objects;
     let after = next.map(|n| &n.observation.objects);
-    let target_before = before.iter().find(|o| o.role == ObjectRole::Target).map(|o| o.world_from_object.translation_m);
+    let target_before = before
+        .iter()
+        .find(|o| o.role == ObjectRole::Target)
+        .map(|o| o.world_from_object.translation_m);
     // The target's pose after the step: the next observation, else the last
     // trajectory sample, else (nothing ran) where it was.
     let target_after = after
-        .and_then(|objs| objs.iter().find(|o| o.role == ObjectRole::Target).map(|o| o.world_from_object.translation_m))
-        .or_else(|| s.trajectory.samples.last().map(|t| t.world_from_target.translation_m))
+        .and_then(|objs| {
+            objs.iter()
+                .find(|o| o.role == ObjectRole::Target)
+                .map(|o| o.world_from_object.translation_m)
+        })
+        .or_else(|| {
+            s.trajectory
+                .samples
+                .last()
+                .map(|t| t.world_from_target.translation_m)
+        })
         .or(target_before);
     let target_displacement_m = match (target_before, target_after) {
         (Some(b), Some(a)) => Some(dist(a, b)),
@@ -252,9 +294,13 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, t
     if let Some(after) = after {
         for o in before.iter().filter(|o| o.role == ObjectRole::Obstacle) {
             if let Some(a) = after.iter().find(|a| a.name == o.name) {
-                let (p, q) = (o.world_from_object.translation_m, a.world_from_object.translation_m);
+                let (p, q) = (
+                    o.world_from_object.translation_m,
+                    a.world_from_object.translation_m,
+                );
                 let d = dist(p, q);
-                obstacle_displacement_m = Some(obstacle_displacement_m.map_or(d, |m: f64| m.max(d)));
+                obstacle_displacement_m =
+                    Some(obstacle_displacement_m.map_or(d, |m: f64| m.max(d)));
                 let r = q[2] - p[2];
                 obstacle_rise_m = Some(obstacle_rise_m.map_or(r, |m: f64| m.max(r)));
             }
@@ -274,7 +320,11 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, t
         args: s.action.action.as_ref().and_then(args_json),
         valid: s.action.action.is_some(),
         error_code: s.action.error.as_ref().map(|e| e.code.as_str().to_string()),
-        feedback_code: if s.action.action.is_some() { fb.error.map(|c| c.as_str().to_string()) } else { None },
+        feedback_code: if s.action.action.is_some() {
+            fb.error.map(|c| c.as_str().to_string())
+        } else {
+            None
+        },
         success: fb.success,
         labels: Vec::new(),
         target_displacement_m,
@@ -283,7 +333,13 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, id: &str, method: &str, t
         clearance_before_m: clearance(before),
         clearance_after_m: after.and_then(|a| clearance(a)),
         target_lift_m: s.outcome.target_lift_m,
-        finger_contacts_max: s.trajectory.samples.iter().map(|t| t.finger_contacts).max().unwrap_or(0) as i32,
+        finger_contacts_max: s
+            .trajectory
+            .samples
+            .iter()
+            .map(|t| t.finger_contacts)
+            .max()
+            .unwrap_or(0) as i32,
         knocked_out: s.outcome.knocked_out.clone(),
         vlm_called: s.vlm.source != ResponseSource::None,
         latency_s: s.vlm.latency_s,
@@ -312,14 +368,26 @@ mod tests {
     use super::*;
 
     fn episode(steps: u32) -> Episode {
-        let spec = SynthSpec { episode_id: "hand-built".into(), steps, objects: 3, success: false, ..Default::default() };
+        let spec = SynthSpec {
+            episode_id: "hand-built".into(),
+            steps,
+            objects: 3,
+            success: false,
+            ..Default::default()
+        };
         let (header, mut steps, outcome) = synth::episode(&spec);
         // A still world: every step observes the poses of step 0.
         let first = steps[0].observation.objects.clone();
         for s in &mut steps {
             s.observation.objects = first.clone();
         }
-        Episode { path: "hand-built.mcap".into(), header, steps, outcome: Some(outcome), report: ReadReport::default() }
+        Episode {
+            path: "hand-built.mcap".into(),
+            header,
+            steps,
+            outcome: Some(outcome),
+            report: ReadReport::default(),
+        }
     }
 
     fn set_action(ep: &mut Episode, k: usize, a: Action) {
@@ -331,7 +399,12 @@ mod tests {
     /// Moves an obstacle between the observation of step `k` and the next one.
     fn move_obstacle(ep: &mut Episode, k: usize, name: &str, dx: f64, dz: f64) {
         for later in ep.steps.iter_mut().skip(k + 1) {
-            let o = later.observation.objects.iter_mut().find(|o| o.name == name).unwrap();
+            let o = later
+                .observation
+                .objects
+                .iter_mut()
+                .find(|o| o.name == name)
+                .unwrap();
             o.world_from_object.translation_m[0] += dx;
             o.world_from_object.translation_m[2] += dz;
         }
@@ -342,22 +415,45 @@ mod tests {
         let mut ep = episode(3);
         let obstacle = ep.steps[0].observation.objects[1].name.clone();
         // Step 0 pushes the obstacle 5 cm along x; step 1 pushes and moves nothing.
-        set_action(&mut ep, 0, Action::Push { side: Side::Left, dist_m: 0.05 });
-        set_action(&mut ep, 1, Action::Push { side: Side::Left, dist_m: 0.05 });
+        set_action(
+            &mut ep,
+            0,
+            Action::Push {
+                side: Side::Left,
+                dist_m: 0.05,
+            },
+        );
+        set_action(
+            &mut ep,
+            1,
+            Action::Push {
+                side: Side::Left,
+                dist_m: 0.05,
+            },
+        );
         move_obstacle(&mut ep, 0, &obstacle, 0.05, 0.0);
         let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
         assert_eq!(row.clearing_actions, 2);
         let d0 = steps[0].obstacle_displacement_m.unwrap();
         assert!((d0 - 0.05).abs() < 1e-9, "{d0}");
         assert_eq!(steps[1].obstacle_displacement_m, Some(0.0));
-        assert!(steps[1].labels.contains(&"ineffective_clearing".to_string()), "{:?}", steps[1].labels);
+        assert!(
+            steps[1]
+                .labels
+                .contains(&"ineffective_clearing".to_string()),
+            "{:?}",
+            steps[1].labels
+        );
         // The same push after a success is no repeat after failure.
-        assert!(!steps[1].labels.contains(&"repeat_after_failure".to_string()));
+        assert!(!steps[1]
+            .labels
+            .contains(&"repeat_after_failure".to_string()));
         assert!(steps[0].clearance_before_m.is_some() && steps[0].clearance_after_m.is_some());
         // The last step has no next observation.
         assert_eq!(steps[2].obstacle_displacement_m, None);
         assert_eq!(steps[2].clearance_after_m, None);
-        let args: serde_json::Value = serde_json::from_str(steps[1].args.as_deref().unwrap()).unwrap();
+        let args: serde_json::Value =
+            serde_json::from_str(steps[1].args.as_deref().unwrap()).unwrap();
         assert_eq!(args, serde_json::json!({"side": "left", "dist_m": 0.05}));
     }
 

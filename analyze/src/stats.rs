@@ -22,13 +22,22 @@ pub struct Rate {
 impl Rate {
     pub fn new(k: u64, n: u64) -> Rate {
         let (lo, hi) = wilson_u64(k, n);
-        Rate { k, n, rate: (n > 0).then(|| k as f64 / n as f64), lo, hi }
+        Rate {
+            k,
+            n,
+            rate: (n > 0).then(|| k as f64 / n as f64),
+            lo,
+            hi,
+        }
     }
 
     /// `7/10 0.70 [0.40, 0.89]`, or `0/0 -` for an empty cell.
     pub fn cell(&self) -> String {
         match self.rate {
-            Some(r) => format!("{}/{} {:.2} [{:.2}, {:.2}]", self.k, self.n, r, self.lo, self.hi),
+            Some(r) => format!(
+                "{}/{} {:.2} [{:.2}, {:.2}]",
+                self.k, self.n, r, self.lo, self.hi
+            ),
             None => "0/0 -".to_string(),
         }
     }
@@ -191,8 +200,22 @@ impl Comparison {
 
     /// Compares independent samples.
     pub fn unpaired(baseline: Rate, candidate: Rate) -> Comparison {
-        let p = fisher_exact(baseline.k, baseline.n - baseline.k, candidate.k, candidate.n - candidate.k);
-        Comparison { test: TestKind::Fisher, baseline, candidate, baseline_only: None, candidate_only: None, unpaired: 0, p_value: p, p_adjusted: p }
+        let p = fisher_exact(
+            baseline.k,
+            baseline.n - baseline.k,
+            candidate.k,
+            candidate.n - candidate.k,
+        );
+        Comparison {
+            test: TestKind::Fisher,
+            baseline,
+            candidate,
+            baseline_only: None,
+            candidate_only: None,
+            unpaired: 0,
+            p_value: p,
+            p_adjusted: p,
+        }
     }
 }
 
@@ -215,7 +238,10 @@ mod tests {
     #[test]
     fn wilson_seven_of_ten() {
         let r = Rate::new(7, 10);
-        assert!(close(r.lo, 0.397, 5e-4) && close(r.hi, 0.892, 5e-4), "{r:?}");
+        assert!(
+            close(r.lo, 0.397, 5e-4) && close(r.hi, 0.892, 5e-4),
+            "{r:?}"
+        );
         assert_eq!(r.cell(), "7/10 0.70 [0.40, 0.89]");
         assert_eq!(Rate::new(0, 0).cell(), "0/0 -");
     }
@@ -259,7 +285,13 @@ mod tests {
 
     #[test]
     fn comparisons_count_discordant_pairs() {
-        let pairs = [(true, true), (true, false), (false, true), (false, true), (false, false)];
+        let pairs = [
+            (true, true),
+            (true, false),
+            (false, true),
+            (false, true),
+            (false, false),
+        ];
         let c = Comparison::paired(&pairs);
         assert_eq!((c.baseline_only, c.candidate_only), (Some(1), Some(2)));
         assert_eq!((c.baseline.k, c.candidate.k, c.candidate.n), (2, 3, 5));

@@ -7,7 +7,8 @@ use crate::render::escape;
 use crate::report::Report;
 
 const PALETTE: [&str; 12] = [
-    "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1", "#ff9da7", "#9c755f", "#bab0ac", "#86bcb6", "#d37295",
+    "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1", "#ff9da7",
+    "#9c755f", "#bab0ac", "#86bcb6", "#d37295",
 ];
 
 fn colour(i: usize) -> &'static str {
@@ -64,7 +65,11 @@ fn y_axis(out: &mut String, f: &Frame, max: f64, label: &str) {
             r = f.left + f.plot_w(),
             tx = f.left - 4.0,
             ty = y + 3.0,
-            v = if max <= 1.0 { format!("{v:.1}") } else { format!("{v:.0}") }
+            v = if max <= 1.0 {
+                format!("{v:.1}")
+            } else {
+                format!("{v:.0}")
+            }
         );
     }
     let _ = write!(
@@ -97,11 +102,25 @@ fn legend(out: &mut String, f: &Frame, names: &[String]) {
 
 /// Grouped bars: one group per `groups` entry, one bar per series, with
 /// interval whiskers where given.
-fn grouped_bars(title: &str, y_label: &str, groups: &[String], series: &[String], max: Option<f64>, value: impl Fn(usize, usize) -> Bar) -> String {
+fn grouped_bars(
+    title: &str,
+    y_label: &str,
+    groups: &[String],
+    series: &[String],
+    max: Option<f64>,
+    value: impl Fn(usize, usize) -> Bar,
+) -> String {
     let per_group = series.len().max(1) as f64;
     let width = (120.0 + groups.len() as f64 * (per_group * 18.0 + 24.0)).clamp(360.0, 1100.0);
     let long = groups.iter().map(|g| g.len()).max().unwrap_or(0) as f64;
-    let f = Frame { width, height: 300.0 + 4.0 * long, left: 56.0, right: 12.0, top: 28.0, bottom: 58.0 + 4.0 * long };
+    let f = Frame {
+        width,
+        height: 300.0 + 4.0 * long,
+        left: 56.0,
+        right: 12.0,
+        top: 28.0,
+        bottom: 58.0 + 4.0 * long,
+    };
     let max = max.unwrap_or_else(|| {
         let m = (0..groups.len())
             .flat_map(|g| (0..series.len()).map(move |s| (g, s)))
@@ -117,7 +136,9 @@ fn grouped_bars(title: &str, y_label: &str, groups: &[String], series: &[String]
     for (gi, g) in groups.iter().enumerate() {
         let gx = f.left + gw * gi as f64 + (gw - bw * per_group) / 2.0;
         for si in 0..series.len() {
-            let Some((v, interval)) = value(gi, si) else { continue };
+            let Some((v, interval)) = value(gi, si) else {
+                continue;
+            };
             let x = gx + bw * si as f64;
             let y = f.y(v, max);
             let _ = write!(
@@ -164,15 +185,32 @@ fn nice_max(m: f64) -> f64 {
         return 1.0;
     }
     let p = 10f64.powf(m.log10().floor());
-    [1.0, 2.0, 2.5, 5.0, 10.0].iter().map(|s| s * p).find(|&v| v >= m).unwrap_or(10.0 * p)
+    [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|s| s * p)
+        .find(|&v| v >= m)
+        .unwrap_or(10.0 * p)
 }
 
 /// Stacked bars: one bar per `bars` entry, stacked by `parts`, values in [0, 1].
-fn stacked_bars(title: &str, y_label: &str, bars: &[String], parts: &[String], value: impl Fn(usize, usize) -> f64) -> String {
+fn stacked_bars(
+    title: &str,
+    y_label: &str,
+    bars: &[String],
+    parts: &[String],
+    value: impl Fn(usize, usize) -> f64,
+) -> String {
     let width = (120.0 + bars.len() as f64 * 40.0).clamp(640.0, 1100.0);
     let cols = (((width - 56.0) / 170.0) as usize).max(1);
     let rows = parts.len().div_ceil(cols) as f64;
-    let f = Frame { width, height: 300.0 + 16.0 * rows, left: 56.0, right: 12.0, top: 28.0, bottom: 64.0 + 16.0 * rows };
+    let f = Frame {
+        width,
+        height: 300.0 + 16.0 * rows,
+        left: 56.0,
+        right: 12.0,
+        top: 28.0,
+        bottom: 64.0 + 16.0 * rows,
+    };
     let mut out = String::new();
     open(&mut out, &f, title);
     y_axis(&mut out, &f, 1.0, y_label);
@@ -215,8 +253,20 @@ fn stacked_bars(title: &str, y_label: &str, bars: &[String], parts: &[String], v
 }
 
 /// Step curves over x = 1..=max_x, one per series, values in [0, 1].
-fn curves(title: &str, y_label: &str, series: &[String], points: impl Fn(usize) -> Vec<(i32, f64)>) -> String {
-    let f = Frame { width: 640.0, height: 300.0, left: 56.0, right: 16.0, top: 28.0, bottom: 58.0 };
+fn curves(
+    title: &str,
+    y_label: &str,
+    series: &[String],
+    points: impl Fn(usize) -> Vec<(i32, f64)>,
+) -> String {
+    let f = Frame {
+        width: 640.0,
+        height: 300.0,
+        left: 56.0,
+        right: 16.0,
+        top: 28.0,
+        bottom: 58.0,
+    };
     let all: Vec<Vec<(i32, f64)>> = (0..series.len()).map(&points).collect();
     let max_x = all.iter().flatten().map(|p| p.0).max().unwrap_or(1).max(1);
     let x = |s: i32| f.left + f.plot_w() * f64::from(s) / f64::from(max_x);
@@ -241,11 +291,22 @@ fn curves(title: &str, y_label: &str, series: &[String], points: impl Fn(usize) 
         let mut d = format!("M{:.1},{:.1}", x(0), f.y(0.0, 1.0));
         let mut last = 0.0;
         for &(s, v) in pts {
-            let _ = write!(d, " L{:.1},{:.1} L{:.1},{:.1}", x(s), f.y(last, 1.0), x(s), f.y(v, 1.0));
+            let _ = write!(
+                d,
+                " L{:.1},{:.1} L{:.1},{:.1}",
+                x(s),
+                f.y(last, 1.0),
+                x(s),
+                f.y(v, 1.0)
+            );
             last = v;
         }
         let _ = write!(d, " L{:.1},{:.1}", x(max_x), f.y(last, 1.0));
-        let _ = write!(out, "<path d=\"{d}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>", c = colour(si));
+        let _ = write!(
+            out,
+            "<path d=\"{d}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>",
+            c = colour(si)
+        );
     }
     legend(&mut out, &f, series);
     out.push_str("</svg>");
@@ -256,28 +317,59 @@ fn curves(title: &str, y_label: &str, series: &[String], points: impl Fn(usize) 
 pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
     let mut out = Vec::new();
     let levels: Vec<String> = r.levels.iter().map(|l| format!("level {l}")).collect();
-    let rate_bar = |rate: Option<&crate::stats::Rate>| -> Bar { rate.and_then(|x| x.rate.map(|v| (v, Some((x.lo, x.hi))))) };
+    let rate_bar = |rate: Option<&crate::stats::Rate>| -> Bar {
+        rate.and_then(|x| x.rate.map(|v| (v, Some((x.lo, x.hi)))))
+    };
 
     if !r.methods.is_empty() && !r.levels.is_empty() {
         out.push((
             "ablation",
-            grouped_bars("Success by clutter level", "success rate", &levels, &r.methods, Some(1.0), |g, s| {
-                rate_bar(r.level_rate(Some(r.levels[g]), &r.methods[s]))
-            }),
+            grouped_bars(
+                "Success by clutter level",
+                "success rate",
+                &levels,
+                &r.methods,
+                Some(1.0),
+                |g, s| rate_bar(r.level_rate(Some(r.levels[g]), &r.methods[s])),
+            ),
         ));
         out.push((
             "recovery",
-            grouped_bars("Success after a failure feedback", "success rate", &levels, &r.methods, Some(1.0), |g, s| {
-                rate_bar(r.recovery.iter().find(|x| x.level == Some(r.levels[g]) && x.method == r.methods[s]).map(|x| &x.rate))
-            }),
+            grouped_bars(
+                "Success after a failure feedback",
+                "success rate",
+                &levels,
+                &r.methods,
+                Some(1.0),
+                |g, s| {
+                    rate_bar(
+                        r.recovery
+                            .iter()
+                            .find(|x| x.level == Some(r.levels[g]) && x.method == r.methods[s])
+                            .map(|x| &x.rate),
+                    )
+                },
+            ),
         ));
     }
     if !r.targets.is_empty() {
         out.push((
             "objects",
-            grouped_bars("Grasp success per attempt, by target", "grasp success", &r.targets, &r.methods, Some(1.0), |g, s| {
-                rate_bar(r.objects.iter().find(|o| o.target == r.targets[g] && o.method == r.methods[s]).map(|o| &o.grasps))
-            }),
+            grouped_bars(
+                "Grasp success per attempt, by target",
+                "grasp success",
+                &r.targets,
+                &r.methods,
+                Some(1.0),
+                |g, s| {
+                    rate_bar(
+                        r.objects
+                            .iter()
+                            .find(|o| o.target == r.targets[g] && o.method == r.methods[s])
+                            .map(|o| &o.grasps),
+                    )
+                },
+            ),
         ));
     }
     let mut causes: Vec<String> = Vec::new();
@@ -286,19 +378,34 @@ pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
             causes.push(c.root_cause.clone());
         }
     }
-    causes.sort_by_key(|c| crate::taxonomy::ROOT_CAUSES.iter().position(|k| k == c).unwrap_or(usize::MAX));
-    let groups: Vec<(String, i32)> = r.methods.iter().flat_map(|m| r.levels.iter().map(move |&l| (m.clone(), l))).collect();
+    causes.sort_by_key(|c| {
+        crate::taxonomy::ROOT_CAUSES
+            .iter()
+            .position(|k| k == c)
+            .unwrap_or(usize::MAX)
+    });
+    let groups: Vec<(String, i32)> = r
+        .methods
+        .iter()
+        .flat_map(|m| r.levels.iter().map(move |&l| (m.clone(), l)))
+        .collect();
     if !causes.is_empty() {
         let names: Vec<String> = groups.iter().map(|(m, l)| format!("{m} L{l}")).collect();
         out.push((
             "root_causes",
-            stacked_bars("Failed episodes by root cause (share of all episodes)", "share of episodes", &names, &causes, |b, p| {
-                let (m, l) = &groups[b];
-                r.root_causes
-                    .iter()
-                    .find(|c| &c.method == m && c.level == *l && c.root_cause == causes[p])
-                    .map_or(0.0, |c| c.count as f64 / c.episodes.max(1) as f64)
-            }),
+            stacked_bars(
+                "Failed episodes by root cause (share of all episodes)",
+                "share of episodes",
+                &names,
+                &causes,
+                |b, p| {
+                    let (m, l) = &groups[b];
+                    r.root_causes
+                        .iter()
+                        .find(|c| &c.method == m && c.level == *l && c.root_cause == causes[p])
+                        .map_or(0.0, |c| c.count as f64 / c.episodes.max(1) as f64)
+                },
+            ),
         ));
     }
     let mut labels: Vec<String> = Vec::new();
@@ -310,32 +417,59 @@ pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
     if !labels.is_empty() {
         out.push((
             "step_errors",
-            grouped_bars("Step errors per 100 VLM calls", "per 100 calls", &labels, &r.methods, None, |g, s| {
-                r.step_errors
-                    .iter()
-                    .find(|e| e.label == labels[g] && e.method == r.methods[s])
-                    .and_then(|e| e.per_100_calls.map(|v| (v, Some((100.0 * e.per_call.lo, 100.0 * e.per_call.hi)))))
-            }),
+            grouped_bars(
+                "Step errors per 100 VLM calls",
+                "per 100 calls",
+                &labels,
+                &r.methods,
+                None,
+                |g, s| {
+                    r.step_errors
+                        .iter()
+                        .find(|e| e.label == labels[g] && e.method == r.methods[s])
+                        .and_then(|e| {
+                            e.per_100_calls
+                                .map(|v| (v, Some((100.0 * e.per_call.lo, 100.0 * e.per_call.hi))))
+                        })
+                },
+            ),
         ));
     }
     if !r.cumulative_curve.is_empty() {
         out.push((
             "cumulative",
-            curves("Cumulative success by planning step", "success rate", &r.methods, |s| {
-                r.cumulative_curve.iter().filter(|c| c.method == r.methods[s]).map(|c| (c.step, c.rate.rate.unwrap_or(0.0))).collect()
-            }),
+            curves(
+                "Cumulative success by planning step",
+                "success rate",
+                &r.methods,
+                |s| {
+                    r.cumulative_curve
+                        .iter()
+                        .filter(|c| c.method == r.methods[s])
+                        .map(|c| (c.step, c.rate.rate.unwrap_or(0.0)))
+                        .collect()
+                },
+            ),
         ));
     }
-    let with_calls: Vec<&crate::report::CostRow> = r.costs.iter().filter(|c| c.vlm_calls > 0).collect();
+    let with_calls: Vec<&crate::report::CostRow> =
+        r.costs.iter().filter(|c| c.vlm_calls > 0).collect();
     if !with_calls.is_empty() {
         let names: Vec<String> = with_calls.iter().map(|c| c.method.clone()).collect();
         let stats = ["median".to_string(), "p95".to_string(), "max".to_string()];
         out.push((
             "costs",
-            grouped_bars("Planner latency per call (s)", "seconds", &names, &stats, None, |g, s| {
-                let c = with_calls[g];
-                [c.latency_median_s, c.latency_p95_s, c.latency_max_s][s].map(|v| (v, None))
-            }),
+            grouped_bars(
+                "Planner latency per call (s)",
+                "seconds",
+                &names,
+                &stats,
+                None,
+                |g, s| {
+                    let c = with_calls[g];
+                    [c.latency_median_s, c.latency_p95_s, c.latency_max_s][s].map(|v| (v, None))
+                },
+            ),
         ));
     }
     out

@@ -13,21 +13,50 @@ use crate::error::Result;
 use crate::rows::{EpisodeRow, StepRow};
 use crate::taxonomy::{TaxonomyConfig, ROOT_CAUSES};
 
-const TARGETS: [&str; 7] = ["rubiks_cube", "mug", "apple", "potted_meat_can", "pear", "mini_soccer_ball", "lego_duplo"];
+const TARGETS: [&str; 7] = [
+    "rubiks_cube",
+    "mug",
+    "apple",
+    "potted_meat_can",
+    "pear",
+    "mini_soccer_ball",
+    "lego_duplo",
+];
 const METHODS: [&str; 3] = ["full", "no-replan", "no-vlm"];
 const ACTIONS: [&str; 6] = ["push", "pull", "move_to", "lower", "grasp", "lift"];
-const FEEDBACK: [&str; 5] = ["stuck_detected", "collision_detected", "target_not_reached", "grasp_failed", "gripper_slip"];
+const FEEDBACK: [&str; 5] = [
+    "stuck_detected",
+    "collision_detected",
+    "target_not_reached",
+    "grasp_failed",
+    "gripper_slip",
+];
 
 /// Writes a synthetic dataset of `episodes` episodes averaging
 /// `mean_steps` planning steps, split into `runs` runs. Scenes repeat
 /// across methods so that the paired tests have pairs.
-pub fn write(out: &Path, episodes: u64, mean_steps: u32, runs: u32, seed: u64, on_episode: impl FnMut()) -> Result<DatasetManifest> {
+pub fn write(
+    out: &Path,
+    episodes: u64,
+    mean_steps: u32,
+    runs: u32,
+    seed: u64,
+    on_episode: impl FnMut(),
+) -> Result<DatasetManifest> {
     write_scaled(out, episodes, mean_steps, runs, seed, 1.0, on_episode)
 }
 
 /// [`write`] with every method's success probability multiplied by
 /// `success_scale`: a candidate with a known regression, for diffs.
-pub fn write_scaled(out: &Path, episodes: u64, mean_steps: u32, runs: u32, seed: u64, success_scale: f64, mut on_episode: impl FnMut()) -> Result<DatasetManifest> {
+pub fn write_scaled(
+    out: &Path,
+    episodes: u64,
+    mean_steps: u32,
+    runs: u32,
+    seed: u64,
+    success_scale: f64,
+    mut on_episode: impl FnMut(),
+) -> Result<DatasetManifest> {
     let mut w = DatasetWriter::create(out, TaxonomyConfig::default())?;
     let mut rng = Rng(seed);
     let runs = u64::from(runs.max(1));
@@ -42,7 +71,17 @@ pub fn write_scaled(out: &Path, episodes: u64, mean_steps: u32, runs: u32, seed:
             let target = TARGETS[(scene_index % 7) as usize];
             let level = (scene_index / 7 % 3) as i32 + 1;
             let scene = format!("{target}-l{level}-{:05}", scene_index / 21);
-            let (e, s) = episode(&mut rng, r, i, method, target, level, &scene, mean_steps, success_scale);
+            let (e, s) = episode(
+                &mut rng,
+                r,
+                i,
+                method,
+                target,
+                level,
+                &scene,
+                mean_steps,
+                success_scale,
+            );
             w.push(e, s)?;
             on_episode();
             i += 1;
@@ -53,7 +92,17 @@ pub fn write_scaled(out: &Path, episodes: u64, mean_steps: u32, runs: u32, seed:
 }
 
 #[allow(clippy::too_many_arguments)]
-fn episode(rng: &mut Rng, run: u64, i: u64, method: &str, target: &str, level: i32, scene: &str, mean_steps: u32, scale: f64) -> (EpisodeRow, Vec<StepRow>) {
+fn episode(
+    rng: &mut Rng,
+    run: u64,
+    i: u64,
+    method: &str,
+    target: &str,
+    level: i32,
+    scene: &str,
+    mean_steps: u32,
+    scale: f64,
+) -> (EpisodeRow, Vec<StepRow>) {
     let p_success = match (method, level) {
         ("full", l) => 0.9 - 0.15 * f64::from(l - 1),
         ("no-replan", l) => 0.8 - 0.2 * f64::from(l - 1),
@@ -72,15 +121,27 @@ fn episode(rng: &mut Rng, run: u64, i: u64, method: &str, target: &str, level: i
         if !ok && first_failure.is_none() {
             first_failure = Some(k);
         }
-        let feedback_code = (!ok && !invalid).then(|| FEEDBACK[rng.below(FEEDBACK.len())].to_string());
+        let feedback_code =
+            (!ok && !invalid).then(|| FEEDBACK[rng.below(FEEDBACK.len())].to_string());
         let mut labels = Vec::new();
         if invalid {
-            labels.push(if rng.unit() < 0.5 { "invalid_json" } else { "invalid_schema" }.to_string());
+            labels.push(
+                if rng.unit() < 0.5 {
+                    "invalid_json"
+                } else {
+                    "invalid_schema"
+                }
+                .to_string(),
+            );
         }
         if let Some(c) = &feedback_code {
             labels.push(c.clone());
         }
-        if action.as_deref().is_some_and(|a| a == "push" || a == "pull") && rng.unit() < 0.3 {
+        if action
+            .as_deref()
+            .is_some_and(|a| a == "push" || a == "pull")
+            && rng.unit() < 0.3
+        {
             labels.push("ineffective_clearing".into());
         }
         let latency = if vlm { 0.2 + 2.0 * rng.unit() } else { 0.0 };
@@ -117,8 +178,13 @@ fn episode(rng: &mut Rng, run: u64, i: u64, method: &str, target: &str, level: i
             duration_s: 2.0 * rng.unit(),
         });
     }
-    let lat: Vec<f64> = steps.iter().filter(|s| s.vlm_called).map(|s| s.latency_s).collect();
-    let root_cause = (!success).then(|| ROOT_CAUSES[1 + rng.below(ROOT_CAUSES.len() - 1)].to_string());
+    let lat: Vec<f64> = steps
+        .iter()
+        .filter(|s| s.vlm_called)
+        .map(|s| s.latency_s)
+        .collect();
+    let root_cause =
+        (!success).then(|| ROOT_CAUSES[1 + rng.below(ROOT_CAUSES.len() - 1)].to_string());
     let row = EpisodeRow {
         episode_id: id,
         file: format!("{scene}-{method}.mcap"),

@@ -60,9 +60,14 @@ impl TaxonomyConfig {
     /// silently fall back to a default.
     pub fn load(path: &Path) -> Result<TaxonomyConfig> {
         let text = std::fs::read_to_string(path).map_err(|e| AnalyzeError::io(path, e))?;
-        let cfg: TaxonomyConfig = serde_json::from_str(&text)
-            .map_err(|e| AnalyzeError::Input { path: path.to_path_buf(), message: format!("taxonomy config: {e}") })?;
-        cfg.check().map_err(|message| AnalyzeError::Input { path: path.to_path_buf(), message })?;
+        let cfg: TaxonomyConfig = serde_json::from_str(&text).map_err(|e| AnalyzeError::Input {
+            path: path.to_path_buf(),
+            message: format!("taxonomy config: {e}"),
+        })?;
+        cfg.check().map_err(|message| AnalyzeError::Input {
+            path: path.to_path_buf(),
+            message,
+        })?;
         Ok(cfg)
     }
 
@@ -78,13 +83,19 @@ impl TaxonomyConfig {
         ];
         for (name, v) in metres {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("taxonomy config: {name} must be a finite number >= 0, got {v}"));
+                return Err(format!(
+                    "taxonomy config: {name} must be a finite number >= 0, got {v}"
+                ));
             }
         }
         for (name, v, min) in [
             ("format_failure_run", self.format_failure_run, 1),
             ("oscillation_repeats", self.oscillation_repeats, 2),
-            ("oscillation_ineffective_clearing", self.oscillation_ineffective_clearing, 1),
+            (
+                "oscillation_ineffective_clearing",
+                self.oscillation_ineffective_clearing,
+                1,
+            ),
         ] {
             if v < min {
                 return Err(format!("taxonomy config: {name} must be at least {min}"));
@@ -121,8 +132,20 @@ pub const STEP_LABELS: [&str; 8] = [
     "repeat_after_failure",
 ];
 
-const JSON_CODES: [&str; 5] = ["empty_reply", "invalid_json", "not_an_object", "multiple_objects", "too_large"];
-const SCHEMA_CODES: [&str; 5] = ["unknown_action", "missing_argument", "wrong_type", "out_of_range", "unexpected_argument"];
+const JSON_CODES: [&str; 5] = [
+    "empty_reply",
+    "invalid_json",
+    "not_an_object",
+    "multiple_objects",
+    "too_large",
+];
+const SCHEMA_CODES: [&str; 5] = [
+    "unknown_action",
+    "missing_argument",
+    "wrong_type",
+    "out_of_range",
+    "unexpected_argument",
+];
 
 /// The labels of one step. `prev` is the step before it in the same episode.
 pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig) -> Vec<String> {
@@ -153,7 +176,9 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
         add(code);
     }
     if step.is_clearing() && step.valid {
-        let moved_little = step.obstacle_displacement_m.is_some_and(|d| d < cfg.clearing_min_move_m);
+        let moved_little = step
+            .obstacle_displacement_m
+            .is_some_and(|d| d < cfg.clearing_min_move_m);
         let no_room = match (step.clearance_before_m, step.clearance_after_m) {
             (Some(b), Some(a)) => a <= b,
             _ => false,
@@ -163,7 +188,9 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
         }
     }
     // A target the hand holds moves with the arm: that is no disturbance.
-    let collateral = step.target_displacement_m.is_some_and(|d| d > cfg.collateral_target_move_m);
+    let collateral = step
+        .target_displacement_m
+        .is_some_and(|d| d > cfg.collateral_target_move_m);
     if step.valid && !step.moves_target_by_design() && step.finger_contacts_max == 0 && collateral {
         add("collateral_disturbance");
     }
@@ -198,7 +225,11 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         return d("infrastructure_error", None);
     }
     // 2-3. Knock-outs, the target first.
-    let knocked = |target: bool| steps.iter().any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target));
+    let knocked = |target: bool| {
+        steps
+            .iter()
+            .any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target))
+    };
     if knocked(true) || termination == Some("target_knocked_out") {
         return d("target_knocked_out", None);
     }
@@ -211,7 +242,15 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     let mut prev_step = None;
     for s in steps {
         let adjacent = prev_step.is_some_and(|p: i32| p + 1 == s.step);
-        run = if s.is_rejected_reply() { if adjacent { run + 1 } else { 1 } } else { 0 };
+        run = if s.is_rejected_reply() {
+            if adjacent {
+                run + 1
+            } else {
+                1
+            }
+        } else {
+            0
+        };
         longest = longest.max(run);
         prev_step = Some(s.step);
     }
@@ -221,15 +260,22 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     // 5. No grasp attempted.
     let grasps: Vec<&StepRow> = steps.iter().filter(|s| s.valid && s.is_grasp()).collect();
     if grasps.is_empty() {
-        return d("no_grasp_attempt", oscillating(steps, cfg).then_some("oscillation"));
+        return d(
+            "no_grasp_attempt",
+            oscillating(steps, cfg).then_some("oscillation"),
+        );
     }
     // 6. Grasp miss: no grasp touched the target and nothing else was lifted.
     let contact = grasps.iter().any(|s| s.finger_contacts_max > 0);
-    let lifted_other = grasps.iter().any(|s| s.obstacle_rise_m.is_some_and(|r| r > cfg.wrong_object_lift_m));
+    let lifted_other = grasps.iter().any(|s| {
+        s.obstacle_rise_m
+            .is_some_and(|r| r > cfg.wrong_object_lift_m)
+    });
     if !contact && !lifted_other {
         let touched = grasps.iter().any(|s| {
             s.feedback_code.as_deref() == Some("collision_detected")
-                || s.obstacle_displacement_m.is_some_and(|m| m > cfg.obstacle_touch_move_m)
+                || s.obstacle_displacement_m
+                    .is_some_and(|m| m > cfg.obstacle_touch_move_m)
         });
         return d("grasp_miss", touched.then_some("hand_touched_obstacle"));
     }
@@ -257,13 +303,20 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
 fn oscillating(steps: &[StepRow], cfg: &TaxonomyConfig) -> bool {
     let mut run = 1u32;
     for w in steps.windows(2) {
-        let same = w[0].valid && w[1].valid && w[0].step + 1 == w[1].step && w[0].action == w[1].action && w[0].args == w[1].args;
+        let same = w[0].valid
+            && w[1].valid
+            && w[0].step + 1 == w[1].step
+            && w[0].action == w[1].action
+            && w[0].args == w[1].args;
         run = if same { run + 1 } else { 1 };
         if run >= cfg.oscillation_repeats {
             return true;
         }
     }
-    let ineffective = steps.iter().filter(|s| s.labels.iter().any(|l| l == "ineffective_clearing")).count() as u32;
+    let ineffective = steps
+        .iter()
+        .filter(|s| s.labels.iter().any(|l| l == "ineffective_clearing"))
+        .count() as u32;
     ineffective >= cfg.oscillation_ineffective_clearing
 }
 
@@ -283,7 +336,11 @@ mod tests {
             action: action.map(str::to_string),
             args: action.map(|_| "{}".to_string()),
             valid: action.is_some(),
-            error_code: if action.is_none() { Some("invalid_json".into()) } else { None },
+            error_code: if action.is_none() {
+                Some("invalid_json".into())
+            } else {
+                None
+            },
             feedback_code: None,
             success: action.is_some(),
             labels: Vec::new(),
@@ -355,7 +412,11 @@ mod tests {
     fn labelled(mut steps: Vec<StepRow>) -> Vec<StepRow> {
         let cfg = TaxonomyConfig::default();
         for i in 0..steps.len() {
-            let prev = if i > 0 { Some(steps[i - 1].clone()) } else { None };
+            let prev = if i > 0 {
+                Some(steps[i - 1].clone())
+            } else {
+                None
+            };
             steps[i].labels = step_labels(&steps[i], prev.as_ref(), &cfg);
         }
         steps
@@ -377,7 +438,10 @@ mod tests {
     fn rule_infrastructure_error() {
         let mut ep = failed_episode();
         ep.termination = Some("infrastructure_error".into());
-        assert_eq!(cause(&ep, vec![grasp(0, 3)]), Some(("infrastructure_error", None)));
+        assert_eq!(
+            cause(&ep, vec![grasp(0, 3)]),
+            Some(("infrastructure_error", None))
+        );
         let mut cut = failed_episode();
         cut.complete = false;
         cut.termination = None;
@@ -397,7 +461,10 @@ mod tests {
         let ep = failed_episode();
         let mut s = step(0, Some("push"));
         s.knocked_out = vec!["apple".into()];
-        assert_eq!(cause(&ep, vec![s, grasp(1, 3)]), Some(("obstacle_knocked_out", None)));
+        assert_eq!(
+            cause(&ep, vec![s, grasp(1, 3)]),
+            Some(("obstacle_knocked_out", None))
+        );
     }
 
     #[test]
@@ -410,20 +477,29 @@ mod tests {
         assert_eq!(cause(&ep, two).map(|c| c.0), Some("grasp_miss"));
         let mut term = failed_episode();
         term.termination = Some("planner_failure".into());
-        assert_eq!(cause(&term, vec![step(0, None)]), Some(("planner_format_failure", None)));
+        assert_eq!(
+            cause(&term, vec![step(0, None)]),
+            Some(("planner_format_failure", None))
+        );
     }
 
     #[test]
     fn rule_no_grasp_attempt() {
         let ep = failed_episode();
-        assert_eq!(cause(&ep, vec![step(0, Some("push")), step(1, Some("pull"))]), Some(("no_grasp_attempt", None)));
+        assert_eq!(
+            cause(&ep, vec![step(0, Some("push")), step(1, Some("pull"))]),
+            Some(("no_grasp_attempt", None))
+        );
     }
 
     #[test]
     fn rule_no_grasp_attempt_oscillation_by_repeats() {
         let ep = failed_episode();
         let steps = (0..3).map(|i| step(i, Some("push"))).collect();
-        assert_eq!(cause(&ep, steps), Some(("no_grasp_attempt", Some("oscillation"))));
+        assert_eq!(
+            cause(&ep, steps),
+            Some(("no_grasp_attempt", Some("oscillation")))
+        );
     }
 
     #[test]
@@ -436,7 +512,10 @@ mod tests {
                 s
             })
             .collect();
-        assert_eq!(cause(&ep, steps), Some(("no_grasp_attempt", Some("oscillation"))));
+        assert_eq!(
+            cause(&ep, steps),
+            Some(("no_grasp_attempt", Some("oscillation")))
+        );
     }
 
     #[test]
@@ -445,10 +524,16 @@ mod tests {
         assert_eq!(cause(&ep, vec![grasp(0, 0)]), Some(("grasp_miss", None)));
         let mut g = grasp(0, 0);
         g.obstacle_displacement_m = Some(0.03);
-        assert_eq!(cause(&ep, vec![g]), Some(("grasp_miss", Some("hand_touched_obstacle"))));
+        assert_eq!(
+            cause(&ep, vec![g]),
+            Some(("grasp_miss", Some("hand_touched_obstacle")))
+        );
         let mut g = grasp(0, 0);
         g.feedback_code = Some("collision_detected".into());
-        assert_eq!(cause(&ep, vec![g]), Some(("grasp_miss", Some("hand_touched_obstacle"))));
+        assert_eq!(
+            cause(&ep, vec![g]),
+            Some(("grasp_miss", Some("hand_touched_obstacle")))
+        );
     }
 
     #[test]
@@ -488,7 +573,10 @@ mod tests {
         let mut ep = failed_episode();
         ep.max_lift_m = 0.2;
         ep.hold_time_s = 2.5;
-        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("budget_exhausted", None)));
+        assert_eq!(
+            cause(&ep, vec![grasp(0, 4)]),
+            Some(("budget_exhausted", None))
+        );
     }
 
     fn labels_of(s: StepRow, prev: Option<StepRow>) -> Vec<String> {
@@ -515,7 +603,10 @@ mod tests {
         let mut s = step(0, Some("lift"));
         s.success = false;
         s.feedback_code = Some("precondition_failed".into());
-        assert_eq!(labels_of(s, None), ["precondition_violation", "precondition_failed"]);
+        assert_eq!(
+            labels_of(s, None),
+            ["precondition_violation", "precondition_failed"]
+        );
         let mut s = step(0, Some("push"));
         s.success = false;
         s.feedback_code = Some("stuck_detected".into());
@@ -551,11 +642,16 @@ mod tests {
         let mut prev = step(0, Some("push"));
         prev.success = false;
         prev.feedback_code = Some("stuck_detected".into());
-        assert!(labels_of(step(1, Some("push")), Some(prev.clone())).contains(&"repeat_after_failure".to_string()));
+        assert!(labels_of(step(1, Some("push")), Some(prev.clone()))
+            .contains(&"repeat_after_failure".to_string()));
         // Repeating a success is not a repeat after failure.
-        assert!(!labels_of(step(1, Some("push")), Some(step(0, Some("push")))).contains(&"repeat_after_failure".to_string()));
+        assert!(
+            !labels_of(step(1, Some("push")), Some(step(0, Some("push"))))
+                .contains(&"repeat_after_failure".to_string())
+        );
         // A different action after the failure is not either.
-        assert!(!labels_of(step(1, Some("pull")), Some(prev)).contains(&"repeat_after_failure".to_string()));
+        assert!(!labels_of(step(1, Some("pull")), Some(prev))
+            .contains(&"repeat_after_failure".to_string()));
     }
 
     #[test]
@@ -570,6 +666,9 @@ mod tests {
         let e = TaxonomyConfig::load(&p).unwrap_err().to_string();
         assert!(e.contains("t.json") && e.contains("lift_mni_m"), "{e}");
         std::fs::write(&p, r#"{"format_failure_run": 0}"#).unwrap();
-        assert!(TaxonomyConfig::load(&p).unwrap_err().to_string().contains("at least 1"));
+        assert!(TaxonomyConfig::load(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("at least 1"));
     }
 }

@@ -5,7 +5,10 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: not a readable MCAP file: {message}")]
     Mcap { path: PathBuf, message: String },
     #[error("{path}: not a cleartrace episode: {message}")]
@@ -13,11 +16,19 @@ pub enum RecordError {
     #[error("{path}: {message}")]
     Version { path: PathBuf, message: String },
     #[error("{path}: step {step}: {message}")]
-    InvalidStep { path: PathBuf, step: u32, message: String },
+    InvalidStep {
+        path: PathBuf,
+        step: u32,
+        message: String,
+    },
     #[error("{path}: episode is incomplete: {message}")]
     Integrity { path: PathBuf, message: String },
     #[error("{path}: line {line}: {message}")]
-    Ingest { path: PathBuf, line: usize, message: String },
+    Ingest {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
     #[error("{path}: {message}")]
     Invalid { path: PathBuf, message: String },
 }
@@ -25,11 +36,17 @@ pub enum RecordError {
 pub type Result<T, E = RecordError> = std::result::Result<T, E>;
 
 pub(crate) fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
-    move |source| RecordError::Io { path: path.to_path_buf(), source }
+    move |source| RecordError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 pub(crate) fn mcap_err(path: &std::path::Path, e: mcap::McapError) -> RecordError {
-    RecordError::Mcap { path: path.to_path_buf(), message: describe_mcap_error(&e) }
+    RecordError::Mcap {
+        path: path.to_path_buf(),
+        message: describe_mcap_error(&e),
+    }
 }
 
 /// mcap's messages are terse; say what they mean for a user holding the file.

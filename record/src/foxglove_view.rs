@@ -2,8 +2,8 @@
 
 use base64::Engine as _;
 use cleartrace_schemas::foxglove::{
-    Color, CompressedImage, CubePrimitive, FrameTransform, FrameTransforms, Log, Pose, RawImage, SceneEntity,
-    SceneEntityDeletion, SceneUpdate, TextPrimitive, Time, Vector3,
+    Color, CompressedImage, CubePrimitive, FrameTransform, FrameTransforms, Log, Pose, RawImage,
+    SceneEntity, SceneEntityDeletion, SceneUpdate, TextPrimitive, Time, Vector3,
 };
 use cleartrace_schemas::{ImageFormat, ObjectRole, Pose3, StepRecord};
 
@@ -24,7 +24,12 @@ fn transform(t: Time, child: &str, p: &Pose3) -> FrameTransform {
     }
 }
 
-pub(crate) fn compressed_image(t: Time, frame_id: &str, format: ImageFormat, data: &[u8]) -> CompressedImage {
+pub(crate) fn compressed_image(
+    t: Time,
+    frame_id: &str,
+    format: ImageFormat,
+    data: &[u8],
+) -> CompressedImage {
     CompressedImage {
         timestamp: t,
         frame_id: frame_id.into(),
@@ -51,9 +56,16 @@ pub(crate) fn raw_depth(t: Time, frame_id: &str, width: u32, height: u32, data: 
 /// Every object, the camera and the TCP at the start of the step.
 pub(crate) fn step_transforms(t: Time, step: &StepRecord) -> FrameTransforms {
     let obs = &step.observation;
-    let mut transforms: Vec<FrameTransform> =
-        obs.objects.iter().map(|o| transform(t, &o.name, &o.world_from_object)).collect();
-    transforms.push(transform(t, &obs.camera.frame_id, &obs.camera.world_from_camera));
+    let mut transforms: Vec<FrameTransform> = obs
+        .objects
+        .iter()
+        .map(|o| transform(t, &o.name, &o.world_from_object))
+        .collect();
+    transforms.push(transform(
+        t,
+        &obs.camera.frame_id,
+        &obs.camera.world_from_camera,
+    ));
     if let Some(first) = step.trajectory.samples.first() {
         transforms.push(transform(t, TCP_FRAME, &first.world_from_tcp));
     }
@@ -61,10 +73,22 @@ pub(crate) fn step_transforms(t: Time, step: &StepRecord) -> FrameTransforms {
 }
 
 /// TCP and target transforms along the trajectory, decimated to [`TF_RATE_HZ`].
-pub(crate) fn trajectory_transforms(step: &StepRecord, base_ns: u64) -> Vec<(u64, FrameTransforms)> {
+pub(crate) fn trajectory_transforms(
+    step: &StepRecord,
+    base_ns: u64,
+) -> Vec<(u64, FrameTransforms)> {
     let rate = step.trajectory.control_rate_hz;
-    let every = if rate.is_finite() && rate > TF_RATE_HZ { (rate / TF_RATE_HZ).round() as usize } else { 1 };
-    let target = step.observation.objects.iter().find(|o| o.role == ObjectRole::Target).map(|o| o.name.as_str());
+    let every = if rate.is_finite() && rate > TF_RATE_HZ {
+        (rate / TF_RATE_HZ).round() as usize
+    } else {
+        1
+    };
+    let target = step
+        .observation
+        .objects
+        .iter()
+        .find(|o| o.role == ObjectRole::Target)
+        .map(|o| o.name.as_str());
     let n = step.trajectory.samples.len();
     step.trajectory
         .samples
@@ -92,35 +116,83 @@ pub(crate) fn scene_update(t: Time, step: &StepRecord) -> SceneUpdate {
         .map(|o| {
             let [sx, sy, sz] = o.size_m.unwrap_or([0.05, 0.05, 0.05]);
             let color = match o.role {
-                ObjectRole::Target => Color { r: 0.95, g: 0.55, b: 0.1, a: 0.9 },
-                ObjectRole::Obstacle => Color { r: 0.3, g: 0.55, b: 0.9, a: 0.8 },
+                ObjectRole::Target => Color {
+                    r: 0.95,
+                    g: 0.55,
+                    b: 0.1,
+                    a: 0.9,
+                },
+                ObjectRole::Obstacle => Color {
+                    r: 0.3,
+                    g: 0.55,
+                    b: 0.9,
+                    a: 0.8,
+                },
             };
             let mut e = SceneEntity::new(t, &o.name, &o.name);
             e.frame_locked = true;
-            e.cubes.push(CubePrimitive { pose: Pose::from(Pose3::IDENTITY), size: Vector3 { x: sx, y: sy, z: sz }, color });
+            e.cubes.push(CubePrimitive {
+                pose: Pose::from(Pose3::IDENTITY),
+                size: Vector3 {
+                    x: sx,
+                    y: sy,
+                    z: sz,
+                },
+                color,
+            });
             e.texts.push(TextPrimitive {
                 pose: Pose::from(Pose3::from_translation(0.0, 0.0, sz / 2.0 + 0.02)),
                 billboard: true,
                 font_size: 12.0,
                 scale_invariant: true,
-                color: Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 },
+                color: Color {
+                    r: 1.0,
+                    g: 1.0,
+                    b: 1.0,
+                    a: 1.0,
+                },
                 text: o.name.clone(),
             });
             e
         })
         .collect();
-    SceneUpdate { deletions: vec![SceneEntityDeletion { timestamp: t, kind: 1, id: String::new() }], entities }
+    SceneUpdate {
+        deletions: vec![SceneEntityDeletion {
+            timestamp: t,
+            kind: 1,
+            id: String::new(),
+        }],
+        entities,
+    }
 }
 
 /// The planner's decision and reason, as a log line.
 pub(crate) fn decision_log(t: Time, step: &StepRecord) -> Log {
     let a = &step.action;
     let (level, message) = match (&a.action, &a.error) {
-        (Some(action), _) => (2, format!("step {}: {} | {}", a.step, action.display(), a.reason)),
-        (None, Some(e)) => (3, format!("step {}: reply rejected ({}): {}", a.step, e.code.as_str(), e.message)),
+        (Some(action), _) => (
+            2,
+            format!("step {}: {} | {}", a.step, action.display(), a.reason),
+        ),
+        (None, Some(e)) => (
+            3,
+            format!(
+                "step {}: reply rejected ({}): {}",
+                a.step,
+                e.code.as_str(),
+                e.message
+            ),
+        ),
         (None, None) => (3, format!("step {}: no action", a.step)),
     };
-    Log { timestamp: t, level, message, name: "planner".into(), file: String::new(), line: a.step }
+    Log {
+        timestamp: t,
+        level,
+        message,
+        name: "planner".into(),
+        file: String::new(),
+        line: a.step,
+    }
 }
 
 pub(crate) fn outcome_log(t: Time, outcome: &cleartrace_schemas::EpisodeOutcome) -> Log {
@@ -129,7 +201,11 @@ pub(crate) fn outcome_log(t: Time, outcome: &cleartrace_schemas::EpisodeOutcome)
         level: if outcome.success { 2 } else { 3 },
         message: format!(
             "episode {}: {:?} after {} steps: {}",
-            if outcome.success { "succeeded" } else { "failed" },
+            if outcome.success {
+                "succeeded"
+            } else {
+                "failed"
+            },
             outcome.termination,
             outcome.steps,
             outcome.message

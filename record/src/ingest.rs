@@ -5,8 +5,8 @@ use std::path::{Component, Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::ingest::{IngestImage, IngestLine, IngestStep};
 use cleartrace_schemas::{
-    topics, ContentPart, Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord,
-    Trajectory,
+    topics, ContentPart, Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome,
+    StepRecord, Trajectory,
 };
 
 use crate::error::{io_err, RecordError, Result};
@@ -29,14 +29,21 @@ const DEFAULT_MAX_LINE: usize = 64 << 20;
 /// Errors name the input file and line. The output is written to a
 /// temporary file and moved into place only when the whole episode was
 /// converted, so a bad input never leaves a half-written recording behind.
-pub fn ingest_jsonl(input: impl AsRef<Path>, output: impl AsRef<Path>, opts: &IngestOptions) -> Result<RecordSummary> {
+pub fn ingest_jsonl(
+    input: impl AsRef<Path>,
+    output: impl AsRef<Path>,
+    opts: &IngestOptions,
+) -> Result<RecordSummary> {
     let (input, output) = (input.as_ref(), output.as_ref());
     let tmp = output.with_extension("mcap.partial");
     let result = ingest_inner(input, &tmp, opts);
     match result {
         Ok(summary) => {
             std::fs::rename(&tmp, output).map_err(io_err(output))?;
-            Ok(RecordSummary { path: output.to_path_buf(), ..summary })
+            Ok(RecordSummary {
+                path: output.to_path_buf(),
+                ..summary
+            })
         }
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
@@ -49,13 +56,24 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
     let file = File::open(input).map_err(io_err(input))?;
     let max_line = opts.max_line_bytes.unwrap_or(DEFAULT_MAX_LINE);
     let mut reader = BufReader::new(file);
-    let err = |line: usize, message: String| RecordError::Ingest { path: input.to_path_buf(), line, message };
+    let err = |line: usize, message: String| RecordError::Ingest {
+        path: input.to_path_buf(),
+        line,
+        message,
+    };
     let images_dir = match &opts.images_dir {
         Some(d) => Some(d.canonicalize().map_err(io_err(d))?),
         None => None,
     };
     let mut recorder: Option<Recorder> = None;
-    let result = read_lines(&mut reader, input, max_line, images_dir.as_deref(), tmp, &mut recorder);
+    let result = read_lines(
+        &mut reader,
+        input,
+        max_line,
+        images_dir.as_deref(),
+        tmp,
+        &mut recorder,
+    );
     match result {
         Ok((outcome, at)) => {
             let rec = recorder.ok_or_else(|| err(1, "no header line".into()))?;
@@ -79,43 +97,65 @@ fn read_lines(
     tmp: &Path,
     recorder: &mut Option<Recorder>,
 ) -> Result<(cleartrace_schemas::EpisodeOutcome, usize)> {
-    let err = |line: usize, message: String| RecordError::Ingest { path: input.to_path_buf(), line, message };
+    let err = |line: usize, message: String| RecordError::Ingest {
+        path: input.to_path_buf(),
+        line,
+        message,
+    };
     let mut buf = Vec::new();
     let mut line_no = 0usize;
     let mut finished = None;
     loop {
         buf.clear();
-        let n = (&mut *reader).take(max_line as u64 + 1).read_until(b'\n', &mut buf).map_err(io_err(input))?;
+        let n = (&mut *reader)
+            .take(max_line as u64 + 1)
+            .read_until(b'\n', &mut buf)
+            .map_err(io_err(input))?;
         if n == 0 {
             break;
         }
         line_no += 1;
         if buf.len() > max_line {
-            return Err(err(line_no, format!("line is longer than {max_line} bytes")));
+            return Err(err(
+                line_no,
+                format!("line is longer than {max_line} bytes"),
+            ));
         }
-        let text = std::str::from_utf8(&buf).map_err(|e| err(line_no, format!("not UTF-8: {e}")))?;
+        let text =
+            std::str::from_utf8(&buf).map_err(|e| err(line_no, format!("not UTF-8: {e}")))?;
         if text.trim().is_empty() {
             continue;
         }
         if finished.is_some() {
             return Err(err(line_no, "content after the outcome line".into()));
         }
-        let line: IngestLine = serde_json::from_str(text).map_err(|e| err(line_no, format!("not a valid ingest line: {e}")))?;
+        let line: IngestLine = serde_json::from_str(text)
+            .map_err(|e| err(line_no, format!("not a valid ingest line: {e}")))?;
         match line {
             IngestLine::Header(h) => {
                 if recorder.is_some() {
                     return Err(err(line_no, "a second header line".into()));
                 }
-                *recorder = Some(RecordOptions::default().create(tmp, &h).map_err(|e| err(line_no, e.to_string()))?);
+                *recorder = Some(
+                    RecordOptions::default()
+                        .create(tmp, &h)
+                        .map_err(|e| err(line_no, e.to_string()))?,
+                );
             }
             IngestLine::Step(s) => {
-                let rec = recorder.as_mut().ok_or_else(|| err(line_no, "a step line before the header line".into()))?;
+                let rec = recorder
+                    .as_mut()
+                    .ok_or_else(|| err(line_no, "a step line before the header line".into()))?;
                 let step = convert_step(*s, images_dir).map_err(|m| err(line_no, m))?;
-                rec.write_step(&step).map_err(|e| err(line_no, strip_path(&e)))?;
+                rec.write_step(&step)
+                    .map_err(|e| err(line_no, strip_path(&e)))?;
             }
             IngestLine::Outcome(o) => {
                 if recorder.is_none() {
-                    return Err(err(line_no, "an outcome line before the header line".into()));
+                    return Err(err(
+                        line_no,
+                        "an outcome line before the header line".into(),
+                    ));
                 }
                 finished = Some((*o, line_no));
             }
@@ -124,22 +164,34 @@ fn read_lines(
     if recorder.is_none() {
         return Err(err(line_no.max(1), "no header line".into()));
     }
-    finished.ok_or_else(|| err(line_no, "no outcome line (the episode is not finished)".into()))
+    finished.ok_or_else(|| {
+        err(
+            line_no,
+            "no outcome line (the episode is not finished)".into(),
+        )
+    })
 }
 
 /// Recorder errors name the temporary file; the ingest error names the input instead.
 fn strip_path(e: &RecordError) -> String {
     match e {
         RecordError::InvalidStep { step, message, .. } => format!("step {step}: {message}"),
-        RecordError::Integrity { message, .. } | RecordError::Invalid { message, .. } => message.clone(),
+        RecordError::Integrity { message, .. } | RecordError::Invalid { message, .. } => {
+            message.clone()
+        }
         other => other.to_string(),
     }
 }
 
-fn convert_step(s: IngestStep, images_dir: Option<&Path>) -> std::result::Result<StepRecord, String> {
+fn convert_step(
+    s: IngestStep,
+    images_dir: Option<&Path>,
+) -> std::result::Result<StepRecord, String> {
     let image = load_image(&s.image, images_dir, "image")?;
     if image.format == ImageFormat::Depth32F {
-        return Err("image: format 32fc1 is for depth; the camera image must be png or jpeg".into());
+        return Err(
+            "image: format 32fc1 is for depth; the camera image must be png or jpeg".into(),
+        );
     }
     let depth = match &s.depth {
         Some(d) => {
@@ -163,7 +215,10 @@ fn convert_step(s: IngestStep, images_dir: Option<&Path>) -> std::result::Result
         }
     }
     if s.vlm.step != s.step {
-        return Err(format!("vlm.step is {} on the line of step {}", s.vlm.step, s.step));
+        return Err(format!(
+            "vlm.step is {} on the line of step {}",
+            s.vlm.step, s.step
+        ));
     }
     let final_digest = s.samples.last().map(|x| x.digest).unwrap_or_default();
     Ok(StepRecord {
@@ -179,8 +234,19 @@ fn convert_step(s: IngestStep, images_dir: Option<&Path>) -> std::result::Result
         depth,
         prompt: Prompt::new(s.step, s.prompt.template_version, messages),
         vlm: s.vlm,
-        action: StepAction { step: s.step, action: s.action, reason: s.reason, error: s.error, warnings: s.warnings },
-        trajectory: Trajectory { step: s.step, control_rate_hz: s.control_rate_hz, samples: s.samples, final_digest },
+        action: StepAction {
+            step: s.step,
+            action: s.action,
+            reason: s.reason,
+            error: s.error,
+            warnings: s.warnings,
+        },
+        trajectory: Trajectory {
+            step: s.step,
+            control_rate_hz: s.control_rate_hz,
+            samples: s.samples,
+            final_digest,
+        },
         outcome: StepOutcome {
             step: s.step,
             feedback: s.feedback,
@@ -194,10 +260,18 @@ fn convert_step(s: IngestStep, images_dir: Option<&Path>) -> std::result::Result
 /// Resolves `rel` below `dir`, refusing absolute paths, `..` and links that lead outside.
 fn confined(dir: &Path, rel: &str) -> std::result::Result<PathBuf, String> {
     let p = Path::new(rel);
-    if p.is_absolute() || p.components().any(|c| !matches!(c, Component::Normal(_) | Component::CurDir)) {
-        return Err(format!("image path {rel:?} must be relative to --images and may not contain `..`"));
+    if p.is_absolute()
+        || p.components()
+            .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(format!(
+            "image path {rel:?} must be relative to --images and may not contain `..`"
+        ));
     }
-    let full = dir.join(p).canonicalize().map_err(|e| format!("image {rel:?}: {e}"))?;
+    let full = dir
+        .join(p)
+        .canonicalize()
+        .map_err(|e| format!("image {rel:?}: {e}"))?;
     if !full.starts_with(dir) {
         return Err(format!("image path {rel:?} leads outside --images"));
     }
@@ -206,7 +280,11 @@ fn confined(dir: &Path, rel: &str) -> std::result::Result<PathBuf, String> {
 
 const MAX_IMAGE_BYTES: u64 = 64 << 20;
 
-fn load_image(img: &IngestImage, images_dir: Option<&Path>, what: &str) -> std::result::Result<Image, String> {
+fn load_image(
+    img: &IngestImage,
+    images_dir: Option<&Path>,
+    what: &str,
+) -> std::result::Result<Image, String> {
     let data = match (&img.path, &img.base64) {
         (Some(_), Some(_)) => return Err(format!("{what}: give either path or base64, not both")),
         (None, None) => return Err(format!("{what}: needs path or base64")),
@@ -214,13 +292,18 @@ fn load_image(img: &IngestImage, images_dir: Option<&Path>, what: &str) -> std::
             .decode(b64.as_bytes())
             .map_err(|e| format!("{what}: base64: {e}"))?,
         (Some(rel), None) => {
-            let dir = images_dir.ok_or_else(|| format!("{what}: path {rel:?} given but no --images directory"))?;
+            let dir = images_dir
+                .ok_or_else(|| format!("{what}: path {rel:?} given but no --images directory"))?;
             let full = confined(dir, rel)?;
             let f = File::open(&full).map_err(|e| format!("{what} {rel:?}: {e}"))?;
             let mut data = Vec::new();
-            f.take(MAX_IMAGE_BYTES + 1).read_to_end(&mut data).map_err(|e| format!("{what} {rel:?}: {e}"))?;
+            f.take(MAX_IMAGE_BYTES + 1)
+                .read_to_end(&mut data)
+                .map_err(|e| format!("{what} {rel:?}: {e}"))?;
             if data.len() as u64 > MAX_IMAGE_BYTES {
-                return Err(format!("{what} {rel:?}: larger than {MAX_IMAGE_BYTES} bytes"));
+                return Err(format!(
+                    "{what} {rel:?}: larger than {MAX_IMAGE_BYTES} bytes"
+                ));
             }
             data
         }
@@ -242,13 +325,24 @@ fn load_image(img: &IngestImage, images_dir: Option<&Path>, what: &str) -> std::
             _ => return Err(format!("{what}: jpeg images need width and height")),
         },
         ImageFormat::Depth32F => {
-            let (w, h) = img.width.zip(img.height).ok_or_else(|| format!("{what}: 32fc1 needs width and height"))?;
+            let (w, h) = img
+                .width
+                .zip(img.height)
+                .ok_or_else(|| format!("{what}: 32fc1 needs width and height"))?;
             let expected = u64::from(w) * u64::from(h) * 4;
             if data.len() as u64 != expected {
-                return Err(format!("{what}: {} bytes, a {w}x{h} 32fc1 buffer has {expected}", data.len()));
+                return Err(format!(
+                    "{what}: {} bytes, a {w}x{h} 32fc1 buffer has {expected}",
+                    data.len()
+                ));
             }
             (w, h)
         }
     };
-    Ok(Image { format: img.format, width, height, data })
+    Ok(Image {
+        format: img.format,
+        width,
+        height,
+        data,
+    })
 }

@@ -19,8 +19,8 @@
 mod error;
 mod foxglove_view;
 mod ingest;
-mod read;
 pub mod parallel;
+mod read;
 mod recover;
 pub mod synth;
 mod validate;
@@ -28,8 +28,10 @@ mod write;
 
 pub use error::{RecordError, Result};
 pub use ingest::{ingest_jsonl, IngestOptions};
-pub use synth::encode_png_rgb;
-pub use read::{read_episode, read_episode_with, read_index, Episode, IndexRead, ReadOptions, ReadReport};
+pub use read::{
+    read_episode, read_episode_with, read_index, Episode, IndexRead, ReadOptions, ReadReport,
+};
 pub use recover::{recover, RecoverReport};
+pub use synth::encode_png_rgb;
 pub use validate::{validate_file, ValidationReport};
 pub use write::{RecordOptions, RecordSummary, Recorder};

@@ -3,7 +3,12 @@
 
 /// The number of threads to use: `jobs` if given, else every core.
 pub fn jobs_or_all_cores(jobs: Option<usize>) -> usize {
-    jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1)
+    jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    })
+    .max(1)
 }
 
 /// Maps `f` over `items` on `jobs` threads, keeping the input order. Items

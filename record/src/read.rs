@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::foxglove::{CompressedImage, FrameTransforms, Log, RawImage, SceneUpdate};
 use cleartrace_schemas::{
-    topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image, ImageFormat, Observation, Prompt,
-    StepAction, StepOutcome, StepRecord, StepSummary, Trajectory, VlmExchange,
+    topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image, ImageFormat,
+    Observation, Prompt, StepAction, StepOutcome, StepRecord, StepSummary, Trajectory, VlmExchange,
 };
 use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -28,7 +28,10 @@ pub struct ReadOptions {
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { record_length_limit: 256 * 1024 * 1024, validate_crcs: true }
+        ReadOptions {
+            record_length_limit: 256 * 1024 * 1024,
+            validate_crcs: true,
+        }
     }
 }
 
@@ -80,7 +83,12 @@ impl Episode {
                 .iter()
                 .map(|s| StepSummary {
                     step: s.step(),
-                    action: s.action.action.as_ref().map(|a| a.display()).unwrap_or_else(|| "invalid".into()),
+                    action: s
+                        .action
+                        .action
+                        .as_ref()
+                        .map(|a| a.display())
+                        .unwrap_or_else(|| "invalid".into()),
                     success: s.outcome.feedback.success,
                     error: s.outcome.feedback.error,
                     t_end_ns: s.outcome.t_end_ns,
@@ -144,7 +152,12 @@ impl PartialStep {
             data: self.image?,
         };
         let depth = match (&observation.depth, self.depth) {
-            (Some(r), Some(data)) => Some(Image { format: ImageFormat::Depth32F, width: r.width, height: r.height, data }),
+            (Some(r), Some(data)) => Some(Image {
+                format: ImageFormat::Depth32F,
+                width: r.width,
+                height: r.height,
+                data,
+            }),
             (None, _) => None,
             (Some(_), None) => return None,
         };
@@ -190,7 +203,9 @@ impl Scan {
         if self.report.problems.len() < MAX_PROBLEMS {
             self.report.problems.push(p);
         } else if self.report.problems.len() == MAX_PROBLEMS {
-            self.report.problems.push("... further problems not listed".into());
+            self.report
+                .problems
+                .push("... further problems not listed".into());
         }
     }
 
@@ -198,7 +213,9 @@ impl Scan {
         match serde_json::from_slice(data) {
             Ok(v) => Some(v),
             Err(e) => {
-                self.problem(format!("{topic} message {seq}: does not match its schema: {e}"));
+                self.problem(format!(
+                    "{topic} message {seq}: does not match its schema: {e}"
+                ));
                 None
             }
         }
@@ -207,25 +224,44 @@ impl Scan {
     fn record(&mut self, rec: Record<'_>) {
         match rec {
             Record::Schema { header, .. } => {
-                self.schemas.insert(header.id, (header.name, header.encoding));
+                self.schemas
+                    .insert(header.id, (header.name, header.encoding));
             }
             Record::Channel(c) => {
                 let (schema_name, schema_encoding) = match self.schemas.get(&c.schema_id) {
                     Some(s) => s.clone(),
                     None if c.schema_id == 0 => (String::new(), String::new()),
                     None => {
-                        self.problem(format!("channel {} references schema {}, which is not defined", c.topic, c.schema_id));
+                        self.problem(format!(
+                            "channel {} references schema {}, which is not defined",
+                            c.topic, c.schema_id
+                        ));
                         (String::new(), String::new())
                     }
                 };
-                self.report
-                    .channels
-                    .insert(c.topic.clone(), (schema_name.clone(), schema_encoding, c.message_encoding.clone()));
-                self.channels.insert(c.id, Channel { topic: c.topic, schema_name, encoding: c.message_encoding });
+                self.report.channels.insert(
+                    c.topic.clone(),
+                    (
+                        schema_name.clone(),
+                        schema_encoding,
+                        c.message_encoding.clone(),
+                    ),
+                );
+                self.channels.insert(
+                    c.id,
+                    Channel {
+                        topic: c.topic,
+                        schema_name,
+                        encoding: c.message_encoding,
+                    },
+                );
             }
             Record::Message { header, data } => self.message(header, &data),
             Record::Chunk { header, data } => self.chunk(header, &data),
-            Record::Attachment { header, data, .. } => self.report.attachments.push((header.name, data.into_owned())),
+            Record::Attachment { header, data, .. } => self
+                .report
+                .attachments
+                .push((header.name, data.into_owned())),
             Record::Metadata(m) => self.report.metadata.push((m.name, m.metadata)),
             Record::Footer(_) => self.report.saw_footer = true,
             _ => {}
@@ -239,7 +275,10 @@ impl Scan {
         let at = self.report.chunks;
         let size = header.uncompressed_size;
         if size > self.limit as u64 {
-            return self.damage(format!("chunk {at} claims {size} uncompressed bytes, over the {} byte limit", self.limit));
+            return self.damage(format!(
+                "chunk {at} claims {size} uncompressed bytes, over the {} byte limit",
+                self.limit
+            ));
         }
         let bytes: std::borrow::Cow<'_, [u8]> = match header.compression.as_str() {
             "" => data.into(),
@@ -250,7 +289,10 @@ impl Scan {
             other => return self.damage(format!("chunk {at} is compressed with {other:?}, which this build does not read (zstd or none)")),
         };
         if bytes.len() as u64 != size {
-            return self.damage(format!("chunk {at} holds {} bytes, its header says {size}", bytes.len()));
+            return self.damage(format!(
+                "chunk {at} holds {} bytes, its header says {size}",
+                bytes.len()
+            ));
         }
         if self.validate_crcs && header.uncompressed_crc != 0 {
             let crc = crc32fast::hash(&bytes);
@@ -264,7 +306,12 @@ impl Scan {
         for rec in mcap::read::LinearReader::sans_magic(&bytes) {
             match rec {
                 Ok(r) => self.record(r),
-                Err(e) => return self.damage(format!("chunk {at} holds a malformed record: {}", describe_mcap_error(&e))),
+                Err(e) => {
+                    return self.damage(format!(
+                        "chunk {at} holds a malformed record: {}",
+                        describe_mcap_error(&e)
+                    ))
+                }
             }
         }
     }
@@ -280,14 +327,19 @@ impl Scan {
     fn message(&mut self, h: mcap::records::MessageHeader, data: &[u8]) {
         self.report.messages += 1;
         let Some(ch) = self.channels.get(&h.channel_id) else {
-            self.problem(format!("message {} on channel {}, which is not defined", h.sequence, h.channel_id));
+            self.problem(format!(
+                "message {} on channel {}, which is not defined",
+                h.sequence, h.channel_id
+            ));
             return;
         };
         let topic = ch.topic.clone();
         *self.report.topic_counts.entry(topic.clone()).or_default() += 1;
         if ch.encoding != "json" {
             let enc = ch.encoding.clone();
-            self.problem(format!("{topic}: message encoding {enc:?}, expected \"json\""));
+            self.problem(format!(
+                "{topic}: message encoding {enc:?}, expected \"json\""
+            ));
             return;
         }
         match topics::schema_for_topic(&topic) {
@@ -300,7 +352,10 @@ impl Scan {
         }
         if let Some(&last) = self.last_log_time.get(&h.channel_id) {
             if h.log_time < last {
-                self.problem(format!("{topic} message {}: log time goes backwards ({} < {last})", h.sequence, h.log_time));
+                self.problem(format!(
+                    "{topic} message {}: log time goes backwards ({} < {last})",
+                    h.sequence, h.log_time
+                ));
             }
         }
         self.last_log_time.insert(h.channel_id, h.log_time);
@@ -319,7 +374,10 @@ impl Scan {
             return;
         }
         if first {
-            self.problem(format!("the first message is on {topic}, not {}", topics::EPISODE));
+            self.problem(format!(
+                "the first message is on {topic}, not {}",
+                topics::EPISODE
+            ));
         }
         let seq = h.sequence;
         match topic.as_str() {
@@ -338,7 +396,10 @@ impl Scan {
             topics::LOG => {
                 let _: Option<Log> = self.decode(&topic, seq, data);
             }
-            t if t.starts_with("/cleartrace/step/") || t == topics::CAMERA_RGB || t == topics::CAMERA_DEPTH => {
+            t if t.starts_with("/cleartrace/step/")
+                || t == topics::CAMERA_RGB
+                || t == topics::CAMERA_DEPTH =>
+            {
                 self.step_part(&topic, seq, data)
             }
             _ => {} // Other topics are allowed and ignored.
@@ -356,16 +417,25 @@ impl Scan {
                 return;
             }
         };
-        let version = value.get("format_version").and_then(|v| v.as_str()).map(str::parse::<FormatVersion>);
+        let version = value
+            .get("format_version")
+            .and_then(|v| v.as_str())
+            .map(str::parse::<FormatVersion>);
         match version {
             Some(Ok(v)) => {
                 if let Err(e) = v.check_readable() {
-                    self.header_error = Some(RecordError::Version { path: self.path.clone(), message: e.to_string() });
+                    self.header_error = Some(RecordError::Version {
+                        path: self.path.clone(),
+                        message: e.to_string(),
+                    });
                     return;
                 }
             }
             Some(Err(e)) => {
-                self.header_error = Some(RecordError::Version { path: self.path.clone(), message: e.to_string() });
+                self.header_error = Some(RecordError::Version {
+                    path: self.path.clone(),
+                    message: e.to_string(),
+                });
                 return;
             }
             None => {
@@ -392,14 +462,20 @@ impl Scan {
         // field; the cleartrace messages also carry it as `step`.
         let step = seq;
         if step < self.current_step {
-            self.problem(format!("{topic}: a message of step {step} comes after step {}", self.current_step));
+            self.problem(format!(
+                "{topic}: a message of step {step} comes after step {}",
+                self.current_step
+            ));
         }
         self.current_step = self.current_step.max(step);
         macro_rules! put {
             ($field:ident, $ty:ty) => {{
                 if let Some(v) = self.decode::<$ty>(topic, seq, data) {
                     if v.step != step {
-                        self.problem(format!("{topic}: message sequence {seq} holds step {}", v.step));
+                        self.problem(format!(
+                            "{topic}: message sequence {seq} holds step {}",
+                            v.step
+                        ));
                     }
                     let slot = &mut self.steps.entry(step).or_default().$field;
                     if slot.is_some() {
@@ -419,7 +495,8 @@ impl Scan {
             topics::OUTCOME => put!(outcome, StepOutcome),
             topics::CAMERA_RGB | topics::CAMERA_DEPTH => {
                 let b64 = if topic == topics::CAMERA_RGB {
-                    self.decode::<CompressedImage>(topic, seq, data).map(|m| m.data)
+                    self.decode::<CompressedImage>(topic, seq, data)
+                        .map(|m| m.data)
                 } else {
                     self.decode::<RawImage>(topic, seq, data).map(|m| m.data)
                 };
@@ -427,14 +504,20 @@ impl Scan {
                 match base64::engine::general_purpose::STANDARD.decode(b64.as_bytes()) {
                     Ok(bytes) => {
                         let entry = self.steps.entry(step).or_default();
-                        let slot = if topic == topics::CAMERA_RGB { &mut entry.image } else { &mut entry.depth };
+                        let slot = if topic == topics::CAMERA_RGB {
+                            &mut entry.image
+                        } else {
+                            &mut entry.depth
+                        };
                         if slot.is_some() {
                             self.problem(format!("step {step}: more than one {topic} message"));
                         } else {
                             *slot = Some(bytes);
                         }
                     }
-                    Err(e) => self.problem(format!("{topic} message {seq}: image data is not base64: {e}")),
+                    Err(e) => self.problem(format!(
+                        "{topic} message {seq}: image data is not base64: {e}"
+                    )),
                 }
             }
             other => self.problem(format!("{other}: unknown step topic")),
@@ -461,7 +544,9 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
     // the limit ends as "truncated" instead of allocating.
     let limit = opts.record_length_limit;
     let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default().with_emit_chunks(true).with_record_length_limit(limit),
+        LinearReaderOptions::default()
+            .with_emit_chunks(true)
+            .with_record_length_limit(limit),
     );
     let mut scan = Scan {
         schemas: BTreeMap::new(),
@@ -473,7 +558,10 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
         current_step: 0,
         last_log_time: BTreeMap::new(),
         first_message_seen: false,
-        report: ReadReport { file_bytes, ..Default::default() },
+        report: ReadReport {
+            file_bytes,
+            ..Default::default()
+        },
         path: path.to_path_buf(),
         limit,
         validate_crcs: opts.validate_crcs,
@@ -486,19 +574,29 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
                 break;
             }
             Ok(LinearReadEvent::ReadRequest(n)) => {
-                let remaining = usize::try_from(file_bytes.saturating_sub(pos)).unwrap_or(usize::MAX);
+                let remaining =
+                    usize::try_from(file_bytes.saturating_sub(pos)).unwrap_or(usize::MAX);
                 let n = n.min(remaining).min(16 << 20);
-                let got = if n == 0 { 0 } else { file.read(reader.insert(n)).map_err(io_err(path))? };
+                let got = if n == 0 {
+                    0
+                } else {
+                    file.read(reader.insert(n)).map_err(io_err(path))?
+                };
                 pos += got as u64;
                 reader.notify_read(got);
             }
-            Ok(LinearReadEvent::Record { opcode, data }) => match mcap::parse_record(opcode, data) {
-                Ok(rec) => scan.record(rec),
-                Err(e) => {
-                    scan.damage(format!("malformed record (opcode {opcode:#04x}): {}", describe_mcap_error(&e)));
-                    break;
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                match mcap::parse_record(opcode, data) {
+                    Ok(rec) => scan.record(rec),
+                    Err(e) => {
+                        scan.damage(format!(
+                            "malformed record (opcode {opcode:#04x}): {}",
+                            describe_mcap_error(&e)
+                        ));
+                        break;
+                    }
                 }
-            },
+            }
         }
     }
     if !scan.report.saw_footer && scan.report.damage.is_none() {
@@ -509,10 +607,15 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
     }
     let Some(header) = scan.header.take() else {
         let message = match &scan.report.damage {
-            Some(d) if scan.report.messages == 0 => format!("no episode header could be read ({d})"),
+            Some(d) if scan.report.messages == 0 => {
+                format!("no episode header could be read ({d})")
+            }
             _ => format!("no message on {}", topics::EPISODE),
         };
-        return Err(RecordError::NotAnEpisode { path: path.to_path_buf(), message });
+        return Err(RecordError::NotAnEpisode {
+            path: path.to_path_buf(),
+            message,
+        });
     };
 
     let mut steps = Vec::new();
@@ -525,15 +628,28 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
             continue;
         }
         if index != expected {
-            let gap = if index - expected == 1 { format!("step {expected} is") } else { format!("steps {expected}..{} are", index - 1) };
-            scan.problem(format!("step {index} follows step {} ({gap} missing)", expected as i64 - 1));
+            let gap = if index - expected == 1 {
+                format!("step {expected} is")
+            } else {
+                format!("steps {expected}..{} are", index - 1)
+            };
+            scan.problem(format!(
+                "step {index} follows step {} ({gap} missing)",
+                expected as i64 - 1
+            ));
         }
         expected = index + 1;
         if let Some(rec) = partial.into_record() {
             steps.push(rec);
         }
     }
-    Ok(Episode { path: path.to_path_buf(), header, steps, outcome: scan.outcome.take(), report: scan.report })
+    Ok(Episode {
+        path: path.to_path_buf(),
+        header,
+        steps,
+        outcome: scan.outcome.take(),
+        report: scan.report,
+    })
 }
 
 /// The episode overview, and where it came from.
@@ -584,9 +700,18 @@ fn read_at(file: &mut File, file_bytes: u64, offset: u64, len: u64, max: u64) ->
 /// The metadata indexes and the message count, read through the footer's
 /// summary offsets: only the metadata-index and statistics groups are read,
 /// so the time does not grow with the number of chunks.
-fn summary_groups(file: &mut File, file_bytes: u64) -> Option<(Vec<mcap::records::MetadataIndex>, u64)> {
+fn summary_groups(
+    file: &mut File,
+    file_bytes: u64,
+) -> Option<(Vec<mcap::records::MetadataIndex>, u64)> {
     const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
-    let tail = read_at(file, file_bytes, file_bytes.checked_sub(FOOTER_AND_MAGIC)?, FOOTER_AND_MAGIC, 64)?;
+    let tail = read_at(
+        file,
+        file_bytes,
+        file_bytes.checked_sub(FOOTER_AND_MAGIC)?,
+        FOOTER_AND_MAGIC,
+        64,
+    )?;
     if tail[0] != 0x02 || &tail[29..] != b"\x89MCAP0\r\n" {
         return None;
     }
@@ -595,11 +720,19 @@ fn summary_groups(file: &mut File, file_bytes: u64) -> Option<(Vec<mcap::records
         return None;
     }
     let footer_at = file_bytes - FOOTER_AND_MAGIC;
-    let offsets = read_at(file, file_bytes, summary_offset_start, footer_at.checked_sub(summary_offset_start)?, 1 << 20)?;
+    let offsets = read_at(
+        file,
+        file_bytes,
+        summary_offset_start,
+        footer_at.checked_sub(summary_offset_start)?,
+        1 << 20,
+    )?;
     let mut indexes = Vec::new();
     let mut messages = 0;
     for rec in mcap::read::LinearReader::sans_magic(&offsets) {
-        let Ok(Record::SummaryOffset(o)) = rec else { return None };
+        let Ok(Record::SummaryOffset(o)) = rec else {
+            return None;
+        };
         if o.group_opcode != 0x0d && o.group_opcode != 0x0b {
             continue;
         }
@@ -618,13 +751,18 @@ fn summary_groups(file: &mut File, file_bytes: u64) -> Option<(Vec<mcap::records
 fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
     let mut file = File::open(path).map_err(io_err(path))?;
     let file_bytes = file.metadata().map_err(io_err(path))?.len();
-    let bad = |m: String| RecordError::Mcap { path: path.to_path_buf(), message: m };
+    let bad = |m: String| RecordError::Mcap {
+        path: path.to_path_buf(),
+        message: m,
+    };
     let (metadata_indexes, messages) = match summary_groups(&mut file, file_bytes) {
         Some(x) => x,
         None => {
             // No summary offsets: read the whole summary section.
             let mut reader = SummaryReader::new_with_options(
-                SummaryReaderOptions::default().with_file_size(file_bytes).with_record_length_limit(64 << 20),
+                SummaryReaderOptions::default()
+                    .with_file_size(file_bytes)
+                    .with_record_length_limit(64 << 20),
             );
             while let Some(event) = reader.next_event() {
                 match event.map_err(|e| bad(describe_mcap_error(&e)))? {
@@ -638,32 +776,55 @@ fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
                     }
                 }
             }
-            let Some(summary) = reader.finish() else { return Ok(None) };
-            (summary.metadata_indexes.clone(), summary.stats.map(|s| s.message_count).unwrap_or(0))
+            let Some(summary) = reader.finish() else {
+                return Ok(None);
+            };
+            (
+                summary.metadata_indexes.clone(),
+                summary.stats.map(|s| s.message_count).unwrap_or(0),
+            )
         }
     };
-    let Some(idx) = metadata_indexes.iter().find(|m| m.name == topics::INDEX_METADATA) else {
+    let Some(idx) = metadata_indexes
+        .iter()
+        .find(|m| m.name == topics::INDEX_METADATA)
+    else {
         return Ok(None);
     };
-    let end = idx.offset.checked_add(idx.length).filter(|&e| e <= file_bytes && idx.length <= 64 << 20);
+    let end = idx
+        .offset
+        .checked_add(idx.length)
+        .filter(|&e| e <= file_bytes && idx.length <= 64 << 20);
     if end.is_none() {
         return Err(bad("metadata index points outside the file".into()));
     }
     let mut buf = vec![0u8; idx.length as usize];
-    file.seek(SeekFrom::Start(idx.offset)).map_err(io_err(path))?;
+    file.seek(SeekFrom::Start(idx.offset))
+        .map_err(io_err(path))?;
     file.read_exact(&mut buf).map_err(io_err(path))?;
     let mut records = mcap::read::LinearReader::sans_magic(&buf);
     let metadata = match records.next() {
         Some(Ok(Record::Metadata(m))) => m,
-        _ => return Err(bad("metadata index does not point at a metadata record".into())),
+        _ => {
+            return Err(bad(
+                "metadata index does not point at a metadata record".into()
+            ))
+        }
     };
-    let json = metadata.metadata.get("index").ok_or_else(|| bad("cleartrace.index has no `index` entry".into()))?;
-    let index: EpisodeIndex = serde_json::from_str(json).map_err(|e| bad(format!("cleartrace.index is not valid: {e}")))?;
+    let json = metadata
+        .metadata
+        .get("index")
+        .ok_or_else(|| bad("cleartrace.index has no `index` entry".into()))?;
+    let index: EpisodeIndex = serde_json::from_str(json)
+        .map_err(|e| bad(format!("cleartrace.index is not valid: {e}")))?;
     index
         .header
         .format_version
         .check_readable()
-        .map_err(|e| RecordError::Version { path: path.to_path_buf(), message: e.to_string() })?;
+        .map_err(|e| RecordError::Version {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     Ok(Some(IndexRead {
         index,
         from_summary: true,

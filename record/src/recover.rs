@@ -29,7 +29,11 @@ pub struct RecoverReport {
 /// read (nothing to recover).
 pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<RecoverReport> {
     let (input, output) = (input.as_ref(), output.as_ref());
-    if input.canonicalize().ok().is_some_and(|i| output.canonicalize().ok() == Some(i)) {
+    if input
+        .canonicalize()
+        .ok()
+        .is_some_and(|i| output.canonicalize().ok() == Some(i))
+    {
         return Err(RecordError::Invalid {
             path: output.to_path_buf(),
             message: "output is the input file; write the recovered episode elsewhere".into(),
@@ -41,12 +45,24 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
         losses.push(format!("reading stopped: {d}"));
     }
     for (step, missing) in &ep.report.incomplete_steps {
-        losses.push(format!("step {step} was incomplete (no {}) and was dropped", missing.join(", ")));
+        losses.push(format!(
+            "step {step} was incomplete (no {}) and was dropped",
+            missing.join(", ")
+        ));
     }
     // Steps must run from 0 without gaps: keep the prefix that does.
-    let keep = ep.steps.iter().enumerate().take_while(|(i, s)| s.step() as usize == *i).count();
+    let keep = ep
+        .steps
+        .iter()
+        .enumerate()
+        .take_while(|(i, s)| s.step() as usize == *i)
+        .count();
     if keep < ep.steps.len() {
-        losses.push(format!("steps after step {} were dropped: step {} is missing", keep as i64 - 1, keep));
+        losses.push(format!(
+            "steps after step {} were dropped: step {} is missing",
+            keep as i64 - 1,
+            keep
+        ));
     }
     losses.extend(ep.report.problems.iter().map(|p| format!("problem: {p}")));
 
@@ -62,13 +78,16 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
     let steps = keep as u32;
     let original = ep.outcome.as_ref().filter(|o| o.steps == steps);
     if ep.outcome.is_some() && original.is_none() {
-        losses.push("the episode outcome did not match the surviving steps and was replaced".into());
+        losses
+            .push("the episode outcome did not match the surviving steps and was replaced".into());
     }
     let outcome = match original {
         Some(o) => o.clone(),
         None => {
             if ep.outcome.is_none() {
-                losses.push("no episode outcome survived; wrote one with termination `interrupted`".into());
+                losses.push(
+                    "no episode outcome survived; wrote one with termination `interrupted`".into(),
+                );
             }
             let last = ep.steps[..keep].last();
             EpisodeOutcome {
@@ -78,11 +97,18 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
                 steps,
                 replans: 0,
                 final_target_lift_m: last.map(|s| s.outcome.target_lift_m).unwrap_or(0.0),
-                max_target_lift_m: ep.steps[..keep].iter().map(|s| s.outcome.target_lift_m).fold(0.0, f64::max),
+                max_target_lift_m: ep.steps[..keep]
+                    .iter()
+                    .map(|s| s.outcome.target_lift_m)
+                    .fold(0.0, f64::max),
                 hold_time_s: 0.0,
-                episode_time_s: last.map(|s| s.outcome.t_end_ns as f64 * 1e-9).unwrap_or(0.0),
+                episode_time_s: last
+                    .map(|s| s.outcome.t_end_ns as f64 * 1e-9)
+                    .unwrap_or(0.0),
                 wall_time_s: 0.0,
-                message: format!("recording ended after {steps} complete steps; recovered by cleartrace recover"),
+                message: format!(
+                    "recording ended after {steps} complete steps; recovered by cleartrace recover"
+                ),
             }
         }
     };

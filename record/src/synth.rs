@@ -37,7 +37,14 @@ impl Default for SynthSpec {
 impl SynthSpec {
     /// The episode `cleartrace fixtures synth-record` writes step by step.
     pub fn streaming(steps: u32, seed: u64) -> SynthSpec {
-        SynthSpec { episode_id: format!("stream-{seed}"), steps, objects: 6, samples_per_step: 120, seed, ..Default::default() }
+        SynthSpec {
+            episode_id: format!("stream-{seed}"),
+            steps,
+            objects: 6,
+            samples_per_step: 120,
+            seed,
+            ..Default::default()
+        }
     }
 }
 
@@ -50,9 +57,17 @@ const POOL: [(&str, &str, [f64; 3]); 10] = [
     ("foam_brick", "061_foam_brick", [0.05, 0.075, 0.05]),
     ("mug", "025_mug", [0.12, 0.09, 0.08]),
     ("pear", "016_pear", [0.06, 0.06, 0.1]),
-    ("mini_soccer_ball", "053_mini_soccer_ball", [0.14, 0.14, 0.14]),
+    (
+        "mini_soccer_ball",
+        "053_mini_soccer_ball",
+        [0.14, 0.14, 0.14],
+    ),
     ("rubiks_cube", "077_rubiks_cube", [0.057, 0.057, 0.057]),
-    ("potted_meat_can", "010_potted_meat_can", [0.097, 0.053, 0.079]),
+    (
+        "potted_meat_can",
+        "010_potted_meat_can",
+        [0.097, 0.053, 0.079],
+    ),
     ("tuna_fish_can", "007_tuna_fish_can", [0.085, 0.085, 0.033]),
     ("lego_duplo", "073-e_lego_duplo", [0.064, 0.032, 0.024]),
 ];
@@ -90,8 +105,20 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
     let n = spec.objects.clamp(1, POOL.len());
     let mut objects: Vec<(SceneObject, [f64; 3])> = Vec::new();
     for (name, id, size) in POOL.iter().take(n) {
-        let pose = PlanarPose { x_m: rng.range(-0.1, 0.1), y_m: rng.range(-0.1, 0.1), yaw_rad: rng.range(-3.1, 3.1) };
-        objects.push((SceneObject { name: name.to_string(), object_id: id.to_string(), pose, settled: None }, *size));
+        let pose = PlanarPose {
+            x_m: rng.range(-0.1, 0.1),
+            y_m: rng.range(-0.1, 0.1),
+            yaw_rad: rng.range(-3.1, 3.1),
+        };
+        objects.push((
+            SceneObject {
+                name: name.to_string(),
+                object_id: id.to_string(),
+                pose,
+                settled: None,
+            },
+            *size,
+        ));
     }
     let scene = SceneConfig {
         benchmark: "synthetic".into(),
@@ -112,7 +139,11 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
         method: Method::Full,
         planner: PlannerConfig {
             kind: PlannerKind::Scripted,
-            request: VlmRequest { model: Some("synthetic".into()), temperature: Some(0.0), ..Default::default() },
+            request: VlmRequest {
+                model: Some("synthetic".into()),
+                temperature: Some(0.0),
+                ..Default::default()
+            },
             prompt_template_version: Some("adaclear-v1".into()),
             max_steps: 40,
             max_replans: 5,
@@ -137,13 +168,25 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             .map(|(i, (o, size))| DetectedObject {
                 name: o.name.clone(),
                 object_id: o.object_id.clone(),
-                role: if i == 0 { ObjectRole::Target } else { ObjectRole::Obstacle },
-                world_from_object: Pose3 { translation_m: [o.pose.x_m, o.pose.y_m, size[2] / 2.0], rotation_xyzw: yaw_quat(o.pose.yaw_rad) },
+                role: if i == 0 {
+                    ObjectRole::Target
+                } else {
+                    ObjectRole::Obstacle
+                },
+                world_from_object: Pose3 {
+                    translation_m: [o.pose.x_m, o.pose.y_m, size[2] / 2.0],
+                    rotation_xyzw: yaw_quat(o.pose.yaw_rad),
+                },
                 size_m: Some(*size),
             })
             .collect();
         let png = render_png(&detected, 128, 128);
-        let image = Image { format: ImageFormat::Png, width: 128, height: 128, data: png };
+        let image = Image {
+            format: ImageFormat::Png,
+            width: 128,
+            height: 128,
+            data: png,
+        };
         let camera = CameraInfo {
             frame_id: "camera".into(),
             width: 128,
@@ -152,7 +195,10 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             fy: 110.0,
             cx: 64.0,
             cy: 64.0,
-            world_from_camera: Pose3 { translation_m: [0.55, 0.0, 0.45], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] },
+            world_from_camera: Pose3 {
+                translation_m: [0.55, 0.0, 0.45],
+                rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            },
         };
         let observation = Observation {
             step: k,
@@ -163,25 +209,56 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             depth: None,
         };
         let messages = vec![
-            ChatMessage { role: ChatRole::System, content: vec![ContentPart::Text { text: "You are a careful and disciplined robot manipulation planner.".into() }] },
+            ChatMessage {
+                role: ChatRole::System,
+                content: vec![ContentPart::Text {
+                    text: "You are a careful and disciplined robot manipulation planner.".into(),
+                }],
+            },
             ChatMessage {
                 role: ChatRole::User,
                 content: vec![
-                    ContentPart::ImageUrl { image_sha256: observation.image.sha256.clone(), media_type: "image/png".into() },
-                    ContentPart::Text { text: format!("Step {k}: output the next action in JSON.") },
+                    ContentPart::ImageUrl {
+                        image_sha256: observation.image.sha256.clone(),
+                        media_type: "image/png".into(),
+                    },
+                    ContentPart::Text {
+                        text: format!("Step {k}: output the next action in JSON."),
+                    },
                 ],
             },
         ];
         let prompt = Prompt::new(k, "adaclear-v1", messages);
         let invalid = spec.invalid_reply_at == Some(k);
         let (action, raw) = if invalid {
-            (StepAction::invalid(k, ErrorCode::InvalidJson, "reply is not JSON: expected value at line 1 column 1"), "I think we should push the mug".to_string())
+            (
+                StepAction::invalid(
+                    k,
+                    ErrorCode::InvalidJson,
+                    "reply is not JSON: expected value at line 1 column 1",
+                ),
+                "I think we should push the mug".to_string(),
+            )
         } else if last {
             let a = StepAction::valid(k, Action::Grasp {}, "the target is clear; grasp it");
-            (a, r#"{"action": "grasp", "args": {}, "reason": "the target is clear; grasp it"}"#.to_string())
+            (
+                a,
+                r#"{"action": "grasp", "args": {}, "reason": "the target is clear; grasp it"}"#
+                    .to_string(),
+            )
         } else {
             let side = Side::ALL[(k as usize) % 3];
-            let a = StepAction::valid(k, Action::Push { side, dist_m: 0.05 }, format!("{} blocks the approach", detected.get(1).map(|d| d.name.as_str()).unwrap_or("an obstacle")));
+            let a = StepAction::valid(
+                k,
+                Action::Push { side, dist_m: 0.05 },
+                format!(
+                    "{} blocks the approach",
+                    detected
+                        .get(1)
+                        .map(|d| d.name.as_str())
+                        .unwrap_or("an obstacle")
+                ),
+            );
             let raw = serde_json::json!({"action": "push", "args": {"side": side.as_str(), "dist_m": 0.05}, "reason": a.reason}).to_string();
             (a, raw)
         };
@@ -191,7 +268,11 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             request: header.planner.request.clone(),
             raw_reply: Some(raw),
             latency_s: 0.25 + 0.01 * k as f64,
-            usage: Some(TokenUsage { prompt_tokens: 900, completion_tokens: 40, total_tokens: 940 }),
+            usage: Some(TokenUsage {
+                prompt_tokens: 900,
+                completion_tokens: 40,
+                total_tokens: 940,
+            }),
             cache_key: sha256_hex(prompt.sha256.as_bytes()),
             cache: CacheStatus::Bypass,
             http_status: None,
@@ -208,13 +289,25 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             if last {
                 lift = 0.2 * phase;
             }
-            let q: Vec<f64> = (0..NUM_JOINTS).map(|j| ((j as f64) * 0.3 + phase * 1.7 + k as f64).sin() * 0.8).collect();
+            let q: Vec<f64> = (0..NUM_JOINTS)
+                .map(|j| ((j as f64) * 0.3 + phase * 1.7 + k as f64).sin() * 0.8)
+                .collect();
             let target = &detected[0].world_from_object;
             samples.push(TrajectorySample {
                 t_ns,
                 q_rad: q,
-                world_from_tcp: Pose3 { translation_m: [0.3 + 0.1 * phase, 0.05 * phase, 0.25 - 0.1 * phase], rotation_xyzw: [1.0, 0.0, 0.0, 0.0] },
-                world_from_target: Pose3 { translation_m: [target.translation_m[0], target.translation_m[1], target.translation_m[2] + lift], rotation_xyzw: target.rotation_xyzw },
+                world_from_tcp: Pose3 {
+                    translation_m: [0.3 + 0.1 * phase, 0.05 * phase, 0.25 - 0.1 * phase],
+                    rotation_xyzw: [1.0, 0.0, 0.0, 0.0],
+                },
+                world_from_target: Pose3 {
+                    translation_m: [
+                        target.translation_m[0],
+                        target.translation_m[1],
+                        target.translation_m[2] + lift,
+                    ],
+                    rotation_xyzw: target.rotation_xyzw,
+                },
                 finger_contacts: if last && phase > 0.3 { 4 } else { 0 },
                 digest: Digest(digest),
                 geograsp: None,
@@ -226,19 +319,52 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             (Some(a), _) => Feedback {
                 action: a.kind().as_str().into(),
                 success,
-                error: if success { None } else { Some(ErrorCode::GripperSlip) },
-                message: if success { "ok".into() } else { "gripper slip: target dropped".into() },
+                error: if success {
+                    None
+                } else {
+                    Some(ErrorCode::GripperSlip)
+                },
+                message: if success {
+                    "ok".into()
+                } else {
+                    "gripper slip: target dropped".into()
+                },
             },
-            (None, Some(e)) => Feedback { action: "unknown".into(), success: false, error: Some(e.code), message: e.message.clone() },
+            (None, Some(e)) => Feedback {
+                action: "unknown".into(),
+                success: false,
+                error: Some(e.code),
+                message: e.message.clone(),
+            },
             (None, None) => unreachable!("synthetic steps always have an action or an error"),
         };
         if last && !spec.success {
             lift = 0.0;
         }
         t_ns += dt_ns;
-        let outcome = StepOutcome { step: k, feedback, t_end_ns: t_ns, target_lift_m: lift, knocked_out: vec![] };
-        let trajectory = Trajectory { step: k, control_rate_hz: robot.control_rate_hz, samples, final_digest };
-        steps.push(StepRecord { observation, image, depth: None, prompt, vlm, action, trajectory, outcome });
+        let outcome = StepOutcome {
+            step: k,
+            feedback,
+            t_end_ns: t_ns,
+            target_lift_m: lift,
+            knocked_out: vec![],
+        };
+        let trajectory = Trajectory {
+            step: k,
+            control_rate_hz: robot.control_rate_hz,
+            samples,
+            final_digest,
+        };
+        steps.push(StepRecord {
+            observation,
+            image,
+            depth: None,
+            prompt,
+            vlm,
+            action,
+            trajectory,
+            outcome,
+        });
         // Each push moves the first obstacle a little, so consecutive images differ.
         if let Some((o, _)) = objects.get_mut(1) {
             o.pose.x_m += 0.01;
@@ -246,16 +372,32 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
     }
     let outcome = EpisodeOutcome {
         success: spec.success,
-        termination: if spec.success { Termination::Success } else { Termination::StepBudget },
-        root_cause: if spec.success { None } else { Some(RootCause::SlipOrDrop) },
+        termination: if spec.success {
+            Termination::Success
+        } else {
+            Termination::StepBudget
+        },
+        root_cause: if spec.success {
+            None
+        } else {
+            Some(RootCause::SlipOrDrop)
+        },
         steps: spec.steps,
-        replans: if spec.invalid_reply_at.is_some() { 1 } else { 0 },
+        replans: if spec.invalid_reply_at.is_some() {
+            1
+        } else {
+            0
+        },
         final_target_lift_m: lift,
         max_target_lift_m: if spec.success { lift } else { 0.12 },
         hold_time_s: if spec.success { 2.0 } else { 0.0 },
         episode_time_s: t_ns as f64 * 1e-9,
         wall_time_s: 0.0,
-        message: if spec.success { "target lifted 0.20 m and held 2.0 s".into() } else { "target slipped during lift".into() },
+        message: if spec.success {
+            "target lifted 0.20 m and held 2.0 s".into()
+        } else {
+            "target slipped during lift".into()
+        },
     };
     (header, steps, outcome)
 }
@@ -289,8 +431,16 @@ pub fn render_png(objects: &[DetectedObject], width: u32, height: u32) -> Vec<u8
 
 fn palette(k: usize) -> [u8; 3] {
     const P: [[u8; 3]; 10] = [
-        [220, 40, 40], [250, 150, 30], [240, 220, 60], [60, 110, 200], [150, 200, 60],
-        [240, 240, 240], [40, 160, 90], [170, 60, 160], [90, 200, 210], [230, 120, 160],
+        [220, 40, 40],
+        [250, 150, 30],
+        [240, 220, 60],
+        [60, 110, 200],
+        [150, 200, 60],
+        [240, 240, 240],
+        [40, 160, 90],
+        [170, 60, 160],
+        [90, 200, 210],
+        [230, 120, 160],
     ];
     P[k % P.len()]
 }

@@ -33,25 +33,39 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     let ep = match read_episode(path) {
         Ok(ep) => ep,
         Err(e) => {
-            return ValidationReport { path: path.to_path_buf(), steps: 0, problems: vec![e.to_string()] };
+            return ValidationReport {
+                path: path.to_path_buf(),
+                steps: 0,
+                problems: vec![e.to_string()],
+            };
         }
     };
     let r = &ep.report;
     if let Some(d) = &r.damage {
-        problems.push(format!("damaged: {d}; `cleartrace recover` can salvage the complete steps"));
+        problems.push(format!(
+            "damaged: {d}; `cleartrace recover` can salvage the complete steps"
+        ));
     }
     problems.extend(r.problems.iter().cloned());
     for (topic, (schema, schema_enc, _)) in &r.channels {
         if topics::schema_for_topic(topic).is_some() && schema_enc != "jsonschema" {
-            problems.push(format!("{topic}: schema {schema} has encoding {schema_enc:?}, expected \"jsonschema\""));
+            problems.push(format!(
+                "{topic}: schema {schema} has encoding {schema_enc:?}, expected \"jsonschema\""
+            ));
         }
     }
     for (step, missing) in &r.incomplete_steps {
-        problems.push(format!("step {step} is incomplete: no {}", missing.join(", ")));
+        problems.push(format!(
+            "step {step} is incomplete: no {}",
+            missing.join(", ")
+        ));
     }
     let joints = ep.header.robot.joint_names.len();
     if joints != cleartrace_schemas::NUM_JOINTS {
-        problems.push(format!("robot has {joints} joint names, expected {}", cleartrace_schemas::NUM_JOINTS));
+        problems.push(format!(
+            "robot has {joints} joint names, expected {}",
+            cleartrace_schemas::NUM_JOINTS
+        ));
     }
     for s in &ep.steps {
         for p in s.problems(joints) {
@@ -60,29 +74,48 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     }
     for w in ep.steps.windows(2) {
         if w[1].observation.t_ns < w[0].outcome.t_end_ns {
-            problems.push(format!("step {} starts before step {} ended", w[1].step(), w[0].step()));
+            problems.push(format!(
+                "step {} starts before step {} ended",
+                w[1].step(),
+                w[0].step()
+            ));
         }
     }
     match &ep.outcome {
         None => problems.push("no episode outcome (the recording was not finished)".into()),
-        Some(o) if o.steps as usize != ep.steps.len() => {
-            problems.push(format!("episode outcome counts {} steps, the file holds {} complete steps", o.steps, ep.steps.len()))
-        }
+        Some(o) if o.steps as usize != ep.steps.len() => problems.push(format!(
+            "episode outcome counts {} steps, the file holds {} complete steps",
+            o.steps,
+            ep.steps.len()
+        )),
         Some(_) => {}
     }
-    match r.attachments.iter().find(|(n, _)| n == topics::SCENE_ATTACHMENT) {
+    match r
+        .attachments
+        .iter()
+        .find(|(n, _)| n == topics::SCENE_ATTACHMENT)
+    {
         None => problems.push(format!("no {} attachment", topics::SCENE_ATTACHMENT)),
         Some((_, bytes)) => match serde_json::from_slice::<SceneConfig>(bytes) {
             Ok(scene) if scene == ep.header.scene => {}
-            Ok(_) => problems.push(format!("{} differs from the header's scene", topics::SCENE_ATTACHMENT)),
+            Ok(_) => problems.push(format!(
+                "{} differs from the header's scene",
+                topics::SCENE_ATTACHMENT
+            )),
             Err(e) => problems.push(format!("{} is not a scene: {e}", topics::SCENE_ATTACHMENT)),
         },
     }
     match r.metadata.iter().find(|(n, _)| n == topics::INDEX_METADATA) {
         None => problems.push(format!("no {} metadata record", topics::INDEX_METADATA)),
-        Some((_, m)) => match m.get("index").map(|j| serde_json::from_str::<cleartrace_schemas::EpisodeIndex>(j)) {
+        Some((_, m)) => match m
+            .get("index")
+            .map(|j| serde_json::from_str::<cleartrace_schemas::EpisodeIndex>(j))
+        {
             Some(Ok(index)) if index == ep.index() => {}
-            Some(Ok(_)) => problems.push(format!("{} does not match the episode's messages", topics::INDEX_METADATA)),
+            Some(Ok(_)) => problems.push(format!(
+                "{} does not match the episode's messages",
+                topics::INDEX_METADATA
+            )),
             Some(Err(e)) => problems.push(format!("{} is not valid: {e}", topics::INDEX_METADATA)),
             None => problems.push(format!("{} has no `index` entry", topics::INDEX_METADATA)),
         },
@@ -90,14 +123,20 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     if r.damage.is_none() {
         check_summary(path, r, &mut problems);
     }
-    ValidationReport { path: path.to_path_buf(), steps: ep.steps.len() as u32, problems }
+    ValidationReport {
+        path: path.to_path_buf(),
+        steps: ep.steps.len() as u32,
+        problems,
+    }
 }
 
 fn check_summary(path: &Path, r: &crate::ReadReport, problems: &mut Vec<String>) {
     let summary = (|| -> Result<Option<mcap::Summary>, String> {
         let mut f = File::open(path).map_err(|e| e.to_string())?;
         let mut reader = SummaryReader::new_with_options(
-            SummaryReaderOptions::default().with_file_size(r.file_bytes).with_record_length_limit(64 << 20),
+            SummaryReaderOptions::default()
+                .with_file_size(r.file_bytes)
+                .with_record_length_limit(64 << 20),
         );
         while let Some(ev) = reader.next_event() {
             match ev.map_err(|e| crate::error::describe_mcap_error(&e))? {
@@ -122,13 +161,23 @@ fn check_summary(path: &Path, r: &crate::ReadReport, problems: &mut Vec<String>)
         None => problems.push("summary has no statistics record".into()),
         Some(st) => {
             if st.message_count != r.messages {
-                problems.push(format!("statistics count {} messages, the data section holds {}", st.message_count, r.messages));
+                problems.push(format!(
+                    "statistics count {} messages, the data section holds {}",
+                    st.message_count, r.messages
+                ));
             }
             if st.chunk_count != r.chunks {
-                problems.push(format!("statistics count {} chunks, the data section holds {}", st.chunk_count, r.chunks));
+                problems.push(format!(
+                    "statistics count {} chunks, the data section holds {}",
+                    st.chunk_count, r.chunks
+                ));
             }
             for (cid, count) in &st.channel_message_counts {
-                let topic = summary.channels.get(cid).map(|c| c.topic.clone()).unwrap_or_default();
+                let topic = summary
+                    .channels
+                    .get(cid)
+                    .map(|c| c.topic.clone())
+                    .unwrap_or_default();
                 let seen = r.topic_counts.get(&topic).copied().unwrap_or(0);
                 if *count != seen {
                     problems.push(format!("statistics count {count} messages on {topic}, the data section holds {seen}"));
@@ -137,7 +186,11 @@ fn check_summary(path: &Path, r: &crate::ReadReport, problems: &mut Vec<String>)
         }
     }
     if summary.chunk_indexes.len() != r.chunks as usize {
-        problems.push(format!("{} chunk indexes for {} chunks", summary.chunk_indexes.len(), r.chunks));
+        problems.push(format!(
+            "{} chunk indexes for {} chunks",
+            summary.chunk_indexes.len(),
+            r.chunks
+        ));
     }
     for w in summary.chunk_indexes.windows(2) {
         if w[1].chunk_start_offset <= w[0].chunk_start_offset {
@@ -147,10 +200,16 @@ fn check_summary(path: &Path, r: &crate::ReadReport, problems: &mut Vec<String>)
     }
     for ci in &summary.chunk_indexes {
         if ci.message_start_time > ci.message_end_time {
-            problems.push(format!("chunk at {} ends before it starts", ci.chunk_start_offset));
+            problems.push(format!(
+                "chunk at {} ends before it starts",
+                ci.chunk_start_offset
+            ));
         }
         if ci.chunk_start_offset.saturating_add(ci.chunk_length) > r.file_bytes {
-            problems.push(format!("chunk index at {} points past the end of the file", ci.chunk_start_offset));
+            problems.push(format!(
+                "chunk index at {} points past the end of the file",
+                ci.chunk_start_offset
+            ));
         }
     }
 }

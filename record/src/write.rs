@@ -6,7 +6,8 @@ use std::sync::OnceLock;
 
 use cleartrace_schemas::foxglove::Time;
 use cleartrace_schemas::{
-    schema, topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, StepRecord, StepSummary, FORMAT_VERSION,
+    schema, topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, StepRecord, StepSummary,
+    FORMAT_VERSION,
 };
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
@@ -26,7 +27,10 @@ impl Default for RecordOptions {
     fn default() -> Self {
         // Chunks close at the end of every step anyway; the size only bounds
         // how large one step's chunk may grow before it is split.
-        RecordOptions { zstd_level: 3, chunk_size: 4 * 1024 * 1024 }
+        RecordOptions {
+            zstd_level: 3,
+            chunk_size: 4 * 1024 * 1024,
+        }
     }
 }
 
@@ -49,7 +53,10 @@ impl RecordOptions {
         if header.format_version != FORMAT_VERSION {
             return Err(RecordError::Version {
                 path,
-                message: format!("this build writes format {FORMAT_VERSION}, header says {}", header.format_version),
+                message: format!(
+                    "this build writes format {FORMAT_VERSION}, header says {}",
+                    header.format_version
+                ),
             });
         }
         let file = File::create(&path).map_err(io_err(&path))?;
@@ -64,9 +71,16 @@ impl RecordOptions {
             .map_err(|e| mcap_err(&path, e))?;
         let mut channels = BTreeMap::new();
         for (topic, schema_name) in topics::TOPIC_SCHEMAS {
-            let text = schema_texts().get(schema_name).map(String::as_str).unwrap_or("{}");
-            let sid = writer.add_schema(schema_name, "jsonschema", text.as_bytes()).map_err(|e| mcap_err(&path, e))?;
-            let cid = writer.add_channel(sid, topic, "json", &BTreeMap::new()).map_err(|e| mcap_err(&path, e))?;
+            let text = schema_texts()
+                .get(schema_name)
+                .map(String::as_str)
+                .unwrap_or("{}");
+            let sid = writer
+                .add_schema(schema_name, "jsonschema", text.as_bytes())
+                .map_err(|e| mcap_err(&path, e))?;
+            let cid = writer
+                .add_channel(sid, topic, "json", &BTreeMap::new())
+                .map_err(|e| mcap_err(&path, e))?;
             channels.insert(topic, cid);
         }
         let mut rec = Recorder {
@@ -79,7 +93,8 @@ impl RecordOptions {
             steps: Vec::new(),
             scratch: Vec::with_capacity(1 << 16),
         };
-        let scene = serde_json::to_vec_pretty(&header.scene).map_err(|e| rec.invalid(e.to_string()))?;
+        let scene =
+            serde_json::to_vec_pretty(&header.scene).map_err(|e| rec.invalid(e.to_string()))?;
         rec.mcap(|w| {
             w.attach(&Attachment {
                 log_time: header.created_unix_ns,
@@ -98,7 +113,12 @@ impl RecordOptions {
 fn schema_texts() -> &'static BTreeMap<&'static str, String> {
     static TEXTS: OnceLock<BTreeMap<&'static str, String>> = OnceLock::new();
     // Compact: the summary repeats every schema uncompressed.
-    TEXTS.get_or_init(|| schema::all().into_iter().map(|(n, s)| (n, serde_json::to_string(&s).unwrap_or_default())).collect())
+    TEXTS.get_or_init(|| {
+        schema::all()
+            .into_iter()
+            .map(|(n, s)| (n, serde_json::to_string(&s).unwrap_or_default()))
+            .collect()
+    })
 }
 
 /// What [`Recorder::finish`] wrote.
@@ -140,26 +160,43 @@ impl Recorder {
     }
 
     fn invalid(&self, message: String) -> RecordError {
-        RecordError::Invalid { path: self.path.clone(), message }
+        RecordError::Invalid {
+            path: self.path.clone(),
+            message,
+        }
     }
 
-    fn mcap<T>(&mut self, f: impl FnOnce(&mut mcap::Writer<BufWriter<File>>) -> mcap::McapResult<T>) -> Result<T> {
+    fn mcap<T>(
+        &mut self,
+        f: impl FnOnce(&mut mcap::Writer<BufWriter<File>>) -> mcap::McapResult<T>,
+    ) -> Result<T> {
         let path = &self.path;
-        let w = self
-            .writer
-            .as_mut()
-            .ok_or_else(|| RecordError::Invalid { path: path.clone(), message: "recorder already finished".into() })?;
+        let w = self.writer.as_mut().ok_or_else(|| RecordError::Invalid {
+            path: path.clone(),
+            message: "recorder already finished".into(),
+        })?;
         f(w).map_err(|e| mcap_err(path, e))
     }
 
-    fn publish<T: Serialize>(&mut self, topic: &'static str, sequence: u32, log_ns: u64, msg: &T) -> Result<()> {
+    fn publish<T: Serialize>(
+        &mut self,
+        topic: &'static str,
+        sequence: u32,
+        log_ns: u64,
+        msg: &T,
+    ) -> Result<()> {
         let mut buf = std::mem::take(&mut self.scratch);
         buf.clear();
         let ser = serde_json::to_writer(&mut buf, msg);
         let res = match ser {
             Ok(()) => {
                 let channel_id = self.channels[topic];
-                let header = MessageHeader { channel_id, sequence, log_time: log_ns, publish_time: log_ns };
+                let header = MessageHeader {
+                    channel_id,
+                    sequence,
+                    log_time: log_ns,
+                    publish_time: log_ns,
+                };
                 self.mcap(|w| w.write_to_known_channel(&header, &buf))
             }
             Err(e) => Err(self.invalid(format!("cannot encode {topic}: {e}"))),
@@ -178,12 +215,19 @@ impl Recorder {
             return Err(RecordError::InvalidStep {
                 path: self.path.clone(),
                 step: index,
-                message: format!("expected step {} next (steps are numbered from 0 without gaps)", self.next_step),
+                message: format!(
+                    "expected step {} next (steps are numbered from 0 without gaps)",
+                    self.next_step
+                ),
             });
         }
         let problems = step.problems(self.header.robot.joint_names.len());
         if !problems.is_empty() {
-            return Err(RecordError::InvalidStep { path: self.path.clone(), step: index, message: problems.join("; ") });
+            return Err(RecordError::InvalidStep {
+                path: self.path.clone(),
+                step: index,
+                message: problems.join("; "),
+            });
         }
         if step.observation.t_ns < self.last_t_end_ns {
             return Err(RecordError::InvalidStep {
@@ -208,12 +252,27 @@ impl Recorder {
             let depth = foxglove_view::raw_depth(time0, &cam, d.width, d.height, &d.data);
             self.publish(topics::CAMERA_DEPTH, index, t0, &depth)?;
         }
-        self.publish(topics::TF, index, t0, &foxglove_view::step_transforms(time0, step))?;
-        self.publish(topics::SCENE, index, t0, &foxglove_view::scene_update(time0, step))?;
+        self.publish(
+            topics::TF,
+            index,
+            t0,
+            &foxglove_view::step_transforms(time0, step),
+        )?;
+        self.publish(
+            topics::SCENE,
+            index,
+            t0,
+            &foxglove_view::scene_update(time0, step),
+        )?;
         self.publish(topics::PROMPT, index, t0, &step.prompt)?;
         self.publish(topics::VLM, index, t0, &step.vlm)?;
         self.publish(topics::ACTION, index, t0, &step.action)?;
-        self.publish(topics::LOG, index, t0, &foxglove_view::decision_log(time0, step))?;
+        self.publish(
+            topics::LOG,
+            index,
+            t0,
+            &foxglove_view::decision_log(time0, step),
+        )?;
         for (log_ns, tf) in foxglove_view::trajectory_transforms(step, base) {
             self.publish(topics::TF, index, log_ns, &tf)?;
         }
@@ -251,17 +310,30 @@ impl Recorder {
                     outcome.steps - 1
                 )
             } else {
-                format!("outcome counts {} steps but {} were recorded", outcome.steps, self.next_step)
+                format!(
+                    "outcome counts {} steps but {} were recorded",
+                    outcome.steps, self.next_step
+                )
             };
             self.close(None)?;
-            return Err(RecordError::Integrity { path: self.path.clone(), message });
+            return Err(RecordError::Integrity {
+                path: self.path.clone(),
+                message,
+            });
         }
-        let bad = [outcome.final_target_lift_m, outcome.max_target_lift_m, outcome.hold_time_s, outcome.episode_time_s, outcome.wall_time_s]
-            .iter()
-            .any(|v| !v.is_finite());
+        let bad = [
+            outcome.final_target_lift_m,
+            outcome.max_target_lift_m,
+            outcome.hold_time_s,
+            outcome.episode_time_s,
+            outcome.wall_time_s,
+        ]
+        .iter()
+        .any(|v| !v.is_finite());
         if bad {
             self.close(None)?;
-            return Err(self.invalid("episode outcome holds a non-finite number; it was not written".into()));
+            return Err(self
+                .invalid("episode outcome holds a non-finite number; it was not written".into()));
         }
         self.close(Some(outcome))
     }
@@ -273,12 +345,24 @@ impl Recorder {
     }
 
     fn close(&mut self, outcome: Option<&EpisodeOutcome>) -> Result<RecordSummary> {
-        let end_ns = self.header.created_unix_ns.saturating_add(self.last_t_end_ns);
+        let end_ns = self
+            .header
+            .created_unix_ns
+            .saturating_add(self.last_t_end_ns);
         if let Some(o) = outcome {
             self.publish(topics::EPISODE_OUTCOME, self.next_step, end_ns, o)?;
-            self.publish(topics::LOG, self.next_step, end_ns, &foxglove_view::outcome_log(Time::from_ns(end_ns), o))?;
+            self.publish(
+                topics::LOG,
+                self.next_step,
+                end_ns,
+                &foxglove_view::outcome_log(Time::from_ns(end_ns), o),
+            )?;
         }
-        let index = EpisodeIndex { header: self.header.clone(), steps: std::mem::take(&mut self.steps), outcome: outcome.cloned() };
+        let index = EpisodeIndex {
+            header: self.header.clone(),
+            steps: std::mem::take(&mut self.steps),
+            outcome: outcome.cloned(),
+        };
         let index_json = serde_json::to_string(&index).map_err(|e| self.invalid(e.to_string()))?;
         let metadata = Metadata {
             name: topics::INDEX_METADATA.into(),
@@ -296,7 +380,9 @@ impl Recorder {
             bw.flush().map_err(io_err(&self.path))?;
         }
         let stats = summary.stats.unwrap_or_default();
-        let bytes = std::fs::metadata(&self.path).map_err(io_err(&self.path))?.len();
+        let bytes = std::fs::metadata(&self.path)
+            .map_err(io_err(&self.path))?
+            .len();
         Ok(RecordSummary {
             path: self.path.clone(),
             steps: self.next_step,

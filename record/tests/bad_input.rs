@@ -7,7 +7,10 @@ use cleartrace_record::synth::{self, SynthSpec};
 use cleartrace_record::{read_episode, read_index, validate_file, RecordError, RecordOptions};
 
 fn good_file(dir: &Path) -> PathBuf {
-    let (header, steps, outcome) = synth::episode(&SynthSpec { steps: 4, ..Default::default() });
+    let (header, steps, outcome) = synth::episode(&SynthSpec {
+        steps: 4,
+        ..Default::default()
+    });
     let path = dir.join("good.mcap");
     let mut rec = RecordOptions::default().create(&path, &header).unwrap();
     for s in &steps {
@@ -23,7 +26,9 @@ type Edit<'a> = dyn FnMut(&str, u32, &[u8]) -> Vec<(String, String, u32, Vec<u8>
 /// (topic, schema name, sequence, data) for each message to write.
 fn rewrite(src: &Path, dst: &Path, edit: &mut Edit<'_>) {
     let bytes = std::fs::read(src).unwrap();
-    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::BufWriter::new(std::fs::File::create(dst).unwrap()))
+        .unwrap();
     let mut channels: BTreeMap<(String, String), u16> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
@@ -31,9 +36,15 @@ fn rewrite(src: &Path, dst: &Path, edit: &mut Edit<'_>) {
             let key = (topic.clone(), schema.clone());
             let cid = *channels.entry(key).or_insert_with(|| {
                 let sid = w.add_schema(&schema, "jsonschema", b"{}").unwrap();
-                w.add_channel(sid, &topic, "json", &BTreeMap::new()).unwrap()
+                w.add_channel(sid, &topic, "json", &BTreeMap::new())
+                    .unwrap()
             });
-            let header = mcap::records::MessageHeader { channel_id: cid, sequence: seq, log_time: m.log_time, publish_time: m.log_time };
+            let header = mcap::records::MessageHeader {
+                channel_id: cid,
+                sequence: seq,
+                log_time: m.log_time,
+                publish_time: m.log_time,
+            };
             w.write_to_known_channel(&header, &data).unwrap();
         }
     }
@@ -41,7 +52,9 @@ fn rewrite(src: &Path, dst: &Path, edit: &mut Edit<'_>) {
 }
 
 fn schema_of(topic: &str) -> String {
-    cleartrace_schemas::topics::schema_for_topic(topic).unwrap_or("x").to_string()
+    cleartrace_schemas::topics::schema_for_topic(topic)
+        .unwrap_or("x")
+        .to_string()
 }
 
 fn keep(topic: &str, seq: u32, data: &[u8]) -> Vec<(String, String, u32, Vec<u8>)> {
@@ -54,7 +67,9 @@ fn random_bytes_and_empty_files_are_named_errors() {
     let mut state = 42u64;
     let noise: Vec<u8> = (0..10_000)
         .map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 33) as u8
         })
         .collect();
@@ -65,7 +80,11 @@ fn random_bytes_and_empty_files_are_named_errors() {
         assert!(e.contains(name), "{e}");
         assert!(read_index(&p).is_err());
         let v = validate_file(&p);
-        assert!(!v.is_valid() && v.problems[0].contains(name), "{:?}", v.problems);
+        assert!(
+            !v.is_valid() && v.problems[0].contains(name),
+            "{:?}",
+            v.problems
+        );
     }
 }
 
@@ -83,7 +102,13 @@ fn a_huge_length_field_is_not_allocated() {
 
     // The same inside a valid file: a chunk whose length claims 2^63 bytes.
     let good = std::fs::read(good_file(dir.path())).unwrap();
-    let chunk_at = good.windows(1).enumerate().skip(8).find(|(_, w)| w[0] == 0x06).map(|(i, _)| i).unwrap();
+    let chunk_at = good
+        .windows(1)
+        .enumerate()
+        .skip(8)
+        .find(|(_, w)| w[0] == 0x06)
+        .map(|(i, _)| i)
+        .unwrap();
     let mut bad = good.clone();
     bad[chunk_at + 1..chunk_at + 9].copy_from_slice(&(1u64 << 63).to_le_bytes());
     std::fs::write(&p, &bad).unwrap();
@@ -124,9 +149,18 @@ fn a_bad_chunk_crc_skips_that_chunk_and_keeps_the_rest() {
     let ep = read_episode(&p).unwrap();
     let d = ep.report.damage.clone().unwrap();
     assert!(d.contains("CRC mismatch"), "{d}");
-    assert_eq!(ep.steps.iter().map(|s| s.step()).collect::<Vec<_>>(), vec![0, 2, 3]);
+    assert_eq!(
+        ep.steps.iter().map(|s| s.step()).collect::<Vec<_>>(),
+        vec![0, 2, 3]
+    );
     let v = validate_file(&p);
-    assert!(v.problems.iter().any(|p| p.contains("step 2 follows step 0 (step 1 is missing)")), "{:?}", v.problems);
+    assert!(
+        v.problems
+            .iter()
+            .any(|p| p.contains("step 2 follows step 0 (step 1 is missing)")),
+        "{:?}",
+        v.problems
+    );
 }
 
 #[test]
@@ -135,12 +169,18 @@ fn a_wrong_or_missing_schema_is_reported_per_topic() {
     let good = good_file(dir.path());
     let p = dir.path().join("schema.mcap");
     rewrite(&good, &p, &mut |topic, seq, data| {
-        let schema = if topic == "/cleartrace/step/action" { "my.Action".to_string() } else { schema_of(topic) };
+        let schema = if topic == "/cleartrace/step/action" {
+            "my.Action".to_string()
+        } else {
+            schema_of(topic)
+        };
         vec![(topic.to_string(), schema, seq, data.to_vec())]
     });
     let v = validate_file(&p);
     assert!(
-        v.problems.iter().any(|p| p.contains("/cleartrace/step/action: schema \"my.Action\", expected \"cleartrace.StepAction\"")),
+        v.problems.iter().any(|p| p.contains(
+            "/cleartrace/step/action: schema \"my.Action\", expected \"cleartrace.StepAction\""
+        )),
         "{:?}",
         v.problems
     );
@@ -151,24 +191,38 @@ fn a_channel_without_a_schema_is_reported() {
     let dir = tempfile::tempdir().unwrap();
     let good = std::fs::read(good_file(dir.path())).unwrap();
     let p = dir.path().join("noschema.mcap");
-    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap())).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap()))
+        .unwrap();
     let mut channels: BTreeMap<String, u16> = BTreeMap::new();
     for m in mcap::MessageStream::new(&good).unwrap() {
         let m = m.unwrap();
         let topic = m.channel.topic.clone();
         let cid = *channels.entry(topic.clone()).or_insert_with(|| {
             // Schema id 0: "no schema". The step actions lose theirs.
-            let sid = if topic == "/cleartrace/step/action" { 0 } else { w.add_schema(&schema_of(&topic), "jsonschema", b"{}").unwrap() };
-            w.add_channel(sid, &topic, "json", &BTreeMap::new()).unwrap()
+            let sid = if topic == "/cleartrace/step/action" {
+                0
+            } else {
+                w.add_schema(&schema_of(&topic), "jsonschema", b"{}")
+                    .unwrap()
+            };
+            w.add_channel(sid, &topic, "json", &BTreeMap::new())
+                .unwrap()
         });
-        let h = mcap::records::MessageHeader { channel_id: cid, sequence: m.sequence, log_time: m.log_time, publish_time: m.log_time };
+        let h = mcap::records::MessageHeader {
+            channel_id: cid,
+            sequence: m.sequence,
+            log_time: m.log_time,
+            publish_time: m.log_time,
+        };
         w.write_to_known_channel(&h, &m.data).unwrap();
     }
     w.finish().unwrap();
     drop(w);
     let v = validate_file(&p);
     assert!(
-        v.problems.iter().any(|p| p.contains("/cleartrace/step/action: schema \"\", expected \"cleartrace.StepAction\"")),
+        v.problems.iter().any(|p| p
+            .contains("/cleartrace/step/action: schema \"\", expected \"cleartrace.StepAction\"")),
         "{:?}",
         v.problems
     );
@@ -187,7 +241,13 @@ fn messages_out_of_order_and_missing_steps_are_reported() {
         }
     });
     let v = validate_file(&p);
-    assert!(v.problems.iter().any(|p| p.contains("step 1 is incomplete")), "{:?}", v.problems);
+    assert!(
+        v.problems
+            .iter()
+            .any(|p| p.contains("step 1 is incomplete")),
+        "{:?}",
+        v.problems
+    );
 
     let p = dir.path().join("order.mcap");
     let mut held: Vec<(String, String, u32, Vec<u8>)> = Vec::new();
@@ -205,7 +265,13 @@ fn messages_out_of_order_and_missing_steps_are_reported() {
         }
     });
     let v = validate_file(&p);
-    assert!(v.problems.iter().any(|p| p.contains("a message of step 1 comes after step 2")), "{:?}", v.problems);
+    assert!(
+        v.problems
+            .iter()
+            .any(|p| p.contains("a message of step 1 comes after step 2")),
+        "{:?}",
+        v.problems
+    );
 }
 
 #[test]
@@ -219,7 +285,12 @@ fn a_newer_major_version_is_refused_and_an_older_minor_read() {
                 let mut v: serde_json::Value = serde_json::from_slice(data).unwrap();
                 v["format_version"] = version.into();
                 v["a_field_from_the_future"] = 1.into();
-                vec![(topic.to_string(), schema_of(topic), seq, serde_json::to_vec(&v).unwrap())]
+                vec![(
+                    topic.to_string(),
+                    schema_of(topic),
+                    seq,
+                    serde_json::to_vec(&v).unwrap(),
+                )]
             } else {
                 keep(topic, seq, data)
             }
@@ -232,7 +303,11 @@ fn a_newer_major_version_is_refused_and_an_older_minor_read() {
             Err(e) => {
                 assert!(!ok, "{version} should be read: {e}");
                 assert!(matches!(e, RecordError::Version { .. }));
-                assert!(e.to_string().contains("2.0 is newer than this build supports"), "{e}");
+                assert!(
+                    e.to_string()
+                        .contains("2.0 is newer than this build supports"),
+                    "{e}"
+                );
             }
         }
     }
@@ -245,14 +320,22 @@ fn a_message_that_does_not_match_its_schema_is_named() {
     let p = dir.path().join("badmsg.mcap");
     rewrite(&good, &p, &mut |topic, seq, data| {
         if topic == "/cleartrace/step/trajectory" && seq == 2 {
-            vec![(topic.to_string(), schema_of(topic), seq, br#"{"step": 2, "samples": "lots"}"#.to_vec())]
+            vec![(
+                topic.to_string(),
+                schema_of(topic),
+                seq,
+                br#"{"step": 2, "samples": "lots"}"#.to_vec(),
+            )]
         } else {
             keep(topic, seq, data)
         }
     });
     let v = validate_file(&p);
     assert!(
-        v.problems.iter().any(|p| p.starts_with("/cleartrace/step/trajectory message 2: does not match its schema")),
+        v.problems
+            .iter()
+            .any(|p| p
+                .starts_with("/cleartrace/step/trajectory message 2: does not match its schema")),
         "{:?}",
         v.problems
     );

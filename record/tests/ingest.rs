@@ -7,20 +7,31 @@ fn fixture_dir() -> PathBuf {
 }
 
 fn opts(images: &Path) -> IngestOptions {
-    IngestOptions { images_dir: Some(images.to_path_buf()), max_line_bytes: None }
+    IngestOptions {
+        images_dir: Some(images.to_path_buf()),
+        max_line_bytes: None,
+    }
 }
 
 #[test]
 fn the_fixture_log_ingests_into_a_valid_recording() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("ingested.mcap");
-    let s = ingest_jsonl(fixture_dir().join("episode.jsonl"), &out, &opts(&fixture_dir().join("images"))).unwrap();
+    let s = ingest_jsonl(
+        fixture_dir().join("episode.jsonl"),
+        &out,
+        &opts(&fixture_dir().join("images")),
+    )
+    .unwrap();
     assert_eq!(s.steps, 4);
     let v = validate_file(&out);
     assert!(v.is_valid(), "{:?}", v.problems);
     let ep = read_episode(&out).unwrap();
     assert_eq!(ep.header.source, cleartrace_schemas::Source::Real);
-    assert_eq!(ep.steps[2].image.data, std::fs::read(fixture_dir().join("images/step-002.png")).unwrap());
+    assert_eq!(
+        ep.steps[2].image.data,
+        std::fs::read(fixture_dir().join("images/step-002.png")).unwrap()
+    );
 }
 
 /// Runs ingest on the fixture log with `edit` applied to its lines and
@@ -33,8 +44,13 @@ fn ingest_error(edit: impl Fn(&mut Vec<String>)) -> String {
     let input = dir.path().join("edited.jsonl");
     std::fs::write(&input, lines.join("\n")).unwrap();
     let out = dir.path().join("out.mcap");
-    let e = ingest_jsonl(&input, &out, &opts(&fixture_dir().join("images"))).unwrap_err().to_string();
-    assert!(!out.exists(), "a failed ingest must not leave an output file");
+    let e = ingest_jsonl(&input, &out, &opts(&fixture_dir().join("images")))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        !out.exists(),
+        "a failed ingest must not leave an output file"
+    );
     assert!(!out.with_extension("mcap.partial").exists());
     assert!(e.contains("edited.jsonl"), "{e}");
     e
@@ -54,7 +70,10 @@ fn malformed_lines_are_named_by_line_number() {
     });
     assert!(e.contains("line 3: not a valid ingest line"), "{e}");
     let e = ingest_error(|l| l.insert(1, "{\"type\": \"spaceship\"}".into()));
-    assert!(e.contains("line 2: not a valid ingest line: unknown variant `spaceship`"), "{e}");
+    assert!(
+        e.contains("line 2: not a valid ingest line: unknown variant `spaceship`"),
+        "{e}"
+    );
     let e = ingest_error(|l| {
         l.pop();
     });
@@ -69,13 +88,19 @@ fn malformed_lines_are_named_by_line_number() {
         let h = l.remove(0);
         l.insert(1, h);
     });
-    assert!(e.contains("line 1: a step line before the header line"), "{e}");
+    assert!(
+        e.contains("line 1: a step line before the header line"),
+        "{e}"
+    );
 }
 
 #[test]
 fn image_paths_may_not_leave_the_images_directory() {
     let e = ingest_error(|l| set_image_path(l, 1, "../episode.jsonl"));
-    assert!(e.contains("line 2") && e.contains("may not contain `..`"), "{e}");
+    assert!(
+        e.contains("line 2") && e.contains("may not contain `..`"),
+        "{e}"
+    );
     let e = ingest_error(|l| set_image_path(l, 1, "/etc/passwd"));
     assert!(e.contains("must be relative to --images"), "{e}");
     let e = ingest_error(|l| set_image_path(l, 1, "missing.png"));
@@ -94,13 +119,16 @@ fn a_symlink_out_of_the_images_directory_is_refused() {
         let e = e.unwrap();
         std::fs::copy(e.path(), images.join(e.file_name())).unwrap();
     }
-    std::os::unix::fs::symlink(fixture_dir().join("episode.jsonl"), images.join("link.png")).unwrap();
+    std::os::unix::fs::symlink(fixture_dir().join("episode.jsonl"), images.join("link.png"))
+        .unwrap();
     let text = std::fs::read_to_string(fixture_dir().join("episode.jsonl")).unwrap();
     let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
     set_image_path(&mut lines, 1, "link.png");
     let input = dir.path().join("link.jsonl");
     std::fs::write(&input, lines.join("\n")).unwrap();
-    let e = ingest_jsonl(&input, dir.path().join("o.mcap"), &opts(&images)).unwrap_err().to_string();
+    let e = ingest_jsonl(&input, dir.path().join("o.mcap"), &opts(&images))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("leads outside --images"), "{e}");
 }
 
@@ -109,7 +137,12 @@ fn an_overlong_line_is_refused_without_reading_it_all() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("long.jsonl");
     std::fs::write(&input, vec![b'x'; 4096]).unwrap();
-    let o = IngestOptions { images_dir: None, max_line_bytes: Some(1024) };
-    let e = ingest_jsonl(&input, dir.path().join("o.mcap"), &o).unwrap_err().to_string();
+    let o = IngestOptions {
+        images_dir: None,
+        max_line_bytes: Some(1024),
+    };
+    let e = ingest_jsonl(&input, dir.path().join("o.mcap"), &o)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("line 1: line is longer than 1024 bytes"), "{e}");
 }

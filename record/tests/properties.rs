@@ -6,14 +6,20 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use cleartrace_record::synth::{self, SynthSpec};
-use cleartrace_record::{ingest_jsonl, read_episode, read_index, validate_file, IngestOptions, RecordOptions};
+use cleartrace_record::{
+    ingest_jsonl, read_episode, read_index, validate_file, IngestOptions, RecordOptions,
+};
 use proptest::prelude::*;
 
 fn fixture() -> &'static (tempfile::TempDir, Vec<u8>) {
     static F: OnceLock<(tempfile::TempDir, Vec<u8>)> = OnceLock::new();
     F.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, outcome) = synth::episode(&SynthSpec { steps: 3, samples_per_step: 20, ..Default::default() });
+        let (header, steps, outcome) = synth::episode(&SynthSpec {
+            steps: 3,
+            samples_per_step: 20,
+            ..Default::default()
+        });
         let path = dir.path().join("good.mcap");
         let mut rec = RecordOptions::default().create(&path, &header).unwrap();
         for s in &steps {
@@ -37,8 +43,15 @@ fn mutation() -> impl Strategy<Value = Mutation> {
     prop_oneof![
         (any::<usize>(), 1u8..).prop_map(|(at, xor)| Mutation::Flip { at, xor }),
         any::<usize>().prop_map(|at| Mutation::Truncate { at }),
-        (any::<usize>(), proptest::collection::vec(any::<u8>(), 1..32)).prop_map(|(at, bytes)| Mutation::Insert { at, bytes }),
-        (any::<usize>(), prop_oneof![Just(u64::MAX), Just(1u64 << 63), Just(0u64), any::<u64>()])
+        (
+            any::<usize>(),
+            proptest::collection::vec(any::<u8>(), 1..32)
+        )
+            .prop_map(|(at, bytes)| Mutation::Insert { at, bytes }),
+        (
+            any::<usize>(),
+            prop_oneof![Just(u64::MAX), Just(1u64 << 63), Just(0u64), any::<u64>()]
+        )
             .prop_map(|(at, value)| Mutation::Overwrite { at, value }),
     ]
 }
@@ -61,7 +74,10 @@ fn apply(bytes: &mut Vec<u8>, m: &Mutation) {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    fixture().0.path().join(format!("{name}-{:?}.mcap", std::thread::current().id()))
+    fixture()
+        .0
+        .path()
+        .join(format!("{name}-{:?}.mcap", std::thread::current().id()))
 }
 
 proptest! {

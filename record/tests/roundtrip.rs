@@ -1,5 +1,7 @@
 use cleartrace_record::synth::{self, SynthSpec};
-use cleartrace_record::{read_episode, read_index, recover, validate_file, RecordError, RecordOptions};
+use cleartrace_record::{
+    read_episode, read_index, recover, validate_file, RecordError, RecordOptions,
+};
 use cleartrace_schemas::EpisodeOutcome;
 
 fn write(dir: &std::path::Path, name: &str, spec: &SynthSpec) -> std::path::PathBuf {
@@ -16,7 +18,11 @@ fn write(dir: &std::path::Path, name: &str, spec: &SynthSpec) -> std::path::Path
 #[test]
 fn an_episode_reads_back_exactly_as_written() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = SynthSpec { steps: 5, invalid_reply_at: Some(2), ..Default::default() };
+    let spec = SynthSpec {
+        steps: 5,
+        invalid_reply_at: Some(2),
+        ..Default::default()
+    };
     let (header, steps, outcome) = synth::episode(&spec);
     let path = write(dir.path(), "a.mcap", &spec);
     let ep = read_episode(&path).unwrap();
@@ -54,7 +60,11 @@ fn steps_must_come_in_order_and_be_consistent() {
     bad.prompt.sha256 = "0".repeat(64);
     bad.trajectory.step = 7;
     let err = rec.write_step(&bad).unwrap_err().to_string();
-    assert!(err.contains("prompt.sha256 does not match") && err.contains("trajectory is numbered step 7"), "{err}");
+    assert!(
+        err.contains("prompt.sha256 does not match")
+            && err.contains("trajectory is numbered step 7"),
+        "{err}"
+    );
     let mut nan = steps[1].clone();
     nan.trajectory.samples[3].q_rad[4] = f64::NAN;
     let err = rec.write_step(&nan).unwrap_err().to_string();
@@ -65,7 +75,10 @@ fn steps_must_come_in_order_and_be_consistent() {
 #[test]
 fn finishing_with_missing_steps_is_an_error_that_keeps_the_steps() {
     let dir = tempfile::tempdir().unwrap();
-    let (header, steps, outcome) = synth::episode(&SynthSpec { steps: 4, ..Default::default() });
+    let (header, steps, outcome) = synth::episode(&SynthSpec {
+        steps: 4,
+        ..Default::default()
+    });
     let path = dir.path().join("short.mcap");
     let mut rec = RecordOptions::default().create(&path, &header).unwrap();
     rec.write_step(&steps[0]).unwrap();
@@ -77,7 +90,11 @@ fn finishing_with_missing_steps_is_an_error_that_keeps_the_steps() {
     assert_eq!(ep.steps.len(), 2);
     assert!(ep.outcome.is_none());
     let v = validate_file(&path);
-    assert!(v.problems.iter().any(|p| p.contains("no episode outcome")), "{:?}", v.problems);
+    assert!(
+        v.problems.iter().any(|p| p.contains("no episode outcome")),
+        "{:?}",
+        v.problems
+    );
 }
 
 #[test]
@@ -97,7 +114,11 @@ fn a_dropped_recorder_still_leaves_a_readable_file() {
 #[test]
 fn every_truncation_keeps_the_steps_before_it_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = SynthSpec { steps: 4, samples_per_step: 30, ..Default::default() };
+    let spec = SynthSpec {
+        steps: 4,
+        samples_per_step: 30,
+        ..Default::default()
+    };
     let (_, steps, outcome) = synth::episode(&spec);
     let path = write(dir.path(), "full.mcap", &spec);
     let bytes = std::fs::read(&path).unwrap();
@@ -126,11 +147,13 @@ fn every_truncation_keeps_the_steps_before_it_and_recovers() {
         let o: &EpisodeOutcome = back.outcome.as_ref().unwrap();
         assert_eq!(o.steps as usize, n);
     }
-    assert!(seen_counts.len() >= 4, "cuts covered only {seen_counts:?} step counts");
+    assert!(
+        seen_counts.len() >= 4,
+        "cuts covered only {seen_counts:?} step counts"
+    );
     // A whole file recovers losslessly with its own outcome.
     let out = dir.path().join("whole.mcap");
     let r = recover(&path, &out).unwrap();
     assert!(r.lossless, "{:?}", r.losses);
     assert_eq!(read_episode(&out).unwrap().outcome, Some(outcome));
 }
-

@@ -8,8 +8,9 @@ use std::time::Instant;
 
 use cleartrace_record::{encode_png_rgb, RecordOptions, RecordSummary};
 use cleartrace_schemas::{
-    topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode, Feedback, Image, ImageFormat, Lineage, Method,
-    Observation, PlannerConfig, PlannerKind, Prompt, ResponseSource, RobotDescription, RootCause, SceneConfig, SoftwareInfo, Source, StepAction,
+    topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode,
+    Feedback, Image, ImageFormat, Lineage, Method, Observation, PlannerConfig, PlannerKind, Prompt,
+    ResponseSource, RobotDescription, RootCause, SceneConfig, SoftwareInfo, Source, StepAction,
     StepOutcome, StepRecord, Termination, Trajectory, VlmExchange, VlmRequest, FORMAT_VERSION,
 };
 use cleartrace_sim::camera::Camera;
@@ -88,7 +89,8 @@ impl EpisodeReport {
     /// Engine overhead per planning step: everything but physics and the
     /// planner (camera, PNG, prompt, parsing, cache key, recording).
     pub fn overhead_per_step_s(&self) -> f64 {
-        (self.outcome.wall_time_s - self.skill_time_s - self.planner_time_s).max(0.0) / f64::from(self.outcome.steps.max(1))
+        (self.outcome.wall_time_s - self.skill_time_s - self.planner_time_s).max(0.0)
+            / f64::from(self.outcome.steps.max(1))
     }
 }
 
@@ -109,11 +111,27 @@ fn detected(world: &SimWorld) -> Vec<DetectedObject> {
 /// The header an episode of `scene` gets under `config` with `planner`.
 pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig) -> EpisodeHeader {
     let mut settings: BTreeMap<String, String> = config.sim.settings().into_iter().collect();
-    settings.insert("robot.finger_max_torque".into(), config.robot.finger_max_torque.to_string());
-    settings.insert("skills.collision_force_n".into(), config.skills.collision_force_n.to_string());
-    settings.insert("skills.stuck_fraction".into(), config.skills.stuck_fraction.to_string());
-    let robot = RobotDescription { control_rate_hz: config.sim.control_rate_hz(), ..RobotDescription::default() };
-    let (kind, request) = if config.method == Method::NoVlm { (PlannerKind::None, VlmRequest::default()) } else { (planner.kind(), planner.request()) };
+    settings.insert(
+        "robot.finger_max_torque".into(),
+        config.robot.finger_max_torque.to_string(),
+    );
+    settings.insert(
+        "skills.collision_force_n".into(),
+        config.skills.collision_force_n.to_string(),
+    );
+    settings.insert(
+        "skills.stuck_fraction".into(),
+        config.skills.stuck_fraction.to_string(),
+    );
+    let robot = RobotDescription {
+        control_rate_hz: config.sim.control_rate_hz(),
+        ..RobotDescription::default()
+    };
+    let (kind, request) = if config.method == Method::NoVlm {
+        (PlannerKind::None, VlmRequest::default())
+    } else {
+        (planner.kind(), planner.request())
+    };
     EpisodeHeader {
         format_version: FORMAT_VERSION,
         episode_id: config.episode_id.clone(),
@@ -157,8 +175,20 @@ fn exchange(step: u32, request: &VlmRequest, key: &str, r: &Reply) -> VlmExchang
 /// The step's action from a parsed reply; a rejection becomes feedback.
 fn step_action(step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>) -> StepAction {
     match parsed {
-        Ok(p) => StepAction { step, action: Some(p.action.clone()), reason: p.reason.clone(), error: None, warnings: p.warnings.clone() },
-        Err(e) => StepAction { step, action: None, reason: String::new(), error: Some(e.clone()), warnings: Vec::new() },
+        Ok(p) => StepAction {
+            step,
+            action: Some(p.action.clone()),
+            reason: p.reason.clone(),
+            error: None,
+            warnings: p.warnings.clone(),
+        },
+        Err(e) => StepAction {
+            step,
+            action: None,
+            reason: String::new(),
+            error: Some(e.clone()),
+            warnings: Vec::new(),
+        },
     }
 }
 
@@ -179,7 +209,12 @@ impl Episode {
     fn observe(&self, step: u32) -> (Observation, Image) {
         let frame = self.camera.render(&self.world);
         let png = encode_png_rgb(&frame.rgb, frame.width, frame.height);
-        let image = Image { format: ImageFormat::Png, width: frame.width, height: frame.height, data: png };
+        let image = Image {
+            format: ImageFormat::Png,
+            width: frame.width,
+            height: frame.height,
+            data: png,
+        };
         let obs = Observation {
             step,
             t_ns: self.world.time_ns(),
@@ -192,12 +227,18 @@ impl Episode {
     }
 
     /// Runs a parsed action (or turns the rejection into feedback).
-    fn act(&mut self, step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>) -> (Trajectory, StepOutcome) {
+    fn act(
+        &mut self,
+        step: u32,
+        parsed: &Result<Parsed, cleartrace_schemas::StepError>,
+    ) -> (Trajectory, StepOutcome) {
         let start_digest = cleartrace_schemas::Digest(self.world.digest());
         let (feedback, samples) = match parsed {
             Ok(p) => {
                 let t = Instant::now();
-                let out = self.world.execute(&p.action, &self.config.skills, self.target_z0);
+                let out = self
+                    .world
+                    .execute(&p.action, &self.config.skills, self.target_z0);
                 self.skill_time_s += t.elapsed().as_secs_f64();
                 self.max_lift = self.max_lift.max(out.max_target_lift_m);
                 self.hold_s = self.hold_s.max(out.hold_time_s);
@@ -205,15 +246,32 @@ impl Episode {
                 (out.feedback, out.samples)
             }
             Err(e) => (
-                Feedback { action: "unknown".into(), success: false, error: Some(e.code), message: e.message.clone() },
+                Feedback {
+                    action: "unknown".into(),
+                    success: false,
+                    error: Some(e.code),
+                    message: e.message.clone(),
+                },
                 Vec::new(),
             ),
         };
         let final_digest = samples.last().map(|s| s.digest).unwrap_or(start_digest);
-        let lift = f64::from(self.world.pose(self.world.target().body).translation.z) - self.target_z0;
+        let lift =
+            f64::from(self.world.pose(self.world.target().body).translation.z) - self.target_z0;
         let knocked_out = self.world.knocked_out();
-        let trajectory = Trajectory { step, control_rate_hz: self.config.sim.control_rate_hz(), samples, final_digest };
-        let outcome = StepOutcome { step, feedback, t_end_ns: self.world.time_ns(), target_lift_m: lift, knocked_out };
+        let trajectory = Trajectory {
+            step,
+            control_rate_hz: self.config.sim.control_rate_hz(),
+            samples,
+            final_digest,
+        };
+        let outcome = StepOutcome {
+            step,
+            feedback,
+            t_end_ns: self.world.time_ns(),
+            target_lift_m: lift,
+            knocked_out,
+        };
         (trajectory, outcome)
     }
 }
@@ -230,7 +288,12 @@ struct Ask<'a> {
 }
 
 /// Asks the planner, timing the wait (also as the latency when the source does not measure its own).
-fn ask(planner: &mut dyn Planner, request: &VlmRequest, a: &Ask<'_>, planner_time_s: &mut f64) -> Reply {
+fn ask(
+    planner: &mut dyn Planner,
+    request: &VlmRequest,
+    a: &Ask<'_>,
+    planner_time_s: &mut f64,
+) -> Reply {
     let key = cache_key(request, a.messages);
     let t = Instant::now();
     let req = PlanRequest {
@@ -253,7 +316,12 @@ fn ask(planner: &mut dyn Planner, request: &VlmRequest, a: &Ask<'_>, planner_tim
 }
 
 /// Runs one episode of `scene` and records it to `path`.
-pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &EngineConfig, path: &Path) -> Result<EpisodeReport, EngineError> {
+pub fn run_episode(
+    scene: &SceneConfig,
+    planner: &mut dyn Planner,
+    config: &EngineConfig,
+    path: &Path,
+) -> Result<EpisodeReport, EngineError> {
     let wall = Instant::now();
     let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
     let target = world.target().name.clone();
@@ -261,7 +329,18 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
     let header = header(scene, planner, config);
     let mut rec = RecordOptions::default().create(path, &header)?;
     let request = header.planner.request.clone();
-    let mut ep = Episode { world, camera: Camera::front(), config: config.clone(), target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
+    let mut ep = Episode {
+        world,
+        camera: Camera::front(),
+        config: config.clone(),
+        target,
+        target_z0,
+        history: Vec::new(),
+        max_lift: 0.0,
+        hold_s: 0.0,
+        success: false,
+        skill_time_s: 0.0,
+    };
     let mut planner_time_s = 0.0;
     let names: Vec<String> = ep.world.objects().iter().map(|o| o.name.clone()).collect();
 
@@ -271,7 +350,9 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
     let mut termination = Termination::StepBudget;
     let mut message = String::new();
     // `no-replan`: the plan, asked for once at step 0.
-    let mut plan: Option<std::collections::VecDeque<Result<Parsed, cleartrace_schemas::StepError>>> = None;
+    let mut plan: Option<
+        std::collections::VecDeque<Result<Parsed, cleartrace_schemas::StepError>>,
+    > = None;
 
     while steps < config.max_steps {
         let step = steps;
@@ -279,8 +360,15 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
         let (prompt, reply, parsed) = match config.method {
             Method::NoVlm => {
                 let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/no-vlm"), Vec::new());
-                let r = Reply { attempts: 0, ..Reply::text(ResponseSource::None, String::new()) };
-                let parsed = Ok(Parsed { action: Action::Grasp {}, reason: "no-vlm ablation: grasp directly, no clearing".into(), warnings: Vec::new() });
+                let r = Reply {
+                    attempts: 0,
+                    ..Reply::text(ResponseSource::None, String::new())
+                };
+                let parsed = Ok(Parsed {
+                    action: Action::Grasp {},
+                    reason: "no-vlm ablation: grasp directly, no clearing".into(),
+                    warnings: Vec::new(),
+                });
                 (p, Reply { raw: None, ..r }, parsed)
             }
             Method::NoReplan if plan.is_some() => {
@@ -296,38 +384,89 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
                     v["reason"] = x.reason.clone().into();
                     v.to_string()
                 });
-                let r = Reply { raw, attempts: 0, cache: CacheStatus::Bypass, ..Reply::text(ResponseSource::None, String::new()) };
+                let r = Reply {
+                    raw,
+                    attempts: 0,
+                    cache: CacheStatus::Bypass,
+                    ..Reply::text(ResponseSource::None, String::new())
+                };
                 (p, r, parsed)
             }
             Method::NoReplan => {
                 let messages = prompt::plan_messages(&ep.target, &obs.objects, &obs.image.sha256);
-                let req = Ask { step, messages: &messages, obs: &obs, image: &image, target: &ep.target, history: &ep.history, whole_plan: true };
-                let r = ask(planner, &request, &req, &mut planner_time_s);
-                let mut items: std::collections::VecDeque<_> = match parse_plan(r.raw.as_deref(), &names) {
-                    Ok(list) => list.into(),
-                    Err(e) => vec![Err(e)].into(),
+                let req = Ask {
+                    step,
+                    messages: &messages,
+                    obs: &obs,
+                    image: &image,
+                    target: &ep.target,
+                    history: &ep.history,
+                    whole_plan: true,
                 };
-                let first = items.pop_front().unwrap_or_else(|| Err(cleartrace_schemas::StepError { code: ErrorCode::EmptyReply, message: "the plan is empty".into() }));
+                let r = ask(planner, &request, &req, &mut planner_time_s);
+                let mut items: std::collections::VecDeque<_> =
+                    match parse_plan(r.raw.as_deref(), &names) {
+                        Ok(list) => list.into(),
+                        Err(e) => vec![Err(e)].into(),
+                    };
+                let first = items.pop_front().unwrap_or_else(|| {
+                    Err(cleartrace_schemas::StepError {
+                        code: ErrorCode::EmptyReply,
+                        message: "the plan is empty".into(),
+                    })
+                });
                 plan = Some(items);
                 (Prompt::new(step, TEMPLATE_VERSION, messages), r, first)
             }
             Method::Full => {
-                let shown: Vec<(String, Feedback)> =
-                    ep.history.iter().map(|(a, f)| (a.as_ref().map(|a| a.display()).unwrap_or_else(|| "invalid reply".into()), f.clone())).collect();
-                let mut messages = prompt::step_messages(&StepInput { step, target: &ep.target, objects: &obs.objects, image_sha256: &obs.image.sha256, history: &shown });
+                let shown: Vec<(String, Feedback)> = ep
+                    .history
+                    .iter()
+                    .map(|(a, f)| {
+                        (
+                            a.as_ref()
+                                .map(|a| a.display())
+                                .unwrap_or_else(|| "invalid reply".into()),
+                            f.clone(),
+                        )
+                    })
+                    .collect();
+                let mut messages = prompt::step_messages(&StepInput {
+                    step,
+                    target: &ep.target,
+                    objects: &obs.objects,
+                    image_sha256: &obs.image.sha256,
+                    history: &shown,
+                });
                 if let Some(note) = &config.prompt_note {
-                    messages[0].content.push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
+                    messages[0]
+                        .content
+                        .push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
                 }
-                let req = Ask { step, messages: &messages, obs: &obs, image: &image, target: &ep.target, history: &ep.history, whole_plan: false };
+                let req = Ask {
+                    step,
+                    messages: &messages,
+                    obs: &obs,
+                    image: &image,
+                    target: &ep.target,
+                    history: &ep.history,
+                    whole_plan: false,
+                };
                 let r = ask(planner, &request, &req, &mut planner_time_s);
-                let parsed = crate::parse::parse_reply_with(r.raw.as_deref(), &names, &config.parser);
+                let parsed =
+                    crate::parse::parse_reply_with(r.raw.as_deref(), &names, &config.parser);
                 (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
             }
         };
         let key = cache_key(&request, &prompt.messages);
         // A transport failure is not the planner's answer: no reply arrived.
         let parsed = match (&reply.raw, &reply.transport_error, parsed) {
-            (None, Some(e), _) if config.method != Method::NoVlm => Err(cleartrace_schemas::StepError { code: ErrorCode::TransportError, message: format!("no reply: {e}") }),
+            (None, Some(e), _) if config.method != Method::NoVlm => {
+                Err(cleartrace_schemas::StepError {
+                    code: ErrorCode::TransportError,
+                    message: format!("no reply: {e}"),
+                })
+            }
             (_, _, p) => p,
         };
         let action = step_action(step, &parsed);
@@ -335,10 +474,22 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
         let feedback = outcome.feedback.clone();
         let knocked = outcome.knocked_out.clone();
         let vlm = exchange(step, &request, &key, &reply);
-        let record = StepRecord { observation: obs, image, depth: None, prompt, vlm, action, trajectory, outcome };
+        let record = StepRecord {
+            observation: obs,
+            image,
+            depth: None,
+            prompt,
+            vlm,
+            action,
+            trajectory,
+            outcome,
+        };
         rec.write_step(&record)?;
         steps += 1;
-        ep.history.push((parsed.as_ref().ok().map(|p| p.action.clone()), feedback.clone()));
+        ep.history.push((
+            parsed.as_ref().ok().map(|p| p.action.clone()),
+            feedback.clone(),
+        ));
 
         if ep.success {
             termination = Termination::Success;
@@ -374,7 +525,10 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
             failures += 1;
             if config.method == Method::Full && failures > config.max_replans {
                 termination = Termination::ReplanBudget;
-                message = format!("{failures} failures: the replan budget of {} is spent", config.max_replans);
+                message = format!(
+                    "{failures} failures: the replan budget of {} is spent",
+                    config.max_replans
+                );
                 break;
             }
         }
@@ -401,7 +555,11 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
         termination,
         root_cause,
         steps,
-        replans: if config.method == Method::Full { failures.min(config.max_replans + 1) } else { 0 },
+        replans: if config.method == Method::Full {
+            failures.min(config.max_replans + 1)
+        } else {
+            0
+        },
         final_target_lift_m: final_lift,
         max_target_lift_m: ep.max_lift,
         hold_time_s: ep.hold_s,
@@ -410,7 +568,13 @@ pub fn run_episode(scene: &SceneConfig, planner: &mut dyn Planner, config: &Engi
         message,
     };
     let summary = rec.finish(&outcome)?;
-    Ok(EpisodeReport { path: path.to_path_buf(), outcome, summary, skill_time_s: ep.skill_time_s, planner_time_s })
+    Ok(EpisodeReport {
+        path: path.to_path_buf(),
+        outcome,
+        summary,
+        skill_time_s: ep.skill_time_s,
+        planner_time_s,
+    })
 }
 
 /// An episode driven from outside, one action at a time (the MCP server):
@@ -426,14 +590,38 @@ pub struct Session {
 }
 
 impl Session {
-    pub fn start(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig, path: &Path) -> Result<Session, EngineError> {
+    pub fn start(
+        scene: &SceneConfig,
+        planner: &dyn Planner,
+        config: &EngineConfig,
+        path: &Path,
+    ) -> Result<Session, EngineError> {
         let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
         let target = world.target().name.clone();
         let target_z0 = f64::from(world.pose(world.target().body).translation.z);
         let header = header(scene, planner, config);
         let rec = RecordOptions::default().create(path, &header)?;
-        let ep = Episode { world, camera: Camera::front(), config: config.clone(), target, target_z0, history: Vec::new(), max_lift: 0.0, hold_s: 0.0, success: false, skill_time_s: 0.0 };
-        Ok(Session { ep, rec: Some(rec), request: header.planner.request, steps: 0, failures: 0, wall: Instant::now(), finished: false })
+        let ep = Episode {
+            world,
+            camera: Camera::front(),
+            config: config.clone(),
+            target,
+            target_z0,
+            history: Vec::new(),
+            max_lift: 0.0,
+            hold_s: 0.0,
+            success: false,
+            skill_time_s: 0.0,
+        };
+        Ok(Session {
+            ep,
+            rec: Some(rec),
+            request: header.planner.request,
+            steps: 0,
+            failures: 0,
+            wall: Instant::now(),
+            finished: false,
+        })
     }
 
     /// The camera image (PNG) and the detected objects, as the planner would see them.
@@ -442,7 +630,12 @@ impl Session {
     }
 
     pub fn object_names(&self) -> Vec<String> {
-        self.ep.world.objects().iter().map(|o| o.name.clone()).collect()
+        self.ep
+            .world
+            .objects()
+            .iter()
+            .map(|o| o.name.clone())
+            .collect()
     }
 
     pub fn steps(&self) -> u32 {
@@ -455,16 +648,32 @@ impl Session {
     }
 
     /// Runs one call (already parsed, or rejected) and records it as a step.
-    pub fn act(&mut self, parsed: Result<Parsed, cleartrace_schemas::StepError>, raw: String) -> Result<StepOutcome, EngineError> {
+    pub fn act(
+        &mut self,
+        parsed: Result<Parsed, cleartrace_schemas::StepError>,
+        raw: String,
+    ) -> Result<StepOutcome, EngineError> {
         let step = self.steps;
         let (obs, image) = self.ep.observe(step);
         let prompt = Prompt::new(step, format!("{TEMPLATE_VERSION}/mcp"), Vec::new());
         let key = cache_key(&self.request, &prompt.messages);
-        let reply = Reply { attempts: 1, ..Reply::text(ResponseSource::Mcp, raw) };
+        let reply = Reply {
+            attempts: 1,
+            ..Reply::text(ResponseSource::Mcp, raw)
+        };
         let action = step_action(step, &parsed);
         let (trajectory, outcome) = self.ep.act(step, &parsed);
         let vlm = exchange(step, &self.request, &key, &reply);
-        let record = StepRecord { observation: obs, image, depth: None, prompt, vlm, action, trajectory, outcome: outcome.clone() };
+        let record = StepRecord {
+            observation: obs,
+            image,
+            depth: None,
+            prompt,
+            vlm,
+            action,
+            trajectory,
+            outcome: outcome.clone(),
+        };
         if let Some(rec) = self.rec.as_mut() {
             rec.write_step(&record)?;
         }
@@ -472,14 +681,18 @@ impl Session {
         if !outcome.feedback.success {
             self.failures += 1;
         }
-        self.ep.history.push((parsed.ok().map(|p| p.action), outcome.feedback.clone()));
+        self.ep
+            .history
+            .push((parsed.ok().map(|p| p.action), outcome.feedback.clone()));
         Ok(outcome)
     }
 
     /// Writes the episode outcome and closes the file.
     pub fn finish(mut self, reason: &str) -> Result<Option<RecordSummary>, EngineError> {
         self.finished = true;
-        let Some(rec) = self.rec.take() else { return Ok(None) };
+        let Some(rec) = self.rec.take() else {
+            return Ok(None);
+        };
         let knocked = self.ep.world.knocked_out();
         let termination = if self.ep.success {
             Termination::Success
@@ -501,7 +714,13 @@ impl Session {
             },
             steps: self.steps,
             replans: self.failures,
-            final_target_lift_m: f64::from(self.ep.world.pose(self.ep.world.target().body).translation.z) - self.ep.target_z0,
+            final_target_lift_m: f64::from(
+                self.ep
+                    .world
+                    .pose(self.ep.world.target().body)
+                    .translation
+                    .z,
+            ) - self.ep.target_z0,
             max_target_lift_m: self.ep.max_lift,
             hold_time_s: self.ep.hold_s,
             episode_time_s: self.ep.world.time_ns() as f64 * 1e-9,

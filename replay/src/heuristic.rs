@@ -14,7 +14,10 @@
 //!    a failed grasp with clutter still near, clear more; after two failed
 //!    grasps in a row, reset the arm and hand once.
 
-use cleartrace_schemas::{Action, ActionKind, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, Side, VlmRequest, DIST_M_MAX};
+use cleartrace_schemas::{
+    Action, ActionKind, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, Side,
+    VlmRequest, DIST_M_MAX,
+};
 use cleartrace_sim::{clearing_path, SkillParams, HAND_RADIUS_M};
 
 use crate::source::{PlanRequest, Planner, Reply};
@@ -36,7 +39,13 @@ pub struct HeuristicParams {
 
 impl Default for HeuristicParams {
     fn default() -> Self {
-        HeuristicParams { clear_radius_m: 0.11, margin_m: 0.03, min_dist_m: 0.04, workspace_half_m: 0.18, sweep_clearance_m: 0.01 }
+        HeuristicParams {
+            clear_radius_m: 0.11,
+            margin_m: 0.03,
+            min_dist_m: 0.04,
+            workspace_half_m: 0.18,
+            sweep_clearance_m: 0.01,
+        }
     }
 }
 
@@ -46,7 +55,9 @@ pub struct Heuristic {
 
 impl Heuristic {
     pub fn new() -> Heuristic {
-        Heuristic { params: HeuristicParams::default() }
+        Heuristic {
+            params: HeuristicParams::default(),
+        }
     }
 }
 
@@ -57,11 +68,16 @@ impl Default for Heuristic {
 }
 
 fn xy(o: &DetectedObject) -> [f64; 2] {
-    [o.world_from_object.translation_m[0], o.world_from_object.translation_m[1]]
+    [
+        o.world_from_object.translation_m[0],
+        o.world_from_object.translation_m[1],
+    ]
 }
 
 fn radius(o: &DetectedObject) -> f64 {
-    o.size_m.map(|s| 0.5 * (s[0] * s[0] + s[1] * s[1]).sqrt()).unwrap_or(0.04)
+    o.size_m
+        .map(|s| 0.5 * (s[0] * s[0] + s[1] * s[1]).sqrt())
+        .unwrap_or(0.04)
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -106,32 +122,69 @@ fn best_sweep_clearance(t: &DetectedObject, obstacles: &[(&DetectedObject, f64)]
 
 impl Heuristic {
     /// The action for the current scene and history, with its reason.
-    pub fn decide(&self, target: &str, objects: &[DetectedObject], history: &[(Option<Action>, Feedback)]) -> (Action, String) {
+    pub fn decide(
+        &self,
+        target: &str,
+        objects: &[DetectedObject],
+        history: &[(Option<Action>, Feedback)],
+    ) -> (Action, String) {
         let p = &self.params;
-        let Some(t) = objects.iter().find(|o| o.role == ObjectRole::Target || o.name == target) else {
-            return (Action::Grasp {}, "the target is not among the detected objects; trying the grasp".into());
+        let Some(t) = objects
+            .iter()
+            .find(|o| o.role == ObjectRole::Target || o.name == target)
+        else {
+            return (
+                Action::Grasp {},
+                "the target is not among the detected objects; trying the grasp".into(),
+            );
         };
         let tp = xy(t);
-        let mut obstacles: Vec<(&DetectedObject, f64)> =
-            objects.iter().filter(|o| o.name != t.name).map(|o| (o, dist(xy(o), tp))).collect();
+        let mut obstacles: Vec<(&DetectedObject, f64)> = objects
+            .iter()
+            .filter(|o| o.name != t.name)
+            .map(|o| (o, dist(xy(o), tp)))
+            .collect();
         obstacles.sort_by(|a, b| a.1.total_cmp(&b.1).then_with(|| a.0.name.cmp(&b.0.name)));
-        let near: Vec<&(&DetectedObject, f64)> = obstacles.iter().filter(|(_, d)| *d < p.clear_radius_m).collect();
+        let near: Vec<&(&DetectedObject, f64)> = obstacles
+            .iter()
+            .filter(|(_, d)| *d < p.clear_radius_m)
+            .collect();
 
         let last = history.last();
-        let failed_grasps = history.iter().rev().take_while(|(a, f)| matches!(a, Some(Action::Grasp {})) && !f.success).count();
-        let recently_reset = history.iter().rev().take(3).any(|(a, _)| matches!(a, Some(Action::InitArm {})));
+        let failed_grasps = history
+            .iter()
+            .rev()
+            .take_while(|(a, f)| matches!(a, Some(Action::Grasp {})) && !f.success)
+            .count();
+        let recently_reset = history
+            .iter()
+            .rev()
+            .take(3)
+            .any(|(a, _)| matches!(a, Some(Action::InitArm {})));
         if failed_grasps >= 2 && !recently_reset {
-            return (Action::InitArm {}, format!("{failed_grasps} grasps failed in a row; resetting the arm before trying again"));
+            return (
+                Action::InitArm {},
+                format!(
+                    "{failed_grasps} grasps failed in a row; resetting the arm before trying again"
+                ),
+            );
         }
         if let Some((Some(Action::InitArm {}), _)) = last {
-            return (Action::InitHand {}, "arm reset; opening the hand too".into());
+            return (
+                Action::InitHand {},
+                "arm reset; opening the hand too".into(),
+            );
         }
 
         // The hand can grasp when some closing direction leaves the fingers'
         // sweep clear of every obstacle (the grasp picks that direction).
         let sweep_clear = best_sweep_clearance(t, &obstacles) >= p.sweep_clearance_m;
         let grasp_failed_here = matches!(last, Some((Some(Action::Grasp {}), f)) if !f.success);
-        let near = if sweep_clear && !grasp_failed_here { Vec::new() } else { near };
+        let near = if sweep_clear && !grasp_failed_here {
+            Vec::new()
+        } else {
+            near
+        };
         let Some(&&(o, d)) = near.first() else {
             let why = match obstacles.first() {
                 Some((o, d)) => format!("the nearest obstacle, {}, is {:.0} mm from the {}: the hand has room; grasping", o.name, d * 1e3, t.name),
@@ -141,14 +194,20 @@ impl Heuristic {
         };
         let op = xy(o);
         let needed = (p.clear_radius_m + p.margin_m - d).clamp(p.min_dist_m, DIST_M_MAX);
-        let dist_m = if grasp_failed_here { (needed + 0.04).min(DIST_M_MAX) } else { needed };
+        let dist_m = if grasp_failed_here {
+            (needed + 0.04).min(DIST_M_MAX)
+        } else {
+            needed
+        };
         let ro = radius(o);
         let skill = SkillParams::default();
         // Earlier failures with this obstacle rule their (skill, side) out.
         let tried: Vec<(ActionKind, Side)> = history
             .iter()
             .rev()
-            .take_while(|(a, f)| !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. })))
+            .take_while(|(a, f)| {
+                !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. }))
+            })
             .filter_map(|(a, _)| match a {
                 Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
                 Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
@@ -167,18 +226,32 @@ impl Heuristic {
             if tried.contains(&(kind, side)) {
                 continue;
             }
-            let path = clearing_path(kind == ActionKind::Pull, side, dist_m, tp, op, ro, ROBOT_BASE_XY, &skill);
+            let path = clearing_path(
+                kind == ActionKind::Pull,
+                side,
+                dist_m,
+                tp,
+                op,
+                ro,
+                ROBOT_BASE_XY,
+                &skill,
+            );
             let room = |at: [f64; 2]| {
                 dist(at, tp) >= radius(t) + HAND_RADIUS_M
-                    && obstacles.iter().all(|(k, _)| k.name == o.name || dist(xy(k), at) >= radius(k) + HAND_RADIUS_M - 0.01)
+                    && obstacles.iter().all(|(k, _)| {
+                        k.name == o.name || dist(xy(k), at) >= radius(k) + HAND_RADIUS_M - 0.01
+                    })
             };
             let end = path.obstacle_end;
             let lands = end[0].abs() < p.workspace_half_m
                 && end[1].abs() < p.workspace_half_m
                 && dist(end, tp) > radius(t) + ro
-                && obstacles.iter().all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
+                && obstacles
+                    .iter()
+                    .all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
             // The stroke must not drive the obstacle through the target.
-            let toward_target = (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / d.max(1e-6);
+            let toward_target =
+                (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / d.max(1e-6);
             if !room(path.start) || !lands || toward_target > 0.3 {
                 continue;
             }
@@ -194,18 +267,41 @@ impl Heuristic {
             None if !grasp_failed_here => {
                 return (Action::Grasp {}, format!("{} is {:.0} mm from the {}, but no push or pull has room for the hand; grasping directly", o.name, d * 1e3, t.name));
             }
-            None => match [(ActionKind::Push, Side::Left), (ActionKind::Push, Side::Right), (ActionKind::Pull, Side::Center)].into_iter().find(|c| !tried.contains(c)) {
+            None => match [
+                (ActionKind::Push, Side::Left),
+                (ActionKind::Push, Side::Right),
+                (ActionKind::Pull, Side::Center),
+            ]
+            .into_iter()
+            .find(|c| !tried.contains(c))
+            {
                 Some((k, s)) => (k, s, false),
-                None => return (Action::Grasp {}, format!("no push or pull of {} looks feasible and all were tried; grasping anyway", o.name)),
+                None => return (
+                    Action::Grasp {},
+                    format!(
+                        "no push or pull of {} looks feasible and all were tried; grasping anyway",
+                        o.name
+                    ),
+                ),
             },
         };
         let note = match history.last() {
             Some((Some(prev @ (Action::Push { .. } | Action::Pull { .. })), f)) if !f.success => {
-                format!(" The last {} failed ({}), so trying {} from the {} side.", prev.kind(), f.message, kind, side.as_str())
+                format!(
+                    " The last {} failed ({}), so trying {} from the {} side.",
+                    prev.kind(),
+                    f.message,
+                    kind,
+                    side.as_str()
+                )
             }
             _ => String::new(),
         };
-        let action = if kind == ActionKind::Pull { Action::Pull { side, dist_m } } else { Action::Push { side, dist_m } };
+        let action = if kind == ActionKind::Pull {
+            Action::Pull { side, dist_m }
+        } else {
+            Action::Push { side, dist_m }
+        };
         let why = format!(
             "{} is {:.0} mm from the {}, inside the {:.0} mm the hand needs; {} it {:.0} mm {} from the {} side{}.{}",
             o.name,
@@ -231,9 +327,16 @@ impl Heuristic {
             let (a, why) = self.decide(target, &objs, &[]);
             let done = matches!(a, Action::Grasp {});
             // Assume the push moved the nearest obstacle out of the radius.
-            if let (Action::Push { dist_m, .. } | Action::Pull { dist_m, .. }, Some(t)) = (&a, objs.iter().find(|o| o.role == ObjectRole::Target).cloned()) {
+            if let (Action::Push { dist_m, .. } | Action::Pull { dist_m, .. }, Some(t)) = (
+                &a,
+                objs.iter().find(|o| o.role == ObjectRole::Target).cloned(),
+            ) {
                 let tp = xy(&t);
-                if let Some(o) = objs.iter_mut().filter(|o| o.name != t.name).min_by(|a, b| dist(xy(a), tp).total_cmp(&dist(xy(b), tp))) {
+                if let Some(o) = objs
+                    .iter_mut()
+                    .filter(|o| o.name != t.name)
+                    .min_by(|a, b| dist(xy(a), tp).total_cmp(&dist(xy(b), tp)))
+                {
                     let op = xy(o);
                     let d = dist(op, tp).max(1e-6);
                     o.world_from_object.translation_m[0] += (op[0] - tp[0]) / d * dist_m;
@@ -255,7 +358,13 @@ impl Planner for Heuristic {
         PlannerKind::Heuristic
     }
     fn request(&self) -> VlmRequest {
-        VlmRequest { model: Some(format!("heuristic-v1 clear_radius_m={}", self.params.clear_radius_m)), ..Default::default() }
+        VlmRequest {
+            model: Some(format!(
+                "heuristic-v1 clear_radius_m={}",
+                self.params.clear_radius_m
+            )),
+            ..Default::default()
+        }
     }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
         let raw = if req.whole_plan {

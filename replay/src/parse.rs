@@ -4,7 +4,9 @@
 //! or lift height. Rejected, with a step-error code: everything else that is
 //! not exactly one valid action inside the bounds.
 
-use cleartrace_schemas::{Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, DIST_M_MAX, HEIGHT_M_MAX};
+use cleartrace_schemas::{
+    Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, DIST_M_MAX, HEIGHT_M_MAX,
+};
 use serde_json::{Map, Value};
 
 /// Replies longer than this are refused unread.
@@ -21,11 +23,17 @@ pub struct Parsed {
 }
 
 fn err(code: ErrorCode, message: impl Into<String>) -> StepError {
-    StepError { code, message: message.into() }
+    StepError {
+        code,
+        message: message.into(),
+    }
 }
 
 fn warn(code: &str, message: impl Into<String>) -> ParseWarning {
-    ParseWarning { code: code.into(), message: message.into() }
+    ParseWarning {
+        code: code.into(),
+        message: message.into(),
+    }
 }
 
 /// Top-level `{...}` spans of `text`, honouring JSON strings.
@@ -66,15 +74,28 @@ fn object_spans(text: &str) -> Vec<(usize, usize)> {
 
 fn serde_code(e: &serde_json::Error) -> ErrorCode {
     let m = e.to_string();
-    if m.contains("number out of range") { ErrorCode::OutOfRange } else { ErrorCode::InvalidJson }
+    if m.contains("number out of range") {
+        ErrorCode::OutOfRange
+    } else {
+        ErrorCode::InvalidJson
+    }
 }
 
 /// Finds the one JSON value in a reply: the whole text, the inside of a code
 /// fence, or the one `{...}` object in prose.
-pub fn extract_json(raw: Option<&str>, warnings: &mut Vec<ParseWarning>) -> Result<Value, StepError> {
+pub fn extract_json(
+    raw: Option<&str>,
+    warnings: &mut Vec<ParseWarning>,
+) -> Result<Value, StepError> {
     let raw = raw.ok_or_else(|| err(ErrorCode::EmptyReply, "no reply"))?;
     if raw.len() > MAX_REPLY_BYTES {
-        return Err(err(ErrorCode::TooLarge, format!("reply is {} bytes, over the {MAX_REPLY_BYTES} byte limit", raw.len())));
+        return Err(err(
+            ErrorCode::TooLarge,
+            format!(
+                "reply is {} bytes, over the {MAX_REPLY_BYTES} byte limit",
+                raw.len()
+            ),
+        ));
     }
     let mut text = raw.trim();
     if text.is_empty() {
@@ -82,7 +103,10 @@ pub fn extract_json(raw: Option<&str>, warnings: &mut Vec<ParseWarning>) -> Resu
     }
     if let Some(start) = text.find("```") {
         let after = &text[start + 3..];
-        let after = after.strip_prefix("json").or_else(|| after.strip_prefix("JSON")).unwrap_or(after);
+        let after = after
+            .strip_prefix("json")
+            .or_else(|| after.strip_prefix("JSON"))
+            .unwrap_or(after);
         if let Some(end) = after.find("```") {
             warnings.push(warn("code_fence", "the JSON was inside a code fence"));
             text = after[..end].trim();
@@ -96,18 +120,31 @@ pub fn extract_json(raw: Option<&str>, warnings: &mut Vec<ParseWarning>) -> Resu
                 .into_iter()
                 .filter(|(a, b)| matches!(serde_json::from_str::<Value>(&text[*a..*b]), Ok(Value::Object(m)) if !m.is_empty()))
                 .collect();
-            if text.starts_with('[') || (text.starts_with('{') && spans.first().is_none_or(|s| s.0 != 0)) {
+            if text.starts_with('[')
+                || (text.starts_with('{') && spans.first().is_none_or(|s| s.0 != 0))
+            {
                 // A broken value, not prose around one.
                 return Err(err(serde_code(&e), format!("reply is not valid JSON: {e}")));
             }
             match spans.len() {
                 0 => Err(err(serde_code(&e), format!("reply is not valid JSON: {e}"))),
                 1 => {
-                    warnings.push(warn("prose_around_json", "text around the JSON object was ignored"));
+                    warnings.push(warn(
+                        "prose_around_json",
+                        "text around the JSON object was ignored",
+                    ));
                     let (a, b) = spans[0];
-                    serde_json::from_str(&text[a..b]).map_err(|e| err(ErrorCode::InvalidJson, format!("reply is not valid JSON: {e}")))
+                    serde_json::from_str(&text[a..b]).map_err(|e| {
+                        err(
+                            ErrorCode::InvalidJson,
+                            format!("reply is not valid JSON: {e}"),
+                        )
+                    })
                 }
-                n => Err(err(ErrorCode::MultipleObjects, format!("the reply holds {n} JSON objects; send exactly one"))),
+                n => Err(err(
+                    ErrorCode::MultipleObjects,
+                    format!("the reply holds {n} JSON objects; send exactly one"),
+                )),
             }
         }
     }
@@ -122,7 +159,9 @@ pub struct ParseOptions {
 
 impl Default for ParseOptions {
     fn default() -> Self {
-        ParseOptions { accept_aliases: true }
+        ParseOptions {
+            accept_aliases: true,
+        }
     }
 }
 
@@ -131,23 +170,39 @@ pub fn parse_reply(raw: Option<&str>, objects: &[String]) -> Result<Parsed, Step
     parse_reply_with(raw, objects, &ParseOptions::default())
 }
 
-pub fn parse_reply_with(raw: Option<&str>, objects: &[String], opts: &ParseOptions) -> Result<Parsed, StepError> {
+pub fn parse_reply_with(
+    raw: Option<&str>,
+    objects: &[String],
+    opts: &ParseOptions,
+) -> Result<Parsed, StepError> {
     let mut warnings = Vec::new();
     let v = extract_json(raw, &mut warnings)?;
     let Value::Object(map) = v else {
-        return Err(err(ErrorCode::NotAnObject, format!("expected a JSON object with action, args and reason, got {}", kind_of(&v))));
+        return Err(err(
+            ErrorCode::NotAnObject,
+            format!(
+                "expected a JSON object with action, args and reason, got {}",
+                kind_of(&v)
+            ),
+        ));
     };
     let parsed = parse_object(&map, objects, warnings)?;
     if !opts.accept_aliases {
         if let Some(w) = parsed.warnings.iter().find(|w| w.code == "alias") {
-            return Err(err(ErrorCode::UnknownAction, format!("aliases are not accepted: {}", w.message)));
+            return Err(err(
+                ErrorCode::UnknownAction,
+                format!("aliases are not accepted: {}", w.message),
+            ));
         }
     }
     Ok(parsed)
 }
 
 /// Parses a `no-replan` plan: a JSON list of actions (or `{"plan": [...]}`).
-pub fn parse_plan(raw: Option<&str>, objects: &[String]) -> Result<Vec<Result<Parsed, StepError>>, StepError> {
+pub fn parse_plan(
+    raw: Option<&str>,
+    objects: &[String],
+) -> Result<Vec<Result<Parsed, StepError>>, StepError> {
     let mut warnings = Vec::new();
     let v = extract_json(raw, &mut warnings)?;
     let list = match v {
@@ -156,7 +211,12 @@ pub fn parse_plan(raw: Option<&str>, objects: &[String]) -> Result<Vec<Result<Pa
             Some(Value::Array(a)) => a,
             _ => vec![Value::Object(m)],
         },
-        other => return Err(err(ErrorCode::NotAnObject, format!("expected a JSON list of actions, got {}", kind_of(&other)))),
+        other => {
+            return Err(err(
+                ErrorCode::NotAnObject,
+                format!("expected a JSON list of actions, got {}", kind_of(&other)),
+            ))
+        }
     };
     if list.is_empty() {
         return Err(err(ErrorCode::EmptyReply, "the plan is empty"));
@@ -166,7 +226,10 @@ pub fn parse_plan(raw: Option<&str>, objects: &[String]) -> Result<Vec<Result<Pa
         .take(40)
         .map(|item| match item {
             Value::Object(m) => parse_object(&m, objects, warnings.clone()),
-            other => Err(err(ErrorCode::NotAnObject, format!("a plan step is {}, not an object", kind_of(&other)))),
+            other => Err(err(
+                ErrorCode::NotAnObject,
+                format!("a plan step is {}, not an object", kind_of(&other)),
+            )),
         })
         .collect())
 }
@@ -182,15 +245,30 @@ fn kind_of(v: &Value) -> &'static str {
     }
 }
 
-fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<ParseWarning>) -> Result<Parsed, StepError> {
+fn parse_object(
+    map: &Map<String, Value>,
+    objects: &[String],
+    mut warnings: Vec<ParseWarning>,
+) -> Result<Parsed, StepError> {
     for key in map.keys() {
-        if !matches!(key.as_str(), "action" | "args" | "reason" | "arguments" | "parameters") {
-            return Err(err(ErrorCode::UnexpectedArgument, format!("unexpected field {key:?} (expected action, args, reason)")));
+        if !matches!(
+            key.as_str(),
+            "action" | "args" | "reason" | "arguments" | "parameters"
+        ) {
+            return Err(err(
+                ErrorCode::UnexpectedArgument,
+                format!("unexpected field {key:?} (expected action, args, reason)"),
+            ));
         }
     }
     let name = match map.get("action") {
         Some(Value::String(s)) => s.trim().to_ascii_lowercase(),
-        Some(other) => return Err(err(ErrorCode::WrongType, format!("action must be a string, got {}", kind_of(other)))),
+        Some(other) => {
+            return Err(err(
+                ErrorCode::WrongType,
+                format!("action must be a string, got {}", kind_of(other)),
+            ))
+        }
         None => return Err(err(ErrorCode::MissingArgument, "the reply has no action")),
     };
     let kind = ActionKind::from_name(&name).ok_or_else(|| {
@@ -206,14 +284,27 @@ fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<
             warnings.push(warn("no_reason", "the reply gives no reason"));
             String::new()
         }
-        Some(other) => return Err(err(ErrorCode::WrongType, format!("reason must be a string, got {}", kind_of(other)))),
+        Some(other) => {
+            return Err(err(
+                ErrorCode::WrongType,
+                format!("reason must be a string, got {}", kind_of(other)),
+            ))
+        }
     };
     let empty = Map::new();
-    let args_value = map.get("args").or_else(|| map.get("arguments")).or_else(|| map.get("parameters"));
+    let args_value = map
+        .get("args")
+        .or_else(|| map.get("arguments"))
+        .or_else(|| map.get("parameters"));
     let args = match args_value {
         Some(Value::Object(a)) => a,
         None | Some(Value::Null) => &empty,
-        Some(other) => return Err(err(ErrorCode::WrongType, format!("args must be an object, got {}", kind_of(other)))),
+        Some(other) => {
+            return Err(err(
+                ErrorCode::WrongType,
+                format!("args must be an object, got {}", kind_of(other)),
+            ))
+        }
     };
     let mut used: Vec<&str> = Vec::new();
     let mut get = |keys: &[&'static str], warnings: &mut Vec<ParseWarning>| -> Option<&Value> {
@@ -229,13 +320,34 @@ fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<
         None
     };
     let number = |key: &str, v: Option<&Value>, max: f64| -> Result<f64, StepError> {
-        let v = v.ok_or_else(|| err(ErrorCode::MissingArgument, format!("invalid args: {key} is missing")))?;
+        let v = v.ok_or_else(|| {
+            err(
+                ErrorCode::MissingArgument,
+                format!("invalid args: {key} is missing"),
+            )
+        })?;
         let x = match v {
-            Value::Number(n) => n.as_f64().ok_or_else(|| err(ErrorCode::OutOfRange, format!("invalid args: {key} {n} is not a number we can use")))?,
-            other => return Err(err(ErrorCode::WrongType, format!("invalid args: {key} must be a number, got {}", kind_of(other)))),
+            Value::Number(n) => n.as_f64().ok_or_else(|| {
+                err(
+                    ErrorCode::OutOfRange,
+                    format!("invalid args: {key} {n} is not a number we can use"),
+                )
+            })?,
+            other => {
+                return Err(err(
+                    ErrorCode::WrongType,
+                    format!(
+                        "invalid args: {key} must be a number, got {}",
+                        kind_of(other)
+                    ),
+                ))
+            }
         };
         if !(x.is_finite() && x > 0.0 && x <= max) {
-            return Err(err(ErrorCode::OutOfRange, format!("invalid args: {key} {x} outside (0, {max}]")));
+            return Err(err(
+                ErrorCode::OutOfRange,
+                format!("invalid args: {key} {x} outside (0, {max}]"),
+            ));
         }
         Ok(x)
     };
@@ -248,24 +360,67 @@ fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<
                     "right" => Side::Right,
                     other => {
                         let shown: String = other.chars().take(40).collect();
-                        return Err(err(ErrorCode::OutOfRange, format!("invalid args: side {shown:?} is not left, center or right")));
+                        return Err(err(
+                            ErrorCode::OutOfRange,
+                            format!("invalid args: side {shown:?} is not left, center or right"),
+                        ));
                     }
                 },
-                Some(other) => return Err(err(ErrorCode::WrongType, format!("invalid args: side must be a string, got {}", kind_of(other)))),
-                None => return Err(err(ErrorCode::MissingArgument, "invalid args: side is missing")),
+                Some(other) => {
+                    return Err(err(
+                        ErrorCode::WrongType,
+                        format!(
+                            "invalid args: side must be a string, got {}",
+                            kind_of(other)
+                        ),
+                    ))
+                }
+                None => {
+                    return Err(err(
+                        ErrorCode::MissingArgument,
+                        "invalid args: side is missing",
+                    ))
+                }
             };
-            let dist_m = number("dist_m", get(&["dist_m", "dist", "distance"], &mut warnings), DIST_M_MAX)?;
-            if kind == ActionKind::Push { Action::Push { side, dist_m } } else { Action::Pull { side, dist_m } }
+            let dist_m = number(
+                "dist_m",
+                get(&["dist_m", "dist", "distance"], &mut warnings),
+                DIST_M_MAX,
+            )?;
+            if kind == ActionKind::Push {
+                Action::Push { side, dist_m }
+            } else {
+                Action::Pull { side, dist_m }
+            }
         }
         ActionKind::MoveTo => {
             let name = match get(&["name", "target", "object"], &mut warnings) {
                 Some(Value::String(s)) => s.trim().to_string(),
-                Some(other) => return Err(err(ErrorCode::WrongType, format!("invalid args: name must be a string, got {}", kind_of(other)))),
-                None => return Err(err(ErrorCode::MissingArgument, "invalid args: name is missing")),
+                Some(other) => {
+                    return Err(err(
+                        ErrorCode::WrongType,
+                        format!(
+                            "invalid args: name must be a string, got {}",
+                            kind_of(other)
+                        ),
+                    ))
+                }
+                None => {
+                    return Err(err(
+                        ErrorCode::MissingArgument,
+                        "invalid args: name is missing",
+                    ))
+                }
             };
             if !objects.iter().any(|o| *o == name) {
                 let shown: String = name.chars().take(60).collect();
-                return Err(err(ErrorCode::UnknownObject, format!("unknown object {shown:?}; the scene has {}", objects.join(", "))));
+                return Err(err(
+                    ErrorCode::UnknownObject,
+                    format!(
+                        "unknown object {shown:?}; the scene has {}",
+                        objects.join(", ")
+                    ),
+                ));
             }
             Action::MoveTo { name }
         }
@@ -273,12 +428,19 @@ fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<
             let v = get(&["height_m", "height", "dist_m"], &mut warnings);
             let height_m = match (kind, v) {
                 (ActionKind::Lift, None) => {
-                    warnings.push(warn("default", format!("lift without height: {DEFAULT_LIFT_M} m")));
+                    warnings.push(warn(
+                        "default",
+                        format!("lift without height: {DEFAULT_LIFT_M} m"),
+                    ));
                     DEFAULT_LIFT_M
                 }
                 (_, v) => number("height_m", v, HEIGHT_M_MAX)?,
             };
-            if kind == ActionKind::Lift { Action::Lift { height_m } } else { Action::Lower { height_m } }
+            if kind == ActionKind::Lift {
+                Action::Lift { height_m }
+            } else {
+                Action::Lower { height_m }
+            }
         }
         ActionKind::Grasp => Action::Grasp {},
         ActionKind::InitArm => Action::InitArm {},
@@ -286,7 +448,17 @@ fn parse_object(map: &Map<String, Value>, objects: &[String], mut warnings: Vec<
     };
     if let Some(extra) = args.keys().find(|k| !used.contains(&k.as_str())) {
         let shown: String = extra.chars().take(40).collect();
-        return Err(err(ErrorCode::UnexpectedArgument, format!("invalid args: {} takes no argument {shown:?}", kind.as_str())));
+        return Err(err(
+            ErrorCode::UnexpectedArgument,
+            format!(
+                "invalid args: {} takes no argument {shown:?}",
+                kind.as_str()
+            ),
+        ));
     }
-    Ok(Parsed { action, reason, warnings })
+    Ok(Parsed {
+        action,
+        reason,
+        warnings,
+    })
 }

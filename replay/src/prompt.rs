@@ -5,7 +5,10 @@
 //! previous step's feedback, the instruction). Versioned; the exact
 //! messages go into every recording.
 
-use cleartrace_schemas::{ChatMessage, ChatRole, ContentPart, DetectedObject, Feedback, ObjectRole, DIST_M_MAX, HEIGHT_M_MAX};
+use cleartrace_schemas::{
+    ChatMessage, ChatRole, ContentPart, DetectedObject, Feedback, ObjectRole, DIST_M_MAX,
+    HEIGHT_M_MAX,
+};
 
 /// Version of the template below. Change it whenever the text changes: a
 /// replay of a recording made with another version diverges at step 0.
@@ -49,8 +52,16 @@ pub fn objects_text(objects: &[DetectedObject]) -> String {
         .iter()
         .map(|o| {
             let [x, y, z] = o.world_from_object.translation_m;
-            let role = if o.role == ObjectRole::Target { " (target)" } else { "" };
-            format!("- {}{role}: x={x:.3} y={y:.3} z={z:.3} yaw={:.2}", o.name, yaw(&o.world_from_object.rotation_xyzw))
+            let role = if o.role == ObjectRole::Target {
+                " (target)"
+            } else {
+                ""
+            };
+            format!(
+                "- {}{role}: x={x:.3} y={y:.3} z={z:.3} yaw={:.2}",
+                o.name,
+                yaw(&o.world_from_object.rotation_xyzw)
+            )
         })
         .collect::<Vec<_>>()
         .join("\n")
@@ -80,7 +91,17 @@ pub fn step_messages(input: &StepInput<'_>) -> Vec<ChatMessage> {
     let earlier: Vec<String> = input.history[start..]
         .iter()
         .enumerate()
-        .map(|(i, (a, f))| format!("  {}. {a} -> {}", start + i, if f.success { "ok".to_string() } else { f.message.clone() }))
+        .map(|(i, (a, f))| {
+            format!(
+                "  {}. {a} -> {}",
+                start + i,
+                if f.success {
+                    "ok".to_string()
+                } else {
+                    f.message.clone()
+                }
+            )
+        })
         .collect();
     let text = format!(
         "Step {}.\nDetected Objects (world frame, metres):\n{}\nPrevious Actions:\n{}\nExecution Feedback (from Step {}): {feedback}\n\
@@ -91,12 +112,25 @@ pub fn step_messages(input: &StepInput<'_>) -> Vec<ChatMessage> {
         input.step as i64 - 1,
     );
     vec![
-        ChatMessage { role: ChatRole::System, content: vec![ContentPart::Text { text: system_prompt() }] },
-        ChatMessage { role: ChatRole::User, content: vec![ContentPart::Text { text: task_prompt(input.target, input.objects) }] },
+        ChatMessage {
+            role: ChatRole::System,
+            content: vec![ContentPart::Text {
+                text: system_prompt(),
+            }],
+        },
+        ChatMessage {
+            role: ChatRole::User,
+            content: vec![ContentPart::Text {
+                text: task_prompt(input.target, input.objects),
+            }],
+        },
         ChatMessage {
             role: ChatRole::User,
             content: vec![
-                ContentPart::ImageUrl { image_sha256: input.image_sha256.to_string(), media_type: "image/png".into() },
+                ContentPart::ImageUrl {
+                    image_sha256: input.image_sha256.to_string(),
+                    media_type: "image/png".into(),
+                },
                 ContentPart::Text { text },
             ],
         },
@@ -104,18 +138,38 @@ pub fn step_messages(input: &StepInput<'_>) -> Vec<ChatMessage> {
 }
 
 /// The messages of the `no-replan` ablation: one request for the whole plan.
-pub fn plan_messages(target: &str, objects: &[DetectedObject], image_sha256: &str) -> Vec<ChatMessage> {
+pub fn plan_messages(
+    target: &str,
+    objects: &[DetectedObject],
+    image_sha256: &str,
+) -> Vec<ChatMessage> {
     let text = format!(
         "Detected Objects (world frame, metres):\n{}\nInstruction: Analyze the image and plan the whole task now; you will get no feedback. \
          Output a JSON list of actions, each {{\"action\": \"...\", \"args\": {{...}}, \"reason\": \"...\"}}, ending with grasp().",
         objects_text(objects)
     );
     vec![
-        ChatMessage { role: ChatRole::System, content: vec![ContentPart::Text { text: system_prompt() }] },
-        ChatMessage { role: ChatRole::User, content: vec![ContentPart::Text { text: task_prompt(target, objects) }] },
+        ChatMessage {
+            role: ChatRole::System,
+            content: vec![ContentPart::Text {
+                text: system_prompt(),
+            }],
+        },
         ChatMessage {
             role: ChatRole::User,
-            content: vec![ContentPart::ImageUrl { image_sha256: image_sha256.to_string(), media_type: "image/png".into() }, ContentPart::Text { text }],
+            content: vec![ContentPart::Text {
+                text: task_prompt(target, objects),
+            }],
+        },
+        ChatMessage {
+            role: ChatRole::User,
+            content: vec![
+                ContentPart::ImageUrl {
+                    image_sha256: image_sha256.to_string(),
+                    media_type: "image/png".into(),
+                },
+                ContentPart::Text { text },
+            ],
         },
     ]
 }

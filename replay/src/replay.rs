@@ -90,7 +90,13 @@ pub struct ReplayOptions {
 
 impl Default for ReplayOptions {
     fn default() -> Self {
-        ReplayOptions { mode: ReplayMode::Strict, pose_tolerance_m: 1e-6, out: None, configure: None, changes: Vec::new() }
+        ReplayOptions {
+            mode: ReplayMode::Strict,
+            pose_tolerance_m: 1e-6,
+            out: None,
+            configure: None,
+            changes: Vec::new(),
+        }
     }
 }
 
@@ -124,7 +130,11 @@ pub fn config_of(ep: &Episode) -> EngineConfig {
 pub fn source_of(ep: &Episode, mode: ReplayMode) -> Box<dyn Planner> {
     match mode {
         ReplayMode::Strict | ReplayMode::Sequential => {
-            let policy = if mode == ReplayMode::Strict { MissPolicy::Fail } else { MissPolicy::Sequential };
+            let policy = if mode == ReplayMode::Strict {
+                MissPolicy::Fail
+            } else {
+                MissPolicy::Sequential
+            };
             let mut cache = Cache::new(policy, None, ep.header.planner.request.clone());
             cache.add_episode(&ep.steps);
             Box::new(cache)
@@ -132,7 +142,13 @@ pub fn source_of(ep: &Episode, mode: ReplayMode) -> Box<dyn Planner> {
         ReplayMode::Actions => {
             // A no-replan episode's actions are its plan: serve the plan itself.
             if ep.header.method == cleartrace_schemas::Method::NoReplan {
-                return Box::new(Scripted::new(ep.steps.first().and_then(|s| s.vlm.raw_reply.clone()).into_iter().collect()));
+                return Box::new(Scripted::new(
+                    ep.steps
+                        .first()
+                        .and_then(|s| s.vlm.raw_reply.clone())
+                        .into_iter()
+                        .collect(),
+                ));
             }
             let replies = ep
                 .steps
@@ -154,7 +170,9 @@ fn action_json(a: &Action, reason: &str) -> String {
 }
 
 fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
-    let d: f64 = (0..3).map(|i| (a.translation_m[i] - b.translation_m[i]).powi(2)).sum();
+    let d: f64 = (0..3)
+        .map(|i| (a.translation_m[i] - b.translation_m[i]).powi(2))
+        .sum();
     d.sqrt() * 1e3
 }
 
@@ -162,11 +180,24 @@ fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
 ///
 /// `compare_replies` is false for `actions` replays, which ask no planner:
 /// their prompts and replies are not the recording's, their actions are.
-pub fn compare(recorded: &[StepRecord], replayed: &[StepRecord], pose_tolerance_m: f64, compare_replies: bool) -> Option<Divergence> {
+pub fn compare(
+    recorded: &[StepRecord],
+    replayed: &[StepRecord],
+    pose_tolerance_m: f64,
+    compare_replies: bool,
+) -> Option<Divergence> {
     let tol_mm = pose_tolerance_m * 1e3;
     for (k, (a, b)) in recorded.iter().zip(replayed).enumerate() {
         let step = k as u32;
-        let div = |stream, what: String, bodies| Some(Divergence { step, tick: None, stream, what, bodies });
+        let div = |stream, what: String, bodies| {
+            Some(Divergence {
+                step,
+                tick: None,
+                stream,
+                what,
+                bodies,
+            })
+        };
         // What the world looked like at the start of the step.
         let moved: Vec<(String, f64)> = a
             .observation
@@ -179,42 +210,127 @@ pub fn compare(recorded: &[StepRecord], replayed: &[StepRecord], pose_tolerance_
             })
             .collect();
         if !moved.is_empty() {
-            return div(Stream::State, "object poses differ at the start of the step".into(), moved);
+            return div(
+                Stream::State,
+                "object poses differ at the start of the step".into(),
+                moved,
+            );
         }
         if a.observation.image.sha256 != b.observation.image.sha256 {
             return div(Stream::State, "the camera image differs".into(), Vec::new());
         }
         if compare_replies && a.prompt.sha256 != b.prompt.sha256 {
-            return div(Stream::Decision, format!("the prompt differs (recorded {}, replayed {})", &a.prompt.sha256[..12], &b.prompt.sha256[..12]), Vec::new());
+            return div(
+                Stream::Decision,
+                format!(
+                    "the prompt differs (recorded {}, replayed {})",
+                    &a.prompt.sha256[..12],
+                    &b.prompt.sha256[..12]
+                ),
+                Vec::new(),
+            );
         }
         if compare_replies && a.vlm.raw_reply != b.vlm.raw_reply {
-            let why = b.vlm.transport_error.clone().unwrap_or_else(|| "another reply".into());
-            return div(Stream::Decision, format!("the reply differs ({why})"), Vec::new());
+            let why = b
+                .vlm
+                .transport_error
+                .clone()
+                .unwrap_or_else(|| "another reply".into());
+            return div(
+                Stream::Decision,
+                format!("the reply differs ({why})"),
+                Vec::new(),
+            );
         }
-        if a.action.action != b.action.action || a.action.error.as_ref().map(|e| e.code) != b.action.error.as_ref().map(|e| e.code) {
-            let show = |s: &StepRecord| s.action.action.as_ref().map(|x| x.display()).unwrap_or_else(|| format!("rejected ({})", s.action.error.as_ref().map(|e| e.code.as_str()).unwrap_or("?")));
-            return div(Stream::Decision, format!("the action differs: recorded {}, replayed {}", show(a), show(b)), Vec::new());
+        if a.action.action != b.action.action
+            || a.action.error.as_ref().map(|e| e.code) != b.action.error.as_ref().map(|e| e.code)
+        {
+            let show = |s: &StepRecord| {
+                s.action
+                    .action
+                    .as_ref()
+                    .map(|x| x.display())
+                    .unwrap_or_else(|| {
+                        format!(
+                            "rejected ({})",
+                            s.action
+                                .error
+                                .as_ref()
+                                .map(|e| e.code.as_str())
+                                .unwrap_or("?")
+                        )
+                    })
+            };
+            return div(
+                Stream::Decision,
+                format!(
+                    "the action differs: recorded {}, replayed {}",
+                    show(a),
+                    show(b)
+                ),
+                Vec::new(),
+            );
         }
         let (sa, sb) = (&a.trajectory.samples, &b.trajectory.samples);
         for (t, (x, y)) in sa.iter().zip(sb).enumerate() {
             if x.digest != y.digest {
-                let bodies = vec![("target".to_string(), dist_mm(&x.world_from_target, &y.world_from_target)), ("tcp".to_string(), dist_mm(&x.world_from_tcp, &y.world_from_tcp))];
-                return Some(Divergence { step, tick: Some(t), stream: Stream::State, what: format!("state digest differs ({} vs {})", x.digest, y.digest), bodies });
+                let bodies = vec![
+                    (
+                        "target".to_string(),
+                        dist_mm(&x.world_from_target, &y.world_from_target),
+                    ),
+                    (
+                        "tcp".to_string(),
+                        dist_mm(&x.world_from_tcp, &y.world_from_tcp),
+                    ),
+                ];
+                return Some(Divergence {
+                    step,
+                    tick: Some(t),
+                    stream: Stream::State,
+                    what: format!("state digest differs ({} vs {})", x.digest, y.digest),
+                    bodies,
+                });
             }
         }
         if sa.len() != sb.len() {
-            return Some(Divergence { step, tick: Some(sa.len().min(sb.len())), stream: Stream::State, what: format!("the skill ran {} ticks, recorded {}", sb.len(), sa.len()), bodies: Vec::new() });
+            return Some(Divergence {
+                step,
+                tick: Some(sa.len().min(sb.len())),
+                stream: Stream::State,
+                what: format!("the skill ran {} ticks, recorded {}", sb.len(), sa.len()),
+                bodies: Vec::new(),
+            });
         }
         let (fa, fb) = (&a.outcome.feedback, &b.outcome.feedback);
         // A missing reply's message names its cause (script, cache, network): compare the code only.
         let transport = fa.error == Some(cleartrace_schemas::ErrorCode::TransportError);
-        if (fa.action.as_str(), fa.success, fa.error) != (fb.action.as_str(), fb.success, fb.error) || (!transport && fa.message != fb.message) {
-            return div(Stream::State, format!("the feedback differs: recorded {:?}, replayed {:?}", a.outcome.feedback.message, b.outcome.feedback.message), Vec::new());
+        if (fa.action.as_str(), fa.success, fa.error) != (fb.action.as_str(), fb.success, fb.error)
+            || (!transport && fa.message != fb.message)
+        {
+            return div(
+                Stream::State,
+                format!(
+                    "the feedback differs: recorded {:?}, replayed {:?}",
+                    a.outcome.feedback.message, b.outcome.feedback.message
+                ),
+                Vec::new(),
+            );
         }
     }
     if recorded.len() != replayed.len() {
         let step = recorded.len().min(replayed.len()) as u32;
-        return Some(Divergence { step, tick: None, stream: Stream::Decision, what: format!("the episode has {} steps, recorded {}", replayed.len(), recorded.len()), bodies: Vec::new() });
+        return Some(Divergence {
+            step,
+            tick: None,
+            stream: Stream::Decision,
+            what: format!(
+                "the episode has {} steps, recorded {}",
+                replayed.len(),
+                recorded.len()
+            ),
+            bodies: Vec::new(),
+        });
     }
     None
 }
@@ -225,7 +341,9 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
         source: path.to_path_buf(),
         episode_id: String::new(),
         mode: opts.mode,
-        verdict: Verdict::Error { message: String::new() },
+        verdict: Verdict::Error {
+            message: String::new(),
+        },
         replayed: None,
         steps_recorded: 0,
         steps_replayed: 0,
@@ -234,18 +352,29 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
     let ep = match read_episode(path) {
         Ok(ep) => ep,
         Err(e) => {
-            report.verdict = Verdict::Error { message: e.to_string() };
+            report.verdict = Verdict::Error {
+                message: e.to_string(),
+            };
             return report;
         }
     };
     report.episode_id = ep.header.episode_id.clone();
     report.steps_recorded = ep.steps.len() as u32;
     if ep.is_damaged() {
-        report.verdict = Verdict::Error { message: format!("{}: the recording is damaged; recover it first", path.display()) };
+        report.verdict = Verdict::Error {
+            message: format!(
+                "{}: the recording is damaged; recover it first",
+                path.display()
+            ),
+        };
         return report;
     }
     let mut config = config_of(&ep);
-    config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: opts.mode.as_str().into(), changes: opts.changes.clone() });
+    config.lineage = Some(Lineage {
+        source_episode_id: ep.header.episode_id.clone(),
+        mode: opts.mode.as_str().into(),
+        changes: opts.changes.clone(),
+    });
     if opts.mode == ReplayMode::Actions {
         // Open loop: exactly the recorded steps.
         config.max_steps = ep.steps.len() as u32;
@@ -263,17 +392,32 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
     match result.and_then(|r| read_episode(&r.path).map_err(Into::into)) {
         Ok(replayed) => {
             report.steps_replayed = replayed.steps.len() as u32;
-            let sim_s = replayed.outcome.as_ref().map(|o| o.episode_time_s).unwrap_or(0.0);
+            let sim_s = replayed
+                .outcome
+                .as_ref()
+                .map(|o| o.episode_time_s)
+                .unwrap_or(0.0);
             report.real_time_factor = sim_s / wall.max(1e-9);
-            report.verdict = match compare(&ep.steps, &replayed.steps, opts.pose_tolerance_m, opts.mode != ReplayMode::Actions) {
-                None => Verdict::Identical { steps: report.steps_recorded },
+            report.verdict = match compare(
+                &ep.steps,
+                &replayed.steps,
+                opts.pose_tolerance_m,
+                opts.mode != ReplayMode::Actions,
+            ) {
+                None => Verdict::Identical {
+                    steps: report.steps_recorded,
+                },
                 Some(d) => Verdict::Diverged(d),
             };
             if opts.out.is_some() {
                 report.replayed = Some(out.clone());
             }
         }
-        Err(e) => report.verdict = Verdict::Error { message: e.to_string() },
+        Err(e) => {
+            report.verdict = Verdict::Error {
+                message: e.to_string(),
+            }
+        }
     }
     if opts.out.is_none() {
         let _ = std::fs::remove_file(&tmp);
@@ -284,8 +428,14 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
 fn tempdir_path(path: &Path) -> PathBuf {
     static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "episode.mcap".into());
-    std::env::temp_dir().join(format!("cleartrace-replay-{}-{n}-{name}", std::process::id()))
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "episode.mcap".into());
+    std::env::temp_dir().join(format!(
+        "cleartrace-replay-{}-{n}-{name}",
+        std::process::id()
+    ))
 }
 
 /// A what-if replay: the recorded scene under another method, planner or
@@ -324,7 +474,11 @@ pub struct WhatIfReport {
 
 pub use cleartrace_schemas::wilson;
 
-fn perturbed(scene: &cleartrace_schemas::SceneConfig, sigma: f64, rng: &mut cleartrace_sim::SplitMix64) -> cleartrace_schemas::SceneConfig {
+fn perturbed(
+    scene: &cleartrace_schemas::SceneConfig,
+    sigma: f64,
+    rng: &mut cleartrace_sim::SplitMix64,
+) -> cleartrace_schemas::SceneConfig {
     let mut s = scene.clone();
     for o in std::iter::once(&mut s.target).chain(s.obstacles.iter_mut()) {
         let (dx, dy) = (sigma * rng.gaussian(), sigma * rng.gaussian());
@@ -341,13 +495,23 @@ fn perturbed(scene: &cleartrace_schemas::SceneConfig, sigma: f64, rng: &mut clea
 /// Runs the what-if trials of one recording.
 pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::EngineError> {
     let ep = read_episode(path)?;
-    std::fs::create_dir_all(&w.out_dir).map_err(|e| cleartrace_record::RecordError::Io { path: w.out_dir.clone(), source: e })?;
+    std::fs::create_dir_all(&w.out_dir).map_err(|e| cleartrace_record::RecordError::Io {
+        path: w.out_dir.clone(),
+        source: e,
+    })?;
     let scene = scene_of(&ep);
     let mut rng = cleartrace_sim::SplitMix64::new(w.seed);
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "episode".into());
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "episode".into());
     let mut trials = Vec::new();
     for trial in 0..w.trials.max(1) {
-        let s = if w.pose_sigma_m > 0.0 { perturbed(&scene, w.pose_sigma_m, &mut rng) } else { scene.clone() };
+        let s = if w.pose_sigma_m > 0.0 {
+            perturbed(&scene, w.pose_sigma_m, &mut rng)
+        } else {
+            scene.clone()
+        };
         let mut config = config_of(&ep);
         if let Some(m) = w.method {
             config.method = m;
@@ -358,17 +522,30 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
         }
         changes.push(format!("planner={}", w.planner_name));
         if w.pose_sigma_m > 0.0 {
-            changes.push(format!("poses:sigma={} seed={} trial={trial}", w.pose_sigma_m, w.seed));
+            changes.push(format!(
+                "poses:sigma={} seed={} trial={trial}",
+                w.pose_sigma_m, w.seed
+            ));
         }
         config.episode_id = format!("{}/what-if-{trial}", ep.header.episode_id);
-        config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: "what-if".into(), changes });
+        config.lineage = Some(Lineage {
+            source_episode_id: ep.header.episode_id.clone(),
+            mode: "what-if".into(),
+            changes,
+        });
         let mut planner: Box<dyn Planner> = match w.planner {
             Some(make) => make(),
             None => Box::new(crate::heuristic::Heuristic::new()),
         };
         let out = w.out_dir.join(format!("{stem}-what-if-{trial:03}.mcap"));
         let r = run_episode(&s, planner.as_mut(), &config, &out)?;
-        trials.push(Trial { trial, path: out, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps });
+        trials.push(Trial {
+            trial,
+            path: out,
+            success: r.outcome.success,
+            termination: r.outcome.termination,
+            steps: r.outcome.steps,
+        });
     }
     let k = trials.iter().filter(|t| t.success).count() as u32;
     Ok(WhatIfReport {
@@ -387,13 +564,22 @@ pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
     if ep.header.source == cleartrace_schemas::Source::Sim {
         return scene;
     }
-    let Some(first) = ep.steps.first() else { return scene };
+    let Some(first) = ep.steps.first() else {
+        return scene;
+    };
     for o in std::iter::once(&mut scene.target).chain(scene.obstacles.iter_mut()) {
         if let Some(d) = first.observation.objects.iter().find(|d| d.name == o.name) {
             let [x, y, z] = d.world_from_object.translation_m;
             let [qx, qy, qz, qw] = d.world_from_object.rotation_xyzw;
-            o.pose = cleartrace_schemas::PlanarPose { x_m: x, y_m: y, yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)) };
-            o.settled = Some(Pose3 { translation_m: [x, y, z], rotation_xyzw: [qx, qy, qz, qw] });
+            o.pose = cleartrace_schemas::PlanarPose {
+                x_m: x,
+                y_m: y,
+                yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
+            };
+            o.settled = Some(Pose3 {
+                translation_m: [x, y, z],
+                rotation_xyzw: [qx, qy, qz, qw],
+            });
         }
     }
     scene
@@ -422,7 +608,11 @@ pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engin
     config.source = cleartrace_schemas::Source::Sim;
     config.max_replans = u32::MAX / 2;
     config.max_steps = ep.steps.len() as u32;
-    config.lineage = Some(Lineage { source_episode_id: ep.header.episode_id.clone(), mode: "sim-to-real".into(), changes: vec![] });
+    config.lineage = Some(Lineage {
+        source_episode_id: ep.header.episode_id.clone(),
+        mode: "sim-to-real".into(),
+        changes: vec![],
+    });
     config.method = cleartrace_schemas::Method::Full;
     let mut source = source_of(&ep, ReplayMode::Actions);
     let r = run_episode(&scene, source.as_mut(), &config, out)?;
@@ -434,14 +624,24 @@ pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engin
         .map(|(k, real)| {
             let s = sim.steps.get(k);
             let fr = &real.outcome.feedback;
-            let (ss, se) = s.map(|s| (s.outcome.feedback.success, s.outcome.feedback.error)).unwrap_or((false, None));
-            let gap = match (real.trajectory.samples.last(), s.and_then(|s| s.trajectory.samples.last())) {
+            let (ss, se) = s
+                .map(|s| (s.outcome.feedback.success, s.outcome.feedback.error))
+                .unwrap_or((false, None));
+            let gap = match (
+                real.trajectory.samples.last(),
+                s.and_then(|s| s.trajectory.samples.last()),
+            ) {
                 (Some(a), Some(b)) => Some(dist_mm(&a.world_from_target, &b.world_from_target)),
                 _ => None,
             };
             GapStep {
                 step: k as u32,
-                action: real.action.action.as_ref().map(|a| a.display()).unwrap_or_else(|| "rejected".into()),
+                action: real
+                    .action
+                    .action
+                    .as_ref()
+                    .map(|a| a.display())
+                    .unwrap_or_else(|| "rejected".into()),
                 real_success: fr.success,
                 real_error: fr.error,
                 sim_success: ss,

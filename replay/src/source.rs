@@ -4,7 +4,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use cleartrace_schemas::{Action, CacheStatus, ChatMessage, DetectedObject, Feedback, PlannerKind, ResponseSource, TokenUsage, VlmRequest};
+use cleartrace_schemas::{
+    Action, CacheStatus, ChatMessage, DetectedObject, Feedback, PlannerKind, ResponseSource,
+    TokenUsage, VlmRequest,
+};
 use serde::{Deserialize, Serialize};
 
 /// Everything a source may look at to answer one step.
@@ -54,7 +57,12 @@ impl Reply {
     }
 
     pub fn failed(source: ResponseSource, error: String) -> Reply {
-        Reply { raw: None, transport_error: Some(error), attempts: 0, ..Reply::text(source, String::new()) }
+        Reply {
+            raw: None,
+            transport_error: Some(error),
+            attempts: 0,
+            ..Reply::text(source, String::new())
+        }
     }
 }
 
@@ -73,7 +81,10 @@ pub trait Planner: Send {
 /// The content key of a request: model, decoding parameters and the
 /// messages, whose image parts name the image bytes by their SHA-256.
 pub fn cache_key(request: &VlmRequest, messages: &[ChatMessage]) -> String {
-    let keyed = VlmRequest { endpoint: None, ..request.clone() };
+    let keyed = VlmRequest {
+        endpoint: None,
+        ..request.clone()
+    };
     let bytes = serde_json::to_vec(&(keyed, messages)).unwrap_or_default();
     cleartrace_schemas::sha256_hex(&bytes)
 }
@@ -86,7 +97,10 @@ pub struct Scripted {
 
 impl Scripted {
     pub fn new(replies: Vec<String>) -> Scripted {
-        Scripted { replies: replies.into_iter().map(Some).collect(), next: 0 }
+        Scripted {
+            replies: replies.into_iter().map(Some).collect(),
+            next: 0,
+        }
     }
 
     /// Replies where `None` is a step at which no reply arrives.
@@ -111,13 +125,22 @@ impl Planner for Scripted {
         PlannerKind::Scripted
     }
     fn request(&self) -> VlmRequest {
-        VlmRequest { model: Some("scripted".into()), ..Default::default() }
+        VlmRequest {
+            model: Some("scripted".into()),
+            ..Default::default()
+        }
     }
     fn respond(&mut self, _req: &PlanRequest<'_>) -> Reply {
         let r = match self.replies.get(self.next) {
             Some(Some(r)) => Reply::text(ResponseSource::Scripted, r.clone()),
-            Some(None) => Reply::failed(ResponseSource::Scripted, format!("no reply at step {}", self.next)),
-            None => Reply::failed(ResponseSource::Scripted, format!("script exhausted after {} replies", self.replies.len())),
+            Some(None) => Reply::failed(
+                ResponseSource::Scripted,
+                format!("no reply at step {}", self.next),
+            ),
+            None => Reply::failed(
+                ResponseSource::Scripted,
+                format!("script exhausted after {} replies", self.replies.len()),
+            ),
         };
         self.next += 1;
         r
@@ -160,7 +183,14 @@ pub struct Cache {
 
 impl Cache {
     pub fn new(policy: MissPolicy, inner: Option<Box<dyn Planner>>, request: VlmRequest) -> Cache {
-        Cache { by_key: BTreeMap::new(), by_step: BTreeMap::new(), dir: None, policy, inner, request }
+        Cache {
+            by_key: BTreeMap::new(),
+            by_step: BTreeMap::new(),
+            dir: None,
+            policy,
+            inner,
+            request,
+        }
     }
 
     /// Loads every `*.json` reply of `dir` (created if missing); live replies are stored there.
@@ -174,7 +204,8 @@ impl Cache {
         entries.sort();
         for p in entries {
             let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let r: CachedReply = serde_json::from_str(&text).map_err(|e| format!("{}: not a cached reply: {e}", p.display()))?;
+            let r: CachedReply = serde_json::from_str(&text)
+                .map_err(|e| format!("{}: not a cached reply: {e}", p.display()))?;
             self.insert(r);
         }
         self.dir = Some(dir.to_path_buf());
@@ -185,7 +216,10 @@ impl Cache {
     pub fn add_episode(&mut self, steps: &[cleartrace_schemas::StepRecord]) {
         for st in steps {
             // Steps without a request, or whose request got no reply, are not cached.
-            if st.vlm.source == ResponseSource::None || st.prompt.messages.is_empty() || st.vlm.raw_reply.is_none() {
+            if st.vlm.source == ResponseSource::None
+                || st.prompt.messages.is_empty()
+                || st.vlm.raw_reply.is_none()
+            {
                 continue;
             }
             self.insert(CachedReply {
@@ -214,13 +248,19 @@ impl Cache {
 
 impl Planner for Cache {
     fn kind(&self) -> PlannerKind {
-        self.inner.as_ref().map(|i| i.kind()).unwrap_or(PlannerKind::Vlm)
+        self.inner
+            .as_ref()
+            .map(|i| i.kind())
+            .unwrap_or(PlannerKind::Vlm)
     }
     fn request(&self) -> VlmRequest {
         self.request.clone()
     }
     fn settings(&self) -> BTreeMap<String, String> {
-        self.inner.as_ref().map(|i| i.settings()).unwrap_or_default()
+        self.inner
+            .as_ref()
+            .map(|i| i.settings())
+            .unwrap_or_default()
     }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
         let hit = |c: &CachedReply, status| Reply {
@@ -235,19 +275,43 @@ impl Planner for Cache {
             return hit(c, CacheStatus::Hit);
         }
         match self.policy {
-            MissPolicy::Fail => Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, format!("cache miss for key {}", req.cache_key)) },
+            MissPolicy::Fail => Reply {
+                cache: CacheStatus::Miss,
+                ..Reply::failed(
+                    ResponseSource::Cache,
+                    format!("cache miss for key {}", req.cache_key),
+                )
+            },
             MissPolicy::Sequential => match self.by_step.get(&req.step) {
                 Some(c) => hit(c, CacheStatus::Miss),
-                None => Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, format!("no cached reply for step {}", req.step)) },
+                None => Reply {
+                    cache: CacheStatus::Miss,
+                    ..Reply::failed(
+                        ResponseSource::Cache,
+                        format!("no cached reply for step {}", req.step),
+                    )
+                },
             },
             MissPolicy::Live => {
                 let Some(inner) = self.inner.as_mut() else {
-                    return Reply { cache: CacheStatus::Miss, ..Reply::failed(ResponseSource::Cache, "cache miss and no live source".into()) };
+                    return Reply {
+                        cache: CacheStatus::Miss,
+                        ..Reply::failed(
+                            ResponseSource::Cache,
+                            "cache miss and no live source".into(),
+                        )
+                    };
                 };
                 let mut r = inner.respond(req);
                 r.cache = CacheStatus::Miss;
                 if r.raw.is_some() {
-                    let c = CachedReply { key: req.cache_key.to_string(), step: req.step, raw_reply: r.raw.clone(), usage: r.usage, finish_reason: r.finish_reason.clone() };
+                    let c = CachedReply {
+                        key: req.cache_key.to_string(),
+                        step: req.step,
+                        raw_reply: r.raw.clone(),
+                        usage: r.usage,
+                        finish_reason: r.finish_reason.clone(),
+                    };
                     if let Some(dir) = &self.dir {
                         if let Ok(text) = serde_json::to_string_pretty(&c) {
                             let _ = std::fs::write(dir.join(format!("{}.json", c.key)), text);
@@ -273,7 +337,12 @@ pub struct FaultInjection {
 
 impl FaultInjection {
     pub fn new(inner: Box<dyn Planner>, rate: f64, seed: u64) -> FaultInjection {
-        FaultInjection { inner, rate: rate.clamp(0.0, 1.0), rng: cleartrace_sim::SplitMix64::new(seed ^ 0xfa17), seed }
+        FaultInjection {
+            inner,
+            rate: rate.clamp(0.0, 1.0),
+            rng: cleartrace_sim::SplitMix64::new(seed ^ 0xfa17),
+            seed,
+        }
     }
 }
 
@@ -288,7 +357,10 @@ impl Planner for FaultInjection {
         let mut s = self.inner.settings();
         s.insert("fault.rate".into(), self.rate.to_string());
         s.insert("fault.seed".into(), self.seed.to_string());
-        s.insert("fault.inner".into(), format!("{:?}", self.inner.kind()).to_lowercase());
+        s.insert(
+            "fault.inner".into(),
+            format!("{:?}", self.inner.kind()).to_lowercase(),
+        );
         s
     }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {

@@ -12,7 +12,9 @@ use std::net::{TcpStream, ToSocketAddrs};
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
-use cleartrace_schemas::{ChatMessage, ChatRole, ContentPart, PlannerKind, ResponseSource, TokenUsage, VlmRequest};
+use cleartrace_schemas::{
+    ChatMessage, ChatRole, ContentPart, PlannerKind, ResponseSource, TokenUsage, VlmRequest,
+};
 use serde_json::{json, Value};
 
 use crate::source::{PlanRequest, Planner, Reply};
@@ -76,19 +78,30 @@ fn parse_url(base: &str) -> Result<Target, String> {
         None => (rest, ""),
     };
     let (host, port) = match authority.rsplit_once(':') {
-        Some((h, p)) => (h.to_string(), p.parse::<u16>().map_err(|_| format!("{base}: bad port {p:?}"))?),
+        Some((h, p)) => (
+            h.to_string(),
+            p.parse::<u16>()
+                .map_err(|_| format!("{base}: bad port {p:?}"))?,
+        ),
         None => (authority.to_string(), 80),
     };
     if host.is_empty() {
         return Err(format!("{base}: no host"));
     }
-    let path = if path.ends_with("/v1") { format!("{path}/chat/completions") } else { format!("{path}/v1/chat/completions") };
+    let path = if path.ends_with("/v1") {
+        format!("{path}/chat/completions")
+    } else {
+        format!("{path}/v1/chat/completions")
+    };
     Ok(Target { host, port, path })
 }
 
 /// The OpenAI `messages` array: images become data URLs of the step's PNG.
 pub fn openai_messages(messages: &[ChatMessage], image_png: &[u8]) -> Value {
-    let data_url = format!("data:image/png;base64,{}", base64::engine::general_purpose::STANDARD.encode(image_png));
+    let data_url = format!(
+        "data:image/png;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(image_png)
+    );
     Value::Array(
         messages
             .iter()
@@ -103,7 +116,9 @@ pub fn openai_messages(messages: &[ChatMessage], image_png: &[u8]) -> Value {
                     .iter()
                     .map(|p| match p {
                         ContentPart::Text { text } => json!({"type": "text", "text": text}),
-                        ContentPart::ImageUrl { .. } => json!({"type": "image_url", "image_url": {"url": data_url}}),
+                        ContentPart::ImageUrl { .. } => {
+                            json!({"type": "image_url", "image_url": {"url": data_url}})
+                        }
                     })
                     .collect();
                 json!({"role": role, "content": content})
@@ -120,15 +135,23 @@ struct HttpResponse {
 
 const MAX_BODY: usize = 8 << 20;
 
-fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> Result<HttpResponse, String> {
+fn http_post(
+    t: &Target,
+    body: &[u8],
+    key: Option<&str>,
+    timeout: Duration,
+) -> Result<HttpResponse, String> {
     let addr = (t.host.as_str(), t.port)
         .to_socket_addrs()
         .map_err(|e| format!("cannot resolve {}: {e}", t.host))?
         .next()
         .ok_or_else(|| format!("cannot resolve {}", t.host))?;
-    let mut s = TcpStream::connect_timeout(&addr, timeout.min(Duration::from_secs(10))).map_err(|e| format!("connect to {addr}: {e}"))?;
-    s.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
-    s.set_write_timeout(Some(timeout)).map_err(|e| e.to_string())?;
+    let mut s = TcpStream::connect_timeout(&addr, timeout.min(Duration::from_secs(10)))
+        .map_err(|e| format!("connect to {addr}: {e}"))?;
+    s.set_read_timeout(Some(timeout))
+        .map_err(|e| e.to_string())?;
+    s.set_write_timeout(Some(timeout))
+        .map_err(|e| e.to_string())?;
     let mut head = format!(
         "POST {} HTTP/1.1\r\nHost: {}:{}\r\nContent-Type: application/json\r\nAccept: application/json\r\nContent-Length: {}\r\nConnection: close\r\n",
         t.path,
@@ -140,7 +163,9 @@ fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> R
         head.push_str(&format!("Authorization: Bearer {k}\r\n"));
     }
     head.push_str("\r\n");
-    s.write_all(head.as_bytes()).and_then(|_| s.write_all(body)).map_err(|e| format!("send: {e}"))?;
+    s.write_all(head.as_bytes())
+        .and_then(|_| s.write_all(body))
+        .map_err(|e| format!("send: {e}"))?;
     let mut r = BufReader::new(s);
     let mut line = String::new();
     r.read_line(&mut line).map_err(|e| format!("read: {e}"))?;
@@ -148,7 +173,12 @@ fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> R
         .split_whitespace()
         .nth(1)
         .and_then(|c| c.parse().ok())
-        .ok_or_else(|| format!("malformed HTTP status line {:?}", line.trim_end().chars().take(80).collect::<String>()))?;
+        .ok_or_else(|| {
+            format!(
+                "malformed HTTP status line {:?}",
+                line.trim_end().chars().take(80).collect::<String>()
+            )
+        })?;
     let (mut length, mut chunked, mut retry_after) = (None, false, None);
     loop {
         line.clear();
@@ -174,7 +204,8 @@ fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> R
         loop {
             line.clear();
             r.read_line(&mut line).map_err(|e| format!("read: {e}"))?;
-            let n = usize::from_str_radix(line.trim().split(';').next().unwrap_or("0"), 16).map_err(|_| "malformed chunk size".to_string())?;
+            let n = usize::from_str_radix(line.trim().split(';').next().unwrap_or("0"), 16)
+                .map_err(|_| "malformed chunk size".to_string())?;
             if n == 0 {
                 break;
             }
@@ -183,7 +214,8 @@ fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> R
             }
             let start = body.len();
             body.resize(start + n, 0);
-            r.read_exact(&mut body[start..]).map_err(|e| format!("read: {e}"))?;
+            r.read_exact(&mut body[start..])
+                .map_err(|e| format!("read: {e}"))?;
             line.clear();
             r.read_line(&mut line).map_err(|e| format!("read: {e}"))?;
         }
@@ -194,12 +226,18 @@ fn http_post(t: &Target, body: &[u8], key: Option<&str>, timeout: Duration) -> R
         body.resize(n, 0);
         r.read_exact(&mut body).map_err(|e| format!("read: {e}"))?;
     } else {
-        r.take(MAX_BODY as u64 + 1).read_to_end(&mut body).map_err(|e| format!("read: {e}"))?;
+        r.take(MAX_BODY as u64 + 1)
+            .read_to_end(&mut body)
+            .map_err(|e| format!("read: {e}"))?;
         if body.len() > MAX_BODY {
             return Err(format!("response larger than {MAX_BODY} bytes"));
         }
     }
-    Ok(HttpResponse { status, retry_after, body })
+    Ok(HttpResponse {
+        status,
+        retry_after,
+        body,
+    })
 }
 
 impl VlmClient {
@@ -235,7 +273,9 @@ impl VlmClient {
                 return reply;
             }
         };
-        let key = std::env::var(&self.config.api_key_env).ok().filter(|k| !k.is_empty());
+        let key = std::env::var(&self.config.api_key_env)
+            .ok()
+            .filter(|k| !k.is_empty());
         let body = self.body(messages, image_png);
         let mut delay = self.config.backoff;
         for attempt in 1..=self.config.retries + 1 {
@@ -250,22 +290,34 @@ impl VlmClient {
                     reply.http_status = Some(r.status);
                     let v: Option<Value> = serde_json::from_slice(&r.body).ok();
                     if r.status == 200 {
-                        match v.as_ref().and_then(|v| v["choices"][0]["message"]["content"].as_str()) {
+                        match v
+                            .as_ref()
+                            .and_then(|v| v["choices"][0]["message"]["content"].as_str())
+                        {
                             Some(content) => {
                                 reply.raw = Some(content.to_string());
                                 reply.transport_error = None;
                                 let v = v.unwrap_or_default();
-                                reply.finish_reason = v["choices"][0]["finish_reason"].as_str().map(str::to_string);
+                                reply.finish_reason = v["choices"][0]["finish_reason"]
+                                    .as_str()
+                                    .map(str::to_string);
                                 let u = &v["usage"];
                                 if u.is_object() {
-                                    let n = |k: &str| u[k].as_u64().unwrap_or(0).min(u64::from(u32::MAX)) as u32;
-                                    reply.usage = Some(TokenUsage { prompt_tokens: n("prompt_tokens"), completion_tokens: n("completion_tokens"), total_tokens: n("total_tokens") });
+                                    let n = |k: &str| {
+                                        u[k].as_u64().unwrap_or(0).min(u64::from(u32::MAX)) as u32
+                                    };
+                                    reply.usage = Some(TokenUsage {
+                                        prompt_tokens: n("prompt_tokens"),
+                                        completion_tokens: n("completion_tokens"),
+                                        total_tokens: n("total_tokens"),
+                                    });
                                 }
                                 reply.latency_s = start.elapsed().as_secs_f64();
                                 return reply;
                             }
                             None => {
-                                reply.transport_error = Some("HTTP 200 without choices[0].message.content".into());
+                                reply.transport_error =
+                                    Some("HTTP 200 without choices[0].message.content".into());
                                 reply.latency_s = start.elapsed().as_secs_f64();
                                 return reply;
                             }
@@ -274,7 +326,9 @@ impl VlmClient {
                     let message = v
                         .as_ref()
                         .and_then(|v| v["error"]["message"].as_str().map(str::to_string))
-                        .unwrap_or_else(|| String::from_utf8_lossy(&r.body).chars().take(200).collect());
+                        .unwrap_or_else(|| {
+                            String::from_utf8_lossy(&r.body).chars().take(200).collect()
+                        });
                     reply.transport_error = Some(format!("HTTP {}: {message}", r.status));
                     if r.status != 429 && r.status < 500 {
                         reply.latency_s = start.elapsed().as_secs_f64();
@@ -284,7 +338,9 @@ impl VlmClient {
                 }
             };
             if attempt <= self.config.retries {
-                let wait = retry_after.map(|s| Duration::from_secs_f64(s.clamp(0.0, 30.0))).unwrap_or(delay);
+                let wait = retry_after
+                    .map(|s| Duration::from_secs_f64(s.clamp(0.0, 30.0)))
+                    .unwrap_or(delay);
                 std::thread::sleep(wait);
                 delay = (delay * 2).min(Duration::from_secs(8));
             }

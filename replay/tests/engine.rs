@@ -8,7 +8,12 @@ use cleartrace_schemas::{ErrorCode, Method, Termination};
 use cleartrace_sim::bench::read_scene;
 
 fn scene(name: &str) -> cleartrace_schemas::SceneConfig {
-    read_scene(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/clutter-bench").join(name)).unwrap()
+    read_scene(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/clutter-bench")
+            .join(name),
+    )
+    .unwrap()
 }
 
 fn out(dir: &tempfile::TempDir, name: &str) -> PathBuf {
@@ -20,13 +25,23 @@ fn a_heuristic_level3_episode_records_end_to_end_and_validates() {
     let dir = tempfile::tempdir().unwrap();
     let path = out(&dir, "full.mcap");
     let s = scene("mug-l3-00.json");
-    let report = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "test/mug-l3-00-full"), &path).unwrap();
+    let report = run_episode(
+        &s,
+        &mut Heuristic::new(),
+        &EngineConfig::new(Method::Full, "test/mug-l3-00-full"),
+        &path,
+    )
+    .unwrap();
     let v = validate_file(&path);
     assert!(v.is_valid(), "{:?}", v.problems);
     assert!(report.outcome.steps >= 1);
     let ep = read_episode(&path).unwrap();
     // The reasoning names the clutter around the target.
-    assert!(ep.steps[0].action.reason.contains("mm from the mug"), "{}", ep.steps[0].action.reason);
+    assert!(
+        ep.steps[0].action.reason.contains("mm from the mug"),
+        "{}",
+        ep.steps[0].action.reason
+    );
 }
 
 #[test]
@@ -34,7 +49,13 @@ fn the_heuristic_clears_before_it_grasps_when_there_is_room() {
     let dir = tempfile::tempdir().unwrap();
     let path = out(&dir, "clear.mcap");
     let s = scene("rubiks_cube-l2-01.json");
-    let report = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "test/rubiks_cube-l2-01-full"), &path).unwrap();
+    let report = run_episode(
+        &s,
+        &mut Heuristic::new(),
+        &EngineConfig::new(Method::Full, "test/rubiks_cube-l2-01-full"),
+        &path,
+    )
+    .unwrap();
     let v = validate_file(&path);
     assert!(v.is_valid(), "{:?}", v.problems);
     let ep = read_episode(&path).unwrap();
@@ -43,14 +64,23 @@ fn the_heuristic_clears_before_it_grasps_when_there_is_room() {
     // Every step carries the real prompt, the heuristic's JSON reply and a reason.
     for st in &ep.steps {
         assert_eq!(st.prompt.template_version, "adaclear-v1");
-        assert!(st.vlm.raw_reply.as_deref().is_some_and(|r| r.contains("\"reason\"")));
+        assert!(st
+            .vlm
+            .raw_reply
+            .as_deref()
+            .is_some_and(|r| r.contains("\"reason\"")));
         assert!(st.action.action.is_some(), "{:?}", st.action.error);
         assert!(!st.action.reason.is_empty());
         assert!(st.image.data.starts_with(b"\x89PNG"));
     }
     // A level-3 scene is cluttered: the planner clears before it grasps.
     let first = ep.steps[0].action.action.as_ref().unwrap().kind();
-    assert_ne!(first, cleartrace_schemas::ActionKind::Grasp, "{}", ep.steps[0].action.reason);
+    assert_ne!(
+        first,
+        cleartrace_schemas::ActionKind::Grasp,
+        "{}",
+        ep.steps[0].action.reason
+    );
 }
 
 #[test]
@@ -59,8 +89,19 @@ fn the_same_scene_and_replies_give_identical_digests() {
     let s = scene("apple-l2-03.json");
     let digests = |name: &str| {
         let p = out(&dir, name);
-        run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::Full, "d"), &p).unwrap();
-        read_episode(&p).unwrap().steps.iter().flat_map(|s| s.trajectory.samples.iter().map(|x| x.digest)).collect::<Vec<_>>()
+        run_episode(
+            &s,
+            &mut Heuristic::new(),
+            &EngineConfig::new(Method::Full, "d"),
+            &p,
+        )
+        .unwrap();
+        read_episode(&p)
+            .unwrap()
+            .steps
+            .iter()
+            .flat_map(|s| s.trajectory.samples.iter().map(|x| x.digest))
+            .collect::<Vec<_>>()
     };
     let a = digests("a.mcap");
     assert!(!a.is_empty());
@@ -72,38 +113,92 @@ fn no_vlm_grasps_once_and_no_replan_follows_its_plan() {
     let dir = tempfile::tempdir().unwrap();
     let s = scene("pear-l3-01.json");
     let p = out(&dir, "novlm.mcap");
-    let r = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::NoVlm, "n"), &p).unwrap();
+    let r = run_episode(
+        &s,
+        &mut Heuristic::new(),
+        &EngineConfig::new(Method::NoVlm, "n"),
+        &p,
+    )
+    .unwrap();
     assert_eq!(r.outcome.steps, 1);
     let ep = read_episode(&p).unwrap();
-    assert_eq!(ep.header.planner.kind, cleartrace_schemas::PlannerKind::None);
+    assert_eq!(
+        ep.header.planner.kind,
+        cleartrace_schemas::PlannerKind::None
+    );
     assert!(validate_file(&p).is_valid());
 
     let p = out(&dir, "noreplan.mcap");
-    let r = run_episode(&s, &mut Heuristic::new(), &EngineConfig::new(Method::NoReplan, "r"), &p).unwrap();
+    let r = run_episode(
+        &s,
+        &mut Heuristic::new(),
+        &EngineConfig::new(Method::NoReplan, "r"),
+        &p,
+    )
+    .unwrap();
     let ep = read_episode(&p).unwrap();
     assert!(validate_file(&p).is_valid());
     // One request: the plan; later steps replay its items without prompting.
-    assert!(ep.steps[0].vlm.raw_reply.as_deref().unwrap().starts_with('['));
+    assert!(ep.steps[0]
+        .vlm
+        .raw_reply
+        .as_deref()
+        .unwrap()
+        .starts_with('['));
     for st in &ep.steps[1..] {
         assert!(st.prompt.messages.is_empty());
     }
-    assert!(matches!(r.outcome.termination, Termination::Success | Termination::PlanExhausted | Termination::ObstacleKnockedOut | Termination::TargetKnockedOut));
+    assert!(matches!(
+        r.outcome.termination,
+        Termination::Success
+            | Termination::PlanExhausted
+            | Termination::ObstacleKnockedOut
+            | Termination::TargetKnockedOut
+    ));
 }
 
 #[test]
 fn rejected_replies_become_feedback_and_end_the_episode_as_a_planner_failure() {
     let dir = tempfile::tempdir().unwrap();
     let s = scene("rubiks_cube-l1-00.json");
-    let replies = vec!["not json".to_string(), r#"{"action": "teleport", "args": {}}"#.into(), r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}}"#.into(), "```\n{\"action\": \"move_to\", \"args\": {\"name\": \"banana\"}}\n```".into(), "".into()];
+    let replies = vec![
+        "not json".to_string(),
+        r#"{"action": "teleport", "args": {}}"#.into(),
+        r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}}"#.into(),
+        "```\n{\"action\": \"move_to\", \"args\": {\"name\": \"banana\"}}\n```".into(),
+        "".into(),
+    ];
     let p = out(&dir, "bad.mcap");
-    let r = run_episode(&s, &mut Scripted::new(replies), &EngineConfig::new(Method::Full, "bad"), &p).unwrap();
+    let r = run_episode(
+        &s,
+        &mut Scripted::new(replies),
+        &EngineConfig::new(Method::Full, "bad"),
+        &p,
+    )
+    .unwrap();
     assert_eq!(r.outcome.termination, Termination::PlannerFailure);
     let ep = read_episode(&p).unwrap();
-    let codes: Vec<_> = ep.steps.iter().map(|s| s.action.error.as_ref().unwrap().code).collect();
-    assert_eq!(codes, vec![ErrorCode::InvalidJson, ErrorCode::UnknownAction, ErrorCode::OutOfRange, ErrorCode::UnknownObject, ErrorCode::EmptyReply]);
+    let codes: Vec<_> = ep
+        .steps
+        .iter()
+        .map(|s| s.action.error.as_ref().unwrap().code)
+        .collect();
+    assert_eq!(
+        codes,
+        vec![
+            ErrorCode::InvalidJson,
+            ErrorCode::UnknownAction,
+            ErrorCode::OutOfRange,
+            ErrorCode::UnknownObject,
+            ErrorCode::EmptyReply
+        ]
+    );
     // The next prompt carries the previous rejection as feedback.
     let text = serde_json::to_string(&ep.steps[3].prompt.messages).unwrap();
-    assert!(text.contains("invalid args: dist_m 3 outside (0, 0.2]"), "{text}");
+    assert!(
+        text.contains("invalid args: dist_m 3 outside (0, 0.2]"),
+        "{text}"
+    );
     // Nothing moved: rejected replies do not step the world.
     assert!(ep.steps.iter().all(|s| s.trajectory.samples.is_empty()));
     assert!(validate_file(&p).is_valid());
@@ -117,8 +212,18 @@ fn fault_injection_is_recorded_and_recovered_from() {
     let mut planner = FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3);
     run_episode(&s, &mut planner, &EngineConfig::new(Method::Full, "f"), &p).unwrap();
     let ep = read_episode(&p).unwrap();
-    assert_eq!(ep.header.planner.kind, cleartrace_schemas::PlannerKind::FaultInjected);
-    assert_eq!(ep.header.planner.settings.get("fault.rate").map(String::as_str), Some("0.5"));
+    assert_eq!(
+        ep.header.planner.kind,
+        cleartrace_schemas::PlannerKind::FaultInjected
+    );
+    assert_eq!(
+        ep.header
+            .planner
+            .settings
+            .get("fault.rate")
+            .map(String::as_str),
+        Some("0.5")
+    );
     assert!(validate_file(&p).is_valid());
 }
 
@@ -136,7 +241,13 @@ fn a_recording_is_a_cache_that_reproduces_the_episode() {
     cache.add_episode(&ep.steps);
     assert_eq!(cache.len(), ep.steps.len());
     let second = out(&dir, "second.mcap");
-    run_episode(&s, &mut cache, &EngineConfig::new(Method::Full, "c"), &second).unwrap();
+    run_episode(
+        &s,
+        &mut cache,
+        &EngineConfig::new(Method::Full, "c"),
+        &second,
+    )
+    .unwrap();
     let again = read_episode(&second).unwrap();
     assert_eq!(again.steps.len(), ep.steps.len());
     for (a, b) in ep.steps.iter().zip(&again.steps) {

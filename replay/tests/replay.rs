@@ -8,13 +8,20 @@ use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions, Stream, 
 
 fn golden() -> Vec<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/episodes");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
     v.sort();
     v
 }
 
 fn fixture(prefix: &str) -> PathBuf {
-    golden().into_iter().find(|p| p.file_name().unwrap().to_string_lossy().starts_with(prefix)).unwrap()
+    golden()
+        .into_iter()
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with(prefix))
+        .unwrap()
 }
 
 fn check_all(repetitions: usize) {
@@ -22,12 +29,27 @@ fn check_all(repetitions: usize) {
     assert!(files.len() >= 30, "{} golden episodes", files.len());
     for rep in 0..repetitions {
         for f in &files {
-            for mode in [ReplayMode::Strict, ReplayMode::Sequential, ReplayMode::Actions] {
+            for mode in [
+                ReplayMode::Strict,
+                ReplayMode::Sequential,
+                ReplayMode::Actions,
+            ] {
                 if rep > 0 && mode != ReplayMode::Strict {
                     continue;
                 }
-                let r = replay_file(f, &ReplayOptions { mode, ..ReplayOptions::default() });
-                assert!(matches!(r.verdict, Verdict::Identical { .. }), "{} ({mode:?}, repetition {rep}): {:?}", f.display(), r.verdict);
+                let r = replay_file(
+                    f,
+                    &ReplayOptions {
+                        mode,
+                        ..ReplayOptions::default()
+                    },
+                );
+                assert!(
+                    matches!(r.verdict, Verdict::Identical { .. }),
+                    "{} ({mode:?}, repetition {rep}): {:?}",
+                    f.display(),
+                    r.verdict
+                );
             }
         }
     }
@@ -44,8 +66,17 @@ fn every_golden_episode_replays_identically_a_hundred_times() {
     check_all(100);
 }
 
-fn diverged(prefix: &str, configure: fn(&mut cleartrace_replay::engine::EngineConfig)) -> cleartrace_replay::replay::Divergence {
-    let r = replay_file(&fixture(prefix), &ReplayOptions { configure: Some(configure), ..ReplayOptions::default() });
+fn diverged(
+    prefix: &str,
+    configure: fn(&mut cleartrace_replay::engine::EngineConfig),
+) -> cleartrace_replay::replay::Divergence {
+    let r = replay_file(
+        &fixture(prefix),
+        &ReplayOptions {
+            configure: Some(configure),
+            ..ReplayOptions::default()
+        },
+    );
     match r.verdict {
         Verdict::Diverged(d) => d,
         other => panic!("{prefix}: the change was not seen: {other:?}"),
@@ -62,13 +93,17 @@ fn a_changed_physics_parameter_diverges_in_the_state_stream() {
 
 #[test]
 fn a_changed_skill_threshold_diverges_in_the_state_stream() {
-    let d = diverged("02-rubiks_cube-l2-01", |c| c.skills.contact_speed_m_s = 0.08);
+    let d = diverged("02-rubiks_cube-l2-01", |c| {
+        c.skills.contact_speed_m_s = 0.08
+    });
     assert_eq!((d.stream, d.step), (Stream::State, 0), "{d:?}");
 }
 
 #[test]
 fn a_changed_prompt_diverges_in_the_decision_stream_at_the_first_prompt() {
-    let d = diverged("02-rubiks_cube-l2-01", |c| c.prompt_note = Some("Prefer pulling.".into()));
+    let d = diverged("02-rubiks_cube-l2-01", |c| {
+        c.prompt_note = Some("Prefer pulling.".into())
+    });
     assert_eq!((d.stream, d.step), (Stream::Decision, 0), "{d:?}");
     assert!(d.what.contains("prompt differs"), "{}", d.what);
 }
@@ -86,19 +121,40 @@ fn a_replay_written_out_carries_its_lineage() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("replayed.mcap");
     let src = fixture("05-potted_meat_can");
-    let r = replay_file(&src, &ReplayOptions { mode: ReplayMode::Sequential, out: Some(out.clone()), changes: vec!["none".into()], ..ReplayOptions::default() });
-    assert!(matches!(r.verdict, Verdict::Identical { steps: 5 }), "{:?}", r.verdict);
+    let r = replay_file(
+        &src,
+        &ReplayOptions {
+            mode: ReplayMode::Sequential,
+            out: Some(out.clone()),
+            changes: vec!["none".into()],
+            ..ReplayOptions::default()
+        },
+    );
+    assert!(
+        matches!(r.verdict, Verdict::Identical { steps: 5 }),
+        "{:?}",
+        r.verdict
+    );
     assert!(r.real_time_factor > 1.0);
     let ep = cleartrace_record::read_episode(&out).unwrap();
     let l = ep.header.lineage.unwrap();
     assert_eq!(l.mode, "sequential");
-    assert_eq!(l.source_episode_id, cleartrace_record::read_episode(&src).unwrap().header.episode_id);
+    assert_eq!(
+        l.source_episode_id,
+        cleartrace_record::read_episode(&src)
+            .unwrap()
+            .header
+            .episode_id
+    );
     assert!(cleartrace_record::validate_file(&out).is_valid());
 }
 
 #[test]
 fn a_damaged_or_missing_recording_is_an_error_verdict() {
-    let r = replay_file(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/truncated.mcap"), &ReplayOptions::default());
+    let r = replay_file(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/truncated.mcap"),
+        &ReplayOptions::default(),
+    );
     assert_eq!(r.verdict.exit_code(), 2);
     let r = replay_file(&PathBuf::from("no/such.mcap"), &ReplayOptions::default());
     assert!(matches!(r.verdict, Verdict::Error { .. }));
@@ -109,23 +165,58 @@ fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
     use cleartrace_replay::replay::{what_if, WhatIf};
     let dir = tempfile::tempdir().unwrap();
     let run = |sub: &str| {
-        let w = WhatIf { method: None, planner: None, planner_name: "heuristic".into(), pose_sigma_m: 0.005, trials: 3, seed: 9, out_dir: dir.path().join(sub) };
+        let w = WhatIf {
+            method: None,
+            planner: None,
+            planner_name: "heuristic".into(),
+            pose_sigma_m: 0.005,
+            trials: 3,
+            seed: 9,
+            out_dir: dir.path().join(sub),
+        };
         what_if(&fixture("02-rubiks_cube-l2-01"), &w).unwrap()
     };
     let a = run("a");
     let b = run("b");
     assert_eq!(a.trials.len(), 3);
-    assert_eq!(a.trials.iter().map(|t| (t.success, t.steps)).collect::<Vec<_>>(), b.trials.iter().map(|t| (t.success, t.steps)).collect::<Vec<_>>());
+    assert_eq!(
+        a.trials
+            .iter()
+            .map(|t| (t.success, t.steps))
+            .collect::<Vec<_>>(),
+        b.trials
+            .iter()
+            .map(|t| (t.success, t.steps))
+            .collect::<Vec<_>>()
+    );
     assert!(a.interval.0 <= a.interval.1);
     for t in &a.trials {
         let ep = cleartrace_record::read_episode(&t.path).unwrap();
         let l = ep.header.lineage.unwrap();
         assert_eq!(l.mode, "what-if");
-        assert!(l.changes.iter().any(|c| c.starts_with("poses:sigma=0.005")), "{:?}", l.changes);
+        assert!(
+            l.changes.iter().any(|c| c.starts_with("poses:sigma=0.005")),
+            "{:?}",
+            l.changes
+        );
         // The noise moved the scene.
-        assert_ne!(ep.header.scene, cleartrace_record::read_episode(&fixture("02-rubiks_cube-l2-01")).unwrap().header.scene);
+        assert_ne!(
+            ep.header.scene,
+            cleartrace_record::read_episode(&fixture("02-rubiks_cube-l2-01"))
+                .unwrap()
+                .header
+                .scene
+        );
     }
-    let w = WhatIf { method: Some(cleartrace_schemas::Method::NoVlm), planner: None, planner_name: "heuristic".into(), pose_sigma_m: 0.0, trials: 1, seed: 0, out_dir: dir.path().join("m") };
+    let w = WhatIf {
+        method: Some(cleartrace_schemas::Method::NoVlm),
+        planner: None,
+        planner_name: "heuristic".into(),
+        pose_sigma_m: 0.0,
+        trials: 1,
+        seed: 0,
+        out_dir: dir.path().join("m"),
+    };
     let r = what_if(&fixture("05-potted_meat_can"), &w).unwrap();
     assert_eq!(r.trials[0].steps, 1);
 }
@@ -135,7 +226,10 @@ fn an_external_episode_is_compared_with_the_simulation_step_by_step() {
     let dir = tempfile::tempdir().unwrap();
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/ingest");
     let real = dir.path().join("real.mcap");
-    let opts = cleartrace_record::IngestOptions { images_dir: Some(root.join("images")), max_line_bytes: None };
+    let opts = cleartrace_record::IngestOptions {
+        images_dir: Some(root.join("images")),
+        max_line_bytes: None,
+    };
     cleartrace_record::ingest_jsonl(root.join("episode.jsonl"), &real, &opts).unwrap();
     let gap = cleartrace_replay::replay::sim_to_real(&real, &dir.path().join("sim.mcap")).unwrap();
     assert_eq!(gap.len(), 4);

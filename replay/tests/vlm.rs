@@ -42,7 +42,9 @@ fn server(answers: Vec<Answer>) -> (String, Arc<Mutex<Vec<String>>>) {
             }
             let mut body = vec![0; len];
             let _ = r.read_exact(&mut body);
-            log.lock().unwrap().push(head + &String::from_utf8_lossy(&body));
+            log.lock()
+                .unwrap()
+                .push(head + &String::from_utf8_lossy(&body));
             let a = answers.get(i).or(answers.last()).cloned().unwrap();
             let (status, text) = match a {
                 Answer::Ok(content) => (200, serde_json::json!({
@@ -64,7 +66,15 @@ fn server(answers: Vec<Answer>) -> (String, Arc<Mutex<Vec<String>>>) {
 fn messages() -> Vec<ChatMessage> {
     vec![ChatMessage {
         role: ChatRole::User,
-        content: vec![ContentPart::ImageUrl { image_sha256: "x".into(), media_type: "image/png".into() }, ContentPart::Text { text: "next?".into() }],
+        content: vec![
+            ContentPart::ImageUrl {
+                image_sha256: "x".into(),
+                media_type: "image/png".into(),
+            },
+            ContentPart::Text {
+                text: "next?".into(),
+            },
+        ],
     }]
 }
 
@@ -88,8 +98,14 @@ fn a_good_reply() {
     assert_eq!(r.usage.unwrap().total_tokens, 843);
     assert_eq!(r.finish_reason.as_deref(), Some("stop"));
     let req = seen.lock().unwrap()[0].clone();
-    assert!(req.starts_with("POST /v1/chat/completions HTTP/1.1"), "{req}");
-    assert!(req.contains("data:image/png;base64,iVBOR"), "the image goes as a data URL");
+    assert!(
+        req.starts_with("POST /v1/chat/completions HTTP/1.1"),
+        "{req}"
+    );
+    assert!(
+        req.contains("data:image/png;base64,iVBOR"),
+        "the image goes as a data URL"
+    );
     assert!(req.contains("\"model\":\"qwen3-vl\""));
 }
 
@@ -103,7 +119,11 @@ fn content_that_is_not_json_is_returned_for_the_parser() {
 
 #[test]
 fn a_429_is_retried_and_then_succeeds() {
-    let (url, seen) = server(vec![Answer::Status(429, "slow down"), Answer::Status(429, "slow down"), Answer::Ok(GOOD)]);
+    let (url, seen) = server(vec![
+        Answer::Status(429, "slow down"),
+        Answer::Status(429, "slow down"),
+        Answer::Ok(GOOD),
+    ]);
     let r = client(&url).complete(&messages(), b"png");
     assert_eq!(r.raw.as_deref(), Some(GOOD));
     assert_eq!(r.attempts, 3);
@@ -117,7 +137,11 @@ fn a_500_is_retried_then_reported() {
     assert!(r.raw.is_none());
     assert_eq!(r.http_status, Some(500));
     assert_eq!(r.attempts, 4);
-    assert!(r.transport_error.as_deref().unwrap().contains("HTTP 500: boom"));
+    assert!(r
+        .transport_error
+        .as_deref()
+        .unwrap()
+        .contains("HTTP 500: boom"));
 }
 
 #[test]
@@ -142,19 +166,31 @@ fn a_timeout_is_reported_with_its_latency() {
 
 #[test]
 fn connection_refused_is_a_transport_error() {
-    let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let mut c = client(&format!("http://127.0.0.1:{port}"));
     c.config.retries = 1;
     let r = c.complete(&messages(), b"png");
     assert!(r.raw.is_none());
-    assert!(r.transport_error.as_deref().unwrap().contains("connect"), "{:?}", r.transport_error);
+    assert!(
+        r.transport_error.as_deref().unwrap().contains("connect"),
+        "{:?}",
+        r.transport_error
+    );
     assert_eq!(r.attempts, 2);
 }
 
 #[test]
 fn https_is_refused_with_a_clear_message() {
     let r = client("https://api.example.com").complete(&messages(), b"png");
-    assert!(r.transport_error.as_deref().unwrap().contains("https is not supported"));
+    assert!(r
+        .transport_error
+        .as_deref()
+        .unwrap()
+        .contains("https is not supported"));
 }
 
 #[test]
@@ -166,12 +202,20 @@ fn an_episode_through_the_vlm_records_every_exchange_and_never_the_api_key() {
     c.config.api_key_env = "CLEARTRACE_TEST_API_KEY".into();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("vlm.mcap");
-    let scene = cleartrace_sim::bench::read_scene(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/clutter-bench/apple-l1-00.json")).unwrap();
+    let scene = cleartrace_sim::bench::read_scene(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/clutter-bench/apple-l1-00.json"),
+    )
+    .unwrap();
     let mut cfg = EngineConfig::new(Method::Full, "vlm");
     cfg.max_steps = 2;
     run_episode(&scene, &mut c, &cfg, &path).unwrap();
     // The key was sent...
-    assert!(seen.lock().unwrap().iter().any(|r| r.contains(&format!("Authorization: Bearer {KEY}"))));
+    assert!(seen
+        .lock()
+        .unwrap()
+        .iter()
+        .any(|r| r.contains(&format!("Authorization: Bearer {KEY}"))));
     // ...and appears nowhere in the recording.
     let bytes = std::fs::read(&path).unwrap();
     assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()));

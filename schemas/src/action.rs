@@ -30,7 +30,12 @@ impl Side {
 
 /// One atomic skill call, in the planner's JSON shape: `{"action": "push", "args": {"side": "left", "dist_m": 0.05}}`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
-#[serde(tag = "action", content = "args", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(
+    tag = "action",
+    content = "args",
+    rename_all = "snake_case",
+    deny_unknown_fields
+)]
 pub enum Action {
     /// Push the obstacle nearest the target away from it.
     Push { side: Side, dist_m: f64 },
@@ -53,7 +58,9 @@ pub enum Action {
 }
 
 /// The action name alone, for tables and feedback.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ActionKind {
     Push,
@@ -139,8 +146,12 @@ impl Action {
             }
         }
         match self {
-            Action::Push { dist_m, .. } | Action::Pull { dist_m, .. } => in_range("dist_m", *dist_m, DIST_M_MAX),
-            Action::Lift { height_m } | Action::Lower { height_m } => in_range("height_m", *height_m, HEIGHT_M_MAX),
+            Action::Push { dist_m, .. } | Action::Pull { dist_m, .. } => {
+                in_range("dist_m", *dist_m, DIST_M_MAX)
+            }
+            Action::Lift { height_m } | Action::Lower { height_m } => {
+                in_range("height_m", *height_m, HEIGHT_M_MAX)
+            }
             Action::MoveTo { name } if name.is_empty() => Err("name is empty".into()),
             _ => Ok(()),
         }
@@ -167,14 +178,24 @@ mod tests {
 
     #[test]
     fn actions_use_the_planner_json_shape() {
-        let a = Action::Push { side: Side::Left, dist_m: 0.05 };
+        let a = Action::Push {
+            side: Side::Left,
+            dist_m: 0.05,
+        };
         assert_eq!(
             serde_json::to_string(&a).unwrap(),
             r#"{"action":"push","args":{"side":"left","dist_m":0.05}}"#
         );
-        assert_eq!(serde_json::to_string(&Action::Grasp {}).unwrap(), r#"{"action":"grasp","args":{}}"#);
-        assert_eq!(serde_json::to_string(&Action::InitArm {}).unwrap(), r#"{"action":"initarm","args":{}}"#);
-        let back: Action = serde_json::from_str(r#"{"action":"move_to","args":{"name":"mug"}}"#).unwrap();
+        assert_eq!(
+            serde_json::to_string(&Action::Grasp {}).unwrap(),
+            r#"{"action":"grasp","args":{}}"#
+        );
+        assert_eq!(
+            serde_json::to_string(&Action::InitArm {}).unwrap(),
+            r#"{"action":"initarm","args":{}}"#
+        );
+        let back: Action =
+            serde_json::from_str(r#"{"action":"move_to","args":{"name":"mug"}}"#).unwrap();
         assert_eq!(back, Action::MoveTo { name: "mug".into() });
         for k in ActionKind::ALL {
             assert_eq!(ActionKind::from_name(k.as_str()), Some(k));
@@ -183,8 +204,18 @@ mod tests {
 
     #[test]
     fn bounds_are_checked() {
-        assert!(Action::Push { side: Side::Left, dist_m: 0.2 }.check_bounds().is_ok());
-        let e = Action::Push { side: Side::Left, dist_m: 3.0 }.check_bounds().unwrap_err();
+        assert!(Action::Push {
+            side: Side::Left,
+            dist_m: 0.2
+        }
+        .check_bounds()
+        .is_ok());
+        let e = Action::Push {
+            side: Side::Left,
+            dist_m: 3.0,
+        }
+        .check_bounds()
+        .unwrap_err();
         assert_eq!(e, "dist_m 3 outside (0, 0.2]");
         assert!(Action::Lift { height_m: 0.0 }.check_bounds().is_err());
         assert!(Action::Lift { height_m: f64::NAN }.check_bounds().is_err());

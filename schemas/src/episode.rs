@@ -21,7 +21,9 @@ pub enum Source {
 }
 
 /// The method being evaluated, as in the paper's ablations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// Closed loop with feedback and up to `max_replans` replans.
@@ -82,7 +84,10 @@ pub struct SoftwareInfo {
 
 impl Default for SoftwareInfo {
     fn default() -> Self {
-        SoftwareInfo { name: "cleartrace".into(), version: env!("CARGO_PKG_VERSION").into() }
+        SoftwareInfo {
+            name: "cleartrace".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        }
     }
 }
 
@@ -142,7 +147,9 @@ pub enum Termination {
 }
 
 /// The root cause of a failed episode (see docs/TAXONOMY.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum RootCause {
     InfrastructureError,

@@ -14,7 +14,10 @@ pub struct Time {
 impl Time {
     /// Saturates at u32 seconds (the year 2106).
     pub fn from_ns(ns: u64) -> Time {
-        Time { sec: u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX), nsec: (ns % 1_000_000_000) as u32 }
+        Time {
+            sec: u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX),
+            nsec: (ns % 1_000_000_000) as u32,
+        }
     }
 }
 
@@ -49,7 +52,15 @@ impl From<crate::Pose3> for Pose {
     fn from(p: crate::Pose3) -> Pose {
         let [x, y, z] = p.translation_m;
         let [qx, qy, qz, qw] = p.rotation_xyzw;
-        Pose { position: Vector3 { x, y, z }, orientation: Quaternion { x: qx, y: qy, z: qz, w: qw } }
+        Pose {
+            position: Vector3 { x, y, z },
+            orientation: Quaternion {
+                x: qx,
+                y: qy,
+                z: qz,
+                w: qw,
+            },
+        }
     }
 }
 

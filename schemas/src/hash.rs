@@ -15,7 +15,20 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 /// A 64-bit physics-state digest, serialised as 16 lower-case hex digits so
 /// that it survives JSON readers that hold numbers as doubles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Default,
+    Serialize,
+    Deserialize,
+    JsonSchema,
+)]
 #[serde(try_from = "String", into = "String")]
 #[schemars(with = "DigestSchema")]
 pub struct Digest(pub u64);

@@ -9,8 +9,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::episode::{EpisodeHeader, EpisodeOutcome};
 use crate::step::{
-    CameraInfo, ChatMessage, DetectedObject, Feedback, ImageFormat, ParseWarning, StepError, TrajectorySample,
-    VlmExchange,
+    CameraInfo, ChatMessage, DetectedObject, Feedback, ImageFormat, ParseWarning, StepError,
+    TrajectorySample, VlmExchange,
 };
 use crate::Action;
 

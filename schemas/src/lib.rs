@@ -39,13 +39,13 @@ pub use hash::{sha256_hex, Digest};
 pub use index::{EpisodeIndex, StepSummary};
 pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
 pub use scene::{PlanarPose, SceneConfig, SceneObject};
+pub use stats::wilson;
 pub use step::{
     CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject, ErrorCode,
     Feedback, Image, ImageFormat, ImageRef, ObjectRole, Observation, ParseWarning, Pose3, Prompt,
     ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, Trajectory,
     TrajectorySample, VlmExchange, VlmRequest,
 };
-pub use stats::wilson;
 pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
 
 /// Checks that a value holds only finite numbers. JSON cannot carry NaN or

@@ -2,7 +2,9 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 /// xArm7 joints, base to wrist.
-pub const ARM_JOINTS: [&str; 7] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7"];
+pub const ARM_JOINTS: [&str; 7] = [
+    "joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7",
+];
 
 /// The 12 joints of an XHand-like hand.
 pub const HAND_JOINTS: [&str; 12] = [
@@ -38,7 +40,11 @@ impl Default for RobotDescription {
     fn default() -> Self {
         RobotDescription {
             name: "xarm7+xhand".into(),
-            joint_names: ARM_JOINTS.iter().chain(HAND_JOINTS.iter()).map(|s| s.to_string()).collect(),
+            joint_names: ARM_JOINTS
+                .iter()
+                .chain(HAND_JOINTS.iter())
+                .map(|s| s.to_string())
+                .collect(),
             control_rate_hz: 60.0,
         }
     }

@@ -13,16 +13,23 @@ pub struct Pose3 {
 }
 
 impl Pose3 {
-    pub const IDENTITY: Pose3 = Pose3 { translation_m: [0.0; 3], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] };
+    pub const IDENTITY: Pose3 = Pose3 {
+        translation_m: [0.0; 3],
+        rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
 
     pub fn from_translation(x: f64, y: f64, z: f64) -> Pose3 {
-        Pose3 { translation_m: [x, y, z], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] }
+        Pose3 {
+            translation_m: [x, y, z],
+            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+        }
     }
 }
 
 impl CheckFinite for Pose3 {
     fn first_non_finite(&self) -> Option<String> {
-        non_finite_in(&self.translation_m, "translation_m").or_else(|| non_finite_in(&self.rotation_xyzw, "rotation_xyzw"))
+        non_finite_in(&self.translation_m, "translation_m")
+            .or_else(|| non_finite_in(&self.rotation_xyzw, "rotation_xyzw"))
     }
 }
 
@@ -138,8 +145,11 @@ impl CheckFinite for Observation {
             }
         }
         let c = &self.camera;
-        non_finite_in(&[c.fx, c.fy, c.cx, c.cy], "camera.intrinsics")
-            .or_else(|| c.world_from_camera.first_non_finite().map(|p| format!("camera.world_from_camera.{p}")))
+        non_finite_in(&[c.fx, c.fy, c.cx, c.cy], "camera.intrinsics").or_else(|| {
+            c.world_from_camera
+                .first_non_finite()
+                .map(|p| format!("camera.world_from_camera.{p}"))
+        })
     }
 }
 
@@ -156,8 +166,13 @@ pub enum ChatRole {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ContentPart {
-    Text { text: String },
-    ImageUrl { image_sha256: String, media_type: String },
+    Text {
+        text: String,
+    },
+    ImageUrl {
+        image_sha256: String,
+        media_type: String,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -179,9 +194,18 @@ pub struct Prompt {
 
 impl Prompt {
     /// Builds a prompt and computes its hash.
-    pub fn new(step: u32, template_version: impl Into<String>, messages: Vec<ChatMessage>) -> Prompt {
+    pub fn new(
+        step: u32,
+        template_version: impl Into<String>,
+        messages: Vec<ChatMessage>,
+    ) -> Prompt {
         let sha256 = Prompt::hash_messages(&messages);
-        Prompt { step, template_version: template_version.into(), messages, sha256 }
+        Prompt {
+            step,
+            template_version: template_version.into(),
+            messages,
+            sha256,
+        }
     }
 
     /// SHA-256 of `serde_json::to_vec(messages)`: keys in declaration order, no
@@ -274,7 +298,9 @@ pub struct VlmExchange {
 
 /// Step-error and feedback codes. Parse errors come from the planner's reply;
 /// skill errors from execution; `transport_error` from the VLM connection.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorCode {
     // The reply.
@@ -310,8 +336,18 @@ impl ErrorCode {
         use ErrorCode::*;
         matches!(
             self,
-            EmptyReply | InvalidJson | NotAnObject | MultipleObjects | UnknownAction | MissingArgument | WrongType
-                | OutOfRange | UnknownObject | UnexpectedArgument | TooLarge | TransportError
+            EmptyReply
+                | InvalidJson
+                | NotAnObject
+                | MultipleObjects
+                | UnknownAction
+                | MissingArgument
+                | WrongType
+                | OutOfRange
+                | UnknownObject
+                | UnexpectedArgument
+                | TooLarge
+                | TransportError
         )
     }
 
@@ -375,7 +411,13 @@ pub struct StepAction {
 
 impl StepAction {
     pub fn valid(step: u32, action: Action, reason: impl Into<String>) -> StepAction {
-        StepAction { step, action: Some(action), reason: reason.into(), error: None, warnings: Vec::new() }
+        StepAction {
+            step,
+            action: Some(action),
+            reason: reason.into(),
+            error: None,
+            warnings: Vec::new(),
+        }
     }
 
     pub fn invalid(step: u32, code: ErrorCode, message: impl Into<String>) -> StepAction {
@@ -383,7 +425,10 @@ impl StepAction {
             step,
             action: None,
             reason: String::new(),
-            error: Some(StepError { code, message: message.into() }),
+            error: Some(StepError {
+                code,
+                message: message.into(),
+            }),
             warnings: Vec::new(),
         }
     }
@@ -430,10 +475,22 @@ impl CheckFinite for Trajectory {
         }
         for (i, s) in self.samples.iter().enumerate() {
             let found = non_finite_in(&s.q_rad, "q_rad")
-                .or_else(|| s.world_from_tcp.first_non_finite().map(|p| format!("world_from_tcp.{p}")))
-                .or_else(|| s.world_from_target.first_non_finite().map(|p| format!("world_from_target.{p}")))
                 .or_else(|| {
-                    s.geograsp.as_ref().and_then(|g| g.iter().position(|v| !v.is_finite()).map(|j| format!("geograsp[{j}]")))
+                    s.world_from_tcp
+                        .first_non_finite()
+                        .map(|p| format!("world_from_tcp.{p}"))
+                })
+                .or_else(|| {
+                    s.world_from_target
+                        .first_non_finite()
+                        .map(|p| format!("world_from_target.{p}"))
+                })
+                .or_else(|| {
+                    s.geograsp.as_ref().and_then(|g| {
+                        g.iter()
+                            .position(|v| !v.is_finite())
+                            .map(|j| format!("geograsp[{j}]"))
+                    })
                 });
             if let Some(p) = found {
                 return Some(format!("samples[{i}].{p}"));
@@ -500,18 +557,24 @@ impl StepRecord {
             ("outcome", self.outcome.step),
         ] {
             if s != step {
-                out.push(format!("{part} is numbered step {s} but the observation is step {step}"));
+                out.push(format!(
+                    "{part} is numbered step {s} but the observation is step {step}"
+                ));
             }
         }
         if self.image.reference(&self.observation.image.topic) != self.observation.image {
-            out.push("observation.image does not match the image bytes (hash, format or size)".into());
+            out.push(
+                "observation.image does not match the image bytes (hash, format or size)".into(),
+            );
         }
         match (&self.depth, &self.observation.depth) {
             (Some(d), Some(r)) if d.reference(&r.topic) != *r => {
                 out.push("observation.depth does not match the depth bytes".into())
             }
             (Some(_), None) => out.push("depth bytes given but observation.depth is absent".into()),
-            (None, Some(_)) => out.push("observation.depth is set but no depth bytes were given".into()),
+            (None, Some(_)) => {
+                out.push("observation.depth is set but no depth bytes were given".into())
+            }
             _ => {}
         }
         if Prompt::hash_messages(&self.prompt.messages) != self.prompt.sha256 {
@@ -530,11 +593,17 @@ impl StepRecord {
         let mut last_t = self.observation.t_ns;
         for (i, s) in self.trajectory.samples.iter().enumerate() {
             if s.q_rad.len() != num_joints {
-                out.push(format!("trajectory sample {i} has {} joint values, expected {num_joints}", s.q_rad.len()));
+                out.push(format!(
+                    "trajectory sample {i} has {} joint values, expected {num_joints}",
+                    s.q_rad.len()
+                ));
                 break;
             }
             if s.t_ns < last_t {
-                out.push(format!("trajectory sample {i} at {} ns goes back in time", s.t_ns));
+                out.push(format!(
+                    "trajectory sample {i} at {} ns goes back in time",
+                    s.t_ns
+                ));
                 break;
             }
             last_t = s.t_ns;

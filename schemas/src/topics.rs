@@ -40,8 +40,19 @@ pub const TOPIC_SCHEMAS: [(&str, &str); 13] = [
 
 /// The schema name expected on `topic`.
 pub fn schema_for_topic(topic: &str) -> Option<&'static str> {
-    TOPIC_SCHEMAS.iter().find(|(t, _)| *t == topic).map(|(_, s)| *s)
+    TOPIC_SCHEMAS
+        .iter()
+        .find(|(t, _)| *t == topic)
+        .map(|(_, s)| *s)
 }
 
 /// The six topics every planning step must have.
-pub const REQUIRED_STEP_TOPICS: [&str; 7] = [OBSERVATION, CAMERA_RGB, PROMPT, VLM, ACTION, TRAJECTORY, OUTCOME];
+pub const REQUIRED_STEP_TOPICS: [&str; 7] = [
+    OBSERVATION,
+    CAMERA_RGB,
+    PROMPT,
+    VLM,
+    ACTION,
+    TRAJECTORY,
+    OUTCOME,
+];

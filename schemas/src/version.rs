@@ -21,8 +21,14 @@ pub struct FormatVersion {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum VersionError {
     Malformed(String),
-    NewerMajor { found: FormatVersion, supported: FormatVersion },
-    OlderMajor { found: FormatVersion, supported: FormatVersion },
+    NewerMajor {
+        found: FormatVersion,
+        supported: FormatVersion,
+    },
+    OlderMajor {
+        found: FormatVersion,
+        supported: FormatVersion,
+    },
 }
 
 impl fmt::Display for VersionError {
@@ -50,8 +56,14 @@ impl FormatVersion {
         use std::cmp::Ordering;
         match self.major.cmp(&FORMAT_VERSION.major) {
             Ordering::Equal => Ok(()),
-            Ordering::Greater => Err(VersionError::NewerMajor { found: self, supported: FORMAT_VERSION }),
-            Ordering::Less => Err(VersionError::OlderMajor { found: self, supported: FORMAT_VERSION }),
+            Ordering::Greater => Err(VersionError::NewerMajor {
+                found: self,
+                supported: FORMAT_VERSION,
+            }),
+            Ordering::Less => Err(VersionError::OlderMajor {
+                found: self,
+                supported: FORMAT_VERSION,
+            }),
         }
     }
 }

@@ -87,7 +87,12 @@ pub fn scene_seed(seed: u64, target: &str, level: u8, index: u32) -> u64 {
 
 fn planar_from(pose: &Pose) -> PlanarPose {
     let q = pose.rotation;
-    let (x, y, z, w) = (f64::from(q.x), f64::from(q.y), f64::from(q.z), f64::from(q.w));
+    let (x, y, z, w) = (
+        f64::from(q.x),
+        f64::from(q.y),
+        f64::from(q.z),
+        f64::from(q.w),
+    );
     PlanarPose {
         x_m: f64::from(pose.translation.x),
         y_m: f64::from(pose.translation.y),
@@ -96,12 +101,34 @@ fn planar_from(pose: &Pose) -> PlanarPose {
 }
 
 /// Generates one scene of a cell; returns it with the number of attempts.
-pub fn generate_scene(target: &str, level: u8, index: u32, seed: u64, protocol: &Protocol, params: &SimParams) -> Result<(SceneConfig, u32)> {
-    let bad = |m: String| SimError::BadScene { scene: format!("{target}-l{level}-{index:02}"), message: m };
-    let pool = CLUTTER_POOLS.iter().find(|(t, _)| *t == target).map(|(_, p)| p).ok_or_else(|| bad(format!("{target} is not a Clutter-Bench target")))?;
-    let n = *protocol.obstacles_per_level.get(usize::from(level).wrapping_sub(1)).ok_or_else(|| bad(format!("level {level} is not 1, 2 or 3")))?;
-    let names: Vec<&str> = std::iter::once(target).chain(pool.iter().copied().take(n)).collect();
-    let specs: Vec<_> = names.iter().map(|n| catalog::lookup(n).ok_or_else(|| SimError::UnknownObject(n.to_string()))).collect::<Result<_>>()?;
+pub fn generate_scene(
+    target: &str,
+    level: u8,
+    index: u32,
+    seed: u64,
+    protocol: &Protocol,
+    params: &SimParams,
+) -> Result<(SceneConfig, u32)> {
+    let bad = |m: String| SimError::BadScene {
+        scene: format!("{target}-l{level}-{index:02}"),
+        message: m,
+    };
+    let pool = CLUTTER_POOLS
+        .iter()
+        .find(|(t, _)| *t == target)
+        .map(|(_, p)| p)
+        .ok_or_else(|| bad(format!("{target} is not a Clutter-Bench target")))?;
+    let n = *protocol
+        .obstacles_per_level
+        .get(usize::from(level).wrapping_sub(1))
+        .ok_or_else(|| bad(format!("level {level} is not 1, 2 or 3")))?;
+    let names: Vec<&str> = std::iter::once(target)
+        .chain(pool.iter().copied().take(n))
+        .collect();
+    let specs: Vec<_> = names
+        .iter()
+        .map(|n| catalog::lookup(n).ok_or_else(|| SimError::UnknownObject(n.to_string())))
+        .collect::<Result<_>>()?;
     let seed = scene_seed(seed, target, level, index);
     let mut rng = SplitMix64::new(seed);
     let h = protocol.workspace_half_m;
@@ -111,15 +138,35 @@ pub fn generate_scene(target: &str, level: u8, index: u32, seed: u64, protocol: 
         for spec in &specs {
             let mut ok = None;
             for _ in 0..200 {
-                let p = PlanarPose { x_m: rng.range(-h, h), y_m: rng.range(-h, h), yaw_rad: rng.range(-core::f64::consts::PI, core::f64::consts::PI) };
-                let pose = Pose::from_parts(Vector::new(p.x_m as f32, p.y_m as f32, spec.half_extents[2] + params.drop_height_m), yaw_rotation(p.yaw_rad));
+                let p = PlanarPose {
+                    x_m: rng.range(-h, h),
+                    y_m: rng.range(-h, h),
+                    yaw_rad: rng.range(-core::f64::consts::PI, core::f64::consts::PI),
+                };
+                let pose = Pose::from_parts(
+                    Vector::new(
+                        p.x_m as f32,
+                        p.y_m as f32,
+                        spec.half_extents[2] + params.drop_height_m,
+                    ),
+                    yaw_rotation(p.yaw_rad),
+                );
                 let shape = spec.shape();
                 let clear = placed.iter().zip(&specs).all(|((q, qpose), qspec)| {
                     let d = libm::hypot(p.x_m - q.x_m, p.y_m - q.y_m);
                     d >= protocol.min_center_distance_m
-                        && match query::distance(&pose, shape.as_ref(), qpose, qspec.shape().as_ref()) {
+                        && match query::distance(
+                            &pose,
+                            shape.as_ref(),
+                            qpose,
+                            qspec.shape().as_ref(),
+                        ) {
                             Ok(sd) => sd.distance >= protocol.min_gap_m,
-                            Err(_) => d >= f64::from(spec.footprint_radius_m() + qspec.footprint_radius_m()),
+                            Err(_) => {
+                                d >= f64::from(
+                                    spec.footprint_radius_m() + qspec.footprint_radius_m(),
+                                )
+                            }
                         }
                 });
                 if clear {
@@ -138,11 +185,21 @@ pub fn generate_scene(target: &str, level: u8, index: u32, seed: u64, protocol: 
         let mut scene = SceneConfig {
             benchmark: "clutter-bench".into(),
             scene_id: format!("{target}-l{level}-{index:02}"),
-            target: SceneObject { name: target.into(), object_id: specs[0].ycb_id.into(), pose: placed[0].0, settled: None },
+            target: SceneObject {
+                name: target.into(),
+                object_id: specs[0].ycb_id.into(),
+                pose: placed[0].0,
+                settled: None,
+            },
             obstacles: placed[1..]
                 .iter()
                 .zip(&specs[1..])
-                .map(|((p, _), s)| SceneObject { name: s.name.into(), object_id: s.ycb_id.into(), pose: *p, settled: None })
+                .map(|((p, _), s)| SceneObject {
+                    name: s.name.into(),
+                    object_id: s.ycb_id.into(),
+                    pose: *p,
+                    settled: None,
+                })
                 .collect(),
             level,
             scene_index: index,
@@ -152,11 +209,17 @@ pub fn generate_scene(target: &str, level: u8, index: u32, seed: u64, protocol: 
         for _ in 0..protocol.settle_ticks {
             world.step();
         }
-        let before: Vec<Vector> = world.objects().iter().map(|o| world.pose(o.body).translation).collect();
+        let before: Vec<Vector> = world
+            .objects()
+            .iter()
+            .map(|o| world.pose(o.body).translation)
+            .collect();
         for _ in 0..protocol.measure_ticks {
             world.step();
         }
-        let stable = world.objects().iter().zip(&before).all(|(o, b)| (world.pose(o.body).translation - *b).length() <= protocol.max_displacement_m);
+        let stable = world.objects().iter().zip(&before).all(|(o, b)| {
+            (world.pose(o.body).translation - *b).length() <= protocol.max_displacement_m
+        });
         if !stable || !world.knocked_out().is_empty() {
             continue;
         }
@@ -164,13 +227,20 @@ pub fn generate_scene(target: &str, level: u8, index: u32, seed: u64, protocol: 
         let objects = world.objects().to_vec();
         for (i, o) in objects.iter().enumerate() {
             let pose = world.pose(o.body);
-            let obj = if i == 0 { &mut scene.target } else { &mut scene.obstacles[i - 1] };
+            let obj = if i == 0 {
+                &mut scene.target
+            } else {
+                &mut scene.obstacles[i - 1]
+            };
             obj.pose = planar_from(&pose);
             obj.settled = Some(to_pose3(&pose));
         }
         return Ok((scene, attempt));
     }
-    Err(bad(format!("no stable scene in {} attempts", protocol.max_attempts)))
+    Err(bad(format!(
+        "no stable scene in {} attempts",
+        protocol.max_attempts
+    )))
 }
 
 /// Every scene of the benchmark, in manifest order (target, level, index).
@@ -188,12 +258,24 @@ pub fn cells(protocol: &Protocol) -> Vec<(&'static str, u8, u32)> {
 
 /// A small fixed scene (apple among two obstacles), for examples and tests.
 pub fn example_scene() -> SceneConfig {
-    let obj = |name: &str, id: &str, x, y, yaw| SceneObject { name: name.into(), object_id: id.into(), pose: PlanarPose { x_m: x, y_m: y, yaw_rad: yaw }, settled: None };
+    let obj = |name: &str, id: &str, x, y, yaw| SceneObject {
+        name: name.into(),
+        object_id: id.into(),
+        pose: PlanarPose {
+            x_m: x,
+            y_m: y,
+            yaw_rad: yaw,
+        },
+        settled: None,
+    };
     SceneConfig {
         benchmark: "example".into(),
         scene_id: "example".into(),
         target: obj("apple", "013_apple", 0.0, 0.0, 0.0),
-        obstacles: vec![obj("orange", "017_orange", 0.08, 0.01, 0.0), obj("foam_brick", "061_foam_brick", -0.01, 0.08, 0.4)],
+        obstacles: vec![
+            obj("orange", "017_orange", 0.08, 0.01, 0.0),
+            obj("foam_brick", "061_foam_brick", -0.01, 0.08, 0.4),
+        ],
         level: 1,
         scene_index: 0,
         seed: None,
@@ -203,21 +285,35 @@ pub fn example_scene() -> SceneConfig {
 /// Reads a scene file (at most 1 MiB of JSON), naming the file in every error.
 pub fn read_scene(path: &std::path::Path) -> Result<SceneConfig> {
     use std::io::Read;
-    let err = |m: String| SimError::File { path: path.to_path_buf(), message: m };
+    let err = |m: String| SimError::File {
+        path: path.to_path_buf(),
+        message: m,
+    };
     let f = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
     let mut text = String::new();
-    f.take(1 << 20).read_to_string(&mut text).map_err(|e| err(format!("not UTF-8 text: {e}")))?;
+    f.take(1 << 20)
+        .read_to_string(&mut text)
+        .map_err(|e| err(format!("not UTF-8 text: {e}")))?;
     if text.len() >= 1 << 20 {
         return Err(err("larger than 1 MiB: not a scene file".into()));
     }
-    let scene: SceneConfig = serde_json::from_str(&text).map_err(|e| err(format!("not a scene: {e}")))?;
+    let scene: SceneConfig =
+        serde_json::from_str(&text).map_err(|e| err(format!("not a scene: {e}")))?;
     for o in scene.objects() {
         if catalog::lookup(&o.object_id).is_none() && catalog::lookup(&o.name).is_none() {
-            return Err(err(format!("object {:?} ({}) is not in the catalog", o.name, o.object_id)));
+            return Err(err(format!(
+                "object {:?} ({}) is not in the catalog",
+                o.name, o.object_id
+            )));
         }
-        let finite = [o.pose.x_m, o.pose.y_m, o.pose.yaw_rad].iter().all(|v| v.is_finite());
+        let finite = [o.pose.x_m, o.pose.y_m, o.pose.yaw_rad]
+            .iter()
+            .all(|v| v.is_finite());
         if !finite || o.pose.x_m.abs() > 1.0 || o.pose.y_m.abs() > 1.0 {
-            return Err(err(format!("object {:?} has a pose off the table: {:?}", o.name, o.pose)));
+            return Err(err(format!(
+                "object {:?} has a pose off the table: {:?}",
+                o.name, o.pose
+            )));
         }
     }
     if !(1..=3).contains(&scene.level) {

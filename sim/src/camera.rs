@@ -49,7 +49,13 @@ impl Camera {
     /// of the workspace centre and 40 cm above the table, looking at the
     /// workspace centre (3 cm above the table).
     pub fn front() -> Camera {
-        Camera::look_at(128, 128, 60.0, Vector::new(0.45, 0.0, 0.40), Vector::new(0.0, 0.0, 0.03))
+        Camera::look_at(
+            128,
+            128,
+            60.0,
+            Vector::new(0.45, 0.0, 0.40),
+            Vector::new(0.0, 0.0, 0.03),
+        )
     }
 
     /// A camera at `eye` looking at `target`, with `fov_deg` horizontal field of view.
@@ -96,8 +102,12 @@ impl Camera {
     }
 
     fn ray(&self, u: f32, v: f32) -> Ray {
-        let dir_cam = Vector::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0).normalize();
-        Ray::new(self.world_from_camera.translation, self.world_from_camera.rotation * dir_cam)
+        let dir_cam =
+            Vector::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0).normalize();
+        Ray::new(
+            self.world_from_camera.translation,
+            self.world_from_camera.rotation * dir_cam,
+        )
     }
 
     /// Renders the world.
@@ -120,9 +130,16 @@ impl Camera {
         let labels = world.collider_labels();
         let mut targets = Vec::new();
         for (handle, label, color) in labels {
-            let Some(c) = world.phys.colliders.get(handle) else { continue };
+            let Some(c) = world.phys.colliders.get(handle) else {
+                continue;
+            };
             let aabb = c.compute_aabb();
-            let mut rect = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+            let mut rect = [
+                f32::INFINITY,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                f32::NEG_INFINITY,
+            ];
             let mut behind = false;
             for i in 0..8 {
                 let corner = Vector::new(
@@ -132,15 +149,30 @@ impl Camera {
                 );
                 match self.project(corner) {
                     Some((u, v)) => {
-                        rect = [rect[0].min(u), rect[1].min(v), rect[2].max(u), rect[3].max(v)];
+                        rect = [
+                            rect[0].min(u),
+                            rect[1].min(v),
+                            rect[2].max(u),
+                            rect[3].max(v),
+                        ];
                     }
                     None => behind = true,
                 }
             }
             if behind {
-                rect = [f32::NEG_INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::INFINITY];
+                rect = [
+                    f32::NEG_INFINITY,
+                    f32::NEG_INFINITY,
+                    f32::INFINITY,
+                    f32::INFINITY,
+                ];
             }
-            targets.push(Target { collider: c, label, color, rect });
+            targets.push(Target {
+                collider: c,
+                label,
+                color,
+                rect,
+            });
         }
         let light = Vector::new(0.35, -0.25, 1.0).normalize();
         let forward = self.world_from_camera.rotation * Vector::Z;
@@ -158,11 +190,20 @@ impl Camera {
                     }
                 }
                 for tg in &targets {
-                    if u < tg.rect[0] - 1.0 || u > tg.rect[2] + 1.0 || v < tg.rect[1] - 1.0 || v > tg.rect[3] + 1.0 {
+                    if u < tg.rect[0] - 1.0
+                        || u > tg.rect[2] + 1.0
+                        || v < tg.rect[1] - 1.0
+                        || v > tg.rect[3] + 1.0
+                    {
                         continue;
                     }
                     let max = best.map(|b| b.0).unwrap_or(self.max_depth_m);
-                    if let Some(hit) = tg.collider.shape().cast_ray_and_get_normal(tg.collider.position(), &ray, max, true) {
+                    if let Some(hit) = tg.collider.shape().cast_ray_and_get_normal(
+                        tg.collider.position(),
+                        &ray,
+                        max,
+                        true,
+                    ) {
                         if best.is_none_or(|b| hit.time_of_impact < b.0) {
                             best = Some((hit.time_of_impact, hit.normal, tg.label, tg.color));
                         }
@@ -193,14 +234,27 @@ impl SimWorld {
             .objects()
             .iter()
             .enumerate()
-            .map(|(i, o)| (o.collider, SEG_OBJECT0.saturating_add(i as u8), o.spec.color))
+            .map(|(i, o)| {
+                (
+                    o.collider,
+                    SEG_OBJECT0.saturating_add(i as u8),
+                    o.spec.color,
+                )
+            })
             .collect();
-        out.extend(self.robot_colliders().into_iter().map(|c| (c, SEG_ROBOT, ROBOT_COLOR)));
+        out.extend(
+            self.robot_colliders()
+                .into_iter()
+                .map(|c| (c, SEG_ROBOT, ROBOT_COLOR)),
+        );
         out
     }
 
     /// Colliders of the robot, when one is in the world.
     pub(crate) fn robot_colliders(&self) -> Vec<ColliderHandle> {
-        self.robot.as_ref().map(|r| r.colliders.clone()).unwrap_or_default()
+        self.robot
+            .as_ref()
+            .map(|r| r.colliders.clone())
+            .unwrap_or_default()
     }
 }

@@ -9,10 +9,20 @@ use crate::rng::SplitMix64;
 /// A primitive part of an object, in the object's frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Part {
-    Sphere { center: [f32; 3], radius: f32 },
-    Box { center: [f32; 3], half: [f32; 3] },
+    Sphere {
+        center: [f32; 3],
+        radius: f32,
+    },
+    Box {
+        center: [f32; 3],
+        half: [f32; 3],
+    },
     /// Axis along the object's z.
-    Cylinder { center: [f32; 3], radius: f32, half_height: f32 },
+    Cylinder {
+        center: [f32; 3],
+        radius: f32,
+        half_height: f32,
+    },
 }
 
 /// One catalog entry.
@@ -33,19 +43,45 @@ pub struct ObjectSpec {
 }
 
 const fn sphere(x: f32, y: f32, z: f32, radius: f32) -> Part {
-    Part::Sphere { center: [x, y, z], radius }
+    Part::Sphere {
+        center: [x, y, z],
+        radius,
+    }
 }
 const fn cuboid(x: f32, y: f32, z: f32, hx: f32, hy: f32, hz: f32) -> Part {
-    Part::Box { center: [x, y, z], half: [hx, hy, hz] }
+    Part::Box {
+        center: [x, y, z],
+        half: [hx, hy, hz],
+    }
 }
 const fn cylinder(x: f32, y: f32, z: f32, radius: f32, half_height: f32) -> Part {
-    Part::Cylinder { center: [x, y, z], radius, half_height }
+    Part::Cylinder {
+        center: [x, y, z],
+        radius,
+        half_height,
+    }
 }
 
 /// The roster, in a fixed order. Sizes follow the YCB models; masses the YCB table.
 pub const CATALOG: [ObjectSpec; 10] = [
-    ObjectSpec { name: "apple", ycb_id: "013_apple", mass_kg: 0.068, parts: &[sphere(0.0, 0.0, 0.0, 0.0375)], half_extents: [0.0375; 3], color: [200, 30, 35], rolling_damping: 2.0 },
-    ObjectSpec { name: "rubiks_cube", ycb_id: "077_rubiks_cube", mass_kg: 0.094, parts: &[cuboid(0.0, 0.0, 0.0, 0.0285, 0.0285, 0.0285)], half_extents: [0.0285; 3], color: [240, 120, 20], rolling_damping: 0.0 },
+    ObjectSpec {
+        name: "apple",
+        ycb_id: "013_apple",
+        mass_kg: 0.068,
+        parts: &[sphere(0.0, 0.0, 0.0, 0.0375)],
+        half_extents: [0.0375; 3],
+        color: [200, 30, 35],
+        rolling_damping: 2.0,
+    },
+    ObjectSpec {
+        name: "rubiks_cube",
+        ycb_id: "077_rubiks_cube",
+        mass_kg: 0.094,
+        parts: &[cuboid(0.0, 0.0, 0.0, 0.0285, 0.0285, 0.0285)],
+        half_extents: [0.0285; 3],
+        color: [240, 120, 20],
+        rolling_damping: 0.0,
+    },
     ObjectSpec {
         name: "potted_meat_can",
         ycb_id: "010_potted_meat_can",
@@ -59,7 +95,10 @@ pub const CATALOG: [ObjectSpec; 10] = [
         name: "pear",
         ycb_id: "016_pear",
         mass_kg: 0.049,
-        parts: &[sphere(0.0, 0.0, -0.017, 0.031), sphere(0.0, 0.0, 0.027, 0.021)],
+        parts: &[
+            sphere(0.0, 0.0, -0.017, 0.031),
+            sphere(0.0, 0.0, 0.027, 0.021),
+        ],
         half_extents: [0.031, 0.031, 0.048],
         color: [170, 200, 50],
         rolling_damping: 2.0,
@@ -68,7 +107,10 @@ pub const CATALOG: [ObjectSpec; 10] = [
         name: "mug",
         ycb_id: "025_mug",
         mass_kg: 0.118,
-        parts: &[cylinder(-0.012, 0.0, 0.0, 0.04, 0.041), cuboid(0.040, 0.0, 0.0, 0.012, 0.006, 0.028)],
+        parts: &[
+            cylinder(-0.012, 0.0, 0.0, 0.04, 0.041),
+            cuboid(0.040, 0.0, 0.0, 0.012, 0.006, 0.028),
+        ],
         half_extents: [0.052, 0.04, 0.041],
         color: [230, 230, 225],
         rolling_damping: 0.0,
@@ -77,14 +119,42 @@ pub const CATALOG: [ObjectSpec; 10] = [
         name: "lego_duplo",
         ycb_id: "073-e_lego_duplo",
         mass_kg: 0.025,
-        parts: &[cuboid(0.0, 0.0, -0.002, 0.032, 0.016, 0.0095), cylinder(-0.016, 0.0, 0.0095, 0.0048, 0.0025), cylinder(0.016, 0.0, 0.0095, 0.0048, 0.0025)],
+        parts: &[
+            cuboid(0.0, 0.0, -0.002, 0.032, 0.016, 0.0095),
+            cylinder(-0.016, 0.0, 0.0095, 0.0048, 0.0025),
+            cylinder(0.016, 0.0, 0.0095, 0.0048, 0.0025),
+        ],
         half_extents: [0.032, 0.016, 0.012],
         color: [30, 160, 60],
         rolling_damping: 0.0,
     },
-    ObjectSpec { name: "mini_soccer_ball", ycb_id: "053_mini_soccer_ball", mass_kg: 0.123, parts: &[sphere(0.0, 0.0, 0.0, 0.07)], half_extents: [0.07; 3], color: [245, 245, 245], rolling_damping: 1.0 },
-    ObjectSpec { name: "orange", ycb_id: "017_orange", mass_kg: 0.047, parts: &[sphere(0.0, 0.0, 0.0, 0.036)], half_extents: [0.036; 3], color: [250, 140, 0], rolling_damping: 2.0 },
-    ObjectSpec { name: "foam_brick", ycb_id: "061_foam_brick", mass_kg: 0.028, parts: &[cuboid(0.0, 0.0, 0.0, 0.025, 0.0375, 0.025)], half_extents: [0.025, 0.0375, 0.025], color: [210, 40, 60], rolling_damping: 0.0 },
+    ObjectSpec {
+        name: "mini_soccer_ball",
+        ycb_id: "053_mini_soccer_ball",
+        mass_kg: 0.123,
+        parts: &[sphere(0.0, 0.0, 0.0, 0.07)],
+        half_extents: [0.07; 3],
+        color: [245, 245, 245],
+        rolling_damping: 1.0,
+    },
+    ObjectSpec {
+        name: "orange",
+        ycb_id: "017_orange",
+        mass_kg: 0.047,
+        parts: &[sphere(0.0, 0.0, 0.0, 0.036)],
+        half_extents: [0.036; 3],
+        color: [250, 140, 0],
+        rolling_damping: 2.0,
+    },
+    ObjectSpec {
+        name: "foam_brick",
+        ycb_id: "061_foam_brick",
+        mass_kg: 0.028,
+        parts: &[cuboid(0.0, 0.0, 0.0, 0.025, 0.0375, 0.025)],
+        half_extents: [0.025, 0.0375, 0.025],
+        color: [210, 40, 60],
+        rolling_damping: 0.0,
+    },
     ObjectSpec {
         name: "tuna_fish_can",
         ycb_id: "007_tuna_fish_can",
@@ -99,18 +169,90 @@ pub const CATALOG: [ObjectSpec; 10] = [
 /// The seven targets of Clutter-Bench with their clutter pools, in the
 /// paper's order (table "Target Objects and Clutter Pools").
 pub const CLUTTER_POOLS: [(&str, [&str; 6]); 7] = [
-    ("apple", ["orange", "foam_brick", "mug", "pear", "mini_soccer_ball", "rubiks_cube"]),
-    ("rubiks_cube", ["potted_meat_can", "foam_brick", "mug", "apple", "mini_soccer_ball", "orange"]),
-    ("potted_meat_can", ["foam_brick", "mug", "apple", "mini_soccer_ball", "orange", "pear"]),
-    ("pear", ["potted_meat_can", "foam_brick", "mug", "apple", "mini_soccer_ball", "rubiks_cube"]),
-    ("mug", ["potted_meat_can", "foam_brick", "apple", "mini_soccer_ball", "orange", "rubiks_cube"]),
-    ("lego_duplo", ["tuna_fish_can", "foam_brick", "mug", "apple", "mini_soccer_ball", "orange"]),
-    ("mini_soccer_ball", ["potted_meat_can", "foam_brick", "mug", "apple", "pear", "rubiks_cube"]),
+    (
+        "apple",
+        [
+            "orange",
+            "foam_brick",
+            "mug",
+            "pear",
+            "mini_soccer_ball",
+            "rubiks_cube",
+        ],
+    ),
+    (
+        "rubiks_cube",
+        [
+            "potted_meat_can",
+            "foam_brick",
+            "mug",
+            "apple",
+            "mini_soccer_ball",
+            "orange",
+        ],
+    ),
+    (
+        "potted_meat_can",
+        [
+            "foam_brick",
+            "mug",
+            "apple",
+            "mini_soccer_ball",
+            "orange",
+            "pear",
+        ],
+    ),
+    (
+        "pear",
+        [
+            "potted_meat_can",
+            "foam_brick",
+            "mug",
+            "apple",
+            "mini_soccer_ball",
+            "rubiks_cube",
+        ],
+    ),
+    (
+        "mug",
+        [
+            "potted_meat_can",
+            "foam_brick",
+            "apple",
+            "mini_soccer_ball",
+            "orange",
+            "rubiks_cube",
+        ],
+    ),
+    (
+        "lego_duplo",
+        [
+            "tuna_fish_can",
+            "foam_brick",
+            "mug",
+            "apple",
+            "mini_soccer_ball",
+            "orange",
+        ],
+    ),
+    (
+        "mini_soccer_ball",
+        [
+            "potted_meat_can",
+            "foam_brick",
+            "mug",
+            "apple",
+            "pear",
+            "rubiks_cube",
+        ],
+    ),
 ];
 
 /// Looks an object up by planner name or YCB id.
 pub fn lookup(name_or_id: &str) -> Option<&'static ObjectSpec> {
-    CATALOG.iter().find(|o| o.name == name_or_id || o.ycb_id == name_or_id)
+    CATALOG
+        .iter()
+        .find(|o| o.name == name_or_id || o.ycb_id == name_or_id)
 }
 
 impl ObjectSpec {
@@ -118,7 +260,11 @@ impl ObjectSpec {
     pub fn shape(&self) -> SharedShape {
         let parts: Vec<(Pose, SharedShape)> = self.parts.iter().map(|p| part_shape(p)).collect();
         if parts.len() == 1 && parts[0].0 == Pose::IDENTITY {
-            return parts.into_iter().next().map(|(_, s)| s).unwrap_or_else(|| SharedShape::ball(0.01));
+            return parts
+                .into_iter()
+                .next()
+                .map(|(_, s)| s)
+                .unwrap_or_else(|| SharedShape::ball(0.01));
         }
         SharedShape::compound(parts)
     }
@@ -150,7 +296,11 @@ impl ObjectSpec {
                 pick -= a;
             }
             let p = sample_on_part(&self.parts[idx], &mut rng);
-            let inside_other = self.parts.iter().enumerate().any(|(j, q)| j != idx && inside(q, p, -1e-4));
+            let inside_other = self
+                .parts
+                .iter()
+                .enumerate()
+                .any(|(j, q)| j != idx && inside(q, p, -1e-4));
             if !inside_other {
                 out.push(p);
             }
@@ -161,12 +311,25 @@ impl ObjectSpec {
 
 fn part_shape(p: &Part) -> (Pose, SharedShape) {
     match *p {
-        Part::Sphere { center, radius } => (Pose::from_translation(Vector::from(center)), SharedShape::ball(radius)),
-        Part::Box { center, half } => (Pose::from_translation(Vector::from(center)), SharedShape::cuboid(half[0], half[1], half[2])),
-        Part::Cylinder { center, radius, half_height } => {
+        Part::Sphere { center, radius } => (
+            Pose::from_translation(Vector::from(center)),
+            SharedShape::ball(radius),
+        ),
+        Part::Box { center, half } => (
+            Pose::from_translation(Vector::from(center)),
+            SharedShape::cuboid(half[0], half[1], half[2]),
+        ),
+        Part::Cylinder {
+            center,
+            radius,
+            half_height,
+        } => {
             // rapier's cylinders are y-aligned; ours stand on z.
             let rot = Rotation::from_rotation_x(core::f32::consts::FRAC_PI_2);
-            (Pose::from_parts(Vector::from(center), rot), SharedShape::cylinder(half_height, radius))
+            (
+                Pose::from_parts(Vector::from(center), rot),
+                SharedShape::cylinder(half_height, radius),
+            )
         }
     }
 }
@@ -175,8 +338,14 @@ fn part_area(p: &Part) -> f32 {
     use core::f32::consts::PI;
     match *p {
         Part::Sphere { radius, .. } => 4.0 * PI * radius * radius,
-        Part::Box { half: [x, y, z], .. } => 8.0 * (x * y + y * z + x * z),
-        Part::Cylinder { radius, half_height, .. } => 2.0 * PI * radius * (radius + 2.0 * half_height),
+        Part::Box {
+            half: [x, y, z], ..
+        } => 8.0 * (x * y + y * z + x * z),
+        Part::Cylinder {
+            radius,
+            half_height,
+            ..
+        } => 2.0 * PI * radius * (radius + 2.0 * half_height),
     }
 }
 
@@ -187,9 +356,14 @@ fn inside(p: &Part, q: [f32; 3], margin: f32) -> bool {
             libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) < radius + margin
         }
         Part::Box { center, half } => (0..3).all(|i| (q[i] - center[i]).abs() < half[i] + margin),
-        Part::Cylinder { center, radius, half_height } => {
+        Part::Cylinder {
+            center,
+            radius,
+            half_height,
+        } => {
             let (dx, dy) = (q[0] - center[0], q[1] - center[1]);
-            libm::sqrtf(dx * dx + dy * dy) < radius + margin && (q[2] - center[2]).abs() < half_height + margin
+            libm::sqrtf(dx * dx + dy * dy) < radius + margin
+                && (q[2] - center[2]).abs() < half_height + margin
         }
     }
 }
@@ -201,7 +375,11 @@ fn sample_on_part(p: &Part, rng: &mut SplitMix64) -> [f32; 3] {
             let z = 2.0 * rng.unit_f32() - 1.0;
             let phi = 2.0 * PI * rng.unit_f32();
             let r = libm::sqrtf((1.0 - z * z).max(0.0));
-            [center[0] + radius * r * libm::cosf(phi), center[1] + radius * r * libm::sinf(phi), center[2] + radius * z]
+            [
+                center[0] + radius * r * libm::cosf(phi),
+                center[1] + radius * r * libm::sinf(phi),
+                center[2] + radius * z,
+            ]
         }
         Part::Box { center, half } => {
             let [x, y, z] = half;
@@ -225,20 +403,40 @@ fn sample_on_part(p: &Part, rng: &mut SplitMix64) -> [f32; 3] {
                 4 => [u * x, v * y, z],
                 _ => [u * x, v * y, -z],
             };
-            [center[0] + local[0], center[1] + local[1], center[2] + local[2]]
+            [
+                center[0] + local[0],
+                center[1] + local[1],
+                center[2] + local[2],
+            ]
         }
-        Part::Cylinder { center, radius, half_height } => {
+        Part::Cylinder {
+            center,
+            radius,
+            half_height,
+        } => {
             let side = 2.0 * PI * radius * 2.0 * half_height;
             let cap = PI * radius * radius;
             let pick = rng.unit_f32() * (side + 2.0 * cap);
             let phi = 2.0 * PI * rng.unit_f32();
             if pick < side {
                 let z = (2.0 * rng.unit_f32() - 1.0) * half_height;
-                [center[0] + radius * libm::cosf(phi), center[1] + radius * libm::sinf(phi), center[2] + z]
+                [
+                    center[0] + radius * libm::cosf(phi),
+                    center[1] + radius * libm::sinf(phi),
+                    center[2] + z,
+                ]
             } else {
                 let r = radius * libm::sqrtf(rng.unit_f32());
-                let z = if pick < side + cap { half_height } else { -half_height };
-                [center[0] + r * libm::cosf(phi), center[1] + r * libm::sinf(phi), center[2] + z]
+                let z = if pick < side + cap {
+                    half_height
+                } else {
+                    -half_height
+                };
+                [
+                    center[0] + r * libm::cosf(phi),
+                    center[1] + r * libm::sinf(phi),
+                    center[2] + z,
+                ]
             }
         }
     }
@@ -277,9 +475,17 @@ mod tests {
             assert_eq!(a, spec.surface_sample(1024));
             for p in &a {
                 for i in 0..3 {
-                    assert!(p[i].abs() <= spec.half_extents[i] + 1e-4, "{} point {p:?} outside its box", spec.name);
+                    assert!(
+                        p[i].abs() <= spec.half_extents[i] + 1e-4,
+                        "{} point {p:?} outside its box",
+                        spec.name
+                    );
                 }
-                assert!(spec.parts.iter().any(|q| inside(q, *p, 1e-4)), "{} point {p:?} is on no part", spec.name);
+                assert!(
+                    spec.parts.iter().any(|q| inside(q, *p, 1e-4)),
+                    "{} point {p:?} is on no part",
+                    spec.name
+                );
             }
         }
     }
@@ -291,7 +497,12 @@ mod tests {
             let aabb = shape.compute_local_aabb();
             for i in 0..3 {
                 let half = (aabb.maxs[i] - aabb.mins[i]) / 2.0;
-                assert!((half - spec.half_extents[i]).abs() < 2e-3, "{} axis {i}: {half} vs {}", spec.name, spec.half_extents[i]);
+                assert!(
+                    (half - spec.half_extents[i]).abs() < 2e-3,
+                    "{} axis {i}: {half} vs {}",
+                    spec.name,
+                    spec.half_extents[i]
+                );
             }
         }
     }

@@ -6,7 +6,10 @@ pub enum SimError {
     #[error("scene {scene}: {message}")]
     BadScene { scene: String, message: String },
     #[error("{path}: {message}")]
-    File { path: std::path::PathBuf, message: String },
+    File {
+        path: std::path::PathBuf,
+        message: String,
+    },
 }
 
 pub type Result<T, E = SimError> = std::result::Result<T, E>;

@@ -42,7 +42,10 @@ impl SimWorld {
         let robot = self.robot.as_ref()?;
         let target = self.target();
         let pose = self.pose(target.body);
-        let cloud: Vec<Vector> = self.surfaces[0].iter().map(|p| pose.transform_point(*p)).collect();
+        let cloud: Vec<Vector> = self.surfaces[0]
+            .iter()
+            .map(|p| pose.transform_point(*p))
+            .collect();
         let keypoints = robot.keypoints(&self.phys);
         let mut values = [0.0f32; OBS_DIM];
         let mut distances_m = [0.0f32; 18];
@@ -55,15 +58,27 @@ impl SimWorld {
                 }
             }
             let dist = libm::sqrtf(best.0);
-            let unit = if dist > 1e-9 { best.1 / dist } else { Vector::ZERO };
+            let unit = if dist > 1e-9 {
+                best.1 / dist
+            } else {
+                Vector::ZERO
+            };
             values[k * 3..k * 3 + 3].copy_from_slice(&[unit.x, unit.y, unit.z]);
             distances_m[k] = dist;
         }
-        let tcp = self.phys.bodies.get(robot.palm).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
+        let tcp = self
+            .phys
+            .bodies
+            .get(robot.palm)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY);
         values[54] = pose.translation.z;
         values[55] = tcp.translation.z;
         values[56..59].copy_from_slice(&roll_pitch_yaw(tcp.rotation));
-        Some(Observation { values, distances_m })
+        Some(Observation {
+            values,
+            distances_m,
+        })
     }
 
     /// The surface sample of object `index` in its own frame (1024 points).
@@ -88,7 +103,12 @@ pub struct Policy {
 }
 
 /// Tensor names the runner expects (PyTorch `nn.Sequential` style).
-pub const TENSOR_NAMES: [(&str, &str); 4] = [("0.weight", "0.bias"), ("2.weight", "2.bias"), ("4.weight", "4.bias"), ("6.weight", "6.bias")];
+pub const TENSOR_NAMES: [(&str, &str); 4] = [
+    ("0.weight", "0.bias"),
+    ("2.weight", "2.bias"),
+    ("4.weight", "4.bias"),
+    ("6.weight", "6.bias"),
+];
 /// Layer sizes.
 pub const LAYER_SIZES: [usize; 5] = [OBS_DIM, 256, 256, 256, ACT_DIM];
 
@@ -96,39 +116,72 @@ impl Policy {
     /// Loads `0.weight`, `0.bias`, `2.*`, `4.*`, `6.*` (F32, little endian)
     /// from a safetensors file, checking every shape.
     pub fn load(path: &Path) -> Result<Policy> {
-        let err = |m: String| SimError::File { path: path.to_path_buf(), message: m };
+        let err = |m: String| SimError::File {
+            path: path.to_path_buf(),
+            message: m,
+        };
         let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
         Policy::from_safetensors(&bytes).map_err(err)
     }
 
     pub fn from_safetensors(bytes: &[u8]) -> std::result::Result<Policy, String> {
-        let n = u64::from_le_bytes(bytes.get(..8).ok_or("shorter than a safetensors header")?.try_into().map_err(|_| "bad header")?);
+        let n = u64::from_le_bytes(
+            bytes
+                .get(..8)
+                .ok_or("shorter than a safetensors header")?
+                .try_into()
+                .map_err(|_| "bad header")?,
+        );
         let n = usize::try_from(n).map_err(|_| "header length does not fit")?;
-        let header_end = 8usize.checked_add(n).filter(|&e| e <= bytes.len()).ok_or("header length points past the end of the file")?;
+        let header_end = 8usize
+            .checked_add(n)
+            .filter(|&e| e <= bytes.len())
+            .ok_or("header length points past the end of the file")?;
         let header: BTreeMap<String, serde_json::Value> =
-            serde_json::from_slice(&bytes[8..header_end]).map_err(|e| format!("header is not JSON: {e}"))?;
+            serde_json::from_slice(&bytes[8..header_end])
+                .map_err(|e| format!("header is not JSON: {e}"))?;
         let data = &bytes[header_end..];
         let tensor = |name: &str, shape: &[usize]| -> std::result::Result<Vec<f32>, String> {
-            let t = header.get(name).ok_or_else(|| format!("no tensor {name:?}"))?;
+            let t = header
+                .get(name)
+                .ok_or_else(|| format!("no tensor {name:?}"))?;
             if t["dtype"] != "F32" {
                 return Err(format!("tensor {name:?} is {}, expected F32", t["dtype"]));
             }
-            let got: Vec<usize> = t["shape"].as_array().ok_or("shape")?.iter().filter_map(|v| v.as_u64().map(|x| x as usize)).collect();
+            let got: Vec<usize> = t["shape"]
+                .as_array()
+                .ok_or("shape")?
+                .iter()
+                .filter_map(|v| v.as_u64().map(|x| x as usize))
+                .collect();
             if got != shape {
-                return Err(format!("tensor {name:?} has shape {got:?}, expected {shape:?}"));
+                return Err(format!(
+                    "tensor {name:?} has shape {got:?}, expected {shape:?}"
+                ));
             }
             let off = t["data_offsets"].as_array().ok_or("data_offsets")?;
-            let (a, b) = (off[0].as_u64().unwrap_or(u64::MAX) as usize, off[1].as_u64().unwrap_or(u64::MAX) as usize);
+            let (a, b) = (
+                off[0].as_u64().unwrap_or(u64::MAX) as usize,
+                off[1].as_u64().unwrap_or(u64::MAX) as usize,
+            );
             let expected = shape.iter().product::<usize>() * 4;
             if b < a || b > data.len() || b - a != expected {
                 return Err(format!("tensor {name:?} has bad data offsets"));
             }
-            Ok(data[a..b].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            Ok(data[a..b]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect())
         };
         let mut layers = Vec::new();
         for (i, (wn, bn)) in TENSOR_NAMES.iter().enumerate() {
             let (inputs, outputs) = (LAYER_SIZES[i], LAYER_SIZES[i + 1]);
-            layers.push(Layer { w: tensor(wn, &[outputs, inputs])?, b: tensor(bn, &[outputs])?, inputs, outputs });
+            layers.push(Layer {
+                w: tensor(wn, &[outputs, inputs])?,
+                b: tensor(bn, &[outputs])?,
+                inputs,
+                outputs,
+            });
         }
         Ok(Policy { layers })
     }
@@ -144,7 +197,11 @@ impl Policy {
                 *yo += row.iter().zip(&x).map(|(a, b)| a * b).sum::<f32>();
             }
             for v in &mut y {
-                *v = if li == last { libm::tanhf(*v) } else { v.max(0.0) };
+                *v = if li == last {
+                    libm::tanhf(*v)
+                } else {
+                    v.max(0.0)
+                };
             }
             x = y;
         }

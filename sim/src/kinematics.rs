@@ -8,7 +8,12 @@ use nalgebra::{Matrix6, SMatrix, Vector6};
 /// A rigid transform as a row-major 4x4 matrix.
 pub type Mat4 = [[f64; 4]; 4];
 
-pub const IDENTITY: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+pub const IDENTITY: Mat4 = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
 
 /// Joint origins in the parent frame (xyz, rpy) and limits; every axis is the local z.
 pub const JOINTS: [([f64; 3], [f64; 3], [f64; 2]); 7] = {
@@ -19,9 +24,17 @@ pub const JOINTS: [([f64; 3], [f64; 3], [f64; 2]); 7] = {
         ([0.0, 0.0, 0.0], [-FRAC_PI_2, 0.0, 0.0], [-2.059, 2.0944]),
         ([0.0, -0.293, 0.0], [FRAC_PI_2, 0.0, 0.0], [-TWO_PI, TWO_PI]),
         ([0.0525, 0.0, 0.0], [FRAC_PI_2, 0.0, 0.0], [-0.19198, 3.927]),
-        ([0.0775, -0.3425, 0.0], [FRAC_PI_2, 0.0, 0.0], [-TWO_PI, TWO_PI]),
+        (
+            [0.0775, -0.3425, 0.0],
+            [FRAC_PI_2, 0.0, 0.0],
+            [-TWO_PI, TWO_PI],
+        ),
         ([0.0, 0.0, 0.0], [FRAC_PI_2, 0.0, 0.0], [-1.69297, PI]),
-        ([0.076, 0.097, 0.0], [-FRAC_PI_2, 0.0, 0.0], [-TWO_PI, TWO_PI]),
+        (
+            [0.076, 0.097, 0.0],
+            [-FRAC_PI_2, 0.0, 0.0],
+            [-TWO_PI, TWO_PI],
+        ),
     ]
 };
 
@@ -39,7 +52,12 @@ pub fn mul(a: &Mat4, b: &Mat4) -> Mat4 {
 }
 
 pub fn translation(x: f64, y: f64, z: f64) -> Mat4 {
-    [[1.0, 0.0, 0.0, x], [0.0, 1.0, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [1.0, 0.0, 0.0, x],
+        [0.0, 1.0, 0.0, y],
+        [0.0, 0.0, 1.0, z],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 /// Rotation from roll, pitch, yaw (URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)).
@@ -57,7 +75,12 @@ pub fn rpy(r: f64, p: f64, y: f64) -> Mat4 {
 
 pub fn rot_z(q: f64) -> Mat4 {
     let (s, c) = (libm::sin(q), libm::cos(q));
-    [[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [c, -s, 0.0, 0.0],
+        [s, c, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 pub fn position(m: &Mat4) -> [f64; 3] {
@@ -69,20 +92,44 @@ pub fn quaternion(m: &Mat4) -> [f64; 4] {
     let t = m[0][0] + m[1][1] + m[2][2];
     let q = if t > 0.0 {
         let s = libm::sqrt(t + 1.0) * 2.0;
-        [(m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, 0.25 * s]
+        [
+            (m[2][1] - m[1][2]) / s,
+            (m[0][2] - m[2][0]) / s,
+            (m[1][0] - m[0][1]) / s,
+            0.25 * s,
+        ]
     } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
         let s = libm::sqrt(1.0 + m[0][0] - m[1][1] - m[2][2]) * 2.0;
-        [0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s]
+        [
+            0.25 * s,
+            (m[0][1] + m[1][0]) / s,
+            (m[0][2] + m[2][0]) / s,
+            (m[2][1] - m[1][2]) / s,
+        ]
     } else if m[1][1] > m[2][2] {
         let s = libm::sqrt(1.0 + m[1][1] - m[0][0] - m[2][2]) * 2.0;
-        [(m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s]
+        [
+            (m[0][1] + m[1][0]) / s,
+            0.25 * s,
+            (m[1][2] + m[2][1]) / s,
+            (m[0][2] - m[2][0]) / s,
+        ]
     } else {
         let s = libm::sqrt(1.0 + m[2][2] - m[0][0] - m[1][1]) * 2.0;
-        [(m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s, (m[1][0] - m[0][1]) / s]
+        [
+            (m[0][2] + m[2][0]) / s,
+            (m[1][2] + m[2][1]) / s,
+            0.25 * s,
+            (m[1][0] - m[0][1]) / s,
+        ]
     };
     let n = libm::sqrt(q.iter().map(|v| v * v).sum::<f64>());
     let q = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
-    if q[3] < 0.0 { [-q[0], -q[1], -q[2], -q[3]] } else { q }
+    if q[3] < 0.0 {
+        [-q[0], -q[1], -q[2], -q[3]]
+    } else {
+        q
+    }
 }
 
 /// The arm: where its base stands and how its hand is mounted.
@@ -99,7 +146,10 @@ impl Arm {
         let mut t = self.world_from_base;
         let mut out = [IDENTITY; 7];
         for (i, (xyz, r, _)) in JOINTS.iter().enumerate() {
-            t = mul(&t, &mul(&translation(xyz[0], xyz[1], xyz[2]), &rpy(r[0], r[1], r[2])));
+            t = mul(
+                &t,
+                &mul(&translation(xyz[0], xyz[1], xyz[2]), &rpy(r[0], r[1], r[2])),
+            );
             t = mul(&t, &rot_z(q[i]));
             out[i] = t;
         }
@@ -170,7 +220,11 @@ pub fn pose_error(from: &Mat4, to: &Mat4) -> [f64; 6] {
         [v[0] / 2.0, v[1] / 2.0, v[2] / 2.0]
     } else if s.abs() < 1e-6 {
         // Near pi: take the axis from the diagonal.
-        let axis = [libm::sqrt(((r[0][0] + 1.0) / 2.0).max(0.0)), libm::sqrt(((r[1][1] + 1.0) / 2.0).max(0.0)), libm::sqrt(((r[2][2] + 1.0) / 2.0).max(0.0))];
+        let axis = [
+            libm::sqrt(((r[0][0] + 1.0) / 2.0).max(0.0)),
+            libm::sqrt(((r[1][1] + 1.0) / 2.0).max(0.0)),
+            libm::sqrt(((r[2][2] + 1.0) / 2.0).max(0.0)),
+        ];
         [axis[0] * angle, axis[1] * angle, axis[2] * angle]
     } else {
         let k = angle / (2.0 * s);
@@ -184,7 +238,12 @@ pub fn pose_error(from: &Mat4, to: &Mat4) -> [f64; 6] {
 pub fn top_down(p: [f64; 3], yaw: f64) -> Mat4 {
     let (s, c) = (libm::sin(yaw), libm::cos(yaw));
     // Columns: x = (c, s, 0), y = z cross x, z = (0, 0, -1).
-    [[c, s, 0.0, p[0]], [s, -c, 0.0, p[1]], [0.0, 0.0, -1.0, p[2]], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [c, s, 0.0, p[0]],
+        [s, -c, 0.0, p[1]],
+        [0.0, 0.0, -1.0, p[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 #[cfg(test)]
@@ -192,7 +251,10 @@ mod tests {
     use super::*;
 
     fn arm() -> Arm {
-        Arm { world_from_base: translation(-0.45, 0.0, 0.0), flange_from_tcp: translation(0.0, 0.0, 0.1) }
+        Arm {
+            world_from_base: translation(-0.45, 0.0, 0.0),
+            flange_from_tcp: translation(0.0, 0.0, 0.1),
+        }
     }
 
     #[test]
@@ -200,18 +262,32 @@ mod tests {
         // At zero, the joint offsets add up along the table's axes.
         let f = arm().link_frames(&[0.0; 7])[6];
         let p = position(&f);
-        assert!((p[0] - (-0.45 + 0.0525 + 0.0775 + 0.076)).abs() < 1e-9, "{p:?}");
-        assert!((p[2] - (0.267 + 0.293 - 0.3425 - 0.097)).abs() < 1e-9, "{p:?}");
+        assert!(
+            (p[0] - (-0.45 + 0.0525 + 0.0775 + 0.076)).abs() < 1e-9,
+            "{p:?}"
+        );
+        assert!(
+            (p[2] - (0.267 + 0.293 - 0.3425 - 0.097)).abs() < 1e-9,
+            "{p:?}"
+        );
     }
 
     #[test]
     fn ik_reaches_top_down_poses_over_the_workspace() {
         let a = arm();
         let home = [0.0, -0.6, 0.0, 0.9, 0.0, 1.5, 0.0];
-        for (x, y, z, yaw) in [(0.0, 0.0, 0.15, 0.0), (0.1, 0.1, 0.1, 0.5), (-0.1, -0.1, 0.08, -1.0), (0.1, -0.1, 0.25, 2.0)] {
+        for (x, y, z, yaw) in [
+            (0.0, 0.0, 0.15, 0.0),
+            (0.1, 0.1, 0.1, 0.5),
+            (-0.1, -0.1, 0.08, -1.0),
+            (0.1, -0.1, 0.25, 2.0),
+        ] {
             let target = top_down([x, y, z], yaw);
             let (q, pe, re) = a.ik(&target, &home, 200);
-            assert!(pe < 1e-3 && re < 1e-2, "({x}, {y}, {z}, {yaw}): errors {pe} m, {re} rad");
+            assert!(
+                pe < 1e-3 && re < 1e-2,
+                "({x}, {y}, {z}, {yaw}): errors {pe} m, {re} rad"
+            );
             for (k, v) in q.iter().enumerate() {
                 assert!(*v >= JOINTS[k].2[0] && *v <= JOINTS[k].2[1]);
             }
@@ -226,7 +302,11 @@ mod tests {
         assert!((n - 1.0).abs() < 1e-12);
         // Rotating x by q equals the first column.
         let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
-        let col0 = [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)];
+        let col0 = [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y + w * z),
+            2.0 * (x * z - w * y),
+        ];
         for i in 0..3 {
             assert!((col0[i] - m[i][0]).abs() < 1e-12);
         }

@@ -14,12 +14,12 @@
 pub mod bench;
 pub mod camera;
 pub mod catalog;
-pub mod kinematics;
+mod error;
 pub mod geograsp;
+pub mod kinematics;
+mod rng;
 pub mod robot;
 pub mod skills;
-mod error;
-mod rng;
 mod world;
 
 pub use error::{Result, SimError};

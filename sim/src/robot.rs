@@ -18,7 +18,11 @@ use crate::kinematics::{self, Arm, Mat4};
 pub const ROBOT_GROUP: Group = Group::GROUP_1;
 
 fn robot_groups() -> InteractionGroups {
-    InteractionGroups::new(ROBOT_GROUP, Group::ALL.difference(ROBOT_GROUP), InteractionTestMode::And)
+    InteractionGroups::new(
+        ROBOT_GROUP,
+        Group::ALL.difference(ROBOT_GROUP),
+        InteractionTestMode::And,
+    )
 }
 
 /// Tunable robot parameters.
@@ -64,22 +68,24 @@ const KNUCKLE_MASS_KG: f32 = 0.04;
 
 /// The 12 hand joints in the order of `schemas::HAND_JOINTS`, with limits.
 pub const HAND_LIMITS: [[f32; 2]; 12] = [
-    [0.0, 1.832],     // thumb_bend
-    [-0.698, 1.745],  // thumb_rota1
-    [0.0, 1.745],     // thumb_rota2
-    [-0.174, 0.174],  // index_abduction
-    [0.0, 1.919],     // index_joint1
-    [0.0, 1.919],     // index_joint2
-    [0.0, 1.919],     // middle_joint1
-    [0.0, 1.919],     // middle_joint2
-    [0.0, 1.919],     // ring_joint1
-    [0.0, 1.919],     // ring_joint2
-    [0.0, 1.919],     // pinky_joint1
-    [0.0, 1.919],     // pinky_joint2
+    [0.0, 1.832],    // thumb_bend
+    [-0.698, 1.745], // thumb_rota1
+    [0.0, 1.745],    // thumb_rota2
+    [-0.174, 0.174], // index_abduction
+    [0.0, 1.919],    // index_joint1
+    [0.0, 1.919],    // index_joint2
+    [0.0, 1.919],    // middle_joint1
+    [0.0, 1.919],    // middle_joint2
+    [0.0, 1.919],    // ring_joint1
+    [0.0, 1.919],    // ring_joint2
+    [0.0, 1.919],    // pinky_joint1
+    [0.0, 1.919],    // pinky_joint2
 ];
 
 /// `inithand`: fingers slightly curled, thumb across from them.
-pub const HAND_OPEN: [f32; 12] = [0.15, 0.0, 0.25, 0.0, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15];
+pub const HAND_OPEN: [f32; 12] = [
+    0.15, 0.0, 0.25, 0.0, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15, 0.25, 0.15,
+];
 /// Push and pull: fingers curled into a paddle, thumb rolled under the palm
 /// so that nothing trails behind the hand.
 pub const HAND_FIST: [f32; 12] = [1.5, 1.6, 1.6, 0.0, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6];
@@ -152,28 +158,43 @@ impl Robot {
     /// Adds the robot to `phys` at its home configuration with the hand open.
     pub(crate) fn build(phys: &mut PhysicsWorld, config: &RobotConfig) -> Robot {
         let [bx, by, bz] = config.base_m;
-        let arm = Arm { world_from_base: kinematics::translation(bx, by, bz), flange_from_tcp: kinematics::translation(0.0, 0.0, config.flange_to_tcp_m) };
+        let arm = Arm {
+            world_from_base: kinematics::translation(bx, by, bz),
+            flange_from_tcp: kinematics::translation(0.0, 0.0, config.flange_to_tcp_m),
+        };
         let q = config.home_q;
         let mut colliders = Vec::new();
         // The base column.
-        let base = RigidBodyBuilder::fixed().translation(Vector::new(bx as f32, by as f32, bz as f32));
+        let base =
+            RigidBodyBuilder::fixed().translation(Vector::new(bx as f32, by as f32, bz as f32));
         let (_, c) = phys.insert(
             base,
-            ColliderBuilder::capsule_from_endpoints(Vector::new(0.0, 0.0, 0.06), Vector::new(0.0, 0.0, 0.2), 0.06).collision_groups(robot_groups()),
+            ColliderBuilder::capsule_from_endpoints(
+                Vector::new(0.0, 0.0, 0.06),
+                Vector::new(0.0, 0.0, 0.2),
+                0.06,
+            )
+            .collision_groups(robot_groups()),
         );
         colliders.push(c);
         // Arm links: a capsule from each joint to the next, in the joint's frame.
         let frames = arm.link_frames(&q);
         let mut links = Vec::new();
         for i in 0..7 {
-            let next = if i + 1 < 7 { kinematics::JOINTS[i + 1].0 } else { [0.0, 0.0, config.flange_to_tcp_m * 0.5] };
+            let next = if i + 1 < 7 {
+                kinematics::JOINTS[i + 1].0
+            } else {
+                [0.0, 0.0, config.flange_to_tcp_m * 0.5]
+            };
             let b = Vector::new(next[0] as f32, next[1] as f32, next[2] as f32);
             let radius = [0.05, 0.05, 0.045, 0.045, 0.04, 0.04, 0.035][i];
             let body = RigidBodyBuilder::kinematic_position_based().pose(mat_to_pose(&frames[i]));
             let h = phys.insert_body(body);
             if b.length() > 1e-3 {
                 let c = phys.insert_collider(
-                    ColliderBuilder::capsule_from_endpoints(Vector::ZERO, b, radius).collision_groups(robot_groups()).friction(0.5),
+                    ColliderBuilder::capsule_from_endpoints(Vector::ZERO, b, radius)
+                        .collision_groups(robot_groups())
+                        .friction(0.5),
                     Some(h),
                 );
                 colliders.push(c);
@@ -206,16 +227,35 @@ impl Robot {
         robot
     }
 
-    fn add_link(&mut self, phys: &mut PhysicsWorld, pose: Pose, dir: Vector, length: f32, mass: f32) -> RigidBodyHandle {
-        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(0.5).angular_damping(0.5).can_sleep(false);
+    fn add_link(
+        &mut self,
+        phys: &mut PhysicsWorld,
+        pose: Pose,
+        dir: Vector,
+        length: f32,
+        mass: f32,
+    ) -> RigidBodyHandle {
+        let body = RigidBodyBuilder::dynamic()
+            .pose(pose)
+            .linear_damping(0.5)
+            .angular_damping(0.5)
+            .can_sleep(false);
         let h = phys.insert_body(body);
         let collider = if length > 0.0 {
-            ColliderBuilder::capsule_from_endpoints(dir * PHALANX_RADIUS_M, dir * length, PHALANX_RADIUS_M)
+            ColliderBuilder::capsule_from_endpoints(
+                dir * PHALANX_RADIUS_M,
+                dir * length,
+                PHALANX_RADIUS_M,
+            )
         } else {
             ColliderBuilder::ball(0.006)
         };
         let c = phys.insert_collider(
-            collider.mass(mass).friction(self.config.finger_friction).restitution(0.0).collision_groups(robot_groups()),
+            collider
+                .mass(mass)
+                .friction(self.config.finger_friction)
+                .restitution(0.0)
+                .collision_groups(robot_groups()),
             Some(h),
         );
         self.colliders.push(c);
@@ -225,7 +265,15 @@ impl Robot {
         h
     }
 
-    fn add_joint(&mut self, phys: &mut PhysicsWorld, parent: RigidBodyHandle, child: RigidBodyHandle, anchor1: Vector, axis: Vector, index: usize) -> (usize, HandJoint) {
+    fn add_joint(
+        &mut self,
+        phys: &mut PhysicsWorld,
+        parent: RigidBodyHandle,
+        child: RigidBodyHandle,
+        anchor1: Vector,
+        axis: Vector,
+        index: usize,
+    ) -> (usize, HandJoint) {
         let cfg = &self.config;
         let joint = RevoluteJointBuilder::new(axis)
             .local_anchor1(anchor1)
@@ -233,10 +281,22 @@ impl Robot {
             .contacts_enabled(false)
             .motor_model(MotorModel::ForceBased)
             .limits(HAND_LIMITS[index])
-            .motor_position(self.hand_targets[index], cfg.finger_stiffness, cfg.finger_damping)
+            .motor_position(
+                self.hand_targets[index],
+                cfg.finger_stiffness,
+                cfg.finger_damping,
+            )
             .motor_max_force(cfg.finger_max_torque);
         let h = phys.impulse_joints.insert(parent, child, joint, true);
-        (index, HandJoint { joint: h, parent, child, axis })
+        (
+            index,
+            HandJoint {
+                joint: h,
+                parent,
+                child,
+                axis,
+            },
+        )
     }
 
     /// Builds the fingers at their open posture around the palm at `tcp`.
@@ -245,14 +305,42 @@ impl Robot {
         let mut pending: Vec<(usize, HandJoint)> = Vec::new();
         let open = HAND_OPEN;
         // Four fingers on the +x edge, flexing about -y.
-        let fingers: [(&'static str, f32, Option<usize>, usize, usize); 4] =
-            [("index", 0.03, Some(3), 4, 5), ("middle", 0.01, None, 6, 7), ("ring", -0.01, None, 8, 9), ("pinky", -0.03, None, 10, 11)];
+        let fingers: [(&'static str, f32, Option<usize>, usize, usize); 4] = [
+            ("index", 0.03, Some(3), 4, 5),
+            ("middle", 0.01, None, 6, 7),
+            ("ring", -0.01, None, 8, 9),
+            ("pinky", -0.03, None, 10, 11),
+        ];
         let thumb: (&'static str, f32, usize, usize, usize) = ("thumb", 0.0, 1, 2, 0);
-        let mut specs: Vec<(&'static str, Vector, Vector, f32, Option<(usize, Vector)>, usize, usize)> = Vec::new();
+        let mut specs: Vec<(
+            &'static str,
+            Vector,
+            Vector,
+            f32,
+            Option<(usize, Vector)>,
+            usize,
+            usize,
+        )> = Vec::new();
         for (name, y, abd, j1, j2) in fingers {
-            specs.push((name, Vector::new(PALM_HALF_M[0], y, 0.0), Vector::X, -1.0, abd.map(|a| (a, Vector::Z)), j1, j2));
+            specs.push((
+                name,
+                Vector::new(PALM_HALF_M[0], y, 0.0),
+                Vector::X,
+                -1.0,
+                abd.map(|a| (a, Vector::Z)),
+                j1,
+                j2,
+            ));
         }
-        specs.push((thumb.0, Vector::new(-PALM_HALF_M[0], thumb.1, 0.0), -Vector::X, 1.0, Some((thumb.2, Vector::X)), thumb.3, thumb.4));
+        specs.push((
+            thumb.0,
+            Vector::new(-PALM_HALF_M[0], thumb.1, 0.0),
+            -Vector::X,
+            1.0,
+            Some((thumb.2, Vector::X)),
+            thumb.3,
+            thumb.4,
+        ));
         for (name, base, dir, flex_sign, pre, j1, j2) in specs {
             let flex_axis = Vector::Y * flex_sign;
             let mut parent = self.palm;
@@ -269,14 +357,25 @@ impl Robot {
                 anchor = Vector::ZERO;
             }
             let rot1 = axis_angle(flex_axis, open[j1]);
-            let prox_pose = Pose::from_parts(parent_pose.transform_point(anchor), parent_pose.rotation * rot1);
+            let prox_pose = Pose::from_parts(
+                parent_pose.transform_point(anchor),
+                parent_pose.rotation * rot1,
+            );
             let proximal = self.add_link(phys, prox_pose, dir, PHALANX_M[0], PHALANX_MASS_KG);
             pending.push(self.add_joint(phys, parent, proximal, anchor, flex_axis, j1));
             let rot2 = axis_angle(flex_axis, open[j2]);
-            let dist_pose = Pose::from_parts(prox_pose.transform_point(dir * PHALANX_M[0]), prox_pose.rotation * rot2);
+            let dist_pose = Pose::from_parts(
+                prox_pose.transform_point(dir * PHALANX_M[0]),
+                prox_pose.rotation * rot2,
+            );
             let distal = self.add_link(phys, dist_pose, dir, PHALANX_M[1], PHALANX_MASS_KG * 0.8);
             pending.push(self.add_joint(phys, proximal, distal, dir * PHALANX_M[0], flex_axis, j2));
-            self.fingers.push(FingerLinks { name, proximal, distal, dir });
+            self.fingers.push(FingerLinks {
+                name,
+                proximal,
+                distal,
+                dir,
+            });
         }
         pending.sort_by_key(|(i, _)| *i);
         self.joints = pending.into_iter().map(|(_, j)| j).collect();
@@ -304,7 +403,8 @@ impl Robot {
             let (h, child) = (self.joints[i].joint, self.joints[i].child);
             let (stiffness, damping) = (self.config.finger_stiffness, self.config.finger_damping);
             if let Some(j) = phys.impulse_joints.get_mut(h, true) {
-                j.data.set_motor_position(JointAxis::AngX, t, stiffness, damping);
+                j.data
+                    .set_motor_position(JointAxis::AngX, t, stiffness, damping);
             }
             if let Some(b) = phys.bodies.get_mut(child) {
                 b.wake_up(true);
@@ -316,7 +416,9 @@ impl Robot {
     pub fn hand_q(&self, phys: &PhysicsWorld) -> [f32; 12] {
         let mut out = [0.0; 12];
         for (i, j) in self.joints.iter().enumerate() {
-            let (Some(p), Some(c)) = (phys.bodies.get(j.parent), phys.bodies.get(j.child)) else { continue };
+            let (Some(p), Some(c)) = (phys.bodies.get(j.parent), phys.bodies.get(j.child)) else {
+                continue;
+            };
             let rel = p.rotation().inverse() * *c.rotation();
             let s = rel.x * j.axis.x + rel.y * j.axis.y + rel.z * j.axis.z;
             out[i] = 2.0 * libm::atan2f(s, rel.w);
@@ -358,7 +460,11 @@ impl Robot {
     /// joint, distal centre).
     pub fn keypoints(&self, phys: &PhysicsWorld) -> [Vector; 18] {
         let mut out = [Vector::ZERO; 18];
-        let palm = phys.bodies.get(self.palm).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
+        let palm = phys
+            .bodies
+            .get(self.palm)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY);
         let mut k = 0;
         for x in [-0.025f32, 0.0, 0.025] {
             for y in [-0.025f32, 0.025] {
@@ -367,8 +473,15 @@ impl Robot {
             }
         }
         for name in ["thumb", "index", "middle", "ring"] {
-            let Some(f) = self.fingers.iter().find(|f| f.name == name) else { continue };
-            let pose = |h: RigidBodyHandle| phys.bodies.get(h).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
+            let Some(f) = self.fingers.iter().find(|f| f.name == name) else {
+                continue;
+            };
+            let pose = |h: RigidBodyHandle| {
+                phys.bodies
+                    .get(h)
+                    .map(|b| *b.position())
+                    .unwrap_or(Pose::IDENTITY)
+            };
             let (p, d) = (pose(f.proximal), pose(f.distal));
             out[k] = p.transform_point(f.dir * (PHALANX_M[0] / 2.0));
             out[k + 1] = d.transform_point(Vector::ZERO);
@@ -385,8 +498,17 @@ impl Robot {
         self.joints
             .iter()
             .map(|j| {
-                let (Some(p), Some(c), Some(jt)) = (phys.bodies.get(j.parent), phys.bodies.get(j.child), phys.impulse_joints.get(j.joint)) else { return f32::NAN };
-                jt.data.as_revolute().map(|r| r.angle(p.rotation(), c.rotation())).unwrap_or(f32::NAN)
+                let (Some(p), Some(c), Some(jt)) = (
+                    phys.bodies.get(j.parent),
+                    phys.bodies.get(j.child),
+                    phys.impulse_joints.get(j.joint),
+                ) else {
+                    return f32::NAN;
+                };
+                jt.data
+                    .as_revolute()
+                    .map(|r| r.angle(p.rotation(), c.rotation()))
+                    .unwrap_or(f32::NAN)
             })
             .collect()
     }

@@ -99,8 +99,18 @@ type Step<T> = std::result::Result<T, (ErrorCode, String)>;
 
 fn feedback(action: &str, result: Step<String>) -> Feedback {
     match result {
-        Ok(message) => Feedback { action: action.into(), success: true, error: None, message },
-        Err((code, message)) => Feedback { action: action.into(), success: false, error: Some(code), message },
+        Ok(message) => Feedback {
+            action: action.into(),
+            success: true,
+            error: None,
+            message,
+        },
+        Err((code, message)) => Feedback {
+            action: action.into(),
+            success: false,
+            error: Some(code),
+            message,
+        },
     }
 }
 
@@ -111,15 +121,26 @@ impl<'a> Run<'a> {
         let Some(robot) = w.robot() else { return };
         let mut q: Vec<f64> = robot.arm_q().to_vec();
         q.extend(robot.hand_q(w.physics()).iter().map(|v| f64::from(*v)));
-        let palm = w.physics().bodies.get(robot.palm).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
+        let palm = w
+            .physics()
+            .bodies
+            .get(robot.palm)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY);
         let target_pose = w.pose(w.target().body);
-        self.max_lift = self.max_lift.max(f64::from(target_pose.translation.z) - self.target_z0);
+        self.max_lift = self
+            .max_lift
+            .max(f64::from(target_pose.translation.z) - self.target_z0);
         for name in w.knocked_out() {
             if !self.knocked.contains(&name) {
                 self.knocked.push(name);
             }
         }
-        let geograsp = if self.log_geograsp { w.geograsp_observation().map(|o| o.values.to_vec()) } else { None };
+        let geograsp = if self.log_geograsp {
+            w.geograsp_observation().map(|o| o.values.to_vec())
+        } else {
+            None
+        };
         self.samples.push(TrajectorySample {
             t_ns: w.time_ns(),
             q_rad: q,
@@ -132,30 +153,53 @@ impl<'a> Run<'a> {
     }
 
     fn tcp(&self) -> Mat4 {
-        self.world.robot().map(|r| r.tcp()).unwrap_or(kinematics::IDENTITY)
+        self.world
+            .robot()
+            .map(|r| r.tcp())
+            .unwrap_or(kinematics::IDENTITY)
     }
 
     /// Moves the TCP along a straight line (position and orientation
     /// interpolated) at `speed`; `stop` is checked every tick and may end the
     /// motion early with an error.
-    fn move_line(&mut self, goal: &Mat4, speed: f64, stop: &mut dyn FnMut(&SimWorld) -> Option<(ErrorCode, String)>) -> Step<()> {
+    fn move_line(
+        &mut self,
+        goal: &Mat4,
+        speed: f64,
+        stop: &mut dyn FnMut(&SimWorld) -> Option<(ErrorCode, String)>,
+    ) -> Step<()> {
         let start = self.tcp();
         let err = kinematics::pose_error(&start, goal);
         let dist = libm::sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2]);
         let angle = libm::sqrt(err[3] * err[3] + err[4] * err[4] + err[5] * err[5]);
         let dt = 1.0 / self.world.params().control_rate_hz();
-        let ticks = ((dist / (speed * dt)).max(angle / (1.5 * dt))).ceil().max(1.0) as u32;
+        let ticks = ((dist / (speed * dt)).max(angle / (1.5 * dt)))
+            .ceil()
+            .max(1.0) as u32;
         let (p0, p1) = (kinematics::position(&start), kinematics::position(goal));
         let q0 = kinematics::quaternion(&start);
         let q1 = kinematics::quaternion(goal);
         for i in 1..=ticks {
             let s = f64::from(i) / f64::from(ticks);
-            let p = [p0[0] + (p1[0] - p0[0]) * s, p0[1] + (p1[1] - p0[1]) * s, p0[2] + (p1[2] - p0[2]) * s];
+            let p = [
+                p0[0] + (p1[0] - p0[0]) * s,
+                p0[1] + (p1[1] - p0[1]) * s,
+                p0[2] + (p1[2] - p0[2]) * s,
+            ];
             let target = pose_matrix(p, slerp(q0, q1, s));
-            let robot = self.world.robot().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+            let robot = self
+                .world
+                .robot()
+                .ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
             let (q, pe, _) = robot.arm.ik(&target, &robot.arm_q(), 60);
             if pe > self.params.ik_tolerance_m {
-                return Err((ErrorCode::IkFailed, format!("ik failed: no arm configuration reaches {:.3}, {:.3}, {:.3}", p[0], p[1], p[2])));
+                return Err((
+                    ErrorCode::IkFailed,
+                    format!(
+                        "ik failed: no arm configuration reaches {:.3}, {:.3}, {:.3}",
+                        p[0], p[1], p[2]
+                    ),
+                ));
             }
             // Respect the joint speed limit.
             let cur = robot.arm_q();
@@ -179,7 +223,11 @@ impl<'a> Run<'a> {
     }
 
     fn set_hand(&mut self, targets: [f32; 12], ticks: u32) {
-        let start = self.world.robot().map(|r| r.hand_targets()).unwrap_or(HAND_OPEN);
+        let start = self
+            .world
+            .robot()
+            .map(|r| r.hand_targets())
+            .unwrap_or(HAND_OPEN);
         for i in 1..=ticks.max(1) {
             let s = i as f32 / ticks.max(1) as f32;
             let mut t = [0.0; 12];
@@ -219,7 +267,12 @@ fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
         let s = libm::sin(th);
         (libm::sin((1.0 - t) * th) / s, libm::sin(t * th) / s)
     };
-    let q = [wa * a[0] + wb * b[0], wa * a[1] + wb * b[1], wa * a[2] + wb * b[2], wa * a[3] + wb * b[3]];
+    let q = [
+        wa * a[0] + wb * b[0],
+        wa * a[1] + wb * b[1],
+        wa * a[2] + wb * b[2],
+        wa * a[3] + wb * b[3],
+    ];
     let n = libm::sqrt(q.iter().map(|v| v * v).sum::<f64>());
     [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
 }
@@ -227,15 +280,35 @@ fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
 fn pose_matrix(p: [f64; 3], q: [f64; 4]) -> Mat4 {
     let (x, y, z, w) = (q[0], q[1], q[2], q[3]);
     [
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y), p[0]],
-        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x), p[1]],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y), p[2]],
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+            p[0],
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+            p[1],
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+            p[2],
+        ],
         [0.0, 0.0, 0.0, 1.0],
     ]
 }
 
 fn yaw_of(r: Rotation) -> f64 {
-    let (x, y, z, w) = (f64::from(r.x), f64::from(r.y), f64::from(r.z), f64::from(r.w));
+    let (x, y, z, w) = (
+        f64::from(r.x),
+        f64::from(r.y),
+        f64::from(r.z),
+        f64::from(r.w),
+    );
     libm::atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 }
 
@@ -248,7 +321,12 @@ impl SimWorld {
         let mut n = 0;
         for &c in &robot.finger_colliders {
             if let Some(pair) = self.physics().narrow_phase.contact_pair(target, c) {
-                let impulse: f32 = pair.manifolds().iter().flat_map(|m| m.points.iter()).map(|p| p.data.impulse).sum();
+                let impulse: f32 = pair
+                    .manifolds()
+                    .iter()
+                    .flat_map(|m| m.points.iter())
+                    .map(|p| p.data.impulse)
+                    .sum();
                 if impulse / dt > min_force_n {
                     n += 1;
                 }
@@ -259,14 +337,23 @@ impl SimWorld {
 
     /// The largest contact force between any robot collider and object `index` (N).
     pub fn robot_contact_force(&self, index: usize) -> f32 {
-        let Some(robot) = self.robot() else { return 0.0 };
+        let Some(robot) = self.robot() else {
+            return 0.0;
+        };
         let dt = self.params().physics_dt_s;
         let obj = self.objects()[index].collider;
         robot
             .colliders
             .iter()
             .filter_map(|&c| self.physics().narrow_phase.contact_pair(obj, c))
-            .map(|pair| pair.manifolds().iter().flat_map(|m| m.points.iter()).map(|p| p.data.impulse).sum::<f32>() / dt)
+            .map(|pair| {
+                pair.manifolds()
+                    .iter()
+                    .flat_map(|m| m.points.iter())
+                    .map(|p| p.data.impulse)
+                    .sum::<f32>()
+                    / dt
+            })
             .fold(0.0, f32::max)
     }
 
@@ -278,12 +365,18 @@ impl SimWorld {
     /// Height of an object's top above the table (its bounding sphere, conservatively).
     fn top_z(&self, index: usize) -> f64 {
         let o = &self.objects()[index];
-        let c = self.physics().colliders.get(o.collider).map(|c| c.compute_aabb());
+        let c = self
+            .physics()
+            .colliders
+            .get(o.collider)
+            .map(|c| c.compute_aabb());
         c.map(|a| f64::from(a.maxs.z)).unwrap_or(0.1)
     }
 
     fn highest_top(&self) -> f64 {
-        (0..self.objects().len()).map(|i| self.top_z(i)).fold(0.0, f64::max)
+        (0..self.objects().len())
+            .map(|i| self.top_z(i))
+            .fold(0.0, f64::max)
     }
 
     /// The obstacle whose centre is nearest the target's.
@@ -299,21 +392,46 @@ impl SimWorld {
 
     /// Runs one action. Invalid arguments and unknown objects are rejected
     /// before the world is stepped.
-    pub fn execute(&mut self, action: &Action, params: &SkillParams, target_z0: f64) -> SkillOutcome {
+    pub fn execute(
+        &mut self,
+        action: &Action,
+        params: &SkillParams,
+        target_z0: f64,
+    ) -> SkillOutcome {
         let name = action.kind().as_str();
         if let Err(e) = action.check_bounds() {
-            return SkillOutcome::rejected(name, ErrorCode::InvalidArgs, format!("invalid args: {e}"));
+            return SkillOutcome::rejected(
+                name,
+                ErrorCode::InvalidArgs,
+                format!("invalid args: {e}"),
+            );
         }
         if self.robot().is_none() {
-            return SkillOutcome::rejected(name, ErrorCode::PreconditionFailed, "no robot in this world".into());
+            return SkillOutcome::rejected(
+                name,
+                ErrorCode::PreconditionFailed,
+                "no robot in this world".into(),
+            );
         }
         if let Action::MoveTo { name: obj } = action {
             if self.object(obj).is_none() {
-                return SkillOutcome::rejected(name, ErrorCode::NoSuchObject, format!("no such object: {obj}"));
+                return SkillOutcome::rejected(
+                    name,
+                    ErrorCode::NoSuchObject,
+                    format!("no such object: {obj}"),
+                );
             }
         }
         let knocked_before = self.knocked_out();
-        let mut run = Run { world: self, params, samples: Vec::new(), log_geograsp: matches!(action, Action::Grasp {}), target_z0, max_lift: 0.0, knocked: Vec::new() };
+        let mut run = Run {
+            world: self,
+            params,
+            samples: Vec::new(),
+            log_geograsp: matches!(action, Action::Grasp {}),
+            target_z0,
+            max_lift: 0.0,
+            knocked: Vec::new(),
+        };
         let mut success_hold = 0.0;
         let result = match action {
             Action::MoveTo { name: obj } => run.move_to(obj),
@@ -329,20 +447,38 @@ impl SimWorld {
             Action::Grasp {} => run.grasp(&mut success_hold),
         };
         let (samples, max_lift) = (run.samples, run.max_lift);
-        let knocked: Vec<String> = run.knocked.into_iter().filter(|n| !knocked_before.contains(n)).collect();
+        let knocked: Vec<String> = run
+            .knocked
+            .into_iter()
+            .filter(|n| !knocked_before.contains(n))
+            .collect();
         let result = match result {
-            Ok(_) if !knocked.is_empty() => Err((ErrorCode::KnockedOut, format!("knocked out of the workspace: {}", knocked.join(", ")))),
+            Ok(_) if !knocked.is_empty() => Err((
+                ErrorCode::KnockedOut,
+                format!("knocked out of the workspace: {}", knocked.join(", ")),
+            )),
             r => r,
         };
         let episode_success = result.is_ok() && success_hold >= params.success_hold_s;
-        SkillOutcome { feedback: feedback(name, result), samples, episode_success, hold_time_s: success_hold, max_target_lift_m: max_lift }
+        SkillOutcome {
+            feedback: feedback(name, result),
+            samples,
+            episode_success,
+            hold_time_s: success_hold,
+            max_target_lift_m: max_lift,
+        }
     }
 }
 
 impl SkillOutcome {
     fn rejected(action: &str, code: ErrorCode, message: String) -> SkillOutcome {
         SkillOutcome {
-            feedback: Feedback { action: action.into(), success: false, error: Some(code), message },
+            feedback: Feedback {
+                action: action.into(),
+                success: false,
+                error: Some(code),
+                message,
+            },
             samples: Vec::new(),
             episode_success: false,
             hold_time_s: 0.0,
@@ -353,7 +489,10 @@ impl SkillOutcome {
 
 impl Run<'_> {
     /// A collision is contact above the threshold with any object but `allowed`.
-    fn collision_check(params: &SkillParams, allowed: Option<usize>) -> impl FnMut(&SimWorld) -> Option<(ErrorCode, String)> + '_ {
+    fn collision_check(
+        params: &SkillParams,
+        allowed: Option<usize>,
+    ) -> impl FnMut(&SimWorld) -> Option<(ErrorCode, String)> + '_ {
         move |w: &SimWorld| {
             for i in 0..w.objects().len() {
                 if Some(i) == allowed {
@@ -361,7 +500,10 @@ impl Run<'_> {
                 }
                 let f = w.robot_contact_force(i);
                 if f > params.collision_force_n {
-                    return Some((ErrorCode::CollisionDetected, format!("collision detected with {} ({f:.0} N)", w.objects()[i].name)));
+                    return Some((
+                        ErrorCode::CollisionDetected,
+                        format!("collision detected with {} ({f:.0} N)", w.objects()[i].name),
+                    ));
                 }
             }
             None
@@ -369,7 +511,12 @@ impl Run<'_> {
     }
 
     fn move_to(&mut self, obj: &str) -> Step<String> {
-        let index = self.world.objects().iter().position(|o| o.name == obj).ok_or((ErrorCode::NoSuchObject, format!("no such object: {obj}")))?;
+        let index = self
+            .world
+            .objects()
+            .iter()
+            .position(|o| o.name == obj)
+            .ok_or((ErrorCode::NoSuchObject, format!("no such object: {obj}")))?;
         let [x, y] = self.world.xy(index);
         let z = self.world.top_z(index) + self.params.pregrasp_height_m;
         let yaw = self.grasp_yaw(index);
@@ -390,16 +537,32 @@ impl Run<'_> {
         let over = kinematics::top_down([p[0], p[1], safe], yaw);
         self.move_line(&over, params.move_speed_m_s, &mut free)?;
         let goal = kinematics::top_down(p, yaw);
-        self.move_line(&goal, params.move_speed_m_s, &mut Run::collision_check(params, None))?;
+        self.move_line(
+            &goal,
+            params.move_speed_m_s,
+            &mut Run::collision_check(params, None),
+        )?;
         self.check_reached(&goal)
     }
 
     fn check_reached(&self, goal: &Mat4) -> Step<()> {
-        let palm = self.world.robot().and_then(|r| self.world.physics().bodies.get(r.palm)).map(|b| b.translation()).unwrap_or(Vector::ZERO);
+        let palm = self
+            .world
+            .robot()
+            .and_then(|r| self.world.physics().bodies.get(r.palm))
+            .map(|b| b.translation())
+            .unwrap_or(Vector::ZERO);
         let g = kinematics::position(goal);
-        let d = libm::sqrt((f64::from(palm.x) - g[0]).powi(2) + (f64::from(palm.y) - g[1]).powi(2) + (f64::from(palm.z) - g[2]).powi(2));
+        let d = libm::sqrt(
+            (f64::from(palm.x) - g[0]).powi(2)
+                + (f64::from(palm.y) - g[1]).powi(2)
+                + (f64::from(palm.z) - g[2]).powi(2),
+        );
         if d > self.params.reach_tolerance_m {
-            return Err((ErrorCode::TargetNotReached, format!("target not reached ({:.0} mm away)", d * 1e3)));
+            return Err((
+                ErrorCode::TargetNotReached,
+                format!("target not reached ({:.0} mm away)", d * 1e3),
+            ));
         }
         Ok(())
     }
@@ -409,7 +572,11 @@ impl Run<'_> {
         let p = kinematics::position(&tcp);
         let goal = kinematics::top_down([p[0], p[1], (p[2] + dz).max(0.01)], yaw_of_mat(&tcp));
         let params = self.params;
-        self.move_line(&goal, params.contact_speed_m_s, &mut Run::collision_check(params, None))?;
+        self.move_line(
+            &goal,
+            params.contact_speed_m_s,
+            &mut Run::collision_check(params, None),
+        )?;
         self.check_reached(&goal)?;
         Ok(format!("tcp at {:.3} m", p[2] + dz))
     }
@@ -423,12 +590,19 @@ impl Run<'_> {
             let up = kinematics::top_down([p[0], p[1], safe], yaw_of_mat(&tcp));
             self.move_line(&up, self.params.move_speed_m_s, &mut free)?;
         }
-        let robot = self.world.robot().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+        let robot = self
+            .world
+            .robot()
+            .ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
         let home = robot.config.home_q;
         let start = robot.arm_q();
         let dt = 1.0 / self.world.params().control_rate_hz();
-        let worst = (0..7).map(|k| (home[k] - start[k]).abs()).fold(0.0, f64::max);
-        let ticks = (worst / (kinematics::MAX_JOINT_SPEED_RAD_S * 0.5 * dt)).ceil().max(1.0) as u32;
+        let worst = (0..7)
+            .map(|k| (home[k] - start[k]).abs())
+            .fold(0.0, f64::max);
+        let ticks = (worst / (kinematics::MAX_JOINT_SPEED_RAD_S * 0.5 * dt))
+            .ceil()
+            .max(1.0) as u32;
         for i in 1..=ticks {
             let s = f64::from(i) / f64::from(ticks);
             let mut q = start;
@@ -453,9 +627,15 @@ impl Run<'_> {
         let base = yaw_of(pose.rotation);
         let [hx, hy, _] = o.spec.half_extents;
         // Close along the object's narrower horizontal axis.
-        let narrow = if hx <= hy { base } else { base + core::f64::consts::FRAC_PI_2 };
+        let narrow = if hx <= hy {
+            base
+        } else {
+            base + core::f64::consts::FRAC_PI_2
+        };
         let c = w.xy(index);
-        let candidates: Vec<f64> = (0..6).map(|k| narrow + f64::from(k) * core::f64::consts::PI / 6.0).collect();
+        let candidates: Vec<f64> = (0..6)
+            .map(|k| narrow + f64::from(k) * core::f64::consts::PI / 6.0)
+            .collect();
         let reach = 0.13; // fingers and thumb extend this far along the closing axis
         let clearance = |yaw: f64| -> f64 {
             let (s, cy) = (libm::sin(yaw), libm::cos(yaw));
@@ -487,12 +667,19 @@ impl Run<'_> {
 
     fn push_pull(&mut self, side: Side, dist: f64, pull: bool) -> Step<String> {
         let action = if pull { "pull" } else { "push" };
-        let obs = self.world.nearest_obstacle().ok_or((ErrorCode::PreconditionFailed, format!("nothing to {action}: the scene has no obstacle")))?;
+        let obs = self.world.nearest_obstacle().ok_or((
+            ErrorCode::PreconditionFailed,
+            format!("nothing to {action}: the scene has no obstacle"),
+        ))?;
         let name = self.world.objects()[obs].name.clone();
         let t = self.world.xy(0);
         let o = self.world.xy(obs);
         let r = f64::from(self.world.objects()[obs].spec.footprint_radius_m());
-        let b = self.world.robot().map(|rb| rb.config.base_m).unwrap_or([-0.45, 0.0, 0.0]);
+        let b = self
+            .world
+            .robot()
+            .map(|rb| rb.config.base_m)
+            .unwrap_or([-0.45, 0.0, 0.0]);
         let path = clearing_path(pull, side, dist, t, o, r, [b[0], b[1]], self.params);
         let (dir, start, yaw) = (path.dir, path.start, path.yaw);
         // The hand needs room to come down beside the obstacle; lowering it
@@ -510,21 +697,38 @@ impl Run<'_> {
         self.set_hand(HAND_FIST, 20);
         self.transit([start[0], start[1], height], yaw)?;
         let before = self.world.xy(obs);
-        let end = [start[0] + dir[0] * (dist + 0.05), start[1] + dir[1] * (dist + 0.05)];
+        let end = [
+            start[0] + dir[0] * (dist + 0.05),
+            start[1] + dir[1] * (dist + 0.05),
+        ];
         let goal = kinematics::top_down([end[0], end[1], height], yaw);
         let params = self.params;
-        let stroke = self.move_line(&goal, params.contact_speed_m_s, &mut Run::collision_check(params, Some(obs)));
+        let stroke = self.move_line(
+            &goal,
+            params.contact_speed_m_s,
+            &mut Run::collision_check(params, Some(obs)),
+        );
         let after = self.world.xy(obs);
         let moved = ((after[0] - before[0]) * dir[0] + (after[1] - before[1]) * dir[1]).max(0.0);
         // Back up and out of the clutter, hand open again.
         let p = kinematics::position(&self.tcp());
-        let up = kinematics::top_down([p[0], p[1], self.world.highest_top() + params.safe_height_m], yaw);
+        let up = kinematics::top_down(
+            [p[0], p[1], self.world.highest_top() + params.safe_height_m],
+            yaw,
+        );
         let mut free = |_: &SimWorld| None;
         let _ = self.move_line(&up, params.move_speed_m_s, &mut free);
         self.set_hand(HAND_OPEN, 15);
         stroke?;
         if moved < params.stuck_fraction * dist {
-            return Err((ErrorCode::StuckDetected, format!("stuck detected: {name} moved {:.0} mm of {:.0} mm", moved * 1e3, dist * 1e3)));
+            return Err((
+                ErrorCode::StuckDetected,
+                format!(
+                    "stuck detected: {name} moved {:.0} mm of {:.0} mm",
+                    moved * 1e3,
+                    dist * 1e3
+                ),
+            ));
         }
         Ok(format!("{action}ed {name} {:.0} mm", moved * 1e3))
     }
@@ -548,8 +752,14 @@ impl Run<'_> {
         let step = params.contact_speed_m_s * dt;
         let mut touched_obstacle = None;
         for _ in 0..200 {
-            let obs = self.world.geograsp_observation().ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
-            let palm_min = obs.distances_m[..6].iter().copied().fold(f32::INFINITY, f32::min);
+            let obs = self
+                .world
+                .geograsp_observation()
+                .ok_or((ErrorCode::PreconditionFailed, "no robot".into()))?;
+            let palm_min = obs.distances_m[..6]
+                .iter()
+                .copied()
+                .fold(f32::INFINITY, f32::min);
             let p = kinematics::position(&self.tcp());
             if palm_min < 0.008 || p[2] < 0.015 {
                 break;
@@ -575,8 +785,12 @@ impl Run<'_> {
     /// every tick (the arm within its speed limit, the hand through its motors).
     fn run_policy(&mut self, policy: &crate::geograsp::Policy) {
         for _ in 0..self.params.policy_ticks {
-            let Some(obs) = self.world.geograsp_observation() else { return };
-            let Some(robot) = self.world.robot() else { return };
+            let Some(obs) = self.world.geograsp_observation() else {
+                return;
+            };
+            let Some(robot) = self.world.robot() else {
+                return;
+            };
             let arm = robot.arm_q();
             let hand = robot.hand_q(self.world.physics());
             let mut q = [0.0f32; 19];
@@ -600,7 +814,12 @@ impl Run<'_> {
         }
     }
 
-    fn lift_and_hold(&mut self, yaw: f64, touched_obstacle: Option<String>, success_hold: &mut f64) -> Step<String> {
+    fn lift_and_hold(
+        &mut self,
+        yaw: f64,
+        touched_obstacle: Option<String>,
+        success_hold: &mut f64,
+    ) -> Step<String> {
         let params = self.params;
         let dt = 1.0 / self.world.params().control_rate_hz();
         let contacts = self.world.finger_contacts(params.contact_force_n);
@@ -612,9 +831,15 @@ impl Run<'_> {
         let lifted = self.target_lift();
         if lifted < 0.5 * params.success_lift_m {
             let why = match (&touched_obstacle, contacts) {
-                (Some(o), _) => format!("grasp failed: the hand hit {o} and the target was not lifted ({:.0} mm)", lifted * 1e3),
+                (Some(o), _) => format!(
+                    "grasp failed: the hand hit {o} and the target was not lifted ({:.0} mm)",
+                    lifted * 1e3
+                ),
                 (None, 0) => "grasp failed: no finger reached the target".into(),
-                (None, n) => format!("grasp failed: {n} finger contacts but the target was not lifted ({:.0} mm)", lifted * 1e3),
+                (None, n) => format!(
+                    "grasp failed: {n} finger contacts but the target was not lifted ({:.0} mm)",
+                    lifted * 1e3
+                ),
             };
             self.set_hand(HAND_OPEN, 15);
             return Err((ErrorCode::GraspFailed, why));
@@ -635,12 +860,26 @@ impl Run<'_> {
         *success_hold = f64::from(best) * dt;
         let lift = self.target_lift();
         if lift < 0.5 * params.success_lift_m {
-            return Err((ErrorCode::GripperSlip, format!("gripper slip: the target dropped to {:.0} mm", lift * 1e3)));
+            return Err((
+                ErrorCode::GripperSlip,
+                format!("gripper slip: the target dropped to {:.0} mm", lift * 1e3),
+            ));
         }
         if *success_hold < params.success_hold_s {
-            return Err((ErrorCode::HoldFailed, format!("hold failed: {:.0} mm lifted, held {:.1} s", lift * 1e3, *success_hold)));
+            return Err((
+                ErrorCode::HoldFailed,
+                format!(
+                    "hold failed: {:.0} mm lifted, held {:.1} s",
+                    lift * 1e3,
+                    *success_hold
+                ),
+            ));
         }
-        Ok(format!("grasped and lifted the target {:.0} mm, held {:.1} s", lift * 1e3, *success_hold))
+        Ok(format!(
+            "grasped and lifted the target {:.0} mm, held {:.1} s",
+            lift * 1e3,
+            *success_hold
+        ))
     }
 }
 
@@ -670,15 +909,31 @@ pub struct ClearingPath {
 /// the stroke direction plus the paper's pi/6 offset for `left` (minus for
 /// `right`).
 #[allow(clippy::too_many_arguments)]
-pub fn clearing_path(pull: bool, side: Side, dist: f64, target: [f64; 2], obstacle: [f64; 2], radius: f64, base: [f64; 2], params: &SkillParams) -> ClearingPath {
-    let base_dir = if pull { unit([base[0] - obstacle[0], base[1] - obstacle[1]]) } else { unit([obstacle[0] - target[0], obstacle[1] - target[1]]) };
+pub fn clearing_path(
+    pull: bool,
+    side: Side,
+    dist: f64,
+    target: [f64; 2],
+    obstacle: [f64; 2],
+    radius: f64,
+    base: [f64; 2],
+    params: &SkillParams,
+) -> ClearingPath {
+    let base_dir = if pull {
+        unit([base[0] - obstacle[0], base[1] - obstacle[1]])
+    } else {
+        unit([obstacle[0] - target[0], obstacle[1] - target[1]])
+    };
     let turn = match side {
         Side::Left => -core::f64::consts::FRAC_PI_3,
         Side::Center => 0.0,
         Side::Right => core::f64::consts::FRAC_PI_3,
     };
     let (s, c) = (libm::sin(turn), libm::cos(turn));
-    let dir = [base_dir[0] * c - base_dir[1] * s, base_dir[0] * s + base_dir[1] * c];
+    let dir = [
+        base_dir[0] * c - base_dir[1] * s,
+        base_dir[0] * s + base_dir[1] * c,
+    ];
     let yaw_offset = match side {
         Side::Left => params.side_yaw_rad,
         Side::Center => 0.0,
@@ -700,7 +955,11 @@ fn yaw_of_mat(m: &Mat4) -> f64 {
 
 fn unit(v: [f64; 2]) -> [f64; 2] {
     let n = libm::hypot(v[0], v[1]);
-    if n < 1e-9 { [1.0, 0.0] } else { [v[0] / n, v[1] / n] }
+    if n < 1e-9 {
+        [1.0, 0.0]
+    } else {
+        [v[0] / n, v[1] / n]
+    }
 }
 
 fn wrap(a: f64) -> f64 {

@@ -59,15 +59,27 @@ impl SimParams {
     /// The parameters as sorted key-value pairs, for episode headers.
     pub fn settings(&self) -> Vec<(String, String)> {
         vec![
-            ("sim.clutter_friction".into(), self.clutter_friction.to_string()),
+            (
+                "sim.clutter_friction".into(),
+                self.clutter_friction.to_string(),
+            ),
             ("sim.damping".into(), self.damping.to_string()),
             ("sim.drop_height_m".into(), self.drop_height_m.to_string()),
             ("sim.physics_dt_s".into(), self.physics_dt_s.to_string()),
-            ("sim.solver_iterations".into(), self.solver_iterations.to_string()),
+            (
+                "sim.solver_iterations".into(),
+                self.solver_iterations.to_string(),
+            ),
             ("sim.substeps".into(), self.substeps.to_string()),
             ("sim.table_friction".into(), self.table_friction.to_string()),
-            ("sim.table_region_half_m".into(), self.table_region_half_m.to_string()),
-            ("sim.target_friction".into(), self.target_friction.to_string()),
+            (
+                "sim.table_region_half_m".into(),
+                self.table_region_half_m.to_string(),
+            ),
+            (
+                "sim.target_friction".into(),
+                self.target_friction.to_string(),
+            ),
         ]
     }
 }
@@ -119,7 +131,12 @@ pub(crate) fn to_pose3(p: &Pose) -> Pose3 {
     let r = p.rotation;
     Pose3 {
         translation_m: [f64::from(t.x), f64::from(t.y), f64::from(t.z)],
-        rotation_xyzw: [f64::from(r.x), f64::from(r.y), f64::from(r.z), f64::from(r.w)],
+        rotation_xyzw: [
+            f64::from(r.x),
+            f64::from(r.y),
+            f64::from(r.z),
+            f64::from(r.w),
+        ],
     }
 }
 
@@ -145,39 +162,66 @@ impl SimWorld {
         phys.gravity = Vector::new(0.0, 0.0, -9.81);
         phys.integration_parameters.dt = params.physics_dt_s;
         phys.integration_parameters.num_solver_iterations = params.solver_iterations;
-        let table = RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS_M / 2.0));
-        let table_collider = ColliderBuilder::cuboid(TABLE_HALF_M[0], TABLE_HALF_M[1], TABLE_THICKNESS_M / 2.0)
-            .friction(params.table_friction)
-            .restitution(0.0);
+        let table =
+            RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS_M / 2.0));
+        let table_collider =
+            ColliderBuilder::cuboid(TABLE_HALF_M[0], TABLE_HALF_M[1], TABLE_THICKNESS_M / 2.0)
+                .friction(params.table_friction)
+                .restitution(0.0);
         phys.insert(table, table_collider);
 
-        let mut world = SimWorld { phys, params: params.clone(), objects: Vec::new(), robot: None, surfaces: Vec::new(), tick: 0 };
+        let mut world = SimWorld {
+            phys,
+            params: params.clone(),
+            objects: Vec::new(),
+            robot: None,
+            surfaces: Vec::new(),
+            tick: 0,
+        };
         let mut names = std::collections::BTreeSet::new();
         for (i, o) in scene.objects().enumerate() {
             let spec = catalog::lookup(&o.object_id)
                 .or_else(|| catalog::lookup(&o.name))
                 .ok_or_else(|| SimError::UnknownObject(o.object_id.clone()))?;
             if !names.insert(o.name.clone()) {
-                return Err(SimError::BadScene { scene: scene.scene_id.clone(), message: format!("two objects are named {:?}", o.name) });
+                return Err(SimError::BadScene {
+                    scene: scene.scene_id.clone(),
+                    message: format!("two objects are named {:?}", o.name),
+                });
             }
             let pose = match &o.settled {
                 Some(p) => from_pose3(p),
                 None => Pose::from_parts(
-                    Vector::new(o.pose.x_m as f32, o.pose.y_m as f32, spec.half_extents[2] + params.drop_height_m),
+                    Vector::new(
+                        o.pose.x_m as f32,
+                        o.pose.y_m as f32,
+                        spec.half_extents[2] + params.drop_height_m,
+                    ),
                     yaw_rotation(o.pose.yaw_rad),
                 ),
             };
             if !pose.is_finite() {
-                return Err(SimError::BadScene { scene: scene.scene_id.clone(), message: format!("{} has a non-finite pose", o.name) });
+                return Err(SimError::BadScene {
+                    scene: scene.scene_id.clone(),
+                    message: format!("{} has a non-finite pose", o.name),
+                });
             }
-            let role = if i == 0 { ObjectRole::Target } else { ObjectRole::Obstacle };
+            let role = if i == 0 {
+                ObjectRole::Target
+            } else {
+                ObjectRole::Obstacle
+            };
             world.add_object(&o.name, spec, role, pose);
         }
         Ok(world)
     }
 
     /// The scene with the robot at its home configuration, hand open.
-    pub fn with_robot(scene: &SceneConfig, params: &SimParams, robot: &RobotConfig) -> Result<SimWorld> {
+    pub fn with_robot(
+        scene: &SceneConfig,
+        params: &SimParams,
+        robot: &RobotConfig,
+    ) -> Result<SimWorld> {
         let mut world = SimWorld::new(scene, params)?;
         world.robot = Some(Robot::build(&mut world.phys, robot));
         Ok(world)
@@ -199,12 +243,33 @@ impl SimWorld {
 
     fn add_object(&mut self, name: &str, spec: &'static ObjectSpec, role: ObjectRole, pose: Pose) {
         let p = &self.params;
-        let friction = if role == ObjectRole::Target { p.target_friction } else { p.clutter_friction };
-        let body = RigidBodyBuilder::dynamic().pose(pose).linear_damping(p.damping).angular_damping(p.damping + spec.rolling_damping);
-        let collider = ColliderBuilder::new(spec.shape()).mass(spec.mass_kg).friction(friction).restitution(0.0);
+        let friction = if role == ObjectRole::Target {
+            p.target_friction
+        } else {
+            p.clutter_friction
+        };
+        let body = RigidBodyBuilder::dynamic()
+            .pose(pose)
+            .linear_damping(p.damping)
+            .angular_damping(p.damping + spec.rolling_damping);
+        let collider = ColliderBuilder::new(spec.shape())
+            .mass(spec.mass_kg)
+            .friction(friction)
+            .restitution(0.0);
         let (body, collider) = self.phys.insert(body, collider);
-        self.surfaces.push(spec.surface_sample(1024).into_iter().map(Vector::from).collect());
-        self.objects.push(SimObject { name: name.to_string(), spec, role, body, collider });
+        self.surfaces.push(
+            spec.surface_sample(1024)
+                .into_iter()
+                .map(Vector::from)
+                .collect(),
+        );
+        self.objects.push(SimObject {
+            name: name.to_string(),
+            spec,
+            role,
+            body,
+            collider,
+        });
     }
 
     pub fn params(&self) -> &SimParams {
@@ -231,7 +296,8 @@ impl SimWorld {
 
     /// Episode time in nanoseconds (exact: ticks times the control period).
     pub fn time_ns(&self) -> u64 {
-        let period_ns = (f64::from(self.params.physics_dt_s) * 1e9).round() as u64 * u64::from(self.params.substeps);
+        let period_ns = (f64::from(self.params.physics_dt_s) * 1e9).round() as u64
+            * u64::from(self.params.substeps);
         self.tick * period_ns
     }
 
@@ -251,7 +317,11 @@ impl SimWorld {
     }
 
     pub fn pose(&self, body: RigidBodyHandle) -> Pose {
-        self.phys.bodies.get(body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY)
+        self.phys
+            .bodies
+            .get(body)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY)
     }
 
     pub fn object_pose(&self, o: &SimObject) -> Pose3 {
@@ -271,7 +341,9 @@ impl SimWorld {
         for (_, b) in self.phys.bodies.iter() {
             let p = b.position();
             let (t, r, lv, av) = (p.translation, p.rotation, b.linvel(), b.angvel());
-            for v in [t.x, t.y, t.z, r.x, r.y, r.z, r.w, lv.x, lv.y, lv.z, av.x, av.y, av.z] {
+            for v in [
+                t.x, t.y, t.z, r.x, r.y, r.z, r.w, lv.x, lv.y, lv.z, av.x, av.y, av.z,
+            ] {
                 eat(v);
             }
         }
@@ -285,7 +357,9 @@ impl SimWorld {
             .iter()
             .filter(|o| {
                 let t = self.pose(o.body).translation;
-                t.x.abs() > p.table_region_half_m || t.y.abs() > p.table_region_half_m || t.z < p.below_table_m
+                t.x.abs() > p.table_region_half_m
+                    || t.y.abs() > p.table_region_half_m
+                    || t.z < p.below_table_m
             })
             .map(|o| o.name.clone())
             .collect()

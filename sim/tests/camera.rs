@@ -15,11 +15,18 @@ fn the_target_appears_where_its_pose_projects() {
     let (u, v) = cam.project(p).unwrap();
     let (u, v) = (u as usize, v as usize);
     assert!(u < 128 && v < 128);
-    assert_eq!(frame.segmentation[v * 128 + u], SEG_OBJECT0, "target not at its projection ({u}, {v})");
+    assert_eq!(
+        frame.segmentation[v * 128 + u],
+        SEG_OBJECT0,
+        "target not at its projection ({u}, {v})"
+    );
     // Depth at that pixel is about the distance to the apple's front surface.
     let center_depth = cam.world_from_camera.inverse_transform_point(p).z;
     let d = frame.depth_m[v * 128 + u];
-    assert!(d > center_depth - 0.05 && d < center_depth, "depth {d} vs centre {center_depth}");
+    assert!(
+        d > center_depth - 0.05 && d < center_depth,
+        "depth {d} vs centre {center_depth}"
+    );
     // The centroid of the target's pixels is near the projection.
     let (mut su, mut sv, mut n) = (0.0, 0.0, 0.0);
     for (i, s) in frame.segmentation.iter().enumerate() {

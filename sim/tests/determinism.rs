@@ -62,21 +62,38 @@ fn a_changed_physics_parameter_changes_the_digests() {
 fn generated_scenes_repeat_and_are_stable() {
     let protocol = Protocol::default();
     let params = SimParams::default();
-    for (target, level, index) in [("apple", 1, 0), ("mini_soccer_ball", 3, 4), ("lego_duplo", 3, 9)] {
-        let (a, attempts) = bench::generate_scene(target, level, index, 7, &protocol, &params).unwrap();
+    for (target, level, index) in [
+        ("apple", 1, 0),
+        ("mini_soccer_ball", 3, 4),
+        ("lego_duplo", 3, 9),
+    ] {
+        let (a, attempts) =
+            bench::generate_scene(target, level, index, 7, &protocol, &params).unwrap();
         let (b, _) = bench::generate_scene(target, level, index, 7, &protocol, &params).unwrap();
-        assert_eq!(serde_json::to_string(&a).unwrap(), serde_json::to_string(&b).unwrap());
+        assert_eq!(
+            serde_json::to_string(&a).unwrap(),
+            serde_json::to_string(&b).unwrap()
+        );
         assert!(attempts >= 1);
         assert_eq!(a.obstacles.len(), [2, 4, 6][level as usize - 1]);
         // The settled scene stays put when simulated again from its settled poses.
         let mut w = SimWorld::new(&a, &params).unwrap();
-        let start: Vec<_> = w.objects().iter().map(|o| w.pose(o.body).translation).collect();
+        let start: Vec<_> = w
+            .objects()
+            .iter()
+            .map(|o| w.pose(o.body).translation)
+            .collect();
         for _ in 0..60 {
             w.step();
         }
         for (o, s) in w.objects().iter().zip(&start) {
             let moved = (w.pose(o.body).translation - *s).length();
-            assert!(moved < 0.01, "{target} l{level} {}: {} moved {moved} m", index, o.name);
+            assert!(
+                moved < 0.01,
+                "{target} l{level} {}: {} moved {moved} m",
+                index,
+                o.name
+            );
         }
         for o in a.objects() {
             assert!(o.pose.x_m.abs() < 0.2 && o.pose.y_m.abs() < 0.2);

@@ -26,7 +26,10 @@ fn observations() -> Vec<[f32; OBS_DIM]> {
 #[test]
 fn the_runner_loads_the_weights_and_checks_shapes() {
     let p = Policy::load(&root().join("fixtures/policy/geograsp-random.safetensors")).unwrap();
-    assert_eq!(p.layer_sizes(), vec![(59, 256), (256, 256), (256, 256), (256, 19)]);
+    assert_eq!(
+        p.layer_sizes(),
+        vec![(59, 256), (256, 256), (256, 256), (256, 19)]
+    );
     let a = p.forward(&observations()[0]);
     assert!(a.iter().all(|v| v.abs() <= 1.0));
     let q = [0.1f32; 19];
@@ -34,7 +37,8 @@ fn the_runner_loads_the_weights_and_checks_shapes() {
     for i in 0..19 {
         assert!((t[i] - (q[i] + 0.05 * a[i])).abs() < 1e-7);
     }
-    let bad = Policy::from_safetensors(b"\x10\x00\x00\x00\x00\x00\x00\x00{\"0.weight\":1}  ").unwrap_err();
+    let bad = Policy::from_safetensors(b"\x10\x00\x00\x00\x00\x00\x00\x00{\"0.weight\":1}  ")
+        .unwrap_err();
     assert!(bad.contains("\"0.weight\" is null, expected F32"), "{bad}");
     let past = Policy::from_safetensors(b"\xff\x00\x00\x00\x00\x00\x00\x00{}").unwrap_err();
     assert!(past.contains("past the end"), "{past}");
@@ -52,10 +56,20 @@ fn the_forward_pass_matches_numpy() {
     let obs = observations();
     let dir = tempfile::tempdir().unwrap();
     let obs_file = dir.path().join("obs.json");
-    let obs_json: Vec<Vec<f64>> = obs.iter().map(|o| o.iter().map(|v| f64::from(*v)).collect()).collect();
+    let obs_json: Vec<Vec<f64>> = obs
+        .iter()
+        .map(|o| o.iter().map(|v| f64::from(*v)).collect())
+        .collect();
     std::fs::write(&obs_file, serde_json::to_string(&obs_json).unwrap()).unwrap();
-    let out = Command::new(&python).arg(root().join("interop/policy_reference.py")).arg("eval").arg(&weights).arg(&obs_file).output();
-    let out = out.unwrap_or_else(|e| panic!("cannot run {python}: {e} (pip install -r interop/requirements.txt)"));
+    let out = Command::new(&python)
+        .arg(root().join("interop/policy_reference.py"))
+        .arg("eval")
+        .arg(&weights)
+        .arg(&obs_file)
+        .output();
+    let out = out.unwrap_or_else(|e| {
+        panic!("cannot run {python}: {e} (pip install -r interop/requirements.txt)")
+    });
     assert!(out.status.success(), "numpy reference failed (pip install -r interop/requirements.txt, or set CLEARTRACE_PYTHON): {}", String::from_utf8_lossy(&out.stderr));
     let reference: Vec<Vec<f64>> = serde_json::from_slice(&out.stdout).unwrap();
     for (o, r) in obs.iter().zip(&reference) {

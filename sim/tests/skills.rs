@@ -4,12 +4,30 @@ use cleartrace_schemas::{Action, ErrorCode, PlanarPose, SceneConfig, SceneObject
 use cleartrace_sim::{catalog, RobotConfig, SimParams, SimWorld, SkillParams};
 
 fn obj(name: &str, x: f64, y: f64, yaw: f64) -> SceneObject {
-    SceneObject { name: name.into(), object_id: catalog::lookup(name).unwrap().ycb_id.into(), pose: PlanarPose { x_m: x, y_m: y, yaw_rad: yaw }, settled: None }
+    SceneObject {
+        name: name.into(),
+        object_id: catalog::lookup(name).unwrap().ycb_id.into(),
+        pose: PlanarPose {
+            x_m: x,
+            y_m: y,
+            yaw_rad: yaw,
+        },
+        settled: None,
+    }
 }
 
 fn world(target: SceneObject, obstacles: Vec<SceneObject>) -> SimWorld {
-    let scene = SceneConfig { benchmark: "test".into(), scene_id: "test".into(), target, obstacles, level: 1, scene_index: 0, seed: None };
-    let mut w = SimWorld::with_robot(&scene, &SimParams::default(), &RobotConfig::default()).unwrap();
+    let scene = SceneConfig {
+        benchmark: "test".into(),
+        scene_id: "test".into(),
+        target,
+        obstacles,
+        level: 1,
+        scene_index: 0,
+        seed: None,
+    };
+    let mut w =
+        SimWorld::with_robot(&scene, &SimParams::default(), &RobotConfig::default()).unwrap();
     for _ in 0..20 {
         w.step();
     }
@@ -23,23 +41,50 @@ fn xy(w: &SimWorld, i: usize) -> [f64; 2] {
 
 #[test]
 fn push_moves_the_nearest_obstacle_away_from_the_target() {
-    let mut w = world(obj("rubiks_cube", -0.12, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.0, 0.0), obj("mug", -0.12, 0.21, 0.0)]);
+    let mut w = world(
+        obj("rubiks_cube", -0.12, 0.0, 0.0),
+        vec![
+            obj("foam_brick", 0.07, 0.0, 0.0),
+            obj("mug", -0.12, 0.21, 0.0),
+        ],
+    );
     let (t0, o0) = (xy(&w, 0), xy(&w, 1));
-    let out = w.execute(&Action::Push { side: Side::Center, dist_m: 0.06 }, &SkillParams::default(), 0.0285);
+    let out = w.execute(
+        &Action::Push {
+            side: Side::Center,
+            dist_m: 0.06,
+        },
+        &SkillParams::default(),
+        0.0285,
+    );
     assert!(out.feedback.success, "{:?}", out.feedback);
     let o1 = xy(&w, 1);
     let d0 = ((o0[0] - t0[0]).powi(2) + (o0[1] - t0[1]).powi(2)).sqrt();
     let d1 = ((o1[0] - t0[0]).powi(2) + (o1[1] - t0[1]).powi(2)).sqrt();
-    assert!(d1 - d0 > 0.03 && d1 - d0 < 0.12, "moved away by {:.3} m for 0.06 asked", d1 - d0);
+    assert!(
+        d1 - d0 > 0.03 && d1 - d0 < 0.12,
+        "moved away by {:.3} m for 0.06 asked",
+        d1 - d0
+    );
     assert!(!out.samples.is_empty());
     assert!(out.samples.iter().all(|s| s.q_rad.len() == 19));
 }
 
 #[test]
 fn pull_brings_the_obstacle_toward_the_base() {
-    let mut w = world(obj("rubiks_cube", -0.04, 0.0, 0.0), vec![obj("foam_brick", 0.05, 0.05, 0.0)]);
+    let mut w = world(
+        obj("rubiks_cube", -0.04, 0.0, 0.0),
+        vec![obj("foam_brick", 0.05, 0.05, 0.0)],
+    );
     let before = xy(&w, 1);
-    let out = w.execute(&Action::Pull { side: Side::Center, dist_m: 0.06 }, &SkillParams::default(), 0.0285);
+    let out = w.execute(
+        &Action::Pull {
+            side: Side::Center,
+            dist_m: 0.06,
+        },
+        &SkillParams::default(),
+        0.0285,
+    );
     assert!(out.feedback.success, "{:?}", out.feedback);
     let after = xy(&w, 1);
     let base = RobotConfig::default().base_m;
@@ -51,13 +96,30 @@ fn pull_brings_the_obstacle_toward_the_base() {
 fn invalid_arguments_are_rejected_without_stepping_the_world() {
     let mut w = world(obj("apple", 0.0, 0.0, 0.0), vec![]);
     let (tick, digest) = (w.tick(), w.digest());
-    for a in [Action::Push { side: Side::Left, dist_m: 3.0 }, Action::Lift { height_m: -0.1 }, Action::Lower { height_m: f64::NAN }] {
+    for a in [
+        Action::Push {
+            side: Side::Left,
+            dist_m: 3.0,
+        },
+        Action::Lift { height_m: -0.1 },
+        Action::Lower { height_m: f64::NAN },
+    ] {
         let out = w.execute(&a, &SkillParams::default(), 0.0375);
         assert_eq!(out.feedback.error, Some(ErrorCode::InvalidArgs), "{a:?}");
-        assert!(out.feedback.message.starts_with("invalid args:"), "{}", out.feedback.message);
+        assert!(
+            out.feedback.message.starts_with("invalid args:"),
+            "{}",
+            out.feedback.message
+        );
         assert!(out.samples.is_empty());
     }
-    let out = w.execute(&Action::MoveTo { name: "unicorn".into() }, &SkillParams::default(), 0.0375);
+    let out = w.execute(
+        &Action::MoveTo {
+            name: "unicorn".into(),
+        },
+        &SkillParams::default(),
+        0.0375,
+    );
     assert_eq!(out.feedback.error, Some(ErrorCode::NoSuchObject));
     assert_eq!((w.tick(), w.digest()), (tick, digest));
 }
@@ -70,18 +132,41 @@ fn an_isolated_cube_is_grasped_by_friction_and_held() {
     assert!(out.episode_success, "{:?}", out.feedback);
     assert!(out.hold_time_s >= 2.0);
     let last = out.samples.last().unwrap();
-    assert!(last.finger_contacts >= 2, "held with {} finger contacts", last.finger_contacts);
+    assert!(
+        last.finger_contacts >= 2,
+        "held with {} finger contacts",
+        last.finger_contacts
+    );
     assert!(last.geograsp.as_ref().is_some_and(|g| g.len() == 59));
     // No joint to the object: the target is a free body the fingers squeeze.
-    assert_eq!(w.physics().impulse_joints.iter().filter(|(_, j)| j.body1() == w.target().body || j.body2() == w.target().body).count(), 0);
+    assert_eq!(
+        w.physics()
+            .impulse_joints
+            .iter()
+            .filter(|(_, j)| j.body1() == w.target().body || j.body2() == w.target().body)
+            .count(),
+        0
+    );
 }
 
 #[test]
 fn the_same_skill_sequence_gives_identical_digests_at_every_tick() {
     let run = || {
-        let mut w = world(obj("apple", -0.03, 0.0, 0.0), vec![obj("foam_brick", 0.045, 0.0, 0.3)]);
+        let mut w = world(
+            obj("apple", -0.03, 0.0, 0.0),
+            vec![obj("foam_brick", 0.045, 0.0, 0.3)],
+        );
         let mut digests = Vec::new();
-        for a in [Action::Push { side: Side::Left, dist_m: 0.05 }, Action::MoveTo { name: "apple".into() }, Action::Grasp {}] {
+        for a in [
+            Action::Push {
+                side: Side::Left,
+                dist_m: 0.05,
+            },
+            Action::MoveTo {
+                name: "apple".into(),
+            },
+            Action::Grasp {},
+        ] {
             let out = w.execute(&a, &SkillParams::default(), 0.0375);
             digests.extend(out.samples.iter().map(|s| s.digest));
         }
@@ -95,26 +180,72 @@ fn the_same_skill_sequence_gives_identical_digests_at_every_tick() {
 #[test]
 fn snapshot_restore_continue_with_the_robot_equals_the_uninterrupted_run() {
     let params = SkillParams::default();
-    let mut a = world(obj("apple", 0.0, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.02, 0.0)]);
-    let mut b = world(obj("apple", 0.0, 0.0, 0.0), vec![obj("foam_brick", 0.07, 0.02, 0.0)]);
-    a.execute(&Action::MoveTo { name: "apple".into() }, &params, 0.0375);
-    b.execute(&Action::MoveTo { name: "apple".into() }, &params, 0.0375);
+    let mut a = world(
+        obj("apple", 0.0, 0.0, 0.0),
+        vec![obj("foam_brick", 0.07, 0.02, 0.0)],
+    );
+    let mut b = world(
+        obj("apple", 0.0, 0.0, 0.0),
+        vec![obj("foam_brick", 0.07, 0.02, 0.0)],
+    );
+    a.execute(
+        &Action::MoveTo {
+            name: "apple".into(),
+        },
+        &params,
+        0.0375,
+    );
+    b.execute(
+        &Action::MoveTo {
+            name: "apple".into(),
+        },
+        &params,
+        0.0375,
+    );
     let snap = b.snapshot();
-    b.execute(&Action::Push { side: Side::Right, dist_m: 0.05 }, &params, 0.0375);
+    b.execute(
+        &Action::Push {
+            side: Side::Right,
+            dist_m: 0.05,
+        },
+        &params,
+        0.0375,
+    );
     b.restore(&snap);
-    let da: Vec<_> = a.execute(&Action::Grasp {}, &params, 0.0375).samples.iter().map(|s| s.digest).collect();
-    let db: Vec<_> = b.execute(&Action::Grasp {}, &params, 0.0375).samples.iter().map(|s| s.digest).collect();
+    let da: Vec<_> = a
+        .execute(&Action::Grasp {}, &params, 0.0375)
+        .samples
+        .iter()
+        .map(|s| s.digest)
+        .collect();
+    let db: Vec<_> = b
+        .execute(&Action::Grasp {}, &params, 0.0375)
+        .samples
+        .iter()
+        .map(|s| s.digest)
+        .collect();
     assert_eq!(da, db);
 }
 
 #[test]
 fn the_mlp_runner_can_drive_the_grasp() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/policy/geograsp-random.safetensors");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fixtures/policy/geograsp-random.safetensors");
     let policy = cleartrace_sim::geograsp::Policy::load(&path).unwrap();
-    let params = SkillParams { policy: Some(std::sync::Arc::new(policy)), policy_ticks: 30, ..SkillParams::default() };
+    let params = SkillParams {
+        policy: Some(std::sync::Arc::new(policy)),
+        policy_ticks: 30,
+        ..SkillParams::default()
+    };
     let mut w = world(obj("rubiks_cube", 0.0, 0.0, 0.0), vec![]);
     let out = w.execute(&Action::Grasp {}, &params, 0.0285);
     // Random weights do not grasp; the point is that the loop runs on the real observation.
     assert!(!out.episode_success);
-    assert!(out.samples.iter().filter(|s| s.geograsp.as_ref().is_some_and(|g| g.len() == 59)).count() >= 30);
+    assert!(
+        out.samples
+            .iter()
+            .filter(|s| s.geograsp.as_ref().is_some_and(|g| g.len() == 59))
+            .count()
+            >= 30
+    );
 }

@@ -80,14 +80,26 @@ pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
     for p in paths {
         let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
         let (root, files) = if meta.is_dir() {
-            (p.clone(), crate::files::expand_mcap_paths(std::slice::from_ref(p))?)
+            (
+                p.clone(),
+                crate::files::expand_mcap_paths(std::slice::from_ref(p))?,
+            )
         } else {
-            (p.parent().map(Path::to_path_buf).unwrap_or_default(), vec![p.clone()])
+            (
+                p.parent().map(Path::to_path_buf).unwrap_or_default(),
+                vec![p.clone()],
+            )
         };
         // `./runs/x` and `runs/x/a.mcap` are the same run.
         let root = std::fs::canonicalize(&root).unwrap_or(root);
-        let files: Vec<PathBuf> = files.into_iter().map(|f| std::fs::canonicalize(&f).unwrap_or(f)).collect();
-        let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+        let files: Vec<PathBuf> = files
+            .into_iter()
+            .map(|f| std::fs::canonicalize(&f).unwrap_or(f))
+            .collect();
+        let name = root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
         if let Some(r) = runs.iter_mut().find(|r| r.root == root) {
             r.files.extend(files);
         } else {
@@ -102,15 +114,32 @@ pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
 }
 
 /// Exports runs into a dataset with a progress bar; prints one line.
-pub fn export_runs(runs: &[RunInput], out: &Path, jobs: usize, taxonomy: TaxonomyConfig) -> Result<DatasetManifest> {
+pub fn export_runs(
+    runs: &[RunInput],
+    out: &Path,
+    jobs: usize,
+    taxonomy: TaxonomyConfig,
+) -> Result<DatasetManifest> {
     let total: usize = runs.iter().map(|r| r.files.len()).sum();
     let progress = Progress::new("exporting", total as u64);
     let on_file = || progress.inc();
     let start = Instant::now();
-    let manifest = dataset::export(runs, out, &ExportOptions { jobs, taxonomy, on_file: Some(&on_file) })?;
+    let manifest = dataset::export(
+        runs,
+        out,
+        &ExportOptions {
+            jobs,
+            taxonomy,
+            on_file: Some(&on_file),
+        },
+    )?;
     progress.finish();
     let secs = start.elapsed().as_secs_f64();
-    let skipped: Vec<_> = manifest.runs.iter().flat_map(|r| r.skipped.iter()).collect();
+    let skipped: Vec<_> = manifest
+        .runs
+        .iter()
+        .flat_map(|r| r.skipped.iter())
+        .collect();
     println!(
         "{}: {} episodes, {} steps from {} run(s) in {:.1} s ({:.0} step rows/s)",
         out.display(),
@@ -136,7 +165,12 @@ pub fn export(args: ExportArgs) -> Result<u8> {
         None => TaxonomyConfig::default(),
     };
     let runs = runs_of(&args.runs)?;
-    export_runs(&runs, &args.out, cleartrace_record::parallel::jobs_or_all_cores(args.jobs), taxonomy)?;
+    export_runs(
+        &runs,
+        &args.out,
+        cleartrace_record::parallel::jobs_or_all_cores(args.jobs),
+        taxonomy,
+    )?;
     Ok(exit::OK)
 }
 
@@ -145,12 +179,21 @@ pub fn write_report(dataset: &Path, out: &Path, formats: &[Format]) -> Result<(R
     let ds = Dataset::open(dataset)?;
     let report = Report::build(&ds)?;
     let written = render::write_report(&report, out, formats)?;
-    let html = written.iter().find(|p| p.extension().is_some_and(|e| e == "html")).cloned().unwrap_or_else(|| out.join("report.html"));
+    let html = written
+        .iter()
+        .find(|p| p.extension().is_some_and(|e| e == "html"))
+        .cloned()
+        .unwrap_or_else(|| out.join("report.html"));
     Ok((report, html))
 }
 
 pub fn report(args: ReportArgs) -> Result<u8> {
-    let out = args.out.clone().unwrap_or_else(|| args.dataset.parent().unwrap_or(Path::new(".")).join("report"));
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.dataset
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join("report")
+    });
     let formats: Vec<Format> = args
         .format
         .iter()
@@ -188,7 +231,10 @@ pub fn print_summary(report: &Report) {
                 (Some(b), Some(k)) => format!("discordant {b}/{k}"),
                 _ => "unpaired".into(),
             };
-            println!("{:>4} {} vs {}: change {}, {}, p = {} (Holm {})", row[0], row[2], row[1], row[6], disc, row[9], row[10]);
+            println!(
+                "{:>4} {} vs {}: change {}, {}, p = {} (Holm {})",
+                row[0], row[2], row[1], row[6], disc, row[9], row[10]
+            );
         }
     }
     println!();
@@ -198,10 +244,17 @@ pub fn diff(args: DiffArgs) -> Result<u8> {
     if !(args.alpha > 0.0 && args.alpha < 1.0) {
         bail!("--alpha {} is not in (0, 1)", args.alpha);
     }
-    let (a, b) = (Dataset::open(&args.baseline)?, Dataset::open(&args.candidate)?);
+    let (a, b) = (
+        Dataset::open(&args.baseline)?,
+        Dataset::open(&args.candidate)?,
+    );
     let d = Diff::build(&a, &b, args.alpha)?;
     if d.rows.is_empty() {
-        bail!("{} and {} share no method: nothing to compare", args.baseline.display(), args.candidate.display());
+        bail!(
+            "{} and {} share no method: nothing to compare",
+            args.baseline.display(),
+            args.candidate.display()
+        );
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&d)?);

@@ -22,9 +22,13 @@ pub struct GenerateArgs {
 }
 
 pub fn generate(args: GenerateArgs) -> Result<u8> {
-    let protocol = Protocol { scenes_per_cell: args.scenes_per_cell, ..Protocol::default() };
+    let protocol = Protocol {
+        scenes_per_cell: args.scenes_per_cell,
+        ..Protocol::default()
+    };
     let params = SimParams::default();
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create", args.out.display()))?;
     let cells = bench::cells(&protocol);
     let progress = Progress::new("generating scenes", cells.len() as u64);
     let results = parallel_map(&cells, |(target, level, index)| {
@@ -38,7 +42,8 @@ pub fn generate(args: GenerateArgs) -> Result<u8> {
         let (scene, attempts) = r?;
         let file = format!("{}.json", scene.scene_id);
         let text = serde_json::to_string_pretty(&scene)? + "\n";
-        std::fs::write(args.out.join(&file), text).with_context(|| format!("{}: cannot write", args.out.join(&file).display()))?;
+        std::fs::write(args.out.join(&file), text)
+            .with_context(|| format!("{}: cannot write", args.out.join(&file).display()))?;
         entries.push(ManifestEntry {
             file,
             scene_id: scene.scene_id.clone(),
@@ -50,8 +55,17 @@ pub fn generate(args: GenerateArgs) -> Result<u8> {
             attempts,
         });
     }
-    let manifest = Manifest { benchmark: "clutter-bench".into(), seed: args.seed, protocol, physics: params.settings(), scenes: entries };
-    std::fs::write(args.out.join("manifest.json"), serde_json::to_string_pretty(&manifest)? + "\n")?;
+    let manifest = Manifest {
+        benchmark: "clutter-bench".into(),
+        seed: args.seed,
+        protocol,
+        physics: params.settings(),
+        scenes: entries,
+    };
+    std::fs::write(
+        args.out.join("manifest.json"),
+        serde_json::to_string_pretty(&manifest)? + "\n",
+    )?;
     let attempts: u32 = manifest.scenes.iter().map(|e| e.attempts).sum();
     println!(
         "wrote {} scenes and manifest.json to {} ({} samples drawn, {:.1} per accepted scene)",
@@ -106,7 +120,12 @@ pub fn utc_stamp(unix_s: u64) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", secs / 3600, secs / 60 % 60, secs % 60)
+    format!(
+        "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
 }
 
 /// `cleartrace bench`: every method on the bundled scenes, then the
@@ -122,29 +141,58 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         Some(p) => cleartrace_analyze::taxonomy::TaxonomyConfig::load(p)?,
         None => cleartrace_analyze::taxonomy::TaxonomyConfig::default(),
     };
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(utc_stamp(now)));
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs").join(utc_stamp(now)));
     if out.join("episodes").exists() || out.join("dataset").exists() {
-        bail!("{}: already holds a benchmark run; choose another --out", out.display());
+        bail!(
+            "{}: already holds a benchmark run; choose another --out",
+            out.display()
+        );
     }
     let start = std::time::Instant::now();
     for &method in &args.methods {
         let m: cleartrace_schemas::Method = method.into();
         let dir = out.join("episodes").join(m.as_str());
         eprintln!("recording {} on {}", m.as_str(), args.scenes.display());
-        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args.scenes, method, args.jobs, args.limit, dir))?;
+        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(
+            &args.scenes,
+            method,
+            args.jobs,
+            args.limit,
+            dir,
+        ))?;
         if code != exit::OK {
-            eprintln!("stopped: the episodes recorded so far are in {}", out.display());
+            eprintln!(
+                "stopped: the episodes recorded so far are in {}",
+                out.display()
+            );
             return Ok(code);
         }
     }
-    let run_name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "bench".into());
+    let run_name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "bench".into());
     let files = crate::files::expand_mcap_paths(&[out.join("episodes")])?;
-    let runs = vec![cleartrace_analyze::dataset::RunInput { name: run_name, root: out.join("episodes"), files }];
+    let runs = vec![cleartrace_analyze::dataset::RunInput {
+        name: run_name,
+        root: out.join("episodes"),
+        files,
+    }];
     let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let dataset = out.join("dataset");
     crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
-    let (report, html) = crate::cmd::analyze::write_report(&dataset, &out.join("report"), &[cleartrace_analyze::render::Format::Csv])?;
+    let (report, html) = crate::cmd::analyze::write_report(
+        &dataset,
+        &out.join("report"),
+        &[cleartrace_analyze::render::Format::Csv],
+    )?;
     print_table1(&report);
     crate::cmd::analyze::print_summary(&report);
     println!("episodes: {}", out.join("episodes").display());
@@ -167,8 +215,15 @@ fn print_table1(r: &cleartrace_analyze::report::Report) {
         let mut line = format!("{t:<18}");
         for &l in &r.levels {
             for m in &r.methods {
-                let rate = if t == "all" { r.level_rate(Some(l), m) } else { r.cell(t, l, m) };
-                line.push_str(&format!(" {:>10}", rate.map_or("-".to_string(), |x| format!("{}/{}", x.k, x.n))));
+                let rate = if t == "all" {
+                    r.level_rate(Some(l), m)
+                } else {
+                    r.cell(t, l, m)
+                };
+                line.push_str(&format!(
+                    " {:>10}",
+                    rate.map_or("-".to_string(), |x| format!("{}/{}", x.k, x.n))
+                ));
             }
         }
         println!("{line}");

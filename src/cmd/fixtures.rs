@@ -12,7 +12,13 @@ use cleartrace_schemas::{ImageFormat, Source};
 use crate::cli::exit;
 
 fn spec(id: &str) -> SynthSpec {
-    SynthSpec { episode_id: id.into(), steps: 4, objects: 5, samples_per_step: 40, ..Default::default() }
+    SynthSpec {
+        episode_id: id.into(),
+        steps: 4,
+        objects: 5,
+        samples_per_step: 40,
+        ..Default::default()
+    }
 }
 
 fn write(path: &Path, spec: &SynthSpec) -> Result<()> {
@@ -27,13 +33,36 @@ fn write(path: &Path, spec: &SynthSpec) -> Result<()> {
 
 pub fn run(out: &Path) -> Result<u8> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
-    write(&out.join("success.mcap"), &SynthSpec { seed: 11, ..spec("format-success") })?;
-    write(&out.join("failure.mcap"), &SynthSpec { seed: 12, success: false, ..spec("format-failure") })?;
-    write(&out.join("parse-error.mcap"), &SynthSpec { seed: 13, invalid_reply_at: Some(1), ..spec("format-parse-error") })?;
+    write(
+        &out.join("success.mcap"),
+        &SynthSpec {
+            seed: 11,
+            ..spec("format-success")
+        },
+    )?;
+    write(
+        &out.join("failure.mcap"),
+        &SynthSpec {
+            seed: 12,
+            success: false,
+            ..spec("format-failure")
+        },
+    )?;
+    write(
+        &out.join("parse-error.mcap"),
+        &SynthSpec {
+            seed: 13,
+            invalid_reply_at: Some(1),
+            ..spec("format-parse-error")
+        },
+    )?;
 
     // A recorder killed in the middle of step 3: steps 0-2 were flushed,
     // half of step 3's chunk reached the disk.
-    let truncated_spec = SynthSpec { seed: 14, ..spec("format-truncated") };
+    let truncated_spec = SynthSpec {
+        seed: 14,
+        ..spec("format-truncated")
+    };
     let (header, steps, _) = synth::episode(&truncated_spec);
     let path = out.join("truncated.mcap");
     let mut rec = RecordOptions::default().create(&path, &header)?;
@@ -53,9 +82,14 @@ pub fn run(out: &Path) -> Result<u8> {
     let ingest_dir = out.join("ingest");
     let images = ingest_dir.join("images");
     std::fs::create_dir_all(&images)?;
-    let (mut header, steps, outcome) = synth::episode(&SynthSpec { seed: 15, ..spec("format-ingest") });
+    let (mut header, steps, outcome) = synth::episode(&SynthSpec {
+        seed: 15,
+        ..spec("format-ingest")
+    });
     header.source = Source::Real;
-    let mut lines = vec![serde_json::to_string(&IngestLine::Header(Box::new(header)))?];
+    let mut lines = vec![serde_json::to_string(&IngestLine::Header(Box::new(
+        header,
+    )))?];
     for s in steps {
         let name = format!("step-{:03}.png", s.step());
         std::fs::write(images.join(&name), &s.image.data)?;
@@ -63,11 +97,20 @@ pub fn run(out: &Path) -> Result<u8> {
             step: s.step(),
             t_ns: s.observation.t_ns,
             t_end_ns: s.outcome.t_end_ns,
-            image: IngestImage { format: ImageFormat::Png, path: Some(name), base64: None, width: None, height: None },
+            image: IngestImage {
+                format: ImageFormat::Png,
+                path: Some(name),
+                base64: None,
+                width: None,
+                height: None,
+            },
             depth: None,
             camera: s.observation.camera,
             objects: s.observation.objects,
-            prompt: IngestPrompt { template_version: s.prompt.template_version, messages: s.prompt.messages },
+            prompt: IngestPrompt {
+                template_version: s.prompt.template_version,
+                messages: s.prompt.messages,
+            },
             vlm: s.vlm,
             action: s.action.action,
             reason: s.action.reason,
@@ -81,7 +124,9 @@ pub fn run(out: &Path) -> Result<u8> {
         };
         lines.push(serde_json::to_string(&IngestLine::Step(Box::new(line)))?);
     }
-    lines.push(serde_json::to_string(&IngestLine::Outcome(Box::new(outcome)))?);
+    lines.push(serde_json::to_string(&IngestLine::Outcome(Box::new(
+        outcome,
+    )))?);
     std::fs::write(ingest_dir.join("episode.jsonl"), lines.join("\n") + "\n")?;
     println!("wrote format fixtures to {}", out.display());
     Ok(exit::OK)
@@ -113,29 +158,86 @@ pub fn episodes(out: &Path) -> Result<u8> {
     use cleartrace_schemas::Method;
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let scenes = Path::new("fixtures/clutter-bench");
-    let targets = ["apple", "rubiks_cube", "potted_meat_can", "pear", "mug", "lego_duplo", "mini_soccer_ball"];
+    let targets = [
+        "apple",
+        "rubiks_cube",
+        "potted_meat_can",
+        "pear",
+        "mug",
+        "lego_duplo",
+        "mini_soccer_ball",
+    ];
     let methods = [Method::Full, Method::NoReplan, Method::NoVlm];
-    let mut jobs: Vec<(String, Method, u32, Box<dyn Fn() -> Box<dyn Planner> + Sync>)> = Vec::new();
+    let mut jobs: Vec<(
+        String,
+        Method,
+        u32,
+        Box<dyn Fn() -> Box<dyn Planner> + Sync>,
+    )> = Vec::new();
     for (ti, t) in targets.iter().enumerate() {
         for level in 1..=3u32 {
             let m = methods[(ti + level as usize) % 3];
-            jobs.push((format!("{t}-l{level}-00"), m, 0, Box::new(|| Box::new(Heuristic::new()))));
+            jobs.push((
+                format!("{t}-l{level}-00"),
+                m,
+                0,
+                Box::new(|| Box::new(Heuristic::new())),
+            ));
         }
     }
-    for (scene, idx) in [("mug-l2-04", 1), ("rubiks_cube-l2-01", 2), ("apple-l1-04", 3), ("pear-l2-06", 4), ("potted_meat_can-l1-03", 5)] {
-        jobs.push((scene.into(), Method::Full, idx, Box::new(|| Box::new(Heuristic::new()))));
+    for (scene, idx) in [
+        ("mug-l2-04", 1),
+        ("rubiks_cube-l2-01", 2),
+        ("apple-l1-04", 3),
+        ("pear-l2-06", 4),
+        ("potted_meat_can-l1-03", 5),
+    ] {
+        jobs.push((
+            scene.into(),
+            Method::Full,
+            idx,
+            Box::new(|| Box::new(Heuristic::new())),
+        ));
     }
     // Failure kinds the runs above do not cover.
-    jobs.push(("apple-l1-00".into(), Method::Full, 6, Box::new(|| Box::new(Heuristic::new())))); // target knocked out
-    jobs.push(("lego_duplo-l1-02".into(), Method::Full, 7, Box::new(|| Box::new(Heuristic::new())))); // replan budget
+    jobs.push((
+        "apple-l1-00".into(),
+        Method::Full,
+        6,
+        Box::new(|| Box::new(Heuristic::new())),
+    )); // target knocked out
+    jobs.push((
+        "lego_duplo-l1-02".into(),
+        Method::Full,
+        7,
+        Box::new(|| Box::new(Heuristic::new())),
+    )); // replan budget
     jobs.push((
         "pear-l1-00".into(),
         Method::Full,
         8,
-        Box::new(|| Box::new(Scripted::new(vec!["{".into(), "[]".into(), "grasp".into(), r#"{"action": "fly"}"#.into(), "null".into()]))),
+        Box::new(|| {
+            Box::new(Scripted::new(vec![
+                "{".into(),
+                "[]".into(),
+                "grasp".into(),
+                r#"{"action": "fly"}"#.into(),
+                "null".into(),
+            ]))
+        }),
     )); // planner format failure
-    jobs.push(("apple-l3-02".into(), Method::Full, 10, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3)))));
-    jobs.push(("mug-l3-05".into(), Method::Full, 11, Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.3, 7)))));
+    jobs.push((
+        "apple-l3-02".into(),
+        Method::Full,
+        10,
+        Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.5, 3))),
+    ));
+    jobs.push((
+        "mug-l3-05".into(),
+        Method::Full,
+        11,
+        Box::new(|| Box::new(FaultInjection::new(Box::new(Heuristic::new()), 0.3, 7))),
+    ));
     jobs.push((
         "rubiks_cube-l1-00".into(),
         Method::Full,
@@ -143,8 +245,10 @@ pub fn episodes(out: &Path) -> Result<u8> {
         Box::new(|| {
             Box::new(Scripted::new(vec![
                 "I think the cube is clear.".into(),
-                r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}, "reason": "far"}"#.into(),
-                "```json\n{\"action\": \"pick\", \"args\": {}, \"reason\": \"clear now\"}\n```".into(),
+                r#"{"action": "push", "args": {"side": "left", "dist_m": 3.0}, "reason": "far"}"#
+                    .into(),
+                "```json\n{\"action\": \"pick\", \"args\": {}, \"reason\": \"clear now\"}\n```"
+                    .into(),
             ]))
         }),
     ));
@@ -152,18 +256,27 @@ pub fn episodes(out: &Path) -> Result<u8> {
         "lego_duplo-l1-00".into(),
         Method::Full,
         13,
-        Box::new(|| Box::new(Scripted::new(vec![r#"{"action": "move_to", "args": {"name": "banana"}}"#.into(), r#"{"action": "grasp", "args": {}, "reason": "try"}"#.into()]))),
+        Box::new(|| {
+            Box::new(Scripted::new(vec![
+                r#"{"action": "move_to", "args": {"name": "banana"}}"#.into(),
+                r#"{"action": "grasp", "args": {}, "reason": "try"}"#.into(),
+            ]))
+        }),
     ));
-    let results = crate::cmd::validate::parallel_map(&jobs, |(scene, method, idx, make)| -> Result<String> {
-        let s = cleartrace_sim::bench::read_scene(&scenes.join(format!("{scene}.json")))?;
-        let mut planner = make();
-        let name = format!("{:02}-{scene}-{}", idx, method.as_str());
-        let mut cfg = EngineConfig::new(*method, format!("golden/{name}"));
-        cfg.created_unix_ns = synth::SYNTH_CREATED_UNIX_NS;
-        let path = out.join(format!("{name}.mcap"));
-        let r = run_episode(&s, planner.as_mut(), &cfg, &path)?;
-        Ok(format!("{name}: {:?} after {} steps", r.outcome.termination, r.outcome.steps))
-    });
+    let results =
+        crate::cmd::validate::parallel_map(&jobs, |(scene, method, idx, make)| -> Result<String> {
+            let s = cleartrace_sim::bench::read_scene(&scenes.join(format!("{scene}.json")))?;
+            let mut planner = make();
+            let name = format!("{:02}-{scene}-{}", idx, method.as_str());
+            let mut cfg = EngineConfig::new(*method, format!("golden/{name}"));
+            cfg.created_unix_ns = synth::SYNTH_CREATED_UNIX_NS;
+            let path = out.join(format!("{name}.mcap"));
+            let r = run_episode(&s, planner.as_mut(), &cfg, &path)?;
+            Ok(format!(
+                "{name}: {:?} after {} steps",
+                r.outcome.termination, r.outcome.steps
+            ))
+        });
     for r in results {
         println!("{}", r?);
     }

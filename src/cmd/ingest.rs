@@ -20,8 +20,17 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<u8> {
-    let opts = IngestOptions { images_dir: args.images.clone(), max_line_bytes: None };
+    let opts = IngestOptions {
+        images_dir: args.images.clone(),
+        max_line_bytes: None,
+    };
     let s = ingest_jsonl(&args.input, &args.output, &opts)?;
-    println!("{}: {} steps, {} messages, {}", s.path.display(), s.steps, s.messages, human_bytes(s.bytes));
+    println!(
+        "{}: {} steps, {} messages, {}",
+        s.path.display(),
+        s.steps,
+        s.messages,
+        human_bytes(s.bytes)
+    );
     Ok(exit::OK)
 }

@@ -47,7 +47,11 @@ pub fn run(args: Args) -> Result<u8> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&json_out)?);
     }
-    Ok(if failures > 0 { exit::FAILURE } else { exit::OK })
+    Ok(if failures > 0 {
+        exit::FAILURE
+    } else {
+        exit::OK
+    })
 }
 
 /// The name a value has in the JSON format (`scripted`, `step_budget`).
@@ -59,7 +63,11 @@ fn name<T: serde::Serialize>(v: &T) -> String {
 }
 
 fn duration_s(read: &IndexRead) -> f64 {
-    read.index.steps.last().map(|s| s.t_end_ns as f64 * 1e-9).unwrap_or(0.0)
+    read.index
+        .steps
+        .last()
+        .map(|s| s.t_end_ns as f64 * 1e-9)
+        .unwrap_or(0.0)
 }
 
 fn to_json(path: &std::path::Path, read: &IndexRead) -> serde_json::Value {
@@ -95,7 +103,12 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
         "  method    {} ({} planner{}), source {}",
         h.method.as_str(),
         name(&h.planner.kind),
-        h.planner.request.model.as_deref().map(|m| format!(", model {m}")).unwrap_or_default(),
+        h.planner
+            .request
+            .model
+            .as_deref()
+            .map(|m| format!(", model {m}"))
+            .unwrap_or_default(),
         name(&h.source)
     );
     let _ = writeln!(
@@ -113,7 +126,11 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
         human_bytes(read.file_bytes),
         read.messages,
         duration_s(read),
-        if read.from_summary { "" } else { " (no summary: read in full)" }
+        if read.from_summary {
+            ""
+        } else {
+            " (no summary: read in full)"
+        }
     );
     if let Some(d) = &read.damage {
         let _ = writeln!(s, "  DAMAGED   {d}");
@@ -148,7 +165,9 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
                 st.step,
                 st.action,
                 if st.success { "ok" } else { "failed" },
-                st.error.map(|e| format!(" ({})", e.as_str())).unwrap_or_default()
+                st.error
+                    .map(|e| format!(" ({})", e.as_str()))
+                    .unwrap_or_default()
             );
         }
     }

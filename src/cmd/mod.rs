@@ -7,6 +7,6 @@ pub mod perf;
 pub mod record;
 pub mod recover;
 pub mod replay;
-pub mod validate;
 pub mod serve;
 pub mod sim;
+pub mod validate;

@@ -44,7 +44,12 @@ fn best<F: FnMut() -> Result<()>>(n: u32, mut f: F) -> Result<f64> {
     Ok(best)
 }
 
-fn record(path: &Path, header: &cleartrace_schemas::EpisodeHeader, steps: &[StepRecord], outcome: &cleartrace_schemas::EpisodeOutcome) -> Result<u64> {
+fn record(
+    path: &Path,
+    header: &cleartrace_schemas::EpisodeHeader,
+    steps: &[StepRecord],
+    outcome: &cleartrace_schemas::EpisodeOutcome,
+) -> Result<u64> {
     let mut rec = RecordOptions::default().create(path, header)?;
     for s in steps {
         rec.write_step(s)?;
@@ -56,7 +61,13 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let tmp = tempfile::tempdir()?;
     let dir = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
     std::fs::create_dir_all(&dir)?;
-    let spec = SynthSpec { episode_id: "perf".into(), steps: args.steps, objects: 10, samples_per_step: 300, ..Default::default() };
+    let spec = SynthSpec {
+        episode_id: "perf".into(),
+        steps: args.steps,
+        objects: 10,
+        samples_per_step: 300,
+        ..Default::default()
+    };
     let (header, steps, outcome) = synth::episode(&spec);
     let path = dir.join("perf.mcap");
 
@@ -107,22 +118,55 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     // Rust full read (every message decoded into typed steps, images base64-decoded).
     let read_s = best(args.repeat, || {
         let ep = read_episode(&path)?;
-        anyhow::ensure!(ep.steps.len() == steps.len(), "read back {} steps", ep.steps.len());
+        anyhow::ensure!(
+            ep.steps.len() == steps.len(),
+            "read back {} steps",
+            ep.steps.len()
+        );
         Ok(())
     })?;
 
     let mb = payload as f64 / 1e6;
     let n = steps.len() as f64;
-    println!("perf io: {} steps, {:.1} MB of JSON messages, file {:.1} MB (best of {})", steps.len(), mb, bytes as f64 / 1e6, args.repeat);
-    println!("  rust write      {:>8.0} steps/s  {:>7.1} MB/s", n / write_s, mb / write_s);
-    println!("  zstd alone      {:>8.0} steps/s  {:>7.1} MB/s   write / zstd time = {:.2}x", n / zstd_s, mb / zstd_s, write_s / zstd_s);
-    println!("  rust read       {:>8.0} steps/s  {:>7.1} MB/s", n / read_s, mb / read_s);
+    println!(
+        "perf io: {} steps, {:.1} MB of JSON messages, file {:.1} MB (best of {})",
+        steps.len(),
+        mb,
+        bytes as f64 / 1e6,
+        args.repeat
+    );
+    println!(
+        "  rust write      {:>8.0} steps/s  {:>7.1} MB/s",
+        n / write_s,
+        mb / write_s
+    );
+    println!(
+        "  zstd alone      {:>8.0} steps/s  {:>7.1} MB/s   write / zstd time = {:.2}x",
+        n / zstd_s,
+        mb / zstd_s,
+        write_s / zstd_s
+    );
+    println!(
+        "  rust read       {:>8.0} steps/s  {:>7.1} MB/s",
+        n / read_s,
+        mb / read_s
+    );
 
     let py = python_peer(&args.python, &dir, args.repeat);
     match py {
         Ok((py_write_s, py_read_s)) => {
-            println!("  python write    {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster", n / py_write_s, mb / py_write_s, py_write_s / write_s);
-            println!("  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster", n / py_read_s, mb / py_read_s, py_read_s / read_s);
+            println!(
+                "  python write    {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster",
+                n / py_write_s,
+                mb / py_write_s,
+                py_write_s / write_s
+            );
+            println!(
+                "  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster",
+                n / py_read_s,
+                mb / py_read_s,
+                py_read_s / read_s
+            );
         }
         Err(e) => println!("  python peer     skipped: {e:#}"),
     }
@@ -141,9 +185,16 @@ fn python_peer(python: &str, dir: &Path, repeat: u32) -> Result<(f64, f64)> {
         .arg(repeat.to_string())
         .output()
         .with_context(|| format!("cannot run {python}"))?;
-    anyhow::ensure!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).trim());
+    anyhow::ensure!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    Ok((v["write_s"].as_f64().context("write_s")?, v["read_s"].as_f64().context("read_s")?))
+    Ok((
+        v["write_s"].as_f64().context("write_s")?,
+        v["read_s"].as_f64().context("read_s")?,
+    ))
 }
 
 /// `inspect` reads the summary and the index only: per-file time should not grow with file size.
@@ -157,7 +208,13 @@ fn inspect_scaling(dir: &Path, total_mb: u64) -> Result<()> {
     let large_steps = ((total_mb as f64 / files as f64) / 0.081).ceil().max(2.0) as u32;
     let mut large_bytes = 0u64;
     for (d, n) in [(&small_dir, 1u32), (&large_dir, large_steps)] {
-        let spec = SynthSpec { episode_id: "inspect".into(), steps: n, objects: 10, samples_per_step: 300, ..Default::default() };
+        let spec = SynthSpec {
+            episode_id: "inspect".into(),
+            steps: n,
+            objects: 10,
+            samples_per_step: 300,
+            ..Default::default()
+        };
         let (header, steps, outcome) = synth::episode(&spec);
         let first = d.join("ep-000.mcap");
         let b = record(&first, &header, &steps, &outcome)?;
@@ -242,10 +299,26 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
         record(&path, &h, &steps, &o)?;
         files.push(path);
     }
-    let bytes: u64 = files.iter().filter_map(|f| std::fs::metadata(f).ok()).map(|m| m.len()).sum();
-    let runs = vec![dataset::RunInput { name: "mcap-run".into(), root: run_dir.clone(), files }];
+    let bytes: u64 = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok())
+        .map(|m| m.len())
+        .sum();
+    let runs = vec![dataset::RunInput {
+        name: "mcap-run".into(),
+        root: run_dir.clone(),
+        files,
+    }];
     let t = Instant::now();
-    let m = dataset::export(&runs, &dir.join("mcap-dataset"), &dataset::ExportOptions { jobs, taxonomy: TaxonomyConfig::default(), on_file: None })?;
+    let m = dataset::export(
+        &runs,
+        &dir.join("mcap-dataset"),
+        &dataset::ExportOptions {
+            jobs,
+            taxonomy: TaxonomyConfig::default(),
+            on_file: None,
+        },
+    )?;
     let export_s = t.elapsed().as_secs_f64();
     let export_rows = m.steps() + m.episodes();
     println!(
@@ -262,7 +335,14 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
     let ds_path = dir.join("dataset");
     let progress = crate::progress::Progress::new("writing synthetic dataset", args.episodes);
     let t = Instant::now();
-    let m = cleartrace_analyze::synth::write(&ds_path, args.episodes, args.mean_steps, 10, 2026, || progress.inc())?;
+    let m = cleartrace_analyze::synth::write(
+        &ds_path,
+        args.episodes,
+        args.mean_steps,
+        10,
+        2026,
+        || progress.inc(),
+    )?;
     progress.finish();
     let write_s = t.elapsed().as_secs_f64();
     let parquet_bytes = dir_bytes(&ds_path);
@@ -293,9 +373,17 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
             .arg(&report_dir)
             .env("CLEARTRACE_PRINT_PEAK_MEMORY", "1")
             .output()?;
-        anyhow::ensure!(out.status.success(), "analyze report failed: {}", String::from_utf8_lossy(&out.stderr));
+        anyhow::ensure!(
+            out.status.success(),
+            "analyze report failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let stderr = String::from_utf8_lossy(&out.stderr);
-        if let Some(kb) = stderr.lines().find_map(|l| l.strip_prefix("peak_memory_kb ")).and_then(|v| v.trim().parse::<u64>().ok()) {
+        if let Some(kb) = stderr
+            .lines()
+            .find_map(|l| l.strip_prefix("peak_memory_kb "))
+            .and_then(|v| v.trim().parse::<u64>().ok())
+        {
             peak_kb = peak_kb.max(kb);
         }
         Ok(())
@@ -317,14 +405,18 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let peer: serde_json::Value = serde_json::from_slice(&out.stdout).context("DuckDB peer output")?;
+    let peer: serde_json::Value =
+        serde_json::from_slice(&out.stdout).context("DuckDB peer output")?;
     let duck_s = peer["seconds"].as_f64().unwrap_or(f64::NAN);
     println!(
         "duckdb {}: the same aggregations {duck_s:.2} s, peak memory {:.0} MB",
         peer["duckdb"].as_str().unwrap_or("?"),
         peer["peak_rss_mb"].as_f64().unwrap_or(f64::NAN)
     );
-    println!("ratio: cleartrace queries / duckdb = {:.2} (below 1 is faster than DuckDB)", build_s / duck_s);
+    println!(
+        "ratio: cleartrace queries / duckdb = {:.2} (below 1 is faster than DuckDB)",
+        build_s / duck_s
+    );
     Ok(exit::OK)
 }
 
@@ -333,7 +425,11 @@ fn dir_bytes(dir: &Path) -> u64 {
     if let Ok(rd) = std::fs::read_dir(dir) {
         for e in rd.flatten() {
             let p = e.path();
-            total += if p.is_dir() { dir_bytes(&p) } else { e.metadata().map(|m| m.len()).unwrap_or(0) };
+            total += if p.is_dir() {
+                dir_bytes(&p)
+            } else {
+                e.metadata().map(|m| m.len()).unwrap_or(0)
+            };
         }
     }
     total

@@ -114,7 +114,13 @@ pub struct Args {
 
 impl Args {
     /// Heuristic planner, no faults, no cache: what `cleartrace bench` runs.
-    pub fn for_bench(scenes: &std::path::Path, method: MethodArg, jobs: Option<usize>, limit: Option<usize>, out: PathBuf) -> Args {
+    pub fn for_bench(
+        scenes: &std::path::Path,
+        method: MethodArg,
+        jobs: Option<usize>,
+        limit: Option<usize>,
+        out: PathBuf,
+    ) -> Args {
         Args {
             command: None,
             scenes: scenes.to_path_buf(),
@@ -168,19 +174,31 @@ struct Manifest<'a> {
 }
 
 fn now_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
 }
 
 fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     let base: Box<dyn Planner> = match a.planner {
         PlannerArg::Heuristic => Box::new(Heuristic::new()),
         PlannerArg::Scripted => {
-            let path = a.script.as_ref().context("--planner scripted needs --script FILE")?;
+            let path = a
+                .script
+                .as_ref()
+                .context("--planner scripted needs --script FILE")?;
             Box::new(Scripted::from_file(path).map_err(anyhow::Error::msg)?)
         }
         PlannerArg::Vlm => {
-            let url = a.vlm_url.as_deref().context("--planner vlm needs --vlm-url URL")?;
-            let model = a.model.as_deref().context("--planner vlm needs --model NAME")?;
+            let url = a
+                .vlm_url
+                .as_deref()
+                .context("--planner vlm needs --vlm-url URL")?;
+            let model = a
+                .model
+                .as_deref()
+                .context("--planner vlm needs --model NAME")?;
             let mut c = VlmConfig::new(url, model);
             c.api_key_env = a.api_key_env.clone();
             c.json_mode = a.json_mode;
@@ -195,11 +213,19 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
                 MissArg::Sequential => MissPolicy::Sequential,
             };
             let request = base.request();
-            Box::new(Cache::new(policy, Some(base), request).with_dir(dir).map_err(anyhow::Error::msg)?)
+            Box::new(
+                Cache::new(policy, Some(base), request)
+                    .with_dir(dir)
+                    .map_err(anyhow::Error::msg)?,
+            )
         }
         None => base,
     };
-    Ok(if a.fault_rate > 0.0 { Box::new(FaultInjection::new(base, a.fault_rate, a.fault_seed)) } else { base })
+    Ok(if a.fault_rate > 0.0 {
+        Box::new(FaultInjection::new(base, a.fault_rate, a.fault_seed))
+    } else {
+        base
+    })
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -220,7 +246,10 @@ pub fn run(args: Args) -> Result<u8> {
     }
     make_planner(&args)?; // check the configuration before any work
     let files = crate::files::expand_json_paths(&args.scenes)?;
-    let mut scenes: Vec<SceneConfig> = files.iter().map(|f| read_scene(f)).collect::<std::result::Result<_, _>>()?;
+    let mut scenes: Vec<SceneConfig> = files
+        .iter()
+        .map(|f| read_scene(f))
+        .collect::<std::result::Result<_, _>>()?;
     if let Some(n) = args.limit {
         scenes.truncate(n);
     }
@@ -228,9 +257,16 @@ pub fn run(args: Args) -> Result<u8> {
         bail!("{}: no scenes", args.scenes.display());
     }
     let method: Method = args.method.into();
-    let run_dir = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}", now_ns() / 1_000_000_000)));
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("{}: cannot create", run_dir.display()))?;
-    let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let run_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}", now_ns() / 1_000_000_000)));
+    std::fs::create_dir_all(&run_dir)
+        .with_context(|| format!("{}: cannot create", run_dir.display()))?;
+    let run_name = run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
     let _ = ctrlc::set_handler(|| {
         if INTERRUPTED.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
@@ -276,18 +312,49 @@ pub fn run(args: Args) -> Result<u8> {
             }
             let file = format!("{}-{}.mcap", scene.scene_id, method.as_str());
             let path = run_dir.join(&file);
-            let entry = if args.resume && path.exists() && cleartrace_record::validate_file(&path).is_valid() {
+            let entry = if args.resume
+                && path.exists()
+                && cleartrace_record::validate_file(&path).is_valid()
+            {
                 skipped += 1;
                 let idx = cleartrace_record::read_index(&path)?;
                 let o = idx.index.outcome.context("valid file without outcome")?;
-                ManifestEpisode { file, episode_id: idx.index.header.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: o.success, termination: o.termination, steps: o.steps, replans: o.replans, wall_time_s: o.wall_time_s, overhead_per_step_s: None }
+                ManifestEpisode {
+                    file,
+                    episode_id: idx.index.header.episode_id,
+                    scene_id: scene.scene_id.clone(),
+                    target: scene.target.name.clone(),
+                    level: scene.level,
+                    success: o.success,
+                    termination: o.termination,
+                    steps: o.steps,
+                    replans: o.replans,
+                    wall_time_s: o.wall_time_s,
+                    overhead_per_step_s: None,
+                }
             } else {
-                let mut cfg = EngineConfig::new(method, format!("{run_name}/{}-{}", scene.scene_id, method.as_str()));
+                let mut cfg = EngineConfig::new(
+                    method,
+                    format!("{run_name}/{}-{}", scene.scene_id, method.as_str()),
+                );
                 cfg.created_unix_ns = now_ns();
                 cfg.seed = scene.seed.unwrap_or(0);
-                let r = run_episode(scene, planner.as_mut(), &cfg, &path).with_context(|| format!("episode {}", scene.scene_id))?;
+                let r = run_episode(scene, planner.as_mut(), &cfg, &path)
+                    .with_context(|| format!("episode {}", scene.scene_id))?;
                 recorded += 1;
-                ManifestEpisode { file, episode_id: cfg.episode_id, scene_id: scene.scene_id.clone(), target: scene.target.name.clone(), level: scene.level, success: r.outcome.success, termination: r.outcome.termination, steps: r.outcome.steps, replans: r.outcome.replans, wall_time_s: r.outcome.wall_time_s, overhead_per_step_s: Some(r.overhead_per_step_s()) }
+                ManifestEpisode {
+                    file,
+                    episode_id: cfg.episode_id,
+                    scene_id: scene.scene_id.clone(),
+                    target: scene.target.name.clone(),
+                    level: scene.level,
+                    success: r.outcome.success,
+                    termination: r.outcome.termination,
+                    steps: r.outcome.steps,
+                    replans: r.outcome.replans,
+                    wall_time_s: r.outcome.wall_time_s,
+                    overhead_per_step_s: Some(r.overhead_per_step_s()),
+                }
             };
             if let Ok(mut d) = done.lock() {
                 d.push(entry);
@@ -323,7 +390,11 @@ pub fn run(args: Args) -> Result<u8> {
         if !cell.is_empty() {
             let k = cell.iter().filter(|e| e.success).count() as u32;
             let (lo, hi) = cleartrace_replay::replay::wilson(k, cell.len() as u32);
-            println!("  level {level}: {k}/{} = {:.2} [{lo:.2}, {hi:.2}]", cell.len(), f64::from(k) / cell.len() as f64);
+            println!(
+                "  level {level}: {k}/{} = {:.2} [{lo:.2}, {hi:.2}]",
+                cell.len(),
+                f64::from(k) / cell.len() as f64
+            );
         }
     }
     let overheads: Vec<f64> = eps.iter().filter_map(|e| e.overhead_per_step_s).collect();
@@ -337,7 +408,11 @@ pub fn run(args: Args) -> Result<u8> {
         );
     }
     if interrupted {
-        eprintln!("interrupted: {} of {} scenes recorded; rerun with --resume to finish", eps.len(), scenes.len());
+        eprintln!(
+            "interrupted: {} of {} scenes recorded; rerun with --resume to finish",
+            eps.len(),
+            scenes.len()
+        );
         return Ok(exit::FAILURE);
     }
     Ok(exit::OK)

@@ -21,7 +21,11 @@ pub fn run(args: Args) -> Result<u8> {
                 args.input.display(),
                 r.steps_recovered,
                 r.output.display(),
-                if r.outcome_recovered { ", with the episode outcome" } else { ", outcome marked interrupted" }
+                if r.outcome_recovered {
+                    ", with the episode outcome"
+                } else {
+                    ", outcome marked interrupted"
+                }
             );
             if r.lossless {
                 println!("lossless");

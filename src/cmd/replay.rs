@@ -67,14 +67,26 @@ fn parse_perturb(spec: &str) -> Result<f64> {
         .strip_prefix("poses:sigma=")
         .and_then(|v| v.parse::<f64>().ok())
         .filter(|v| v.is_finite() && *v >= 0.0 && *v <= 0.1)
-        .ok_or_else(|| anyhow::anyhow!("--perturb {spec:?}: expected poses:sigma=METRES with 0 <= METRES <= 0.1"))?;
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "--perturb {spec:?}: expected poses:sigma=METRES with 0 <= METRES <= 0.1"
+            )
+        })?;
     Ok(sigma)
 }
 
 fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
     use cleartrace_replay::replay::{what_if, WhatIf};
-    let sigma = args.perturb.as_deref().map(parse_perturb).transpose()?.unwrap_or(0.0);
-    let out_dir = args.out.clone().unwrap_or_else(|| PathBuf::from("runs/what-if"));
+    let sigma = args
+        .perturb
+        .as_deref()
+        .map(parse_perturb)
+        .transpose()?
+        .unwrap_or(0.0);
+    let out_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/what-if"));
     let w = WhatIf {
         method: args.method.map(Into::into),
         planner: None,
@@ -116,22 +128,40 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
 fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
     let dir = args.out.clone().unwrap_or_else(std::env::temp_dir);
     std::fs::create_dir_all(&dir)?;
-    let out = dir.join(format!("{}-sim.mcap", f.file_stem().unwrap_or_default().to_string_lossy()));
-    let gap = cleartrace_replay::replay::sim_to_real(f, &out).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+    let out = dir.join(format!(
+        "{}-sim.mcap",
+        f.file_stem().unwrap_or_default().to_string_lossy()
+    ));
+    let gap = cleartrace_replay::replay::sim_to_real(f, &out)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&gap)?);
     } else {
-        println!("{}: recorded outside the simulation; its actions re-run from the first observed poses", f.display());
-        println!("  step  action                      real             sim              target gap");
+        println!(
+            "{}: recorded outside the simulation; its actions re-run from the first observed poses",
+            f.display()
+        );
+        println!(
+            "  step  action                      real             sim              target gap"
+        );
         for g in &gap {
-            let show = |ok: bool, e: Option<cleartrace_schemas::ErrorCode>| if ok { "ok".to_string() } else { e.map(|e| e.as_str().to_string()).unwrap_or_else(|| "failed".into()) };
+            let show = |ok: bool, e: Option<cleartrace_schemas::ErrorCode>| {
+                if ok {
+                    "ok".to_string()
+                } else {
+                    e.map(|e| e.as_str().to_string())
+                        .unwrap_or_else(|| "failed".into())
+                }
+            };
             println!(
                 "  {:>4}  {:<26}  {:<15}  {:<15}  {}{}",
                 g.step,
                 g.action,
                 show(g.real_success, g.real_error),
                 show(g.sim_success, g.sim_error),
-                g.target_gap_mm.map(|m| format!("{m:.1} mm")).unwrap_or_else(|| "-".into()),
+                g.target_gap_mm
+                    .map(|m| format!("{m:.1} mm"))
+                    .unwrap_or_else(|| "-".into()),
                 if g.agree { "" } else { "  <- differs" }
             );
         }
@@ -143,7 +173,8 @@ fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
 
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
-    if args.method.is_some() || args.planner.is_some() || args.perturb.is_some() || args.trials > 1 {
+    if args.method.is_some() || args.planner.is_some() || args.perturb.is_some() || args.trials > 1
+    {
         return what_if(&args, &files);
     }
     if files.len() == 1 && !args.check {
@@ -165,40 +196,74 @@ pub fn run(args: Args) -> Result<u8> {
     let t = std::time::Instant::now();
     let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let reports = parallel_map_jobs(&files, jobs, |f| {
-        let out = args.out.as_ref().map(|d| d.join(f.file_name().unwrap_or_default()));
-        let opts = ReplayOptions { mode, pose_tolerance_m: args.tolerance_m, out, ..ReplayOptions::default() };
+        let out = args
+            .out
+            .as_ref()
+            .map(|d| d.join(f.file_name().unwrap_or_default()));
+        let opts = ReplayOptions {
+            mode,
+            pose_tolerance_m: args.tolerance_m,
+            out,
+            ..ReplayOptions::default()
+        };
         let r = replay_file(f, &opts);
         progress.inc();
         r
     });
     progress.finish();
-    let worst = reports.iter().map(|r| r.verdict.exit_code()).max().unwrap_or(0);
+    let worst = reports
+        .iter()
+        .map(|r| r.verdict.exit_code())
+        .max()
+        .unwrap_or(0);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&reports)?);
         return Ok(worst);
     }
     for r in &reports {
         let line = match &r.verdict {
-            Verdict::Identical { steps } => format!("identical  {} ({steps} steps, {:.0}x real time)", r.source.display(), r.real_time_factor),
+            Verdict::Identical { steps } => format!(
+                "identical  {} ({steps} steps, {:.0}x real time)",
+                r.source.display(),
+                r.real_time_factor
+            ),
             Verdict::Diverged(d) => {
                 let tick = d.tick.map(|t| format!(", tick {t}")).unwrap_or_default();
-                let bodies: Vec<String> = d.bodies.iter().map(|(n, mm)| format!("{n} {mm:.3} mm")).collect();
+                let bodies: Vec<String> = d
+                    .bodies
+                    .iter()
+                    .map(|(n, mm)| format!("{n} {mm:.3} mm"))
+                    .collect();
                 format!(
                     "DIVERGED   {} at step {}{tick} ({:?} stream): {}{}",
                     r.source.display(),
                     d.step,
                     d.stream,
                     d.what,
-                    if bodies.is_empty() { String::new() } else { format!(" [{}]", bodies.join(", ")) }
+                    if bodies.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" [{}]", bodies.join(", "))
+                    }
                 )
             }
             Verdict::Error { message } => format!("ERROR      {}: {message}", r.source.display()),
         };
         println!("{line}");
     }
-    let same = reports.iter().filter(|r| matches!(r.verdict, Verdict::Identical { .. })).count();
+    let same = reports
+        .iter()
+        .filter(|r| matches!(r.verdict, Verdict::Identical { .. }))
+        .count();
     if args.check || reports.len() > 1 {
-        println!("{} episodes replayed in {:.1} s ({} mode): {} identical, {} diverged or failed", reports.len(), t.elapsed().as_secs_f64(), mode.as_str(), same, reports.len() - same);
+        println!(
+            "{} episodes replayed in {:.1} s ({} mode): {} identical, {} diverged or failed",
+            reports.len(),
+            t.elapsed().as_secs_f64(),
+            mode.as_str(),
+            same,
+            reports.len() - same
+        );
     }
     Ok(worst)
 }

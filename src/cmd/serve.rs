@@ -10,7 +10,9 @@ use base64::Engine as _;
 use cleartrace_replay::engine::{EngineConfig, Session};
 use cleartrace_replay::parse::Parsed;
 use cleartrace_replay::source::{PlanRequest, Planner, Reply};
-use cleartrace_schemas::{Action, ErrorCode, Method, PlannerKind, SceneConfig, Side, Source, StepError, VlmRequest};
+use cleartrace_schemas::{
+    Action, ErrorCode, Method, PlannerKind, SceneConfig, Side, Source, StepError, VlmRequest,
+};
 use rmcp::handler::server::router::tool::ToolRouter;
 use rmcp::handler::server::wrapper::Parameters;
 use rmcp::model::{CallToolResult, ContentBlock, ServerCapabilities, ServerConfig};
@@ -43,10 +45,16 @@ impl Planner for McpClient {
         PlannerKind::External
     }
     fn request(&self) -> VlmRequest {
-        VlmRequest { model: Some("mcp-client".into()), ..Default::default() }
+        VlmRequest {
+            model: Some("mcp-client".into()),
+            ..Default::default()
+        }
     }
     fn respond(&mut self, _req: &PlanRequest<'_>) -> Reply {
-        Reply::failed(cleartrace_schemas::ResponseSource::Mcp, "the MCP client drives this episode".into())
+        Reply::failed(
+            cleartrace_schemas::ResponseSource::Mcp,
+            "the MCP client drives this episode".into(),
+        )
     }
 }
 
@@ -64,21 +72,38 @@ impl State {
         match (&self.record, &self.record_dir) {
             (Some(p), _) if self.episode == 0 => p.clone(),
             (Some(p), _) => {
-                let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "episode".into());
+                let stem = p
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| "episode".into());
                 p.with_file_name(format!("{stem}-{}.mcap", self.episode))
             }
             (None, Some(d)) => d.join(format!("episode-{:03}.mcap", self.episode)),
-            (None, None) => std::env::temp_dir().join(format!("cleartrace-mcp-{}-{}.mcap", std::process::id(), self.episode)),
+            (None, None) => std::env::temp_dir().join(format!(
+                "cleartrace-mcp-{}-{}.mcap",
+                std::process::id(),
+                self.episode
+            )),
         }
     }
 
     fn start(&mut self) -> Result<(), String> {
-        let mut cfg = EngineConfig::new(Method::Full, format!("mcp/{}-{}", self.scene.scene_id, self.episode));
+        let mut cfg = EngineConfig::new(
+            Method::Full,
+            format!("mcp/{}-{}", self.scene.scene_id, self.episode),
+        );
         cfg.source = Source::Sim;
-        cfg.created_unix_ns = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        cfg.created_unix_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
         let path = self.path();
         let s = Session::start(&self.scene, &McpClient, &cfg, &path).map_err(|e| e.to_string())?;
-        eprintln!("cleartrace mcp: recording {} to {}", self.scene.scene_id, path.display());
+        eprintln!(
+            "cleartrace mcp: recording {} to {}",
+            self.scene.scene_id,
+            path.display()
+        );
         self.session = Some(s);
         Ok(())
     }
@@ -86,7 +111,11 @@ impl State {
     fn finish(&mut self, why: &str) {
         if let Some(s) = self.session.take() {
             match s.finish(why) {
-                Ok(Some(summary)) => eprintln!("cleartrace mcp: {} closed ({} steps): {why}", summary.path.display(), summary.steps),
+                Ok(Some(summary)) => eprintln!(
+                    "cleartrace mcp: {} closed ({} steps): {why}",
+                    summary.path.display(),
+                    summary.steps
+                ),
                 Ok(None) => {}
                 Err(e) => eprintln!("cleartrace mcp: error closing the episode: {e}"),
             }
@@ -156,23 +185,46 @@ fn text(s: impl Into<String>) -> ContentBlock {
 
 impl SkillServer {
     fn run(&self, action: Action, reason: Option<String>) -> Result<CallToolResult, ErrorData> {
-        let mut st = self.state.lock().map_err(|_| ErrorData::internal_error("state poisoned", None))?;
+        let mut st = self
+            .state
+            .lock()
+            .map_err(|_| ErrorData::internal_error("state poisoned", None))?;
         if st.session.is_none() {
             st.start().map_err(|e| ErrorData::internal_error(e, None))?;
         }
         let reason = reason.unwrap_or_default();
         let mut raw = serde_json::to_value(&action).unwrap_or_default();
         raw["reason"] = reason.clone().into();
-        let names = st.session.as_ref().map(|s| s.object_names()).unwrap_or_default();
+        let names = st
+            .session
+            .as_ref()
+            .map(|s| s.object_names())
+            .unwrap_or_default();
         let parsed = match (&action, action.check_bounds()) {
-            (_, Err(e)) => Err(StepError { code: ErrorCode::OutOfRange, message: format!("invalid args: {e}") }),
-            (Action::MoveTo { name }, _) if !names.contains(name) => {
-                Err(StepError { code: ErrorCode::UnknownObject, message: format!("invalid args: name {name:?} is not in the scene ({})", names.join(", ")) })
-            }
-            _ => Ok(Parsed { action, reason, warnings: Vec::new() }),
+            (_, Err(e)) => Err(StepError {
+                code: ErrorCode::OutOfRange,
+                message: format!("invalid args: {e}"),
+            }),
+            (Action::MoveTo { name }, _) if !names.contains(name) => Err(StepError {
+                code: ErrorCode::UnknownObject,
+                message: format!(
+                    "invalid args: name {name:?} is not in the scene ({})",
+                    names.join(", ")
+                ),
+            }),
+            _ => Ok(Parsed {
+                action,
+                reason,
+                warnings: Vec::new(),
+            }),
         };
-        let session = st.session.as_mut().ok_or_else(|| ErrorData::internal_error("no episode", None))?;
-        let outcome = session.act(parsed, raw.to_string()).map_err(|e| ErrorData::internal_error(e.to_string(), None))?;
+        let session = st
+            .session
+            .as_mut()
+            .ok_or_else(|| ErrorData::internal_error("no episode", None))?;
+        let outcome = session
+            .act(parsed, raw.to_string())
+            .map_err(|e| ErrorData::internal_error(e.to_string(), None))?;
         let succeeded = session.succeeded();
         let f = &outcome.feedback;
         let feedback = serde_json::json!({"action": f.action, "success": f.success, "error": f.error, "message": f.message, "episode_success": succeeded});
@@ -182,39 +234,73 @@ impl SkillServer {
             st.finish("an object left the workspace");
         }
         let content = vec![text(feedback.to_string())];
-        Ok(if f.success { CallToolResult::success(content) } else { CallToolResult::error(content) })
+        Ok(if f.success {
+            CallToolResult::success(content)
+        } else {
+            CallToolResult::error(content)
+        })
     }
 }
 
 #[tool_router]
 impl SkillServer {
     fn new(state: State) -> SkillServer {
-        SkillServer { state: Arc::new(Mutex::new(state)), tool_router: Self::tool_router() }
+        SkillServer {
+            state: Arc::new(Mutex::new(state)),
+            tool_router: Self::tool_router(),
+        }
     }
 
-    #[tool(description = "The camera image (PNG) and the detected objects with their poses (world frame, metres).")]
+    #[tool(
+        description = "The camera image (PNG) and the detected objects with their poses (world frame, metres)."
+    )]
     fn observe(&self) -> Result<CallToolResult, ErrorData> {
-        let mut st = self.state.lock().map_err(|_| ErrorData::internal_error("state poisoned", None))?;
+        let mut st = self
+            .state
+            .lock()
+            .map_err(|_| ErrorData::internal_error("state poisoned", None))?;
         if st.session.is_none() {
             st.start().map_err(|e| ErrorData::internal_error(e, None))?;
         }
-        let session = st.session.as_ref().ok_or_else(|| ErrorData::internal_error("no episode", None))?;
+        let session = st
+            .session
+            .as_ref()
+            .ok_or_else(|| ErrorData::internal_error("no episode", None))?;
         let (obs, image) = session.observe();
         let objects = serde_json::json!({"target": st.scene.target.name, "step": session.steps(), "objects": obs.objects});
         Ok(CallToolResult::success(vec![
-            ContentBlock::image(base64::engine::general_purpose::STANDARD.encode(&image.data), "image/png"),
+            ContentBlock::image(
+                base64::engine::general_purpose::STANDARD.encode(&image.data),
+                "image/png",
+            ),
             text(objects.to_string()),
         ]))
     }
 
-    #[tool(description = "Approach the obstacle nearest the target from `side` and push it away from the target by `dist_m` (0 < dist_m <= 0.2).")]
+    #[tool(
+        description = "Approach the obstacle nearest the target from `side` and push it away from the target by `dist_m` (0 < dist_m <= 0.2)."
+    )]
     fn push(&self, Parameters(a): Parameters<StrokeArgs>) -> Result<CallToolResult, ErrorData> {
-        self.run(Action::Push { side: a.side, dist_m: a.dist_m }, a.reason)
+        self.run(
+            Action::Push {
+                side: a.side,
+                dist_m: a.dist_m,
+            },
+            a.reason,
+        )
     }
 
-    #[tool(description = "Hook the obstacle nearest the target from `side` and pull it toward the robot base by `dist_m` (0 < dist_m <= 0.2).")]
+    #[tool(
+        description = "Hook the obstacle nearest the target from `side` and pull it toward the robot base by `dist_m` (0 < dist_m <= 0.2)."
+    )]
     fn pull(&self, Parameters(a): Parameters<StrokeArgs>) -> Result<CallToolResult, ErrorData> {
-        self.run(Action::Pull { side: a.side, dist_m: a.dist_m }, a.reason)
+        self.run(
+            Action::Pull {
+                side: a.side,
+                dist_m: a.dist_m,
+            },
+            a.reason,
+        )
     }
 
     #[tool(description = "Hover the hand above the named object.")]
@@ -224,18 +310,27 @@ impl SkillServer {
 
     #[tool(description = "Raise the hand by `height_m` (0 < height_m <= 0.3, default 0.1).")]
     fn lift(&self, Parameters(a): Parameters<HeightArgs>) -> Result<CallToolResult, ErrorData> {
-        self.run(Action::Lift { height_m: a.height_m.unwrap_or(0.1) }, a.reason)
+        self.run(
+            Action::Lift {
+                height_m: a.height_m.unwrap_or(0.1),
+            },
+            a.reason,
+        )
     }
 
     #[tool(description = "Lower the hand by `height_m` (0 < height_m <= 0.3).")]
     fn lower(&self, Parameters(a): Parameters<HeightArgs>) -> Result<CallToolResult, ErrorData> {
         match a.height_m {
             Some(h) => self.run(Action::Lower { height_m: h }, a.reason),
-            None => Ok(CallToolResult::error(vec![text("invalid args: height_m is missing")])),
+            None => Ok(CallToolResult::error(vec![text(
+                "invalid args: height_m is missing",
+            )])),
         }
     }
 
-    #[tool(description = "Grasp the target with the dexterous hand (GeoGrasp controller), lift it and hold it.")]
+    #[tool(
+        description = "Grasp the target with the dexterous hand (GeoGrasp controller), lift it and hold it."
+    )]
     fn grasp(&self, Parameters(a): Parameters<ReasonArgs>) -> Result<CallToolResult, ErrorData> {
         self.run(Action::Grasp {}, a.reason)
     }
@@ -250,22 +345,42 @@ impl SkillServer {
         self.run(Action::InitHand {}, a.reason)
     }
 
-    #[tool(description = "End the episode and start a new one: a bundled scene by target, level and index, or a scene file.")]
+    #[tool(
+        description = "End the episode and start a new one: a bundled scene by target, level and index, or a scene file."
+    )]
     fn reset(&self, Parameters(a): Parameters<ResetArgs>) -> Result<CallToolResult, ErrorData> {
-        let mut st = self.state.lock().map_err(|_| ErrorData::internal_error("state poisoned", None))?;
+        let mut st = self
+            .state
+            .lock()
+            .map_err(|_| ErrorData::internal_error("state poisoned", None))?;
         let path = match (&a.file, &a.target) {
             (Some(f), _) => PathBuf::from(f),
-            (None, Some(t)) => st.scenes.join(format!("{t}-l{}-{:02}.json", a.level.unwrap_or(1), a.index.unwrap_or(0))),
-            (None, None) => return Ok(CallToolResult::error(vec![text("invalid args: give target (with level and index) or file")])),
+            (None, Some(t)) => st.scenes.join(format!(
+                "{t}-l{}-{:02}.json",
+                a.level.unwrap_or(1),
+                a.index.unwrap_or(0)
+            )),
+            (None, None) => {
+                return Ok(CallToolResult::error(vec![text(
+                    "invalid args: give target (with level and index) or file",
+                )]))
+            }
         };
         let scene = match cleartrace_sim::bench::read_scene(&path) {
             Ok(s) => s,
-            Err(e) => return Ok(CallToolResult::error(vec![text(format!("invalid args: {e}"))])),
+            Err(e) => {
+                return Ok(CallToolResult::error(vec![text(format!(
+                    "invalid args: {e}"
+                ))]))
+            }
         };
         st.finish("reset");
         st.scene = scene;
         st.start().map_err(|e| ErrorData::internal_error(e, None))?;
-        Ok(CallToolResult::success(vec![text(serde_json::json!({"scene": st.scene.scene_id, "target": st.scene.target.name}).to_string())]))
+        Ok(CallToolResult::success(vec![text(
+            serde_json::json!({"scene": st.scene.scene_id, "target": st.scene.target.name})
+                .to_string(),
+        )]))
     }
 }
 
@@ -282,12 +397,24 @@ pub fn mcp(args: McpArgs) -> Result<u8> {
     if let Some(d) = &args.record_dir {
         std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
     }
-    let state = State { session: None, scene, episode: 0, record: args.record.clone(), record_dir: args.record_dir.clone(), scenes: args.scenes.clone() };
+    let state = State {
+        session: None,
+        scene,
+        episode: 0,
+        record: args.record.clone(),
+        record_dir: args.record_dir.clone(),
+        scenes: args.scenes.clone(),
+    };
     let server = SkillServer::new(state);
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let state = server.state.clone();
     rt.block_on(async move {
-        let service = server.serve(rmcp::transport::stdio()).await.context("MCP handshake failed")?;
+        let service = server
+            .serve(rmcp::transport::stdio())
+            .await
+            .context("MCP handshake failed")?;
         let _ = service.waiting().await;
         anyhow::Ok(())
     })?;

@@ -30,13 +30,29 @@ pub fn view(args: ViewArgs) -> Result<u8> {
     }
     let frame = Camera::front().render(&world);
     let png = cleartrace_record::encode_png_rgb(&frame.rgb, frame.width, frame.height);
-    std::fs::write(&args.output, png).with_context(|| format!("{}: cannot write", args.output.display()))?;
-    println!("{}: {}x{} front camera view of {}", args.output.display(), frame.width, frame.height, scene.scene_id);
+    std::fs::write(&args.output, png)
+        .with_context(|| format!("{}: cannot write", args.output.display()))?;
+    println!(
+        "{}: {}x{} front camera view of {}",
+        args.output.display(),
+        frame.width,
+        frame.height,
+        scene.scene_id
+    );
     if args.overhead {
-        let cam = Camera::look_at(384, 384, 50.0, rapier3d::prelude::Vector::new(0.001, 0.0, 0.55), rapier3d::prelude::Vector::ZERO);
+        let cam = Camera::look_at(
+            384,
+            384,
+            50.0,
+            rapier3d::prelude::Vector::new(0.001, 0.0, 0.55),
+            rapier3d::prelude::Vector::ZERO,
+        );
         let f = cam.render(&world);
         let path = args.output.with_extension("overhead.png");
-        std::fs::write(&path, cleartrace_record::encode_png_rgb(&f.rgb, f.width, f.height))?;
+        std::fs::write(
+            &path,
+            cleartrace_record::encode_png_rgb(&f.rgb, f.width, f.height),
+        )?;
         println!("{}: {}x{} overhead view", path.display(), f.width, f.height);
     }
     Ok(exit::OK)
@@ -57,7 +73,10 @@ pub struct ValidateArgs {
 
 fn cell(k: u32, n: u32) -> String {
     let (lo, hi) = cleartrace_replay::replay::wilson(k, n);
-    format!("{k}/{n} = {:.2} [{lo:.2}, {hi:.2}]", f64::from(k) / f64::from(n.max(1)))
+    format!(
+        "{k}/{n} = {:.2} [{lo:.2}, {hi:.2}]",
+        f64::from(k) / f64::from(n.max(1))
+    )
 }
 
 /// Grasps the target of `scene` directly; (success, feedback code or "ok").
@@ -65,8 +84,16 @@ fn direct_grasp(scene: &cleartrace_schemas::SceneConfig) -> Result<(bool, String
     use cleartrace_sim::{RobotConfig, SkillParams};
     let mut world = SimWorld::with_robot(scene, &SimParams::default(), &RobotConfig::default())?;
     let z0 = f64::from(world.pose(world.target().body).translation.z);
-    let out = world.execute(&cleartrace_schemas::Action::Grasp {}, &SkillParams::default(), z0);
-    let code = out.feedback.error.map(|e| e.as_str().to_string()).unwrap_or_else(|| "ok".into());
+    let out = world.execute(
+        &cleartrace_schemas::Action::Grasp {},
+        &SkillParams::default(),
+        z0,
+    );
+    let code = out
+        .feedback
+        .error
+        .map(|e| e.as_str().to_string())
+        .unwrap_or_else(|| "ok".into());
     Ok((out.episode_success, code))
 }
 
@@ -74,17 +101,34 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
     use cleartrace_schemas::{PlanarPose, SceneConfig, SceneObject};
     use cleartrace_sim::{catalog, SplitMix64};
     use std::collections::BTreeMap;
-    let paper = [("rubiks_cube", 0.86), ("mug", 0.89), ("apple", 1.00), ("potted_meat_can", 0.83), ("pear", 0.72), ("mini_soccer_ball", 0.61), ("lego_duplo", 0.47)];
+    let paper = [
+        ("rubiks_cube", 0.86),
+        ("mug", 0.89),
+        ("apple", 1.00),
+        ("potted_meat_can", 0.83),
+        ("pear", 0.72),
+        ("mini_soccer_ball", 0.61),
+        ("lego_duplo", 0.47),
+    ];
     let mut jobs = Vec::new();
     let mut rng = SplitMix64::new(args.seed);
     for (name, _) in paper {
         let spec = catalog::lookup(name).context("catalog")?;
         for _ in 0..args.poses {
-            let pose = PlanarPose { x_m: rng.range(-0.1, 0.1), y_m: rng.range(-0.1, 0.1), yaw_rad: rng.range(-std::f64::consts::PI, std::f64::consts::PI) };
+            let pose = PlanarPose {
+                x_m: rng.range(-0.1, 0.1),
+                y_m: rng.range(-0.1, 0.1),
+                yaw_rad: rng.range(-std::f64::consts::PI, std::f64::consts::PI),
+            };
             jobs.push(SceneConfig {
                 benchmark: "isolated".into(),
                 scene_id: format!("{name}-isolated"),
-                target: SceneObject { name: name.into(), object_id: spec.ycb_id.into(), pose, settled: None },
+                target: SceneObject {
+                    name: name.into(),
+                    object_id: spec.ycb_id.into(),
+                    pose,
+                    settled: None,
+                },
                 obstacles: vec![],
                 level: 1,
                 scene_index: 0,
@@ -93,7 +137,10 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
         }
     }
     let files = crate::files::expand_json_paths(&args.scenes)?;
-    let bench: Vec<SceneConfig> = files.iter().map(|f| read_scene(f)).collect::<std::result::Result<_, _>>()?;
+    let bench: Vec<SceneConfig> = files
+        .iter()
+        .map(|f| read_scene(f))
+        .collect::<std::result::Result<_, _>>()?;
     let all: Vec<&SceneConfig> = jobs.iter().chain(bench.iter()).collect();
     let progress = crate::progress::Progress::new("grasping", all.len() as u64);
     let results = crate::cmd::validate::parallel_map(&all, |s| {
@@ -105,7 +152,10 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
     let results: Vec<(bool, String)> = results.into_iter().collect::<Result<_>>()?;
     let (iso, clutter) = results.split_at(jobs.len());
 
-    println!("## Isolated grasp success ({} random poses per target, x, y in +-10 cm, any yaw)\n", args.poses);
+    println!(
+        "## Isolated grasp success ({} random poses per target, x, y in +-10 cm, any yaw)\n",
+        args.poses
+    );
     println!("| target | cleartrace | paper |\n|---|---|---|");
     let mut codes: BTreeMap<String, u32> = BTreeMap::new();
     for (i, (name, p)) in paper.iter().enumerate() {
@@ -132,7 +182,12 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
     }
     let paper_levels = [0.77, 0.40, 0.27];
     for (level, (k, n, _)) in &by_level {
-        println!("| {level} | {} | {} | {:.2} |", [2, 4, 6][usize::from(*level) - 1], cell(*k, *n), paper_levels[usize::from(*level) - 1]);
+        println!(
+            "| {level} | {} | {} | {:.2} |",
+            [2, 4, 6][usize::from(*level) - 1],
+            cell(*k, *n),
+            paper_levels[usize::from(*level) - 1]
+        );
     }
     println!();
     for (level, (_, _, codes)) in &by_level {
@@ -146,7 +201,12 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
     }
     println!("\n| target | level 1 | level 2 | level 3 |\n|---|---|---|---|");
     for (t, cells) in &by_target {
-        println!("| {t} | {} | {} | {} |", cells[0].0.to_string() + "/" + &cells[0].1.to_string(), cells[1].0.to_string() + "/" + &cells[1].1.to_string(), cells[2].0.to_string() + "/" + &cells[2].1.to_string());
+        println!(
+            "| {t} | {} | {} | {} |",
+            cells[0].0.to_string() + "/" + &cells[0].1.to_string(),
+            cells[1].0.to_string() + "/" + &cells[1].1.to_string(),
+            cells[2].0.to_string() + "/" + &cells[2].1.to_string()
+        );
     }
     Ok(exit::OK)
 }
@@ -168,8 +228,17 @@ pub fn perf(args: PerfArgs) -> Result<u8> {
     use cleartrace_sim::RobotConfig;
     use std::time::Instant;
     let files = crate::files::expand_json_paths(&args.scenes)?;
-    let scenes: Vec<_> = files.iter().filter_map(|f| read_scene(f).ok()).filter(|s| s.level == 3).take(args.count).collect();
-    anyhow::ensure!(!scenes.is_empty(), "no level-3 scenes in {}", args.scenes.display());
+    let scenes: Vec<_> = files
+        .iter()
+        .filter_map(|f| read_scene(f).ok())
+        .filter(|s| s.level == 3)
+        .take(args.count)
+        .collect();
+    anyhow::ensure!(
+        !scenes.is_empty(),
+        "no level-3 scenes in {}",
+        args.scenes.display()
+    );
     let params = SimParams::default();
     let (mut steps, mut secs, mut frames, mut frame_secs) = (0u64, 0.0, 0u64, 0.0);
     let mut bodies = 0;
@@ -197,8 +266,19 @@ pub fn perf(args: PerfArgs) -> Result<u8> {
         frames += 20;
     }
     let sim_s = steps as f64 * f64::from(params.physics_dt_s);
-    println!("sim perf: {} level-3 scenes with the robot ({bodies} bodies), one thread", scenes.len());
-    println!("  physics   {:.0} steps/s ({:.1} us/step), real-time factor {:.0}x", steps as f64 / secs, secs / steps as f64 * 1e6, sim_s / secs);
-    println!("  camera    {:.2} ms per 128x128 frame (RGB + depth + segmentation)", frame_secs / frames as f64 * 1e3);
+    println!(
+        "sim perf: {} level-3 scenes with the robot ({bodies} bodies), one thread",
+        scenes.len()
+    );
+    println!(
+        "  physics   {:.0} steps/s ({:.1} us/step), real-time factor {:.0}x",
+        steps as f64 / secs,
+        secs / steps as f64 * 1e6,
+        sim_s / secs
+    );
+    println!(
+        "  camera    {:.2} ms per 128x128 frame (RGB + depth + segmentation)",
+        frame_secs / frames as f64 * 1e3
+    );
     Ok(exit::OK)
 }

@@ -43,7 +43,12 @@ pub fn run(args: Args) -> Result<u8> {
                 }
             }
         }
-        println!("{} files checked: {} valid, {} with problems", reports.len(), reports.len() - bad, bad);
+        println!(
+            "{} files checked: {} valid, {} with problems",
+            reports.len(),
+            reports.len() - bad,
+            bad
+        );
     }
     Ok(if bad > 0 { exit::FAILURE } else { exit::OK })
 }
