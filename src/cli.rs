@@ -62,6 +62,10 @@ pub enum Command {
     /// Serve the skills to agents.
     #[command(subcommand)]
     Serve(ServeCommand),
+    /// Record the user's own system at its boundaries: an OpenAI-compatible
+    /// VLM record/replay server (docs/PROXY.md).
+    #[command(subcommand)]
+    Proxy(ProxyCommand),
     /// Run the Clutter-Bench benchmark end to end: the three methods with the
     /// built-in heuristic planner on the bundled scenes (no network), then
     /// the Parquet dataset and the report.
@@ -113,6 +117,20 @@ pub enum AnalyzeCommand {
     ///
     /// Exit 0, or 1 with --fail-on-regression when a regression is significant.
     Diff(cmd::analyze::DiffArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ProxyCommand {
+    /// An OpenAI-compatible server (`/v1/chat/completions`, streaming and
+    /// not, and `/v1/models`) that answers from a reply cache and forwards
+    /// misses upstream.
+    ///
+    /// Point an agent at it with `OPENAI_BASE_URL=http://127.0.0.1:8011/v1`:
+    /// its first run (`--miss live --upstream URL`) is recorded, and later
+    /// runs with `--miss fail` are answered offline, byte for byte, with an
+    /// OpenAI-style 404 naming the key for any request not seen before. The
+    /// cache is the same format as `cleartrace record --cache`.
+    Vlm(cmd::proxy::VlmArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -215,6 +233,7 @@ pub fn run() -> ExitCode {
         Command::Analyze(AnalyzeCommand::Report(a)) => cmd::analyze::report(a),
         Command::Analyze(AnalyzeCommand::Diff(a)) => cmd::analyze::diff(a),
         Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
+        Command::Proxy(ProxyCommand::Vlm(a)) => cmd::proxy::vlm(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),

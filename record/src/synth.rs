@@ -211,12 +211,14 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
         let messages = vec![
             ChatMessage {
                 role: ChatRole::System,
+                extra: Default::default(),
                 content: vec![ContentPart::Text {
                     text: "You are a careful and disciplined robot manipulation planner.".into(),
                 }],
             },
             ChatMessage {
                 role: ChatRole::User,
+                extra: Default::default(),
                 content: vec![
                     ContentPart::ImageUrl {
                         image_sha256: observation.image.sha256.clone(),
@@ -267,6 +269,8 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             source: ResponseSource::Scripted,
             request: header.planner.request.clone(),
             raw_reply: Some(raw),
+            reasoning: None,
+            tool_calls: Vec::new(),
             latency_s: 0.25 + 0.01 * k as f64,
             usage: Some(TokenUsage {
                 prompt_tokens: 900,

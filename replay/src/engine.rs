@@ -161,6 +161,8 @@ fn exchange(step: u32, request: &VlmRequest, key: &str, r: &Reply) -> VlmExchang
         source: r.source,
         request: request.clone(),
         raw_reply: r.raw.clone(),
+        reasoning: r.reasoning.clone(),
+        tool_calls: r.tool_calls.clone(),
         latency_s: r.latency_s,
         usage: r.usage,
         cache_key: key.to_string(),
@@ -170,6 +172,12 @@ fn exchange(step: u32, request: &VlmRequest, key: &str, r: &Reply) -> VlmExchang
         attempts: r.attempts,
         finish_reason: r.finish_reason.clone(),
     }
+}
+
+/// What the parser reads of a reply: its text, or a skill's tool call when
+/// the text is empty.
+fn answer_text(r: &Reply) -> Option<std::borrow::Cow<'_, str>> {
+    crate::parse::answer_text(r.raw.as_deref(), &r.tool_calls)
 }
 
 /// The step's action from a parsed reply; a rejection becomes feedback.
@@ -405,7 +413,7 @@ pub fn run_episode(
                 };
                 let r = ask(planner, &request, &req, &mut planner_time_s);
                 let mut items: std::collections::VecDeque<_> =
-                    match parse_plan(r.raw.as_deref(), &names) {
+                    match parse_plan(answer_text(&r).as_deref(), &names) {
                         Ok(list) => list.into(),
                         Err(e) => vec![Err(e)].into(),
                     };
@@ -453,8 +461,11 @@ pub fn run_episode(
                     whole_plan: false,
                 };
                 let r = ask(planner, &request, &req, &mut planner_time_s);
-                let parsed =
-                    crate::parse::parse_reply_with(r.raw.as_deref(), &names, &config.parser);
+                let parsed = crate::parse::parse_reply_with(
+                    answer_text(&r).as_deref(),
+                    &names,
+                    &config.parser,
+                );
                 (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
             }
         };

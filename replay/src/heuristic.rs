@@ -276,13 +276,15 @@ impl Heuristic {
             .find(|c| !tried.contains(c))
             {
                 Some((k, s)) => (k, s, false),
-                None => return (
-                    Action::Grasp {},
-                    format!(
+                None => {
+                    return (
+                        Action::Grasp {},
+                        format!(
                         "no push or pull of {} looks feasible and all were tried; grasping anyway",
                         o.name
                     ),
-                ),
+                    )
+                }
             },
         };
         let note = match history.last() {

@@ -4,8 +4,11 @@
 //! or lift height. Rejected, with a step-error code: everything else that is
 //! not exactly one valid action inside the bounds.
 
+use std::borrow::Cow;
+
 use cleartrace_schemas::{
-    Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, DIST_M_MAX, HEIGHT_M_MAX,
+    Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, ToolCall, DIST_M_MAX,
+    HEIGHT_M_MAX,
 };
 use serde_json::{Map, Value};
 
@@ -81,6 +84,52 @@ fn serde_code(e: &serde_json::Error) -> ErrorCode {
     }
 }
 
+/// The skills a tool call may name (as the MCP server exposes them).
+const SKILL_TOOLS: &[&str] = &[
+    "push", "pull", "move_to", "lift", "lower", "grasp", "pick", "initarm", "inithand",
+];
+
+/// The text the parser reads: the reply, or, when the reply has no answer
+/// text (empty, or only a reasoning block) and the model called a skill as a
+/// tool, that call as `{"action": NAME, "args": ARGUMENTS}`. A tool call
+/// that names no skill leaves the reply as it is (an `empty_reply`).
+pub fn answer_text<'a>(raw: Option<&'a str>, tool_calls: &[ToolCall]) -> Option<Cow<'a, str>> {
+    let answer_empty = raw.is_none_or(|r| strip_reasoning(r).0.trim().is_empty());
+    if answer_empty {
+        if let Some(call) = tool_calls
+            .iter()
+            .find(|c| SKILL_TOOLS.contains(&c.name.as_str()))
+        {
+            let args = if call.arguments.trim().is_empty() {
+                Value::Object(Map::new())
+            } else {
+                serde_json::from_str(&call.arguments)
+                    .unwrap_or_else(|_| Value::String(call.arguments.clone()))
+            };
+            let v = serde_json::json!({"action": call.name, "args": args, "reason": "tool call"});
+            return Some(Cow::Owned(v.to_string()));
+        }
+    }
+    raw.map(Cow::Borrowed)
+}
+
+/// The answer after a reasoning block, and whether there was one. Qwen3 and
+/// other thinking models put `<think>...</think>` before the answer (some
+/// templates open the block in the prompt, so only `</think>` is in the
+/// reply); nothing inside it is the answer. A reply that opens `<think>`
+/// and never closes it is all reasoning.
+fn strip_reasoning(text: &str) -> (&str, bool) {
+    const CLOSE: &str = "</think>";
+    if let Some(i) = text.rfind(CLOSE) {
+        return (&text[i + CLOSE.len()..], true);
+    }
+    if text.trim_start().starts_with("<think>") {
+        ("", true)
+    } else {
+        (text, false)
+    }
+}
+
 /// Finds the one JSON value in a reply: the whole text, the inside of a code
 /// fence, or the one `{...}` object in prose.
 pub fn extract_json(
@@ -97,7 +146,20 @@ pub fn extract_json(
             ),
         ));
     }
-    let mut text = raw.trim();
+    let (answer, reasoned) = strip_reasoning(raw);
+    let mut text = answer.trim();
+    if reasoned {
+        if text.is_empty() {
+            return Err(err(
+                ErrorCode::EmptyReply,
+                "the reply holds only reasoning (a <think> block) and no answer",
+            ));
+        }
+        warnings.push(warn(
+            "reasoning_block",
+            "the <think> block before the answer was ignored",
+        ));
+    }
     if text.is_empty() {
         return Err(err(ErrorCode::EmptyReply, "the reply is empty"));
     }

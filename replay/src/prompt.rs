@@ -114,18 +114,21 @@ pub fn step_messages(input: &StepInput<'_>) -> Vec<ChatMessage> {
     vec![
         ChatMessage {
             role: ChatRole::System,
+            extra: Default::default(),
             content: vec![ContentPart::Text {
                 text: system_prompt(),
             }],
         },
         ChatMessage {
             role: ChatRole::User,
+            extra: Default::default(),
             content: vec![ContentPart::Text {
                 text: task_prompt(input.target, input.objects),
             }],
         },
         ChatMessage {
             role: ChatRole::User,
+            extra: Default::default(),
             content: vec![
                 ContentPart::ImageUrl {
                     image_sha256: input.image_sha256.to_string(),
@@ -151,18 +154,21 @@ pub fn plan_messages(
     vec![
         ChatMessage {
             role: ChatRole::System,
+            extra: Default::default(),
             content: vec![ContentPart::Text {
                 text: system_prompt(),
             }],
         },
         ChatMessage {
             role: ChatRole::User,
+            extra: Default::default(),
             content: vec![ContentPart::Text {
                 text: task_prompt(target, objects),
             }],
         },
         ChatMessage {
             role: ChatRole::User,
+            extra: Default::default(),
             content: vec![
                 ContentPart::ImageUrl {
                     image_sha256: image_sha256.to_string(),

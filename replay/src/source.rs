@@ -2,13 +2,14 @@
 //! and a replay are the same engine with different sources.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use cleartrace_schemas::{
     Action, CacheStatus, ChatMessage, DetectedObject, Feedback, PlannerKind, ResponseSource,
-    TokenUsage, VlmRequest,
+    TokenUsage, ToolCall, VlmRequest,
 };
-use serde::{Deserialize, Serialize};
+pub use cleartrace_vlm::{cache_key, CachedReply};
+use cleartrace_vlm::{CacheDir, SentImage};
 
 /// Everything a source may look at to answer one step.
 pub struct PlanRequest<'a> {
@@ -31,6 +32,10 @@ pub struct PlanRequest<'a> {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Reply {
     pub raw: Option<String>,
+    /// Reasoning returned beside the answer (never parsed).
+    pub reasoning: Option<String>,
+    /// Tool calls of the reply.
+    pub tool_calls: Vec<ToolCall>,
     pub latency_s: f64,
     pub usage: Option<TokenUsage>,
     pub http_status: Option<u16>,
@@ -45,6 +50,8 @@ impl Reply {
     pub fn text(source: ResponseSource, raw: String) -> Reply {
         Reply {
             raw: Some(raw),
+            reasoning: None,
+            tool_calls: Vec::new(),
             latency_s: 0.0,
             usage: None,
             http_status: None,
@@ -76,17 +83,6 @@ pub trait Planner: Send {
         BTreeMap::new()
     }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply;
-}
-
-/// The content key of a request: model, decoding parameters and the
-/// messages, whose image parts name the image bytes by their SHA-256.
-pub fn cache_key(request: &VlmRequest, messages: &[ChatMessage]) -> String {
-    let keyed = VlmRequest {
-        endpoint: None,
-        ..request.clone()
-    };
-    let bytes = serde_json::to_vec(&(keyed, messages)).unwrap_or_default();
-    cleartrace_schemas::sha256_hex(&bytes)
 }
 
 /// A fixed list of replies, for tests: step k gets reply k.
@@ -147,18 +143,6 @@ impl Planner for Scripted {
     }
 }
 
-/// A cached reply.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CachedReply {
-    pub key: String,
-    pub step: u32,
-    pub raw_reply: Option<String>,
-    #[serde(default)]
-    pub usage: Option<TokenUsage>,
-    #[serde(default)]
-    pub finish_reason: Option<String>,
-}
-
 /// What to do when the cache has no reply for a request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MissPolicy {
@@ -175,7 +159,7 @@ pub enum MissPolicy {
 pub struct Cache {
     by_key: BTreeMap<String, CachedReply>,
     by_step: BTreeMap<u32, CachedReply>,
-    dir: Option<PathBuf>,
+    dir: Option<CacheDir>,
     policy: MissPolicy,
     inner: Option<Box<dyn Planner>>,
     request: VlmRequest,
@@ -193,22 +177,15 @@ impl Cache {
         }
     }
 
-    /// Loads every `*.json` reply of `dir` (created if missing); live replies are stored there.
+    /// Loads every `*.json` reply of `dir` (created if missing); live replies
+    /// are stored there, with their request and image, in the format
+    /// `cleartrace proxy vlm` reads and writes.
     pub fn with_dir(mut self, dir: &Path) -> Result<Cache, String> {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| format!("{}: {e}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json"))
-            .collect();
-        entries.sort();
-        for p in entries {
-            let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let r: CachedReply = serde_json::from_str(&text)
-                .map_err(|e| format!("{}: not a cached reply: {e}", p.display()))?;
+        let d = CacheDir::open(dir).map_err(|e| e.to_string())?;
+        for r in d.load().map_err(|e| e.to_string())? {
             self.insert(r);
         }
-        self.dir = Some(dir.to_path_buf());
+        self.dir = Some(d);
         Ok(self)
     }
 
@@ -223,11 +200,15 @@ impl Cache {
                 continue;
             }
             self.insert(CachedReply {
-                key: st.vlm.cache_key.clone(),
-                step: st.vlm.step,
-                raw_reply: st.vlm.raw_reply.clone(),
                 usage: st.vlm.usage,
                 finish_reason: st.vlm.finish_reason.clone(),
+                reasoning: st.vlm.reasoning.clone(),
+                tool_calls: st.vlm.tool_calls.clone(),
+                ..CachedReply::new(
+                    st.vlm.cache_key.clone(),
+                    st.vlm.step,
+                    st.vlm.raw_reply.clone(),
+                )
             });
         }
     }
@@ -265,6 +246,8 @@ impl Planner for Cache {
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
         let hit = |c: &CachedReply, status| Reply {
             raw: c.raw_reply.clone(),
+            reasoning: c.reasoning.clone(),
+            tool_calls: c.tool_calls.clone(),
             usage: c.usage,
             finish_reason: c.finish_reason.clone(),
             cache: status,
@@ -306,15 +289,23 @@ impl Planner for Cache {
                 r.cache = CacheStatus::Miss;
                 if r.raw.is_some() {
                     let c = CachedReply {
-                        key: req.cache_key.to_string(),
-                        step: req.step,
-                        raw_reply: r.raw.clone(),
                         usage: r.usage,
                         finish_reason: r.finish_reason.clone(),
+                        reasoning: r.reasoning.clone(),
+                        tool_calls: r.tool_calls.clone(),
+                        request: Some(VlmRequest {
+                            endpoint: None,
+                            ..self.request.clone()
+                        }),
+                        messages: req.messages.to_vec(),
+                        recorded_unix_ns: Some(unix_ns()),
+                        ..CachedReply::new(req.cache_key, req.step, r.raw.clone())
                     };
                     if let Some(dir) = &self.dir {
-                        if let Ok(text) = serde_json::to_string_pretty(&c) {
-                            let _ = std::fs::write(dir.join(format!("{}.json", c.key)), text);
+                        let images = image_of(req);
+                        if let Err(e) = dir.store(&c, &images) {
+                            // The step still gets its reply; the next run asks again.
+                            eprintln!("warning: reply not cached: {e}");
                         }
                     }
                     self.insert(c);
@@ -323,6 +314,33 @@ impl Planner for Cache {
             }
         }
     }
+}
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos().min(u128::from(u64::MAX)) as u64)
+        .unwrap_or(0)
+}
+
+/// The step's camera image under the hash its messages name.
+fn image_of(req: &PlanRequest<'_>) -> Vec<SentImage> {
+    req.messages
+        .iter()
+        .flat_map(|m| &m.content)
+        .find_map(|p| match p {
+            cleartrace_schemas::ContentPart::ImageUrl {
+                image_sha256,
+                media_type,
+            } => Some(SentImage {
+                sha256: image_sha256.clone(),
+                media_type: media_type.clone(),
+                data: req.image_png.to_vec(),
+            }),
+            _ => None,
+        })
+        .into_iter()
+        .collect()
 }
 
 /// Corrupts a fraction of another source's replies, deterministically from

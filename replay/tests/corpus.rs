@@ -1,6 +1,7 @@
 //! Every reply of `fixtures/replies/corpus.jsonl` gets its expected code.
 
-use cleartrace_replay::parse::parse_reply;
+use cleartrace_replay::parse::{answer_text, parse_reply};
+use cleartrace_schemas::ToolCall;
 
 #[test]
 fn the_malformed_reply_corpus_gets_its_expected_codes() {
@@ -17,8 +18,18 @@ fn the_malformed_reply_corpus_gets_its_expected_codes() {
         let case: serde_json::Value = serde_json::from_str(line).unwrap();
         let reply = case["reply"].as_str().unwrap();
         let expected = case["code"].as_str().unwrap();
-        let got = match parse_reply(Some(reply), &objects) {
-            Ok(_) => "ok".to_string(),
+        let calls: Vec<ToolCall> = case
+            .get("tool_calls")
+            .map(|c| serde_json::from_value(c.clone()).unwrap())
+            .unwrap_or_default();
+        let text = answer_text(Some(reply), &calls);
+        let got = match parse_reply(text.as_deref(), &objects) {
+            Ok(p) => match case.get("action").and_then(|a| a.as_str()) {
+                Some(a) if p.action.kind().as_str() != a => {
+                    format!("ok but the action {:?}", p.action.kind().as_str())
+                }
+                _ => "ok".to_string(),
+            },
             Err(e) => {
                 assert!(!e.message.is_empty());
                 assert!(

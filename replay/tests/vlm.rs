@@ -57,7 +57,7 @@ fn server(answers: Vec<Answer>) -> (String, Arc<Mutex<Vec<String>>>) {
                     continue;
                 }
             };
-            let _ = write!(s, "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\nRetry-After: 0\r\n\r\n{text}", text.len());
+            let _ = write!(s, "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\nRetry-After: 0\r\nConnection: close\r\n\r\n{text}", text.len());
         }
     });
     (url, seen)
@@ -66,6 +66,7 @@ fn server(answers: Vec<Answer>) -> (String, Arc<Mutex<Vec<String>>>) {
 fn messages() -> Vec<ChatMessage> {
     vec![ChatMessage {
         role: ChatRole::User,
+        extra: Default::default(),
         content: vec![
             ContentPart::ImageUrl {
                 image_sha256: "x".into(),
@@ -78,12 +79,16 @@ fn messages() -> Vec<ChatMessage> {
     }]
 }
 
-fn client(url: &str) -> VlmClient {
+fn config(url: &str) -> VlmConfig {
     let mut c = VlmConfig::new(url, "qwen3-vl");
     c.backoff = Duration::from_millis(10);
     c.timeout = Duration::from_millis(800);
     c.api_key_env = "CLEARTRACE_TEST_KEY_UNSET".into();
-    VlmClient::new(c)
+    c
+}
+
+fn client(url: &str) -> VlmClient {
+    VlmClient::new(config(url)).unwrap()
 }
 
 const GOOD: &str = r#"{"action": "grasp", "args": {}, "reason": "clear"}"#;
@@ -155,9 +160,9 @@ fn a_400_is_not_retried() {
 #[test]
 fn a_timeout_is_reported_with_its_latency() {
     let (url, _) = server(vec![Answer::Hang]);
-    let mut c = client(&url);
-    c.config.retries = 1;
-    let r = c.complete(&messages(), b"png");
+    let mut c = config(&url);
+    c.retries = 1;
+    let r = VlmClient::new(c).unwrap().complete(&messages(), b"png");
     assert!(r.raw.is_none());
     assert!(r.http_status.is_none());
     assert!(r.transport_error.is_some());
@@ -171,9 +176,9 @@ fn connection_refused_is_a_transport_error() {
         .local_addr()
         .unwrap()
         .port();
-    let mut c = client(&format!("http://127.0.0.1:{port}"));
-    c.config.retries = 1;
-    let r = c.complete(&messages(), b"png");
+    let mut c = config(&format!("http://127.0.0.1:{port}"));
+    c.retries = 1;
+    let r = VlmClient::new(c).unwrap().complete(&messages(), b"png");
     assert!(r.raw.is_none());
     assert!(
         r.transport_error.as_deref().unwrap().contains("connect"),
@@ -184,13 +189,45 @@ fn connection_refused_is_a_transport_error() {
 }
 
 #[test]
-fn https_is_refused_with_a_clear_message() {
-    let r = client("https://api.example.com").complete(&messages(), b"png");
-    assert!(r
-        .transport_error
-        .as_deref()
+fn a_url_that_is_not_http_is_refused_with_its_name() {
+    let e = VlmClient::new(config("ftp://api.example.com"))
+        .err()
         .unwrap()
-        .contains("https is not supported"));
+        .to_string();
+    assert!(e.contains("ftp://api.example.com"), "{e}");
+}
+
+#[test]
+fn a_thinking_models_draft_is_never_executed() {
+    let think = "<think>Maybe grasp?\n```json\n{\"action\": \"grasp\", \"args\": {}}\n```\nNo: the mug is blocked.</think>\n{\"action\": \"push\", \"args\": {\"side\": \"left\", \"dist_m\": 0.05}, \"reason\": \"clear the left\"}";
+    let (url, _) = server(vec![Answer::Ok(Box::leak(
+        think.to_string().into_boxed_str(),
+    ))]);
+    let mut c = client(&url);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("think.mcap");
+    let scene = cleartrace_sim::bench::read_scene(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/clutter-bench/mug-l2-00.json"),
+    )
+    .unwrap();
+    let mut cfg = EngineConfig::new(Method::Full, "think");
+    cfg.max_steps = 1;
+    run_episode(&scene, &mut c, &cfg, &path).unwrap();
+    let ep = cleartrace_record::read_episode(&path).unwrap();
+    let st = &ep.steps[0];
+    assert_eq!(st.vlm.raw_reply.as_deref(), Some(think), "kept as received");
+    let action = st
+        .action
+        .action
+        .as_ref()
+        .expect("the answer after the block");
+    assert_eq!(action.kind().as_str(), "push");
+    assert!(st
+        .action
+        .warnings
+        .iter()
+        .any(|w| w.code == "reasoning_block"));
 }
 
 #[test]
@@ -198,8 +235,9 @@ fn an_episode_through_the_vlm_records_every_exchange_and_never_the_api_key() {
     const KEY: &str = "sk-cleartrace-secret-0123456789";
     std::env::set_var("CLEARTRACE_TEST_API_KEY", KEY);
     let (url, seen) = server(vec![Answer::Status(429, "wait"), Answer::Ok(GOOD)]);
-    let mut c = client(&url);
-    c.config.api_key_env = "CLEARTRACE_TEST_API_KEY".into();
+    let mut c = config(&url);
+    c.api_key_env = "CLEARTRACE_TEST_API_KEY".into();
+    let mut c = VlmClient::new(c).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("vlm.mcap");
     let scene = cleartrace_sim::bench::read_scene(
@@ -215,7 +253,10 @@ fn an_episode_through_the_vlm_records_every_exchange_and_never_the_api_key() {
         .lock()
         .unwrap()
         .iter()
-        .any(|r| r.contains(&format!("Authorization: Bearer {KEY}"))));
+        .any(|r| r.to_ascii_lowercase().contains(&format!(
+            "authorization: bearer {}",
+            KEY.to_ascii_lowercase()
+        ))));
     // ...and appears nowhere in the recording.
     let bytes = std::fs::read(&path).unwrap();
     assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()));

@@ -43,8 +43,8 @@ pub use stats::wilson;
 pub use step::{
     CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject, ErrorCode,
     Feedback, Image, ImageFormat, ImageRef, ObjectRole, Observation, ParseWarning, Pose3, Prompt,
-    ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, Trajectory,
-    TrajectorySample, VlmExchange, VlmRequest,
+    ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, ToolCall,
+    Trajectory, TrajectorySample, VlmExchange, VlmRequest,
 };
 pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
 

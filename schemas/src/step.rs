@@ -1,3 +1,5 @@
+use std::collections::BTreeMap;
+
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -159,6 +161,8 @@ pub enum ChatRole {
     System,
     User,
     Assistant,
+    /// A tool result sent back to the model (OpenAI `role: "tool"`).
+    Tool,
 }
 
 /// One part of a chat message. Images are stored by reference: the bytes sent
@@ -179,6 +183,22 @@ pub enum ContentPart {
 pub struct ChatMessage {
     pub role: ChatRole,
     pub content: Vec<ContentPart>,
+    /// Other fields of an OpenAI message as sent (`name`, `tool_calls`,
+    /// `tool_call_id`); empty for the engine's own prompts.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    #[schemars(with = "BTreeMap<String, serde_json::Value>")]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+impl ChatMessage {
+    /// A message of text and image parts with no other fields.
+    pub fn new(role: ChatRole, content: Vec<ContentPart>) -> ChatMessage {
+        ChatMessage {
+            role,
+            content,
+            extra: BTreeMap::new(),
+        }
+    }
 }
 
 /// The prompt exactly as sent.
@@ -262,6 +282,20 @@ pub struct VlmRequest {
     /// `json_object`, `json_schema`, or absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub response_format: Option<String>,
+    /// Every other request parameter that can change the reply, as sent
+    /// (`top_p`, `stop`, `tools`, a `json_schema` response format, ...).
+    /// Empty for the engine's own requests. Part of the cache key.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    #[schemars(with = "BTreeMap<String, serde_json::Value>")]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+/// A tool call in a reply (OpenAI `message.tool_calls[]`): the function
+/// name and its arguments as the JSON text the model wrote.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ToolCall {
+    pub name: String,
+    pub arguments: String,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, JsonSchema)]
@@ -279,6 +313,14 @@ pub struct VlmExchange {
     pub request: VlmRequest,
     /// The reply text exactly as received; absent when no reply arrived.
     pub raw_reply: Option<String>,
+    /// Reasoning the server returned beside the answer
+    /// (`reasoning_content`, `reasoning`); never parsed as the action.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reasoning: Option<String>,
+    /// Tool calls of the reply; a skill call stands for the action when the
+    /// reply has no text.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tool_calls: Vec<ToolCall>,
     pub latency_s: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub usage: Option<TokenUsage>,

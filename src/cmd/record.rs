@@ -84,6 +84,18 @@ pub struct Args {
     /// Ask the VLM for `response_format: json_object`.
     #[arg(long)]
     pub json_mode: bool,
+    /// Ask the VLM for a streamed reply (`stream: true`, server-sent events);
+    /// the deltas are put back together into the same recorded reply.
+    #[arg(long)]
+    pub stream: bool,
+    /// Extra trusted certificates (PEM) for an `https://` VLM endpoint with
+    /// a private CA or a self-signed certificate. The platform's roots and
+    /// the Mozilla roots are always trusted; `HTTPS_PROXY` / `NO_PROXY` are honoured.
+    #[arg(long, value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
+    /// Seconds allowed for one VLM request, body included.
+    #[arg(long, default_value_t = 120.0, value_name = "SECONDS")]
+    pub vlm_timeout: f64,
     /// Replies for `--planner scripted`, one per line.
     #[arg(long)]
     pub script: Option<PathBuf>,
@@ -130,6 +142,9 @@ impl Args {
             model: None,
             api_key_env: "OPENAI_API_KEY".into(),
             json_mode: false,
+            stream: false,
+            ca_cert: None,
+            vlm_timeout: 120.0,
             script: None,
             cache: None,
             miss_policy: MissArg::Live,
@@ -202,7 +217,13 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
             let mut c = VlmConfig::new(url, model);
             c.api_key_env = a.api_key_env.clone();
             c.json_mode = a.json_mode;
-            Box::new(VlmClient::new(c))
+            c.stream = a.stream;
+            c.ca_cert = a.ca_cert.clone();
+            if !(a.vlm_timeout.is_finite() && a.vlm_timeout > 0.0 && a.vlm_timeout <= 86_400.0) {
+                anyhow::bail!("--vlm-timeout must be between 0 and 86400 seconds");
+            }
+            c.timeout = std::time::Duration::from_secs_f64(a.vlm_timeout);
+            Box::new(VlmClient::new(c)?)
         }
     };
     let base: Box<dyn Planner> = match &a.cache {

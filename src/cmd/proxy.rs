@@ -1,0 +1,89 @@
+//! `cleartrace proxy vlm`: flags into a `cleartrace_proxy::vlm::Proxy`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use cleartrace_proxy::vlm::{Miss, Proxy, ProxyConfig};
+
+use crate::cli::exit;
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum MissArg {
+    /// Forward to --upstream and store the reply.
+    Live,
+    /// Answer HTTP 404 with an OpenAI-style error naming the key (offline CI).
+    Fail,
+    /// Answer the n-th request with the n-th stored reply, whatever it asks.
+    Sequential,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct VlmArgs {
+    /// Address to listen on (`127.0.0.1:0` picks a free port, printed on stderr).
+    #[arg(long, default_value = "127.0.0.1:8011")]
+    pub listen: SocketAddr,
+    /// The real endpoint, `http(s)://host[:port][/v1]`, for misses under `--miss live`.
+    #[arg(long)]
+    pub upstream: Option<String>,
+    /// Reply cache directory (created if missing).
+    #[arg(long)]
+    pub cache: PathBuf,
+    /// What to do when the cache has no reply for a request.
+    #[arg(long, value_enum, default_value_t = MissArg::Live)]
+    pub miss: MissArg,
+    /// Environment variable holding the upstream's API key; when unset, the
+    /// client's own `Authorization` header is forwarded. Keys are never stored.
+    #[arg(long, default_value = "OPENAI_API_KEY")]
+    pub api_key_env: String,
+    /// Extra trusted certificates (PEM) for an `https://` upstream.
+    #[arg(long, value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
+    /// Seconds allowed for one upstream request.
+    #[arg(long, default_value_t = 120.0, value_name = "SECONDS")]
+    pub timeout: f64,
+    /// Retries of an upstream request after a 429, a 5xx or a transport error.
+    #[arg(long, default_value_t = 3)]
+    pub retries: u32,
+    /// Write a JSON Lines log of every request (time, key, hit or miss,
+    /// status, latency) to a new file in this directory.
+    #[arg(long)]
+    pub record_dir: Option<PathBuf>,
+}
+
+pub fn vlm(a: VlmArgs) -> Result<u8> {
+    if !(a.timeout.is_finite() && a.timeout > 0.0 && a.timeout <= 86_400.0) {
+        anyhow::bail!("--timeout must be between 0 and 86400 seconds");
+    }
+    let miss = match a.miss {
+        MissArg::Live => Miss::Live,
+        MissArg::Fail => Miss::Fail,
+        MissArg::Sequential => Miss::Sequential,
+    };
+    let proxy = Proxy::bind(ProxyConfig {
+        listen: a.listen,
+        upstream: a.upstream.clone(),
+        cache: a.cache.clone(),
+        miss,
+        api_key_env: a.api_key_env,
+        ca_cert: a.ca_cert,
+        timeout: Duration::from_secs_f64(a.timeout),
+        retries: a.retries,
+        record_dir: a.record_dir,
+    })?;
+    eprintln!(
+        "cleartrace proxy vlm: listening on http://{}/v1 ({} cached replies in {}, --miss {}{})",
+        proxy.local_addr(),
+        proxy.cached(),
+        a.cache.display(),
+        miss.as_str(),
+        a.upstream
+            .as_deref()
+            .map(|u| format!(", upstream {u}"))
+            .unwrap_or_default()
+    );
+    proxy.serve()?;
+    eprintln!("cleartrace proxy vlm: stopped");
+    Ok(exit::OK)
+}

@@ -1,0 +1,400 @@
+//! `cleartrace proxy vlm` with the official OpenAI Python SDK as its client
+//! and `interop/fake_vlm.py` as the upstream; `cleartrace record` against an
+//! HTTPS upstream with a private CA; caches written by the proxy and by the
+//! engine used by the other; the API key in no recorded byte. Loopback only.
+//! Needs the interop packages (`scripts/test` installs them).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+
+use serde_json::Value;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn python() -> String {
+    std::env::var("CLEARTRACE_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+fn skip() -> bool {
+    std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_some()
+}
+
+/// A child process killed when dropped.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The fake upstream; returns it and its base URL.
+fn upstream(tls_dir: Option<&Path>) -> (Running, String) {
+    let mut cmd = Command::new(python());
+    cmd.arg(root().join("interop/fake_vlm.py"))
+        .args(["--lifetime", "300"])
+        .stdout(Stdio::piped());
+    if let Some(d) = tls_dir {
+        cmd.arg("--tls").arg(d);
+    }
+    let mut child = cmd
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", python()));
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let port = line.trim().trim_start_matches("listening on ").to_string();
+    let scheme = if tls_dir.is_some() { "https" } else { "http" };
+    (Running(child), format!("{scheme}://127.0.0.1:{port}"))
+}
+
+/// `cleartrace proxy vlm` on a free port; returns it and its `/v1` URL.
+fn proxy(args: &[&str]) -> (Running, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(["proxy", "vlm", "--listen", "127.0.0.1:0"])
+        .args(args)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut r = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("the proxy said {line:?}"))
+        .to_string();
+    std::thread::spawn(move || {
+        let mut sink = String::new();
+        while r.read_line(&mut sink).unwrap_or(0) > 0 {
+            sink.clear();
+        }
+    });
+    (Running(child), url)
+}
+
+fn agent(base_url: &str, extra: &[&str]) -> Value {
+    let o = Command::new(python())
+        .arg(root().join("interop/openai_agent.py"))
+        .arg(base_url)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "agent failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn cleartrace(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+const GRASP: &str = r#"{"action": "grasp", "args": {}, "reason": "the target is clear"}"#;
+
+#[test]
+fn the_openai_sdk_is_recorded_live_and_replayed_offline_byte_for_byte() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let (up, up_url) = upstream(None);
+    let (live, url) = proxy(&["--upstream", &up_url, "--cache", s(&cache)]);
+    let first = agent(&url, &["--concurrent", "4"]);
+    drop(live);
+    drop(up);
+
+    let replies = first["replies"].as_array().unwrap();
+    assert_eq!(replies.len(), 18);
+    for r in replies {
+        let (model, reply) = (r["model"].as_str().unwrap(), &r["reply"]);
+        match model {
+            "tool" => {
+                let calls = if r["stream"] == true {
+                    reply["tool_calls"]["0"].clone()
+                } else {
+                    reply["tool_calls"][0].clone()
+                };
+                assert_eq!(calls["name"], "grasp", "{r}");
+                assert_eq!(calls["arguments"], "{}", "{r}");
+                assert_eq!(reply["finish_reason"], "tool_calls");
+            }
+            _ => assert_eq!(reply["content"], GRASP, "{r}"),
+        }
+        if model == "reasoning" {
+            assert_eq!(
+                reply["reasoning"],
+                "The target is free on all sides, so grasp."
+            );
+        }
+        if r["stream"] == true {
+            assert_eq!(reply["usage"]["total_tokens"], 843, "{r}");
+        }
+    }
+    // Nine distinct requests (3 steps x 3 models): streaming is not keyed.
+    let entries = std::fs::read_dir(&cache)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "json")
+        })
+        .count();
+    assert_eq!(entries, 9);
+    assert!(
+        cache.join("images").read_dir().unwrap().count() == 1,
+        "the one image is stored once"
+    );
+    let text: String = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap_or_default())
+        .collect();
+    assert!(!text.contains("sk-agent-side-key"), "no key in the cache");
+
+    // Offline: the upstream is gone, and every reply comes back identical.
+    let (_offline, url) = proxy(&["--cache", s(&cache), "--miss", "fail"]);
+    let second = agent(&url, &["--unseen"]);
+    assert_eq!(first["replies"], second["replies"]);
+    assert_eq!(
+        second["models"],
+        serde_json::json!(["plain", "reasoning", "tool"])
+    );
+    let unseen = &second["unseen"];
+    assert_eq!(unseen["status"], 404, "{unseen}");
+    assert!(
+        unseen["message"]
+            .as_str()
+            .unwrap()
+            .contains("cache miss for key"),
+        "{unseen}"
+    );
+}
+
+#[test]
+fn a_level_3_episode_is_recorded_over_https_with_a_private_ca() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (_up, url) = upstream(Some(dir.path()));
+    let out = dir.path().join("run");
+    let o = cleartrace(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/mug-l3-00.json",
+        "--planner",
+        "vlm",
+        "--vlm-url",
+        &url,
+        "--model",
+        "reasoning",
+        "--ca-cert",
+        s(&dir.path().join("ca.pem")),
+        "--stream",
+        "--jobs",
+        "1",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v = cleartrace(&["validate", s(&out)]);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stdout));
+    let i = cleartrace(&["inspect", "--json", s(&out)]);
+    let text = String::from_utf8_lossy(&i.stdout);
+    assert!(text.contains("grasp"), "{text}");
+    assert!(!text.contains("transport_error"), "{text}");
+
+    // Without the CA the steps say why no reply came.
+    let out2 = dir.path().join("run2");
+    let o = cleartrace(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/mug-l3-00.json",
+        "--planner",
+        "vlm",
+        "--vlm-url",
+        &url,
+        "--model",
+        "plain",
+        "--jobs",
+        "1",
+        "--out",
+        s(&out2),
+    ]);
+    let all = format!(
+        "{}{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+        episode_bytes(&out2)
+    );
+    assert!(all.contains("--ca-cert"), "{all}");
+}
+
+/// Every byte under `dir` as text, with each MCAP file's chunks
+/// decompressed: message data, metadata and attachments.
+fn episode_bytes(dir: &Path) -> String {
+    let mut out = String::new();
+    for p in walk(dir) {
+        let bytes = std::fs::read(&p).unwrap();
+        out.push_str(&String::from_utf8_lossy(&bytes));
+        if p.extension().is_some_and(|x| x == "mcap") {
+            for r in mcap::read::ChunkFlattener::new(&bytes).unwrap() {
+                match r {
+                    Ok(mcap::records::Record::Message { data, .. }) => {
+                        out.push_str(&String::from_utf8_lossy(&data))
+                    }
+                    Ok(mcap::records::Record::Metadata(m)) => out.push_str(&format!("{m:?}")),
+                    Ok(mcap::records::Record::Attachment { data, .. }) => {
+                        out.push_str(&String::from_utf8_lossy(&data))
+                    }
+                    Ok(_) => {}
+                    Err(e) => panic!("{}: {e}", p.display()),
+                }
+            }
+        }
+    }
+    out
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in rd {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+#[test]
+fn caches_of_the_engine_and_of_the_proxy_serve_each_other() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (up, up_url) = upstream(None);
+    let scene = "fixtures/clutter-bench/apple-l1-00.json";
+    let record = |url: &str, out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "record",
+            "--scenes",
+            scene,
+            "--planner",
+            "vlm",
+            "--vlm-url",
+            url,
+            "--model",
+            "plain",
+            "--jobs",
+            "1",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        let o = cleartrace(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(out.join("manifest.json")).unwrap()
+    };
+    // The engine writes a cache; the proxy serves it offline to the engine.
+    let engine_cache = dir.path().join("engine-cache");
+    record(
+        &up_url,
+        &dir.path().join("a"),
+        &["--cache", s(&engine_cache)],
+    );
+    {
+        let (_p, url) = proxy(&["--cache", s(&engine_cache), "--miss", "fail"]);
+        record(&url, &dir.path().join("b"), &[]);
+    }
+    // The proxy writes a cache; the engine reads it with no server at all.
+    let proxy_cache = dir.path().join("proxy-cache");
+    {
+        let (_p, url) = proxy(&["--upstream", &up_url, "--cache", s(&proxy_cache)]);
+        record(&url, &dir.path().join("c"), &[]);
+    }
+    drop(up);
+    record(
+        "http://127.0.0.1:9",
+        &dir.path().join("d"),
+        &["--cache", s(&proxy_cache), "--miss-policy", "fail"],
+    );
+    for run in ["b", "d"] {
+        let i = cleartrace(&["inspect", "--json", s(&dir.path().join(run))]);
+        let text = String::from_utf8_lossy(&i.stdout);
+        assert!(
+            !text.contains("infrastructure") && !text.contains("cache miss"),
+            "{run}: {text}"
+        );
+        assert!(text.contains("grasp"), "{run}: {text}");
+    }
+}
+
+#[test]
+fn an_error_that_echoes_the_key_leaves_it_in_no_recorded_byte() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (_up, url) = upstream(None);
+    let key = "sk-live-0123456789abcdefSECRET";
+    let out = dir.path().join("run");
+    let o = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args([
+            "record",
+            "--scenes",
+            "fixtures/clutter-bench/apple-l1-00.json",
+            "--planner",
+            "vlm",
+            "--vlm-url",
+            &url,
+            "--model",
+            "echo-auth",
+            "--api-key-env",
+            "CLEARTRACE_ECHO_TEST_KEY",
+            "--jobs",
+            "1",
+            "--out",
+            s(&out),
+        ])
+        .env("CLEARTRACE_ECHO_TEST_KEY", key)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let printed = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!walk(&out).is_empty());
+    let all = episode_bytes(&out);
+    assert!(
+        !all.contains("0123456789abcdef") && !all.contains("SECRET"),
+        "the key is in a recorded byte"
+    );
+    assert!(!printed.contains("SECRET"), "{printed}");
+    assert!(all.contains("[REDACTED]"), "the error is kept, redacted");
+}
