@@ -320,7 +320,7 @@ fn ctrl_c_finishes_the_episodes_in_flight_and_leaves_valid_files() {
         serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["interrupted"], true);
     let n = m["episodes"].as_array().unwrap().len();
-    assert!(n >= 1 && n < 210, "{n}");
+    assert!((1..210).contains(&n), "{n}");
     // Every file on disk is a finished, valid episode.
     let o = cleartrace(&["validate", run.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));

@@ -507,7 +507,7 @@ pub fn run_episode(
             message = format!("target lifted and held {:.1} s", ep.hold_s);
             break;
         }
-        if knocked.iter().any(|n| *n == ep.target) {
+        if knocked.contains(&ep.target) {
             termination = Termination::TargetKnockedOut;
             message = format!("the {} left the workspace", ep.target);
             break;

@@ -474,7 +474,7 @@ fn parse_object(
                     ))
                 }
             };
-            if !objects.iter().any(|o| *o == name) {
+            if !objects.contains(&name) {
                 let shown: String = name.chars().take(60).collect();
                 return Err(err(
                     ErrorCode::UnknownObject,

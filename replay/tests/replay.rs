@@ -202,7 +202,7 @@ fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
         // The noise moved the scene.
         assert_ne!(
             ep.header.scene,
-            cleartrace_record::read_episode(&fixture("02-rubiks_cube-l2-01"))
+            cleartrace_record::read_episode(fixture("02-rubiks_cube-l2-01"))
                 .unwrap()
                 .header
                 .scene

@@ -258,7 +258,7 @@ pub fn lookup(name_or_id: &str) -> Option<&'static ObjectSpec> {
 impl ObjectSpec {
     /// The collider shape (a compound when the object has several parts).
     pub fn shape(&self) -> SharedShape {
-        let parts: Vec<(Pose, SharedShape)> = self.parts.iter().map(|p| part_shape(p)).collect();
+        let parts: Vec<(Pose, SharedShape)> = self.parts.iter().map(part_shape).collect();
         if parts.len() == 1 && parts[0].0 == Pose::IDENTITY {
             return parts
                 .into_iter()

@@ -38,7 +38,7 @@ fn the_target_appears_where_its_pose_projects() {
     }
     assert!(n > 20.0);
     assert!((su / n - u as f32).abs() < 4.0 && (sv / n - v as f32).abs() < 4.0);
-    assert!(frame.segmentation.iter().any(|s| *s == SEG_TABLE));
+    assert!(frame.segmentation.contains(&SEG_TABLE));
     // Rendering is deterministic and does not change the world.
     let before = w.digest();
     assert_eq!(cam.render(&w), frame);

@@ -47,8 +47,10 @@ fn snapshot_restore_continue_equals_the_uninterrupted_run() {
 #[test]
 fn a_changed_physics_parameter_changes_the_digests() {
     let scene = bench::example_scene();
-    let mut params = SimParams::default();
-    params.clutter_friction = 0.7;
+    let params = SimParams {
+        clutter_friction: 0.7,
+        ..SimParams::default()
+    };
     let mut w = SimWorld::new(&scene, &params).unwrap();
     let mut changed = Vec::new();
     for _ in 0..120 {
