@@ -18,6 +18,7 @@
 
 mod action;
 mod episode;
+pub mod fields;
 pub mod foxglove;
 mod hash;
 mod index;
