@@ -22,6 +22,7 @@ mod ingest;
 pub mod parallel;
 mod read;
 mod recover;
+pub mod rewrite;
 pub mod synth;
 mod validate;
 mod write;
