@@ -2,7 +2,8 @@ use std::fs::File;
 use std::io::{Read, Seek};
 use std::path::{Path, PathBuf};
 
-use cleartrace_schemas::{topics, SceneConfig};
+use cleartrace_schemas::fields::{differences, Difference, Rule, Tree};
+use cleartrace_schemas::{topics, EpisodeIndex, EpisodeOutcome, SceneConfig, Termination};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 
 use crate::read::read_episode;
@@ -25,8 +26,9 @@ impl ValidationReport {
 /// statistics and chunk indexes against the data), every channel's schema
 /// and encoding, every message decoded against its schema type, and the
 /// integrity rules (steps from 0 without gaps, every step complete and
-/// self-consistent, one outcome that counts the steps, the index and the
-/// scene attachment matching the episode).
+/// self-consistent, one outcome that counts the steps and agrees with the
+/// last step, the index and the scene attachment matching the episode field
+/// by field).
 pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     let path = path.as_ref();
     let mut problems = Vec::new();
@@ -88,7 +90,7 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
             o.steps,
             ep.steps.len()
         )),
-        Some(_) => {}
+        Some(o) => check_outcome(&ep, o, &mut problems),
     }
     match r
         .attachments
@@ -97,11 +99,17 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     {
         None => problems.push(format!("no {} attachment", topics::SCENE_ATTACHMENT)),
         Some((_, bytes)) => match serde_json::from_slice::<SceneConfig>(bytes) {
-            Ok(scene) if scene == ep.header.scene => {}
-            Ok(_) => problems.push(format!(
-                "{} differs from the header's scene",
-                topics::SCENE_ATTACHMENT
-            )),
+            Ok(scene) => {
+                for d in field_differences("scene", &scene, &ep.header.scene) {
+                    problems.push(format!(
+                        "{} differs from the header's scene at {}: attachment {}, header {}",
+                        topics::SCENE_ATTACHMENT,
+                        d.path,
+                        d.left.show(80),
+                        d.right.show(80)
+                    ));
+                }
+            }
             Err(e) => problems.push(format!("{} is not a scene: {e}", topics::SCENE_ATTACHMENT)),
         },
     }
@@ -109,13 +117,9 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
         None => problems.push(format!("no {} metadata record", topics::INDEX_METADATA)),
         Some((_, m)) => match m
             .get("index")
-            .map(|j| serde_json::from_str::<cleartrace_schemas::EpisodeIndex>(j))
+            .map(|j| serde_json::from_str::<EpisodeIndex>(j))
         {
-            Some(Ok(index)) if index == ep.index() => {}
-            Some(Ok(_)) => problems.push(format!(
-                "{} does not match the episode's messages",
-                topics::INDEX_METADATA
-            )),
+            Some(Ok(index)) => check_index(&index, &ep.index(), &mut problems),
             Some(Err(e)) => problems.push(format!("{} is not valid: {e}", topics::INDEX_METADATA)),
             None => problems.push(format!("{} has no `index` entry", topics::INDEX_METADATA)),
         },
@@ -128,6 +132,122 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
         steps: ep.steps.len() as u32,
         problems,
     }
+}
+
+/// At most this many differing fields are listed per comparison.
+const MAX_FIELDS: usize = 10;
+
+/// Every field (exactly compared) at which `a` and `b` differ, up to [`MAX_FIELDS`].
+fn field_differences<T: serde::Serialize>(root: &str, a: &T, b: &T) -> Vec<Difference> {
+    match (Tree::of(a), Tree::of(b)) {
+        (Ok(x), Ok(y)) => differences(root, &x, &y, &|_: &str| Rule::Exact, MAX_FIELDS),
+        _ => Vec::new(),
+    }
+}
+
+/// The index against the episode's own messages, field by field.
+fn check_index(index: &EpisodeIndex, messages: &EpisodeIndex, problems: &mut Vec<String>) {
+    let name = topics::INDEX_METADATA;
+    for d in field_differences("index", index, messages) {
+        let (a, b) = (d.left.show(80), d.right.show(80));
+        let field = d.path.strip_prefix("index.").unwrap_or(&d.path);
+        let step = field
+            .strip_prefix("steps[")
+            .and_then(|r| r.split(']').next())
+            .filter(|_| !d.length_mismatch);
+        let what = if d.length_mismatch && field == "steps" {
+            format!("{name} lists {a} steps, the file holds {b}")
+        } else if let Some(k) = step {
+            format!("step {k}: {name} has {field} = {a}, the step's messages say {b}")
+        } else if field.starts_with("header") {
+            format!("{name} has {field} = {a}, the episode header says {b}")
+        } else if field.starts_with("outcome") {
+            format!("{name} has {field} = {a}, the episode outcome says {b}")
+        } else {
+            format!("{name} has {field} = {a}, the messages say {b}")
+        };
+        problems.push(what);
+    }
+}
+
+/// The episode outcome against the steps: what can be checked without physics.
+fn check_outcome(ep: &crate::Episode, o: &EpisodeOutcome, problems: &mut Vec<String>) {
+    let mut bad = |p: String| problems.push(format!("episode outcome: {p}"));
+    if o.success != (o.termination == Termination::Success) {
+        bad(format!(
+            "success is {} but termination is {:?}",
+            o.success,
+            termination_name(o.termination)
+        ));
+    }
+    if o.success && o.root_cause.is_some() {
+        bad("success is true but a root_cause is given".into());
+    }
+    let failed = ep
+        .steps
+        .iter()
+        .filter(|s| !s.outcome.feedback.success)
+        .count();
+    if o.replans as usize > failed {
+        bad(format!(
+            "replans is {} but only {failed} steps failed",
+            o.replans
+        ));
+    }
+    let Some(last) = ep.steps.last() else {
+        return;
+    };
+    let k = last.step();
+    let lo = &last.outcome;
+    let t_end_s = lo.t_end_ns as f64 * 1e-9;
+    if (o.episode_time_s - t_end_s).abs() > 1e-9 {
+        bad(format!(
+            "episode_time_s is {} but the last step (step {k}) ends at outcome.t_end_ns = {} ns",
+            o.episode_time_s, lo.t_end_ns
+        ));
+    }
+    if (o.final_target_lift_m - lo.target_lift_m).abs() > 1e-9 {
+        bad(format!(
+            "final_target_lift_m is {} but the last step (step {k}) has outcome.target_lift_m = {}",
+            o.final_target_lift_m, lo.target_lift_m
+        ));
+    }
+    if let Some(s) = ep
+        .steps
+        .iter()
+        .find(|s| s.outcome.target_lift_m > o.max_target_lift_m + 1e-9)
+    {
+        bad(format!(
+            "max_target_lift_m is {} but step {} has outcome.target_lift_m = {}",
+            o.max_target_lift_m,
+            s.step(),
+            s.outcome.target_lift_m
+        ));
+    }
+    let target = &ep.header.scene.target.name;
+    match o.termination {
+        Termination::Success if !lo.feedback.success => bad(format!(
+            "termination is success but the last step (step {k}) has outcome.feedback.success = false"
+        )),
+        Termination::TargetKnockedOut if !lo.knocked_out.contains(target) => bad(format!(
+            "termination is target_knocked_out but the last step (step {k}) has outcome.knocked_out = {:?}, without the target {target:?}",
+            lo.knocked_out
+        )),
+        Termination::ObstacleKnockedOut if !lo.knocked_out.iter().any(|n| n != target) => {
+            bad(format!(
+                "termination is obstacle_knocked_out but the last step (step {k}) has outcome.knocked_out = {:?}, no obstacle",
+                lo.knocked_out
+            ))
+        }
+        _ => {}
+    }
+}
+
+fn termination_name(t: Termination) -> String {
+    serde_json::to_value(t)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
 }
 
 fn check_summary(path: &Path, r: &crate::ReadReport, problems: &mut Vec<String>) {

@@ -1,0 +1,178 @@
+//! `validate` checks what it can without physics, field by field: the index
+//! against the messages, the episode outcome against the steps, the scene
+//! attachment against the header. Files the recorder would refuse to write
+//! are made with `rewrite`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use cleartrace_record::rewrite::{rewrite, Editor};
+use cleartrace_record::synth::{self, SynthSpec};
+use cleartrace_record::{validate_file, RecordOptions};
+use cleartrace_schemas::{topics, EpisodeIndex};
+
+fn good_file(dir: &Path) -> PathBuf {
+    let (header, steps, outcome) = synth::episode(&SynthSpec {
+        steps: 4,
+        ..Default::default()
+    });
+    let path = dir.join("good.mcap");
+    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+    for s in &steps {
+        rec.write_step(s).unwrap();
+    }
+    rec.finish(&outcome).unwrap();
+    path
+}
+
+/// Edits JSON of one topic (every message on it), the scene attachment or the index.
+#[derive(Default)]
+struct Edit {
+    topic: Option<(&'static str, fn(&mut serde_json::Value))>,
+    scene: Option<fn(&mut serde_json::Value)>,
+    index: Option<fn(&mut EpisodeIndex)>,
+}
+
+impl Editor for Edit {
+    fn message(&mut self, topic: &str, _seq: u32, data: Vec<u8>) -> Option<Vec<u8>> {
+        match self.topic {
+            Some((t, f)) if t == topic => {
+                let mut v: serde_json::Value = serde_json::from_slice(&data).unwrap();
+                f(&mut v);
+                Some(serde_json::to_vec(&v).unwrap())
+            }
+            _ => Some(data),
+        }
+    }
+    fn attachment(&mut self, name: &str, data: Vec<u8>) -> Option<Vec<u8>> {
+        match self.scene {
+            Some(f) if name == topics::SCENE_ATTACHMENT => {
+                let mut v: serde_json::Value = serde_json::from_slice(&data).unwrap();
+                f(&mut v);
+                Some(serde_json::to_vec_pretty(&v).unwrap())
+            }
+            _ => Some(data),
+        }
+    }
+    fn metadata(
+        &mut self,
+        name: &str,
+        mut entries: BTreeMap<String, String>,
+    ) -> Option<BTreeMap<String, String>> {
+        if let (Some(f), true) = (self.index, name == topics::INDEX_METADATA) {
+            let mut index: EpisodeIndex = serde_json::from_str(&entries["index"]).unwrap();
+            f(&mut index);
+            entries.insert("index".into(), serde_json::to_string(&index).unwrap());
+        }
+        Some(entries)
+    }
+}
+
+fn problems(edit: Edit) -> Vec<String> {
+    let dir = tempfile::tempdir().unwrap();
+    let src = good_file(dir.path());
+    let dst = dir.path().join("edited.mcap");
+    let mut edit = edit;
+    rewrite(&src, &dst, &mut edit).unwrap();
+    validate_file(&dst).problems
+}
+
+fn has(problems: &[String], text: &str) -> bool {
+    problems.iter().any(|p| p.contains(text))
+}
+
+#[test]
+fn a_rewritten_file_without_edits_is_valid() {
+    assert_eq!(problems(Edit::default()), Vec::<String>::new());
+}
+
+#[test]
+fn the_index_is_checked_field_by_field_and_names_the_step() {
+    let p = problems(Edit {
+        index: Some(|i| {
+            i.steps[2].success = !i.steps[2].success;
+            i.steps[3].t_end_ns += 1;
+            i.header.seed += 1;
+        }),
+        ..Edit::default()
+    });
+    assert!(
+        has(&p, "step 2: cleartrace.index has steps[2].success = "),
+        "{p:?}"
+    );
+    assert!(
+        has(&p, "step 3: cleartrace.index has steps[3].t_end_ns = "),
+        "{p:?}"
+    );
+    assert!(
+        has(&p, "cleartrace.index has header.seed = ") && has(&p, "the episode header says"),
+        "{p:?}"
+    );
+    let p = problems(Edit {
+        index: Some(|i| {
+            i.steps.pop();
+        }),
+        ..Edit::default()
+    });
+    assert!(
+        has(&p, "cleartrace.index lists 3 steps, the file holds 4"),
+        "{p:?}"
+    );
+}
+
+#[test]
+fn the_episode_outcome_is_checked_against_the_last_step() {
+    let p = problems(Edit {
+        topic: Some((topics::EPISODE_OUTCOME, |v| {
+            v["final_target_lift_m"] = (v["final_target_lift_m"].as_f64().unwrap() + 0.05).into();
+            v["episode_time_s"] = (v["episode_time_s"].as_f64().unwrap() + 1.0).into();
+            v["max_target_lift_m"] = (-1.0).into();
+        })),
+        index: Some(|i| {
+            let o = i.outcome.as_mut().unwrap();
+            o.final_target_lift_m += 0.05;
+            o.episode_time_s += 1.0;
+            o.max_target_lift_m = -1.0;
+        }),
+        ..Edit::default()
+    });
+    assert!(has(&p, "episode outcome: final_target_lift_m is"), "{p:?}");
+    assert!(
+        has(&p, "the last step (step 3) has outcome.target_lift_m"),
+        "{p:?}"
+    );
+    assert!(has(&p, "episode outcome: episode_time_s is"), "{p:?}");
+    assert!(has(&p, "episode outcome: max_target_lift_m is -1"), "{p:?}");
+    assert!(!has(&p, "cleartrace.index"), "the index matches: {p:?}");
+
+    let p = problems(Edit {
+        topic: Some((topics::EPISODE_OUTCOME, |v| {
+            let s = v["success"].as_bool().unwrap();
+            v["success"] = (!s).into();
+        })),
+        index: Some(|i| {
+            let o = i.outcome.as_mut().unwrap();
+            o.success = !o.success;
+        }),
+        ..Edit::default()
+    });
+    assert!(has(&p, "episode outcome: success is"), "{p:?}");
+}
+
+#[test]
+fn the_scene_attachment_is_checked_field_by_field() {
+    let p = problems(Edit {
+        scene: Some(|v| {
+            let y = v["target"]["pose"]["yaw_rad"].as_f64().unwrap();
+            v["target"]["pose"]["yaw_rad"] = (y + 0.5).into();
+        }),
+        ..Edit::default()
+    });
+    assert!(
+        has(
+            &p,
+            "scene.json differs from the header's scene at scene.target.pose.yaw_rad: attachment"
+        ),
+        "{p:?}"
+    );
+}
