@@ -13,6 +13,7 @@
 //! println!("{:?} after {} steps", report.outcome.termination, report.outcome.steps);
 //! ```
 
+pub mod compare;
 pub mod engine;
 pub mod heuristic;
 pub mod parse;

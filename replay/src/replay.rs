@@ -1,13 +1,16 @@
 //! Deterministic re-execution of a recorded episode against its own
-//! replies, and the comparison that names the first step (and control tick)
-//! where anything diverges.
+//! replies, and the comparison ([`compare`]) that names the first step,
+//! control tick, message and field where anything diverges.
 
 use std::path::{Path, PathBuf};
 
 use cleartrace_record::{read_episode, Episode};
-use cleartrace_schemas::{Action, Lineage, Pose3, StepRecord};
+use cleartrace_schemas::{Action, Lineage, Pose3};
 use serde::Serialize;
 
+pub use crate::compare::{
+    compare, CompareOptions, Divergence, Exemption, Stream, Tolerances, NOT_COMPARED,
+};
 use crate::engine::{run_episode, EngineConfig};
 use crate::source::{Cache, MissPolicy, Planner, Scripted};
 
@@ -33,29 +36,6 @@ impl ReplayMode {
     }
 }
 
-/// Which stream diverged first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Stream {
-    /// What the planner was asked or answered: prompt, reply, action.
-    Decision,
-    /// What the world did: images, poses, digests, feedback.
-    State,
-}
-
-/// The first difference between a recording and its replay.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Divergence {
-    pub step: u32,
-    /// Control tick within the step (index of the trajectory sample), for state divergences.
-    pub tick: Option<usize>,
-    pub stream: Stream,
-    /// What differs, in words.
-    pub what: String,
-    /// Per-body differences at that point (name and millimetres).
-    pub bodies: Vec<(String, f64)>,
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "verdict", rename_all = "snake_case")]
 pub enum Verdict {
@@ -78,8 +58,10 @@ impl Verdict {
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
     pub mode: ReplayMode,
-    /// Object poses within this distance count as equal (m).
+    /// Lengths (positions, lifts) within this distance count as equal (m).
     pub pose_tolerance_m: f64,
+    /// Angles (rotations, joint angles) within this angle count as equal (rad).
+    pub angle_tolerance_rad: f64,
     /// Where the replayed episode is written (a temporary file if `None`).
     pub out: Option<PathBuf>,
     /// Changes to the engine, applied after the recording's own settings.
@@ -92,7 +74,8 @@ impl Default for ReplayOptions {
     fn default() -> Self {
         ReplayOptions {
             mode: ReplayMode::Strict,
-            pose_tolerance_m: 1e-6,
+            pose_tolerance_m: Tolerances::default().length_m,
+            angle_tolerance_rad: Tolerances::default().angle_rad,
             out: None,
             configure: None,
             changes: Vec::new(),
@@ -163,12 +146,6 @@ pub fn source_of(ep: &Episode, mode: ReplayMode) -> Box<dyn Planner> {
     }
 }
 
-fn action_json(a: &Action, reason: &str) -> String {
-    let mut v = serde_json::to_value(a).unwrap_or_default();
-    v["reason"] = reason.into();
-    v.to_string()
-}
-
 fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
     let d: f64 = (0..3)
         .map(|i| (a.translation_m[i] - b.translation_m[i]).powi(2))
@@ -176,163 +153,10 @@ fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
     d.sqrt() * 1e3
 }
 
-/// The first divergence between two step lists, or `None` if they agree.
-///
-/// `compare_replies` is false for `actions` replays, which ask no planner:
-/// their prompts and replies are not the recording's, their actions are.
-pub fn compare(
-    recorded: &[StepRecord],
-    replayed: &[StepRecord],
-    pose_tolerance_m: f64,
-    compare_replies: bool,
-) -> Option<Divergence> {
-    let tol_mm = pose_tolerance_m * 1e3;
-    for (k, (a, b)) in recorded.iter().zip(replayed).enumerate() {
-        let step = k as u32;
-        let div = |stream, what: String, bodies| {
-            Some(Divergence {
-                step,
-                tick: None,
-                stream,
-                what,
-                bodies,
-            })
-        };
-        // What the world looked like at the start of the step.
-        let moved: Vec<(String, f64)> = a
-            .observation
-            .objects
-            .iter()
-            .filter_map(|o| {
-                let p = b.observation.objects.iter().find(|x| x.name == o.name)?;
-                let d = dist_mm(&o.world_from_object, &p.world_from_object);
-                (d > tol_mm).then(|| (o.name.clone(), d))
-            })
-            .collect();
-        if !moved.is_empty() {
-            return div(
-                Stream::State,
-                "object poses differ at the start of the step".into(),
-                moved,
-            );
-        }
-        if a.observation.image.sha256 != b.observation.image.sha256 {
-            return div(Stream::State, "the camera image differs".into(), Vec::new());
-        }
-        if compare_replies && a.prompt.sha256 != b.prompt.sha256 {
-            return div(
-                Stream::Decision,
-                format!(
-                    "the prompt differs (recorded {}, replayed {})",
-                    &a.prompt.sha256[..12],
-                    &b.prompt.sha256[..12]
-                ),
-                Vec::new(),
-            );
-        }
-        if compare_replies && a.vlm.raw_reply != b.vlm.raw_reply {
-            let why = b
-                .vlm
-                .transport_error
-                .clone()
-                .unwrap_or_else(|| "another reply".into());
-            return div(
-                Stream::Decision,
-                format!("the reply differs ({why})"),
-                Vec::new(),
-            );
-        }
-        if a.action.action != b.action.action
-            || a.action.error.as_ref().map(|e| e.code) != b.action.error.as_ref().map(|e| e.code)
-        {
-            let show = |s: &StepRecord| {
-                s.action
-                    .action
-                    .as_ref()
-                    .map(|x| x.display())
-                    .unwrap_or_else(|| {
-                        format!(
-                            "rejected ({})",
-                            s.action
-                                .error
-                                .as_ref()
-                                .map(|e| e.code.as_str())
-                                .unwrap_or("?")
-                        )
-                    })
-            };
-            return div(
-                Stream::Decision,
-                format!(
-                    "the action differs: recorded {}, replayed {}",
-                    show(a),
-                    show(b)
-                ),
-                Vec::new(),
-            );
-        }
-        let (sa, sb) = (&a.trajectory.samples, &b.trajectory.samples);
-        for (t, (x, y)) in sa.iter().zip(sb).enumerate() {
-            if x.digest != y.digest {
-                let bodies = vec![
-                    (
-                        "target".to_string(),
-                        dist_mm(&x.world_from_target, &y.world_from_target),
-                    ),
-                    (
-                        "tcp".to_string(),
-                        dist_mm(&x.world_from_tcp, &y.world_from_tcp),
-                    ),
-                ];
-                return Some(Divergence {
-                    step,
-                    tick: Some(t),
-                    stream: Stream::State,
-                    what: format!("state digest differs ({} vs {})", x.digest, y.digest),
-                    bodies,
-                });
-            }
-        }
-        if sa.len() != sb.len() {
-            return Some(Divergence {
-                step,
-                tick: Some(sa.len().min(sb.len())),
-                stream: Stream::State,
-                what: format!("the skill ran {} ticks, recorded {}", sb.len(), sa.len()),
-                bodies: Vec::new(),
-            });
-        }
-        let (fa, fb) = (&a.outcome.feedback, &b.outcome.feedback);
-        // A missing reply's message names its cause (script, cache, network): compare the code only.
-        let transport = fa.error == Some(cleartrace_schemas::ErrorCode::TransportError);
-        if (fa.action.as_str(), fa.success, fa.error) != (fb.action.as_str(), fb.success, fb.error)
-            || (!transport && fa.message != fb.message)
-        {
-            return div(
-                Stream::State,
-                format!(
-                    "the feedback differs: recorded {:?}, replayed {:?}",
-                    a.outcome.feedback.message, b.outcome.feedback.message
-                ),
-                Vec::new(),
-            );
-        }
-    }
-    if recorded.len() != replayed.len() {
-        let step = recorded.len().min(replayed.len()) as u32;
-        return Some(Divergence {
-            step,
-            tick: None,
-            stream: Stream::Decision,
-            what: format!(
-                "the episode has {} steps, recorded {}",
-                replayed.len(),
-                recorded.len()
-            ),
-            bodies: Vec::new(),
-        });
-    }
-    None
+fn action_json(a: &Action, reason: &str) -> String {
+    let mut v = serde_json::to_value(a).unwrap_or_default();
+    v["reason"] = reason.into();
+    v.to_string()
 }
 
 /// Replays one recording and compares.
@@ -398,12 +222,14 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
                 .map(|o| o.episode_time_s)
                 .unwrap_or(0.0);
             report.real_time_factor = sim_s / wall.max(1e-9);
-            report.verdict = match compare(
-                &ep.steps,
-                &replayed.steps,
-                opts.pose_tolerance_m,
-                opts.mode != ReplayMode::Actions,
-            ) {
+            let copts = CompareOptions {
+                tolerances: Tolerances {
+                    length_m: opts.pose_tolerance_m,
+                    angle_rad: opts.angle_tolerance_rad,
+                },
+                replies_replayed: opts.mode != ReplayMode::Actions,
+            };
+            report.verdict = match compare(&ep, &replayed, copts) {
                 None => Verdict::Identical {
                     steps: report.steps_recorded,
                 },

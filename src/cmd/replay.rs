@@ -57,9 +57,12 @@ pub struct Args {
     /// Seed of the what-if noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Object poses closer than this count as equal (metres).
+    /// Lengths (positions, lifts) closer than this count as equal (metres).
     #[arg(long, default_value_t = 1e-6)]
     pub tolerance_m: f64,
+    /// Angles (rotations, joint angles) closer than this count as equal (radians).
+    #[arg(long, default_value_t = 1e-6)]
+    pub tolerance_rad: f64,
 }
 
 fn parse_perturb(spec: &str) -> Result<f64> {
@@ -203,6 +206,7 @@ pub fn run(args: Args) -> Result<u8> {
         let opts = ReplayOptions {
             mode,
             pose_tolerance_m: args.tolerance_m,
+            angle_tolerance_rad: args.tolerance_rad,
             out,
             ..ReplayOptions::default()
         };
@@ -235,10 +239,11 @@ pub fn run(args: Args) -> Result<u8> {
                     .map(|(n, mm)| format!("{n} {mm:.3} mm"))
                     .collect();
                 format!(
-                    "DIVERGED   {} at step {}{tick} ({:?} stream): {}{}",
+                    "DIVERGED   {} at step {}{tick} ({:?} stream, {}): {}{}",
                     r.source.display(),
                     d.step,
                     d.stream,
+                    d.topic,
                     d.what,
                     if bodies.is_empty() {
                         String::new()
