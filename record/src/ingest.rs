@@ -9,6 +9,7 @@ use cleartrace_schemas::{
     StepRecord, Trajectory,
 };
 
+use crate::durable::{commit_file, Durability};
 use crate::error::{io_err, RecordError, Result};
 use crate::write::{RecordOptions, RecordSummary, Recorder};
 
@@ -39,7 +40,7 @@ pub fn ingest_jsonl(
     let result = ingest_inner(input, &tmp, opts);
     match result {
         Ok(summary) => {
-            std::fs::rename(&tmp, output).map_err(io_err(output))?;
+            commit_file(&tmp, output, Durability::Episode)?;
             Ok(RecordSummary {
                 path: output.to_path_buf(),
                 ..summary
@@ -137,7 +138,9 @@ fn read_lines(
                     return Err(err(line_no, "a second header line".into()));
                 }
                 *recorder = Some(
+                    // Synced once, before the rename into place.
                     RecordOptions::default()
+                        .durability(Durability::None)
                         .create(tmp, &h)
                         .map_err(|e| err(line_no, e.to_string()))?,
                 );

@@ -16,6 +16,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod durable;
 mod error;
 mod foxglove_view;
 mod ingest;
@@ -35,3 +36,15 @@ pub use recover::{recover, RecoverReport};
 pub use synth::encode_png_rgb;
 pub use validate::{validate_file, ValidationReport};
 pub use write::{RecordOptions, RecordSummary, Recorder};
+
+/// Test hook: when `CLEARTRACE_TEST_KILL_AT` names `point`, the process
+/// exits there at once with status 137, running no destructors (what a
+/// SIGKILL leaves on disk), so that tests can stop a program between two
+/// steps that are otherwise never apart.
+#[doc(hidden)]
+pub fn test_hook(point: &str) {
+    if std::env::var_os("CLEARTRACE_TEST_KILL_AT").is_some_and(|v| v == point) {
+        eprintln!("test hook: stopping at {point}");
+        std::process::exit(137);
+    }
+}

@@ -670,19 +670,164 @@ pub struct IndexRead {
 /// read when the file has no summary.
 pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
     let path = path.as_ref();
-    match read_index_from_summary(path) {
-        Ok(Some(read)) => Ok(read),
-        Ok(None) | Err(_) => {
-            let ep = read_episode(path)?;
-            Ok(IndexRead {
-                index: ep.index(),
-                from_summary: false,
-                file_bytes: ep.report.file_bytes,
-                messages: ep.report.messages,
-                damage: ep.report.damage.clone(),
-            })
+    let fast = read_index_from_summary(path);
+    let disagreements = match &fast {
+        Ok(Some(read)) => summary_disagreements(path, Some(&read.index)),
+        _ => summary_disagreements(path, None),
+    };
+    if let (Ok(Some(read)), true) = (&fast, disagreements.is_empty()) {
+        return Ok(read.clone());
+    }
+    // No summary, or what the cheap reads found does not add up: read the
+    // file in full for what it really holds, and say why.
+    let ep = read_episode(path)?;
+    let mut damage: Vec<String> = disagreements;
+    if let Some(d) = &ep.report.damage {
+        damage.push(d.clone());
+    }
+    Ok(IndexRead {
+        index: ep.index(),
+        from_summary: false,
+        file_bytes: ep.report.file_bytes,
+        messages: ep.report.messages,
+        damage: (!damage.is_empty()).then(|| damage.join("; ")),
+    })
+}
+
+/// What the summary says that does not agree with itself, the footer, the
+/// chunk headers or the episode index: checks of what [`read_index`] reads
+/// anyway (plus one small read per chunk), not of every byte. Empty when
+/// everything agrees, or when there is no footer (a truncated file, which
+/// the full read reports). `validate` is the full check.
+fn summary_disagreements(path: &Path, index: Option<&EpisodeIndex>) -> Vec<String> {
+    let mut out = Vec::new();
+    let Ok(mut file) = File::open(path) else {
+        return vec!["cannot reopen the file".into()];
+    };
+    let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
+    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+    let Some(footer_at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
+        return out;
+    };
+    let Some(tail) = read_at(&mut file, file_bytes, footer_at, FOOTER_AND_MAGIC, 64) else {
+        return vec!["footer cannot be read".into()];
+    };
+    if tail[0] != 0x02 || &tail[29..] != b"\x89MCAP0\r\n" {
+        return out;
+    }
+    let field = |a: usize| u64::from_le_bytes(tail[a..a + 8].try_into().unwrap_or_default());
+    let summary_start = field(9);
+    let summary_crc = u32::from_le_bytes(tail[25..29].try_into().unwrap_or_default());
+    let Some(head) = read_at(&mut file, file_bytes, 0, 8, 8) else {
+        return vec!["no header magic".into()];
+    };
+    if head != b"\x89MCAP0\r\n" {
+        out.push("the file does not start with the MCAP magic".into());
+    }
+    if summary_start == 0 || summary_start > footer_at {
+        out.push(format!(
+            "footer points at a summary at {summary_start}, outside the file"
+        ));
+        return out;
+    }
+    // The CRC covers the summary and the footer up to the CRC itself.
+    let crc_end = file_bytes - 8 - 4;
+    let Some(summary) = read_at(
+        &mut file,
+        file_bytes,
+        summary_start,
+        crc_end - summary_start,
+        64 << 20,
+    ) else {
+        out.push("summary cannot be read (over 64 MiB or outside the file)".into());
+        return out;
+    };
+    if summary_crc != 0 && crc32fast::hash(&summary) != summary_crc {
+        out.push(format!(
+            "summary CRC mismatch (footer says {summary_crc:08x}, computed {:08x})",
+            crc32fast::hash(&summary)
+        ));
+        return out;
+    }
+    let mut stats = None;
+    let mut chunks = Vec::new();
+    for r in mcap::read::LinearReader::sans_magic(&summary[..(footer_at - summary_start) as usize])
+    {
+        match r {
+            Ok(Record::Statistics(s)) => stats = Some(s),
+            Ok(Record::ChunkIndex(c)) => chunks.push(c),
+            Ok(_) => {}
+            Err(e) => {
+                out.push(format!(
+                    "summary record unreadable: {}",
+                    describe_mcap_error(&e)
+                ));
+                return out;
+            }
         }
     }
+    let Some(stats) = stats else {
+        out.push("summary has no statistics record".into());
+        return out;
+    };
+    if stats.chunk_count as usize != chunks.len() {
+        out.push(format!(
+            "statistics count {} chunks, the summary indexes {}",
+            stats.chunk_count,
+            chunks.len()
+        ));
+    }
+    let steps = index.map(|i| i.steps.len()).unwrap_or(0);
+    if steps > chunks.len() {
+        out.push(format!(
+            "the episode index lists {steps} steps but the file has {} chunks (one per step)",
+            chunks.len()
+        ));
+    }
+    if let Some(o) = index.and_then(|i| i.outcome.as_ref()) {
+        if o.steps as usize != steps {
+            out.push(format!(
+                "the outcome counts {} steps, the index lists {steps}",
+                o.steps
+            ));
+        }
+    }
+    if stats.message_count < steps as u64 {
+        out.push(format!(
+            "statistics count {} messages for {steps} steps",
+            stats.message_count
+        ));
+    }
+    for (i, c) in chunks.iter().enumerate() {
+        let end = c.chunk_start_offset.checked_add(c.chunk_length);
+        if end.is_none_or(|e| e > summary_start) || c.chunk_length < 9 {
+            out.push(format!("chunk {i} is indexed outside the data section"));
+            continue;
+        }
+        // opcode, length, start and end time, uncompressed size and CRC,
+        // the compression name, the compressed size.
+        let want = 1 + 8 + 8 + 8 + 8 + 4 + 4 + c.compression.len() as u64 + 8;
+        let Some(h) = read_at(&mut file, file_bytes, c.chunk_start_offset, want, 1024) else {
+            out.push(format!("chunk {i} header cannot be read"));
+            continue;
+        };
+        let u64_at = |a: usize| u64::from_le_bytes(h[a..a + 8].try_into().unwrap_or_default());
+        let name_at = 1 + 8 + 8 + 8 + 8 + 4 + 4;
+        let agrees = h[0] == 0x06
+            && u64_at(1) == c.chunk_length - 9
+            && u64_at(9) == c.message_start_time
+            && u64_at(17) == c.message_end_time
+            && u64_at(25) == c.uncompressed_size
+            && &h[name_at..name_at + c.compression.len()] == c.compression.as_bytes()
+            && u64_at(name_at + c.compression.len()) == c.compressed_size;
+        if !agrees {
+            out.push(format!(
+                "chunk {i} at offset {} does not match its index entry",
+                c.chunk_start_offset
+            ));
+        }
+    }
+    out
 }
 
 /// Reads `len` bytes at `offset`, refusing ranges outside the file or over `max`.

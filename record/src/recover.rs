@@ -2,7 +2,8 @@ use std::path::{Path, PathBuf};
 
 use cleartrace_schemas::{EpisodeOutcome, RootCause, Termination};
 
-use crate::error::{io_err, RecordError, Result};
+use crate::durable::{commit_file, Durability};
+use crate::error::{RecordError, Result};
 use crate::read::read_episode;
 use crate::write::RecordOptions;
 
@@ -67,7 +68,17 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
     losses.extend(ep.report.problems.iter().map(|p| format!("problem: {p}")));
 
     let tmp = output.with_extension("mcap.partial");
-    let mut rec = RecordOptions::default().create(&tmp, &ep.header)?;
+    // Synced once, before the rename into place.
+    let mut rec = match RecordOptions::default()
+        .durability(Durability::None)
+        .create(&tmp, &ep.header)
+    {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
     for step in &ep.steps[..keep] {
         if let Err(e) = rec.write_step(step) {
             let _ = rec.abandon();
@@ -116,7 +127,7 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }
-    std::fs::rename(&tmp, output).map_err(io_err(output))?;
+    commit_file(&tmp, output, Durability::Episode)?;
     Ok(RecoverReport {
         output: output.to_path_buf(),
         steps_recovered: steps,

@@ -13,6 +13,7 @@ use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
 use serde::Serialize;
 
+use crate::durable::{parent_dir, sync_dir, Durability};
 use crate::error::{io_err, mcap_err, RecordError, Result};
 use crate::foxglove_view;
 
@@ -21,6 +22,7 @@ use crate::foxglove_view;
 pub struct RecordOptions {
     zstd_level: u32,
     chunk_size: u64,
+    durability: Durability,
 }
 
 impl Default for RecordOptions {
@@ -30,6 +32,7 @@ impl Default for RecordOptions {
         RecordOptions {
             zstd_level: 3,
             chunk_size: 4 * 1024 * 1024,
+            durability: Durability::default(),
         }
     }
 }
@@ -47,6 +50,13 @@ impl RecordOptions {
         self
     }
 
+    /// When data is synced to the disk. Default [`Durability::Step`]: each
+    /// step's chunk is synced before [`Recorder::write_step`] returns.
+    pub fn durability(mut self, durability: Durability) -> Self {
+        self.durability = durability;
+        self
+    }
+
     /// Creates `path` (replacing it) and writes the episode header and scene.
     pub fn create(self, path: impl AsRef<Path>, header: &EpisodeHeader) -> Result<Recorder> {
         let path = path.as_ref().to_path_buf();
@@ -60,6 +70,10 @@ impl RecordOptions {
             });
         }
         let file = File::create(&path).map_err(io_err(&path))?;
+        let sync_file = match self.durability {
+            Durability::None => None,
+            _ => Some(file.try_clone().map_err(io_err(&path))?),
+        };
         let mut writer = WriteOptions::new()
             .profile(topics::PROFILE)
             .library(format!("cleartrace {}", env!("CARGO_PKG_VERSION")))
@@ -86,6 +100,9 @@ impl RecordOptions {
         let mut rec = Recorder {
             path,
             writer: Some(writer),
+            sync_file,
+            durability: self.durability,
+            failed: false,
             channels,
             header: header.clone(),
             next_step: 0,
@@ -106,6 +123,10 @@ impl RecordOptions {
         })?;
         rec.publish(topics::EPISODE, 0, header.created_unix_ns, header)?;
         rec.mcap(|w| w.flush())?;
+        if rec.durability == Durability::Step {
+            rec.sync_data()?;
+            sync_dir(parent_dir(&rec.path))?;
+        }
         Ok(rec)
     }
 }
@@ -137,6 +158,11 @@ pub struct RecordSummary {
 pub struct Recorder {
     path: PathBuf,
     writer: Option<mcap::Writer<BufWriter<File>>>,
+    /// The same file, for `fsync` (the MCAP writer owns the buffered one).
+    sync_file: Option<File>,
+    durability: Durability,
+    /// A write failed and its error was returned: the file cannot be closed.
+    failed: bool,
     channels: BTreeMap<&'static str, u16>,
     header: EpisodeHeader,
     next_step: u32,
@@ -159,6 +185,15 @@ impl Recorder {
         self.next_step
     }
 
+    fn sync_data(&mut self) -> Result<()> {
+        let r = match &self.sync_file {
+            Some(f) => f.sync_data().map_err(io_err(&self.path)),
+            None => Ok(()),
+        };
+        self.failed |= r.is_err();
+        r
+    }
+
     fn invalid(&self, message: String) -> RecordError {
         RecordError::Invalid {
             path: self.path.clone(),
@@ -175,7 +210,9 @@ impl Recorder {
             path: path.clone(),
             message: "recorder already finished".into(),
         })?;
-        f(w).map_err(|e| mcap_err(path, e))
+        let r = f(w).map_err(|e| mcap_err(path, e));
+        self.failed |= r.is_err();
+        r
     }
 
     fn publish<T: Serialize>(
@@ -279,6 +316,9 @@ impl Recorder {
         self.publish(topics::TRAJECTORY, index, t1, &step.trajectory)?;
         self.publish(topics::OUTCOME, index, t1, &step.outcome)?;
         self.mcap(|w| w.flush())?;
+        if self.durability == Durability::Step {
+            self.sync_data()?;
+        }
 
         self.steps.push(StepSummary {
             step: index,
@@ -379,6 +419,10 @@ impl Recorder {
             use std::io::Write;
             bw.flush().map_err(io_err(&self.path))?;
         }
+        if let Some(f) = self.sync_file.take() {
+            f.sync_all().map_err(io_err(&self.path))?;
+            sync_dir(parent_dir(&self.path))?;
+        }
         let stats = summary.stats.unwrap_or_default();
         let bytes = std::fs::metadata(&self.path)
             .map_err(io_err(&self.path))?
@@ -395,6 +439,11 @@ impl Recorder {
 
 impl Drop for Recorder {
     fn drop(&mut self) {
+        if self.failed {
+            // The error that stopped the recording was returned already;
+            // closing would only fail again.
+            return;
+        }
         if self.writer.is_some() {
             let steps = self.next_step;
             match self.close(None) {

@@ -22,6 +22,7 @@ pub mod foxglove;
 mod hash;
 mod index;
 pub mod ingest;
+mod names;
 mod robot;
 mod scene;
 pub mod schema;
@@ -37,6 +38,7 @@ pub use episode::{
 };
 pub use hash::{sha256_hex, Digest};
 pub use index::{EpisodeIndex, StepSummary};
+pub use names::{check_file_name, FILE_NAME_MAX_BYTES};
 pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
 pub use scene::{PlanarPose, SceneConfig, SceneObject};
 pub use stats::wilson;

@@ -282,7 +282,134 @@ pub fn example_scene() -> SceneConfig {
     }
 }
 
-/// Reads a scene file (at most 1 MiB of JSON), naming the file in every error.
+/// Largest scene file read, in bytes.
+pub const SCENE_MAX_BYTES: u64 = 1 << 20;
+
+/// The keys each level of a scene file may hold; anything else is a typo or
+/// a field this build does not know, and is refused rather than ignored.
+const SCENE_KEYS: &[&str] = &[
+    "benchmark",
+    "scene_id",
+    "target",
+    "obstacles",
+    "level",
+    "scene_index",
+    "seed",
+];
+const OBJECT_KEYS: &[&str] = &["name", "object_id", "pose", "settled"];
+const PLANAR_KEYS: &[&str] = &["x_m", "y_m", "yaw_rad"];
+const POSE3_KEYS: &[&str] = &["translation_m", "rotation_xyzw"];
+
+/// Highest settled centre above the table top accepted, in metres (the
+/// largest catalog object is about 0.2 m tall).
+const SETTLED_Z_MAX_M: f64 = 0.5;
+/// How far below the table top a settled centre may be (contact slop).
+const SETTLED_Z_MIN_M: f64 = -0.01;
+
+fn unknown_keys(v: &serde_json::Value, allowed: &[&str], at: &str) -> Result<(), String> {
+    if let Some(map) = v.as_object() {
+        if let Some(k) = map.keys().find(|k| !allowed.contains(&k.as_str())) {
+            return Err(format!(
+                "unknown field {k:?} in {at} (allowed: {})",
+                allowed.join(", ")
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses fields the types would silently ignore, at every level.
+fn check_fields(v: &serde_json::Value) -> Result<(), String> {
+    unknown_keys(v, SCENE_KEYS, "the scene")?;
+    let target = v
+        .get("target")
+        .into_iter()
+        .map(|o| (o, "target".to_string()));
+    let obstacles = v
+        .get("obstacles")
+        .and_then(|o| o.as_array())
+        .into_iter()
+        .flatten()
+        .enumerate()
+        .map(|(i, o)| (o, format!("obstacles[{i}]")));
+    for (o, at) in target.chain(obstacles) {
+        unknown_keys(o, OBJECT_KEYS, &at)?;
+        if let Some(p) = o.get("pose") {
+            unknown_keys(p, PLANAR_KEYS, &format!("{at}.pose"))?;
+        }
+        if let Some(p) = o.get("settled") {
+            unknown_keys(p, POSE3_KEYS, &format!("{at}.settled"))?;
+        }
+    }
+    Ok(())
+}
+
+/// Checks what the types cannot: ids that name files, unique names, poses
+/// that are finite and on the table, unit quaternions.
+pub fn check_scene(scene: &SceneConfig) -> Result<(), String> {
+    cleartrace_schemas::check_file_name(&scene.scene_id)
+        .map_err(|why| format!("scene_id {why}"))?;
+    if !(1..=3).contains(&scene.level) {
+        return Err(format!("level {} is not 1, 2 or 3", scene.level));
+    }
+    let mut names = std::collections::BTreeSet::new();
+    for o in scene.objects() {
+        if catalog::lookup(&o.object_id).is_none() && catalog::lookup(&o.name).is_none() {
+            return Err(format!(
+                "object {:?} ({}) is not in the catalog",
+                o.name, o.object_id
+            ));
+        }
+        if !names.insert(o.name.as_str()) {
+            return Err(format!(
+                "two objects are named {:?}; names must be unique in a scene",
+                o.name
+            ));
+        }
+        let finite = [o.pose.x_m, o.pose.y_m, o.pose.yaw_rad]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || o.pose.x_m.abs() > 1.0 || o.pose.y_m.abs() > 1.0 {
+            return Err(format!(
+                "object {:?} has a pose off the table: {:?}",
+                o.name, o.pose
+            ));
+        }
+        if let Some(p) = &o.settled {
+            let finite = p.translation_m.iter().chain(&p.rotation_xyzw);
+            if !finite.copied().all(f64::is_finite) {
+                return Err(format!(
+                    "object {:?} has a non-finite settled pose: {p:?}",
+                    o.name
+                ));
+            }
+            let [x, y, z] = p.translation_m;
+            let on_table = x.abs() <= f64::from(crate::world::TABLE_HALF_M[0])
+                && y.abs() <= f64::from(crate::world::TABLE_HALF_M[1])
+                && (SETTLED_Z_MIN_M..=SETTLED_Z_MAX_M).contains(&z);
+            if !on_table {
+                return Err(format!(
+                    "object {:?} has a settled position off the table: [{x}, {y}, {z}] m \
+                     (|x| <= {}, |y| <= {}, {SETTLED_Z_MIN_M} <= z <= {SETTLED_Z_MAX_M})",
+                    o.name,
+                    crate::world::TABLE_HALF_M[0],
+                    crate::world::TABLE_HALF_M[1]
+                ));
+            }
+            let norm = p.rotation_xyzw.iter().map(|q| q * q).sum::<f64>().sqrt();
+            if (norm - 1.0).abs() > 1e-3 {
+                return Err(format!(
+                    "object {:?} has a settled rotation of length {norm}, not a unit quaternion",
+                    o.name
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Reads a scene file (at most [`SCENE_MAX_BYTES`] of JSON), checks it with
+/// [`check_scene`] and refuses unknown fields, naming the file in every error.
 pub fn read_scene(path: &std::path::Path) -> Result<SceneConfig> {
     use std::io::Read;
     let err = |m: String| SimError::File {
@@ -290,34 +417,23 @@ pub fn read_scene(path: &std::path::Path) -> Result<SceneConfig> {
         message: m,
     };
     let f = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+    if f.metadata().is_ok_and(|m| m.is_dir()) {
+        return Err(err("is a directory, expected a scene file".into()));
+    }
     let mut text = String::new();
-    f.take(1 << 20)
+    f.take(SCENE_MAX_BYTES + 1)
         .read_to_string(&mut text)
         .map_err(|e| err(format!("not UTF-8 text: {e}")))?;
-    if text.len() >= 1 << 20 {
-        return Err(err("larger than 1 MiB: not a scene file".into()));
+    if text.len() as u64 > SCENE_MAX_BYTES {
+        return Err(err(format!(
+            "larger than the {SCENE_MAX_BYTES} byte limit: not a scene file"
+        )));
     }
-    let scene: SceneConfig =
+    let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| err(format!("not a scene: {e}")))?;
-    for o in scene.objects() {
-        if catalog::lookup(&o.object_id).is_none() && catalog::lookup(&o.name).is_none() {
-            return Err(err(format!(
-                "object {:?} ({}) is not in the catalog",
-                o.name, o.object_id
-            )));
-        }
-        let finite = [o.pose.x_m, o.pose.y_m, o.pose.yaw_rad]
-            .iter()
-            .all(|v| v.is_finite());
-        if !finite || o.pose.x_m.abs() > 1.0 || o.pose.y_m.abs() > 1.0 {
-            return Err(err(format!(
-                "object {:?} has a pose off the table: {:?}",
-                o.name, o.pose
-            )));
-        }
-    }
-    if !(1..=3).contains(&scene.level) {
-        return Err(err(format!("level {} is not 1, 2 or 3", scene.level)));
-    }
+    check_fields(&value).map_err(err)?;
+    let scene: SceneConfig =
+        serde_json::from_value(value).map_err(|e| err(format!("not a scene: {e}")))?;
+    check_scene(&scene).map_err(err)?;
     Ok(scene)
 }
