@@ -20,16 +20,18 @@ use crate::error::{io_err, RecordError, Result};
 /// When written data is forced to the disk (`fsync`).
 ///
 /// A killed process loses nothing that was written whatever the setting (the
-/// kernel holds it); `fsync` is about power loss and kernel crashes.
+/// kernel holds it); `fsync` is about power loss and kernel crashes. The
+/// default is `Episode`: a sync per step cost about 1 to 4 ms on the
+/// reference machine, over the 1 ms budget (docs/FORMAT.md, Durability).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Durability {
     /// Sync every step's chunk before the step counts as written, and every
     /// file and directory entry as it is finished. A power loss loses at most
     /// the step in progress.
-    #[default]
     Step,
     /// Sync each file once, when it is finished (and its directory). A power
     /// loss may lose the episode in progress, never a finished one.
+    #[default]
     Episode,
     /// Never sync; leave it to the kernel (tests, scratch runs).
     None,

@@ -50,7 +50,8 @@ impl RecordOptions {
         self
     }
 
-    /// When data is synced to the disk. Default [`Durability::Step`]: each
+    /// When data is synced to the disk. Default [`Durability::Episode`]: the
+    /// file is synced when it is finished; with [`Durability::Step`] each
     /// step's chunk is synced before [`Recorder::write_step`] returns.
     pub fn durability(mut self, durability: Durability) -> Self {
         self.durability = durability;
