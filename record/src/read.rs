@@ -777,13 +777,9 @@ fn summary_disagreements(path: &Path, index: Option<&EpisodeIndex>) -> Vec<Strin
             chunks.len()
         ));
     }
+    // One chunk per step is this recorder's layout, not a rule of the format:
+    // files of other writers may hold every step in one chunk.
     let steps = index.map(|i| i.steps.len()).unwrap_or(0);
-    if steps > chunks.len() {
-        out.push(format!(
-            "the episode index lists {steps} steps but the file has {} chunks (one per step)",
-            chunks.len()
-        ));
-    }
     if let Some(o) = index.and_then(|i| i.outcome.as_ref()) {
         if o.steps as usize != steps {
             out.push(format!(

@@ -126,10 +126,12 @@ pub const NO_REPLY_TEXTS: &[&str] = &[
 ];
 
 /// Not compared in `actions` replays, which ask no planner: the recorded
-/// actions are served as clean JSON replies, and exactly the recorded steps
-/// run with the replan budget lifted, so why the episode ended is the
-/// replay's own.
+/// actions are served as clean JSON replies (so the prompt, never sent, is
+/// the replay's own: an MCP or ingested episode has none), and exactly the
+/// recorded steps run with the replan budget lifted, so why the episode
+/// ended is the replay's own.
 pub const NOT_COMPARED_IN_ACTIONS_MODE: &[&str] = &[
+    "prompt",
     "vlm",
     "action.warnings",
     "episode_outcome.termination",

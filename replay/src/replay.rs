@@ -36,6 +36,8 @@ impl ReplayMode {
     }
 }
 
+// One verdict per replayed file: its size does not matter, its shape does.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "verdict", rename_all = "snake_case")]
 pub enum Verdict {

@@ -156,6 +156,7 @@ fn walk(
 /// An instance of a schema with every optional field present; `k` picks
 /// the branch of every `oneOf`/`enum` (so that `k = 0, 1, ...` visits them all).
 fn instance(node: &Value, defs: &Value, k: usize, depth: usize) -> Value {
+    assert!(depth < 40, "schema too deep for an instance");
     let node = resolve(node, defs);
     if let Some(c) = node.get("const") {
         return c.clone();
