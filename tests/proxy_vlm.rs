@@ -101,6 +101,27 @@ fn cleartrace(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `cleartrace record --planner vlm` of one scene against `url`, one job.
+fn record_vlm(scene: &str, url: &str, model: &str, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "record",
+        "--scenes",
+        scene,
+        "--planner",
+        "vlm",
+        "--vlm-url",
+        url,
+        "--model",
+        model,
+        "--jobs",
+        "1",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    cleartrace(&args)
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -196,24 +217,15 @@ fn a_level_3_episode_is_recorded_over_https_with_a_private_ca() {
     let dir = tempfile::tempdir().unwrap();
     let (_up, url) = upstream(Some(dir.path()));
     let out = dir.path().join("run");
-    let o = cleartrace(&[
-        "record",
-        "--scenes",
-        "fixtures/clutter-bench/mug-l3-00.json",
-        "--planner",
-        "vlm",
-        "--vlm-url",
+    let scene = "fixtures/clutter-bench/mug-l3-00.json";
+    let ca = dir.path().join("ca.pem");
+    let o = record_vlm(
+        scene,
         &url,
-        "--model",
         "reasoning",
-        "--ca-cert",
-        s(&dir.path().join("ca.pem")),
-        "--stream",
-        "--jobs",
-        "1",
-        "--out",
-        s(&out),
-    ]);
+        &out,
+        &["--ca-cert", s(&ca), "--stream"],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v = cleartrace(&["validate", s(&out)]);
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stdout));
@@ -224,21 +236,7 @@ fn a_level_3_episode_is_recorded_over_https_with_a_private_ca() {
 
     // Without the CA the steps say why no reply came.
     let out2 = dir.path().join("run2");
-    let o = cleartrace(&[
-        "record",
-        "--scenes",
-        "fixtures/clutter-bench/mug-l3-00.json",
-        "--planner",
-        "vlm",
-        "--vlm-url",
-        &url,
-        "--model",
-        "plain",
-        "--jobs",
-        "1",
-        "--out",
-        s(&out2),
-    ]);
+    let o = record_vlm(scene, &url, "plain", &out2, &[]);
     let all = format!(
         "{}{}{}",
         String::from_utf8_lossy(&o.stdout),
@@ -299,23 +297,7 @@ fn caches_of_the_engine_and_of_the_proxy_serve_each_other() {
     let (up, up_url) = upstream(None);
     let scene = "fixtures/clutter-bench/apple-l1-00.json";
     let record = |url: &str, out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "record",
-            "--scenes",
-            scene,
-            "--planner",
-            "vlm",
-            "--vlm-url",
-            url,
-            "--model",
-            "plain",
-            "--jobs",
-            "1",
-            "--out",
-            s(out),
-        ];
-        args.extend_from_slice(extra);
-        let o = cleartrace(&args);
+        let o = record_vlm(scene, url, "plain", out, extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         std::fs::read_to_string(out.join("manifest.json")).unwrap()
     };
