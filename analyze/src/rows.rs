@@ -4,7 +4,7 @@
 
 use cleartrace_record::Episode;
 use cleartrace_schemas::{
-    Action, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord,
+    AbsentPart, Action, CacheStatus, DetectedObject, ObjectRole, ResponseSource, StepRecord,
 };
 use serde::Serialize;
 
@@ -38,8 +38,9 @@ pub struct EpisodeRow {
     pub invalid_replies: i32,
     /// First step whose feedback reported a failure.
     pub first_failure_step: Option<i32>,
-    pub max_lift_m: f64,
-    pub hold_time_s: f64,
+    /// Null when the recording could not measure the lift (absent `target_lift`).
+    pub max_lift_m: Option<f64>,
+    pub hold_time_s: Option<f64>,
     pub episode_time_s: f64,
     pub vlm_calls: i32,
     pub vlm_latency_total_s: f64,
@@ -82,12 +83,14 @@ pub struct StepRow {
     /// Smallest planar gap between the target and an obstacle, before and after.
     pub clearance_before_m: Option<f64>,
     pub clearance_after_m: Option<f64>,
-    pub target_lift_m: f64,
-    /// Most finger links in contact with the target at any tick.
-    pub finger_contacts_max: i32,
+    /// Null when the lift was not measured (absent `target_lift`).
+    pub target_lift_m: Option<f64>,
+    /// Most finger links in contact with the target at any tick; null without a trajectory.
+    pub finger_contacts_max: Option<i32>,
     pub knocked_out: Vec<String>,
     pub vlm_called: bool,
-    pub latency_s: f64,
+    /// Null when no VLM exchange is recorded with the step.
+    pub latency_s: Option<f64>,
     pub prompt_tokens: Option<i64>,
     pub completion_tokens: Option<i64>,
     pub total_tokens: Option<i64>,
@@ -203,7 +206,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
 
     let outcome = ep.outcome.as_ref();
     let vlm: Vec<&StepRow> = steps.iter().filter(|s| s.vlm_called).collect();
-    let mut latencies: Vec<f64> = vlm.iter().map(|s| s.latency_s).collect();
+    let mut latencies: Vec<f64> = vlm.iter().filter_map(|s| s.latency_s).collect();
     let sum_tokens = |f: fn(&StepRow) -> Option<i64>| steps.iter().filter_map(f).sum::<i64>();
     let lineage = h.lineage.as_ref().map(|l| {
         let mut s = format!("{}:{}", l.mode, l.source_episode_id);
@@ -212,7 +215,11 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         }
         s
     });
-    let max_lift_traj = steps.iter().map(|s| s.target_lift_m).fold(0.0f64, f64::max);
+    let max_lift_traj = steps
+        .iter()
+        .filter_map(|s| s.target_lift_m)
+        .fold(0.0f64, f64::max);
+    let lift_measured = !h.absent.contains(&AbsentPart::TargetLift);
     let mut row = EpisodeRow {
         episode_id: h.episode_id.clone(),
         file: file.to_string(),
@@ -235,8 +242,8 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         grasp_attempts: steps.iter().filter(|s| s.valid && s.is_grasp()).count() as i32,
         invalid_replies: steps.iter().filter(|s| s.is_rejected_reply()).count() as i32,
         first_failure_step: steps.iter().find(|s| !s.success).map(|s| s.step),
-        max_lift_m: outcome.map_or(max_lift_traj, |o| o.max_target_lift_m),
-        hold_time_s: outcome.map_or(0.0, |o| o.hold_time_s),
+        max_lift_m: lift_measured.then(|| outcome.map_or(max_lift_traj, |o| o.max_target_lift_m)),
+        hold_time_s: lift_measured.then(|| outcome.map_or(0.0, |o| o.hold_time_s)),
         episode_time_s: outcome.map_or(0.0, |o| o.episode_time_s),
         vlm_calls: vlm.len() as i32,
         vlm_latency_total_s: latencies.iter().sum(),
@@ -308,6 +315,7 @@ fn step_row(
     }
     let fb = &s.outcome.feedback;
     let usage = s.vlm.usage;
+    let absent = |p: AbsentPart| s.observation.is_absent(p);
     let t0 = s.observation.t_ns;
     StepRow {
         episode_id: id.to_string(),
@@ -316,11 +324,20 @@ fn step_row(
         level,
         scene: scene.to_string(),
         step: s.step() as i32,
-        action: s.action.kind().map(|k| k.as_str().to_string()),
-        args: s.action.action.as_ref().and_then(args_json),
-        valid: s.action.action.is_some(),
+        action: s
+            .action
+            .kind()
+            .map(|k| k.as_str().to_string())
+            .or_else(|| s.action.external_call().map(|c| c.name.clone())),
+        args: match (&s.action.action, s.action.external_call()) {
+            (Some(a), _) => args_json(a),
+            (None, Some(c)) => Some(c.arguments.to_string()),
+            (None, None) => None,
+        },
+        // A call of a tool outside the skills is not a rejected reply.
+        valid: s.action.action.is_some() || s.action.external_call().is_some(),
         error_code: s.action.error.as_ref().map(|e| e.code.as_str().to_string()),
-        feedback_code: if s.action.action.is_some() {
+        feedback_code: if s.action.action.is_some() || s.action.external_call().is_some() {
             fb.error.map(|c| c.as_str().to_string())
         } else {
             None
@@ -332,17 +349,18 @@ fn step_row(
         obstacle_rise_m,
         clearance_before_m: clearance(before),
         clearance_after_m: after.and_then(|a| clearance(a)),
-        target_lift_m: s.outcome.target_lift_m,
-        finger_contacts_max: s
-            .trajectory
-            .samples
-            .iter()
-            .map(|t| t.finger_contacts)
-            .max()
-            .unwrap_or(0) as i32,
+        target_lift_m: (!absent(AbsentPart::TargetLift)).then_some(s.outcome.target_lift_m),
+        finger_contacts_max: (!absent(AbsentPart::Trajectory)).then(|| {
+            s.trajectory
+                .samples
+                .iter()
+                .map(|t| t.finger_contacts)
+                .max()
+                .unwrap_or(0) as i32
+        }),
         knocked_out: s.outcome.knocked_out.clone(),
-        vlm_called: s.vlm.source != ResponseSource::None,
-        latency_s: s.vlm.latency_s,
+        vlm_called: s.vlm.source != ResponseSource::None && !absent(AbsentPart::Vlm),
+        latency_s: (!absent(AbsentPart::Vlm)).then_some(s.vlm.latency_s),
         prompt_tokens: usage.map(|u| i64::from(u.prompt_tokens)),
         completion_tokens: usage.map(|u| i64::from(u.completion_tokens)),
         total_tokens: usage.map(|u| i64::from(u.total_tokens)),

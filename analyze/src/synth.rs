@@ -165,11 +165,11 @@ fn episode(
             obstacle_rise_m: Some(0.0),
             clearance_before_m: Some(0.05 * rng.unit()),
             clearance_after_m: Some(0.06 * rng.unit()),
-            target_lift_m: 0.0,
-            finger_contacts_max: rng.below(4) as i32,
+            target_lift_m: Some(0.0),
+            finger_contacts_max: Some(rng.below(4) as i32),
             knocked_out: Vec::new(),
             vlm_called: vlm,
-            latency_s: latency,
+            latency_s: Some(latency),
             prompt_tokens: tokens.map(|t| t - 60),
             completion_tokens: tokens.map(|_| 60),
             total_tokens: tokens,
@@ -181,7 +181,7 @@ fn episode(
     let lat: Vec<f64> = steps
         .iter()
         .filter(|s| s.vlm_called)
-        .map(|s| s.latency_s)
+        .filter_map(|s| s.latency_s)
         .collect();
     let root_cause =
         (!success).then(|| ROOT_CAUSES[1 + rng.below(ROOT_CAUSES.len() - 1)].to_string());
@@ -207,8 +207,8 @@ fn episode(
         grasp_attempts: steps.iter().filter(|s| s.is_grasp()).count() as i32,
         invalid_replies: steps.iter().filter(|s| !s.valid).count() as i32,
         first_failure_step: first_failure,
-        max_lift_m: if success { 0.16 } else { 0.1 * rng.unit() },
-        hold_time_s: if success { 2.0 } else { 0.0 },
+        max_lift_m: Some(if success { 0.16 } else { 0.1 * rng.unit() }),
+        hold_time_s: Some(if success { 2.0 } else { 0.0 }),
         episode_time_s: steps.iter().map(|s| s.duration_s).sum(),
         vlm_calls: lat.len() as i32,
         vlm_latency_total_s: lat.iter().sum(),

@@ -191,7 +191,11 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
     let collateral = step
         .target_displacement_m
         .is_some_and(|d| d > cfg.collateral_target_move_m);
-    if step.valid && !step.moves_target_by_design() && step.finger_contacts_max == 0 && collateral {
+    if step.valid
+        && !step.moves_target_by_design()
+        && step.finger_contacts_max.unwrap_or(0) == 0
+        && collateral
+    {
         add("collateral_disturbance");
     }
     if let Some(p) = prev {
@@ -220,6 +224,11 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     let d = |root_cause, detail| Some(Diagnosis { root_cause, detail });
     let termination = ep.termination.as_deref();
 
+    // 0. An external episode that ended without an observable verdict
+    // (recorded at the MCP boundary): no root cause can be derived.
+    if termination == Some("ended") {
+        return None;
+    }
     // 1. Infrastructure: the episode did not run to a verdict.
     if !ep.complete || matches!(termination, Some("infrastructure_error" | "interrupted")) {
         return d("infrastructure_error", None);
@@ -266,7 +275,9 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         );
     }
     // 6. Grasp miss: no grasp touched the target and nothing else was lifted.
-    let contact = grasps.iter().any(|s| s.finger_contacts_max > 0);
+    let contact = grasps
+        .iter()
+        .any(|s| s.finger_contacts_max.unwrap_or(0) > 0);
     let lifted_other = grasps.iter().any(|s| {
         s.obstacle_rise_m
             .is_some_and(|r| r > cfg.wrong_object_lift_m)
@@ -281,13 +292,15 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     }
     // 7-9. The target was touched: how far did it get?
     if contact {
-        if ep.max_lift_m < cfg.lift_min_m {
+        let (max_lift_m, hold_time_s) =
+            (ep.max_lift_m.unwrap_or(0.0), ep.hold_time_s.unwrap_or(0.0));
+        if max_lift_m < cfg.lift_min_m {
             return d("lift_failure", None);
         }
-        if ep.max_lift_m < cfg.success_height_m {
+        if max_lift_m < cfg.success_height_m {
             return d("slip_or_drop", None);
         }
-        if ep.hold_time_s < cfg.hold_s {
+        if hold_time_s < cfg.hold_s {
             return d("hold_failure", None);
         }
     }
@@ -349,11 +362,11 @@ mod tests {
             obstacle_rise_m: Some(0.0),
             clearance_before_m: Some(0.01),
             clearance_after_m: Some(0.04),
-            target_lift_m: 0.0,
-            finger_contacts_max: 0,
+            target_lift_m: Some(0.0),
+            finger_contacts_max: Some(0),
             knocked_out: Vec::new(),
             vlm_called: true,
-            latency_s: 0.1,
+            latency_s: Some(0.1),
             prompt_tokens: None,
             completion_tokens: None,
             total_tokens: None,
@@ -386,8 +399,8 @@ mod tests {
             grasp_attempts: 0,
             invalid_replies: 0,
             first_failure_step: None,
-            max_lift_m: 0.0,
-            hold_time_s: 0.0,
+            max_lift_m: Some(0.0),
+            hold_time_s: Some(0.0),
             episode_time_s: 10.0,
             vlm_calls: 0,
             vlm_latency_total_s: 0.0,
@@ -404,7 +417,7 @@ mod tests {
     /// A grasp that touched the target.
     fn grasp(i: i32, contacts: i32) -> StepRow {
         let mut s = step(i, Some("grasp"));
-        s.finger_contacts_max = contacts;
+        s.finger_contacts_max = Some(contacts);
         s.obstacle_displacement_m = Some(0.0);
         s
     }
@@ -539,22 +552,22 @@ mod tests {
     #[test]
     fn rule_lift_failure() {
         let mut ep = failed_episode();
-        ep.max_lift_m = 0.01;
+        ep.max_lift_m = Some(0.01);
         assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("lift_failure", None)));
     }
 
     #[test]
     fn rule_slip_or_drop() {
         let mut ep = failed_episode();
-        ep.max_lift_m = 0.08;
+        ep.max_lift_m = Some(0.08);
         assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("slip_or_drop", None)));
     }
 
     #[test]
     fn rule_hold_failure() {
         let mut ep = failed_episode();
-        ep.max_lift_m = 0.16;
-        ep.hold_time_s = 1.2;
+        ep.max_lift_m = Some(0.16);
+        ep.hold_time_s = Some(1.2);
         assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("hold_failure", None)));
     }
 
@@ -571,8 +584,8 @@ mod tests {
         // Lifted and held long enough, yet not a success (for example a
         // budget that ran out during the hold): nothing else explains it.
         let mut ep = failed_episode();
-        ep.max_lift_m = 0.2;
-        ep.hold_time_s = 2.5;
+        ep.max_lift_m = Some(0.2);
+        ep.hold_time_s = Some(2.5);
         assert_eq!(
             cause(&ep, vec![grasp(0, 4)]),
             Some(("budget_exhausted", None))

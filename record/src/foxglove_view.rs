@@ -61,11 +61,13 @@ pub(crate) fn step_transforms(t: Time, step: &StepRecord) -> FrameTransforms {
         .iter()
         .map(|o| transform(t, &o.name, &o.world_from_object))
         .collect();
-    transforms.push(transform(
-        t,
-        &obs.camera.frame_id,
-        &obs.camera.world_from_camera,
-    ));
+    if !obs.is_absent(cleartrace_schemas::AbsentPart::Camera) {
+        transforms.push(transform(
+            t,
+            &obs.camera.frame_id,
+            &obs.camera.world_from_camera,
+        ));
+    }
     if let Some(first) = step.trajectory.samples.first() {
         transforms.push(transform(t, TCP_FRAME, &first.world_from_tcp));
     }
@@ -183,7 +185,13 @@ pub(crate) fn decision_log(t: Time, step: &StepRecord) -> Log {
                 e.message
             ),
         ),
-        (None, None) => (3, format!("step {}: no action", a.step)),
+        (None, None) => match a.external_call() {
+            Some(call) => (
+                2,
+                format!("step {}: {} | {}", a.step, call.display(), a.reason),
+            ),
+            None => (3, format!("step {}: no action", a.step)),
+        },
     };
     Log {
         timestamp: t,

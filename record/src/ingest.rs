@@ -229,6 +229,7 @@ fn convert_step(
             camera: s.camera,
             image: image_ref,
             depth: depth.as_ref().map(|d| d.reference(topics::CAMERA_DEPTH)),
+            absent: Vec::new(),
         },
         image,
         depth,
@@ -240,6 +241,7 @@ fn convert_step(
             reason: s.reason,
             error: s.error,
             warnings: s.warnings,
+            tool_call: None,
         },
         trajectory: Trajectory {
             step: s.step,

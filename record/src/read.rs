@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::foxglove::{CompressedImage, FrameTransforms, Log, RawImage, SceneUpdate};
 use cleartrace_schemas::{
-    topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image, ImageFormat,
-    Observation, Prompt, StepAction, StepOutcome, StepRecord, StepSummary, Trajectory, VlmExchange,
+    topics, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image,
+    ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord, StepSummary, Trajectory,
+    VlmExchange,
 };
 use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -83,12 +84,7 @@ impl Episode {
                 .iter()
                 .map(|s| StepSummary {
                     step: s.step(),
-                    action: s
-                        .action
-                        .action
-                        .as_ref()
-                        .map(|a| a.display())
-                        .unwrap_or_else(|| "invalid".into()),
+                    action: s.action.display(),
                     success: s.outcome.feedback.success,
                     error: s.outcome.feedback.error,
                     t_end_ns: s.outcome.t_end_ns,
@@ -117,7 +113,11 @@ impl PartialStep {
         if self.observation.is_none() {
             m.push(topics::OBSERVATION);
         }
-        if self.image.is_none() {
+        let image_absent = self
+            .observation
+            .as_ref()
+            .is_some_and(|o| o.is_absent(AbsentPart::Image));
+        if self.image.is_none() && !image_absent {
             m.push(topics::CAMERA_RGB);
         }
         if self.prompt.is_none() {
@@ -145,11 +145,17 @@ impl PartialStep {
 
     fn into_record(self) -> Option<StepRecord> {
         let observation = self.observation?;
+        let data = match self.image {
+            Some(d) => d,
+            // An absent image has no message; its placeholder references zero bytes.
+            None if observation.is_absent(AbsentPart::Image) => Vec::new(),
+            None => return None,
+        };
         let image = Image {
             format: observation.image.format,
             width: observation.image.width,
             height: observation.image.height,
-            data: self.image?,
+            data,
         };
         let depth = match (&observation.depth, self.depth) {
             (Some(r), Some(data)) => Some(Image {

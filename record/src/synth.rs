@@ -154,6 +154,7 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
         seed: spec.seed,
         lineage: None,
         settings: BTreeMap::from([("generator".to_string(), "cleartrace synth".to_string())]),
+        absent: Vec::new(),
     };
     let dt_ns = (1e9 / robot.control_rate_hz) as u64;
     let mut t_ns = 0u64;
@@ -207,6 +208,7 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
             camera,
             image: image.reference(topics::CAMERA_RGB),
             depth: None,
+            absent: Vec::new(),
         };
         let messages = vec![
             ChatMessage {

@@ -67,9 +67,26 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
             cleartrace_schemas::NUM_JOINTS
         ));
     }
+    let header_absent = &ep.header.absent;
+    if header_absent.windows(2).any(|w| w[0] >= w[1]) {
+        problems.push("header.absent is not sorted without repeats".into());
+    }
     for s in &ep.steps {
         for p in s.problems(joints) {
             problems.push(format!("step {}: {p}", s.step()));
+        }
+        // What the header says no step has, no step may have.
+        for part in header_absent
+            .iter()
+            .filter(|p| **p != cleartrace_schemas::AbsentPart::Scene)
+        {
+            if !s.observation.is_absent(*part) {
+                problems.push(format!(
+                    "step {}: the header lists {} as absent but the step does not",
+                    s.step(),
+                    part.as_str()
+                ));
+            }
         }
     }
     for w in ep.steps.windows(2) {

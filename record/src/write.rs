@@ -6,8 +6,8 @@ use std::sync::OnceLock;
 
 use cleartrace_schemas::foxglove::Time;
 use cleartrace_schemas::{
-    schema, topics, EpisodeHeader, EpisodeIndex, EpisodeOutcome, StepRecord, StepSummary,
-    FORMAT_VERSION,
+    schema, topics, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome, StepRecord,
+    StepSummary, FORMAT_VERSION,
 };
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
@@ -246,8 +246,11 @@ impl Recorder {
         let cam = step.observation.camera.frame_id.clone();
 
         self.publish(topics::OBSERVATION, index, t0, &step.observation)?;
-        let rgb = foxglove_view::compressed_image(time0, &cam, step.image.format, &step.image.data);
-        self.publish(topics::CAMERA_RGB, index, t0, &rgb)?;
+        if !step.observation.is_absent(AbsentPart::Image) {
+            let rgb =
+                foxglove_view::compressed_image(time0, &cam, step.image.format, &step.image.data);
+            self.publish(topics::CAMERA_RGB, index, t0, &rgb)?;
+        }
         if let Some(d) = &step.depth {
             let depth = foxglove_view::raw_depth(time0, &cam, d.width, d.height, &d.data);
             self.publish(topics::CAMERA_DEPTH, index, t0, &depth)?;
@@ -282,10 +285,7 @@ impl Recorder {
 
         self.steps.push(StepSummary {
             step: index,
-            action: match &step.action.action {
-                Some(a) => a.display(),
-                None => "invalid".into(),
-            },
+            action: step.action.display(),
             success: step.outcome.feedback.success,
             error: step.outcome.feedback.error,
             t_end_ns: step.outcome.t_end_ns,

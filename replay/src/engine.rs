@@ -27,6 +27,9 @@ pub enum EngineError {
     Sim(#[from] cleartrace_sim::SimError),
     #[error(transparent)]
     Record(#[from] cleartrace_record::RecordError),
+    /// The episode has no scene to simulate (recorded at an external boundary).
+    #[error("{0}")]
+    NotSimulable(String),
 }
 
 /// How an episode is run.
@@ -152,6 +155,7 @@ pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig)
         seed: config.seed,
         lineage: config.lineage.clone(),
         settings,
+        absent: Vec::new(),
     }
 }
 
@@ -181,6 +185,7 @@ fn step_action(step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>
             reason: p.reason.clone(),
             error: None,
             warnings: p.warnings.clone(),
+            tool_call: None,
         },
         Err(e) => StepAction {
             step,
@@ -188,6 +193,7 @@ fn step_action(step: u32, parsed: &Result<Parsed, cleartrace_schemas::StepError>
             reason: String::new(),
             error: Some(e.clone()),
             warnings: Vec::new(),
+            tool_call: None,
         },
     }
 }
@@ -222,6 +228,7 @@ impl Episode {
             camera: self.camera.info("camera"),
             image: image.reference(topics::CAMERA_RGB),
             depth: None,
+            absent: Vec::new(),
         };
         (obs, image)
     }

@@ -59,19 +59,41 @@ pub struct Divergence {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "verdict", rename_all = "snake_case")]
 pub enum Verdict {
-    Identical { steps: u32 },
+    Identical {
+        steps: u32,
+    },
     Diverged(Divergence),
-    Error { message: String },
+    Error {
+        message: String,
+    },
+    /// Recorded outside the simulation with parts absent (the scene, object
+    /// poses): there is nothing to re-run it in.
+    External {
+        message: String,
+    },
 }
 
 impl Verdict {
+    /// 0 identical, 1 diverged, 2 error or an external episode that cannot be simulated.
     pub fn exit_code(&self) -> u8 {
         match self {
             Verdict::Identical { .. } => 0,
             Verdict::Diverged(_) => 1,
-            Verdict::Error { .. } => 2,
+            Verdict::Error { .. } | Verdict::External { .. } => 2,
         }
     }
+}
+
+/// Why an episode cannot be re-run in the simulation, if it cannot.
+pub fn not_simulable(header: &cleartrace_schemas::EpisodeHeader) -> Option<String> {
+    if header.is_simulable() {
+        return None;
+    }
+    let parts: Vec<&str> = header.absent.iter().map(|p| p.as_str()).collect();
+    Some(format!(
+        "cannot be simulated: an external episode recorded at a boundary that did not see its {} (replay compares only simulable episodes; inspect, validate and analyze read it)",
+        parts.join(", ")
+    ))
 }
 
 /// What to replay with, and what to change.
@@ -360,6 +382,10 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
     };
     report.episode_id = ep.header.episode_id.clone();
     report.steps_recorded = ep.steps.len() as u32;
+    if let Some(message) = not_simulable(&ep.header) {
+        report.verdict = Verdict::External { message };
+        return report;
+    }
     if ep.is_damaged() {
         report.verdict = Verdict::Error {
             message: format!(
@@ -495,6 +521,9 @@ fn perturbed(
 /// Runs the what-if trials of one recording.
 pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::EngineError> {
     let ep = read_episode(path)?;
+    if let Some(m) = not_simulable(&ep.header) {
+        return Err(crate::engine::EngineError::NotSimulable(m));
+    }
     std::fs::create_dir_all(&w.out_dir).map_err(|e| cleartrace_record::RecordError::Io {
         path: w.out_dir.clone(),
         source: e,
@@ -603,6 +632,9 @@ pub struct GapStep {
 /// first observed poses and reports, step by step, where the outcomes differ.
 pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engine::EngineError> {
     let ep = read_episode(path)?;
+    if let Some(m) = not_simulable(&ep.header) {
+        return Err(crate::engine::EngineError::NotSimulable(m));
+    }
     let scene = scene_of(&ep);
     let mut config = config_of(&ep);
     config.source = cleartrace_schemas::Source::Sim;

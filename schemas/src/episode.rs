@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::robot::RobotDescription;
 use crate::scene::SceneConfig;
-use crate::step::VlmRequest;
+use crate::step::{AbsentPart, VlmRequest};
 use crate::version::FormatVersion;
 
 /// Where an episode was recorded.
@@ -122,6 +122,18 @@ pub struct EpisodeHeader {
     /// Physics and controller parameters, sorted by key.
     #[serde(default)]
     pub settings: BTreeMap<String, String>,
+    /// Parts that no step of this episode has (sorted), for recordings made
+    /// at a boundary such as MCP. `scene` here means the header's scene is a
+    /// placeholder and the episode cannot be simulated.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub absent: Vec<AbsentPart>,
+}
+
+impl EpisodeHeader {
+    /// Whether the episode can be re-run in the simulation: its scene is known.
+    pub fn is_simulable(&self) -> bool {
+        !self.absent.contains(&AbsentPart::Scene)
+    }
 }
 
 /// Why an episode ended.
@@ -144,6 +156,10 @@ pub enum Termination {
     InfrastructureError,
     /// Stopped by the user, or the recording was cut off and recovered.
     Interrupted,
+    /// An episode recorded outside cleartrace ended (the client or server
+    /// disconnected, or a boundary tool was called) with no success verdict
+    /// that cleartrace could observe.
+    Ended,
 }
 
 /// The root cause of a failed episode (see docs/TAXONOMY.md).

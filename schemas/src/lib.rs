@@ -41,10 +41,10 @@ pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
 pub use scene::{PlanarPose, SceneConfig, SceneObject};
 pub use stats::wilson;
 pub use step::{
-    CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject, ErrorCode,
-    Feedback, Image, ImageFormat, ImageRef, ObjectRole, Observation, ParseWarning, Pose3, Prompt,
-    ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage, Trajectory,
-    TrajectorySample, VlmExchange, VlmRequest,
+    AbsentPart, CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject,
+    ErrorCode, Feedback, Image, ImageFormat, ImageRef, ObjectRole, Observation, ParseWarning,
+    Pose3, Prompt, ResponseSource, StepAction, StepError, StepOutcome, StepRecord, TokenUsage,
+    ToolCall, Trajectory, TrajectorySample, VlmExchange, VlmRequest,
 };
 pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
 

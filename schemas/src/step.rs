@@ -124,6 +124,47 @@ impl Image {
     }
 }
 
+/// A part of a recording that its recorder could not see, for example at
+/// the MCP boundary (docs/FORMAT.md, "Absent parts"). An absent part is
+/// listed here and holds an empty placeholder; it is never a measured zero.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, JsonSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum AbsentPart {
+    /// The scene the episode started from (header only): it cannot be simulated.
+    Scene,
+    /// `objects` is empty because no poses were observed.
+    ObjectPoses,
+    /// `camera` is a placeholder (zero size and intrinsics).
+    Camera,
+    /// No image: `image` references zero bytes and `/camera/rgb` has no message for the step.
+    Image,
+    /// `prompt.messages` is empty: no prompt was seen.
+    Prompt,
+    /// No VLM exchange: `vlm` holds only the call as the client sent it.
+    Vlm,
+    /// `trajectory.samples` is empty: no control-rate data was seen.
+    Trajectory,
+    /// `outcome.target_lift_m` (and the episode's lift and hold figures) were not measured.
+    TargetLift,
+}
+
+impl AbsentPart {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AbsentPart::Scene => "scene",
+            AbsentPart::ObjectPoses => "object_poses",
+            AbsentPart::Camera => "camera",
+            AbsentPart::Image => "image",
+            AbsentPart::Prompt => "prompt",
+            AbsentPart::Vlm => "vlm",
+            AbsentPart::Trajectory => "trajectory",
+            AbsentPart::TargetLift => "target_lift",
+        }
+    }
+}
+
 /// What the planner observed at the start of a step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Observation {
@@ -135,6 +176,44 @@ pub struct Observation {
     pub image: ImageRef,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth: Option<ImageRef>,
+    /// Parts of this step that were not observed (sorted; empty for simulated steps).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub absent: Vec<AbsentPart>,
+}
+
+impl Observation {
+    /// Whether `part` of this step was not observed.
+    pub fn is_absent(&self, part: AbsentPart) -> bool {
+        self.absent.contains(&part)
+    }
+}
+
+impl CameraInfo {
+    /// The camera of a step whose camera was not observed.
+    pub fn absent() -> CameraInfo {
+        CameraInfo {
+            frame_id: "camera".into(),
+            width: 0,
+            height: 0,
+            fx: 0.0,
+            fy: 0.0,
+            cx: 0.0,
+            cy: 0.0,
+            world_from_camera: Pose3::IDENTITY,
+        }
+    }
+}
+
+impl Image {
+    /// The zero-byte image of a step whose image was not observed.
+    pub fn absent() -> Image {
+        Image {
+            format: ImageFormat::Png,
+            width: 0,
+            height: 0,
+            data: Vec::new(),
+        }
+    }
 }
 
 impl CheckFinite for Observation {
@@ -395,6 +474,37 @@ pub struct ParseWarning {
     pub message: String,
 }
 
+/// A tool call exactly as an MCP client made it (`tools/call` `name` and
+/// `arguments`), kept with steps recorded at the MCP boundary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ToolCall {
+    /// The tool name.
+    pub name: String,
+    /// The arguments exactly as sent (a JSON object, or null when none were given).
+    pub arguments: serde_json::Value,
+}
+
+impl ToolCall {
+    /// A short human form: `reset({"scene":"mug"})`.
+    pub fn display(&self) -> String {
+        let args = match &self.arguments {
+            serde_json::Value::Null => String::new(),
+            serde_json::Value::Object(m) if m.is_empty() => String::new(),
+            other => other.to_string(),
+        };
+        let mut s = format!("{}({args})", self.name);
+        if s.len() > 80 {
+            let mut cut = 77;
+            while !s.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            s.truncate(cut);
+            s.push_str("...");
+        }
+        s
+    }
+}
+
 /// The parsed, validated action, or the reason there is none.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct StepAction {
@@ -407,6 +517,11 @@ pub struct StepAction {
     pub error: Option<StepError>,
     #[serde(default)]
     pub warnings: Vec<ParseWarning>,
+    /// The tool call as made, for steps recorded at the MCP boundary. When
+    /// `action` and `error` are both absent, the tool is not an atomic skill
+    /// (or its arguments are not a skill's) and this call is the whole action.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tool_call: Option<ToolCall>,
 }
 
 impl StepAction {
@@ -417,6 +532,26 @@ impl StepAction {
             reason: reason.into(),
             error: None,
             warnings: Vec::new(),
+            tool_call: None,
+        }
+    }
+
+    /// What the step did, as the episode index shows it: `push(left, 0.050)`,
+    /// `reset({"scene":"b"})` for a tool outside the skills, `invalid` for a
+    /// rejected reply.
+    pub fn display(&self) -> String {
+        match (&self.action, &self.error, &self.tool_call) {
+            (Some(a), _, _) => a.display(),
+            (None, None, Some(c)) => c.display(),
+            _ => "invalid".into(),
+        }
+    }
+
+    /// The tool call when it is the whole action (a tool outside the skills).
+    pub fn external_call(&self) -> Option<&ToolCall> {
+        match (&self.action, &self.error) {
+            (None, None) => self.tool_call.as_ref(),
+            _ => None,
         }
     }
 
@@ -430,6 +565,7 @@ impl StepAction {
                 message: message.into(),
             }),
             warnings: Vec::new(),
+            tool_call: None,
         }
     }
 
@@ -580,10 +716,32 @@ impl StepRecord {
         if Prompt::hash_messages(&self.prompt.messages) != self.prompt.sha256 {
             out.push("prompt.sha256 does not match the prompt messages".into());
         }
-        match (&self.action.action, &self.action.error) {
-            (Some(_), Some(_)) => out.push("action has both an action and an error".into()),
-            (None, None) => out.push("action has neither an action nor an error".into()),
+        match (
+            &self.action.action,
+            &self.action.error,
+            &self.action.tool_call,
+        ) {
+            (Some(_), Some(_), _) => out.push("action has both an action and an error".into()),
+            (None, None, None) => {
+                out.push("action has neither an action nor an error nor a tool call".into())
+            }
             _ => {}
+        }
+        let absent = &self.observation.absent;
+        if absent.windows(2).any(|w| w[0] >= w[1]) {
+            out.push("observation.absent is not sorted without repeats".into());
+        }
+        if absent.contains(&AbsentPart::Scene) {
+            out.push("observation.absent lists scene, which only the header may list".into());
+        }
+        if absent.contains(&AbsentPart::Image) && !self.image.data.is_empty() {
+            out.push("observation.absent lists image but the step has image bytes".into());
+        }
+        if absent.contains(&AbsentPart::ObjectPoses) && !self.observation.objects.is_empty() {
+            out.push("observation.absent lists object_poses but objects are given".into());
+        }
+        if absent.contains(&AbsentPart::Trajectory) && !self.trajectory.samples.is_empty() {
+            out.push("observation.absent lists trajectory but samples are given".into());
         }
         if let Some(a) = &self.action.action {
             if let Err(e) = a.check_bounds() {

@@ -179,7 +179,9 @@ pub fn run(args: Args) -> Result<u8> {
     }
     if files.len() == 1 && !args.check {
         if let Ok(idx) = cleartrace_record::read_index(&files[0]) {
-            if idx.index.header.source != cleartrace_schemas::Source::Sim {
+            if idx.index.header.source != cleartrace_schemas::Source::Sim
+                && idx.index.header.is_simulable()
+            {
                 return sim_to_real(&args, &files[0]);
             }
         }
@@ -248,6 +250,9 @@ pub fn run(args: Args) -> Result<u8> {
                 )
             }
             Verdict::Error { message } => format!("ERROR      {}: {message}", r.source.display()),
+            Verdict::External { message } => {
+                format!("EXTERNAL   {}: {message}", r.source.display())
+            }
         };
         println!("{line}");
     }
