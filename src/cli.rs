@@ -56,12 +56,16 @@ pub enum Command {
     /// Re-execute recorded episodes in the simulation against their own
     /// replies and name the first step where anything diverges.
     ///
-    /// Exit 0 identical, 1 diverged, 2 error. `--check DIR` replays every
-    /// episode below DIR in parallel and prints a table (the regression suite).
+    /// Exit 0 identical, 1 diverged, 2 error or an external episode that
+    /// cannot be simulated (recorded by `proxy mcp`). `--check DIR` replays
+    /// every episode below DIR in parallel and prints a table (the regression suite).
     Replay(cmd::replay::Args),
     /// Serve the skills to agents.
     #[command(subcommand)]
     Serve(ServeCommand),
+    /// Record the user's own system at its boundaries (docs/PROXY.md).
+    #[command(subcommand)]
+    Proxy(ProxyCommand),
     /// Run the Clutter-Bench benchmark end to end: the three methods with the
     /// built-in heuristic planner on the bundled scenes (no network), then
     /// the Parquet dataset and the report.
@@ -121,6 +125,15 @@ pub enum ServeCommand {
     /// lift, lower, grasp, initarm, inithand and reset as tools; every call is
     /// recorded as a planning step (docs/MCP.md).
     Mcp(cmd::serve::McpArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ProxyCommand {
+    /// Start an MCP server (stdio) and sit between it and its client: the
+    /// traffic passes unchanged, every tools/call is recorded as a planning
+    /// step. Exit: the server's exit code when it exits; 0 after Ctrl-C or
+    /// SIGTERM once the file is closed; 2 when the server cannot be started.
+    Mcp(cmd::proxy::McpArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -215,6 +228,7 @@ pub fn run() -> ExitCode {
         Command::Analyze(AnalyzeCommand::Report(a)) => cmd::analyze::report(a),
         Command::Analyze(AnalyzeCommand::Diff(a)) => cmd::analyze::diff(a),
         Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
+        Command::Proxy(ProxyCommand::Mcp(a)) => cmd::proxy::mcp(a),
         Command::Sim(SimCommand::View(a)) => cmd::sim::view(a),
         Command::Sim(SimCommand::Validate(a)) => cmd::sim::validate(a),
         Command::Sim(SimCommand::Perf(a)) => cmd::sim::perf(a),

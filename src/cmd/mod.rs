@@ -4,6 +4,7 @@ pub mod fixtures;
 pub mod ingest;
 pub mod inspect;
 pub mod perf;
+pub mod proxy;
 pub mod record;
 pub mod recover;
 pub mod replay;
