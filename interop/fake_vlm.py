@@ -13,6 +13,7 @@ model name picks a quirk of real servers, so that one server covers them all:
     reasoning      reasoning_content beside the answer in content
     parts          content as a list of text parts
     tool           content null, the action as a tool call
+    agent          a planner for `grasp_agent.py`: a push at "Step 0", then grasp
     slow           headers at once, then the body after 3 s
     echo-auth      HTTP 401 whose error message echoes the Authorization header
     garbage        HTTP 200 with a body that is not JSON
@@ -40,8 +41,21 @@ PUSH = {"action": "push", "args": {"side": "left", "dist_m": 0.05}, "reason": "c
 GRASP = {"action": "grasp", "args": {}, "reason": "the target is clear"}
 
 
-def answer_for(messages):
-    """The answer of every quirk but `think`: grasp."""
+def last_user_text(messages):
+    for m in reversed(messages):
+        if m.get("role") != "user":
+            continue
+        c = m.get("content")
+        if isinstance(c, str):
+            return c
+        return " ".join(p.get("text", "") for p in c or [] if isinstance(p, dict))
+    return ""
+
+
+def answer_for(messages, quirk):
+    """The answer of every quirk but `think`: grasp; `agent` pushes first."""
+    if quirk == "agent" and "Step 0." in last_user_text(messages):
+        return PUSH
     return GRASP
 
 
@@ -101,7 +115,7 @@ class Handler(BaseHTTPRequestHandler):
         model = req.get("model", "plain")
         quirk = model.split(":")[-1]
         messages = req.get("messages", [])
-        action = answer_for(messages)
+        action = answer_for(messages, quirk)
         content = json.dumps(action)
         reasoning = None
         tool_calls = None

@@ -1,7 +1,8 @@
 //! `cleartrace proxy vlm` with the official OpenAI Python SDK as its client
 //! and `interop/fake_vlm.py` as the upstream; `cleartrace record` against an
 //! HTTPS upstream with a private CA; caches written by the proxy and by the
-//! engine used by the other; the API key in no recorded byte. Loopback only.
+//! engine used by the other; the API key in no recorded byte; an agent loop
+//! (OpenAI SDK and MCP SDK) recorded through both proxies. Loopback only.
 //! Needs the interop packages (`scripts/test` installs them).
 
 use std::io::{BufRead, BufReader};
@@ -379,4 +380,127 @@ fn an_error_that_echoes_the_key_leaves_it_in_no_recorded_byte() {
     );
     assert!(!printed.contains("SECRET"), "{printed}");
     assert!(all.contains("[REDACTED]"), "the error is kept, redacted");
+}
+
+/// `interop/grasp_agent.py` with its VLM at `base_url` and its MCP skill
+/// server behind `cleartrace proxy mcp --record out --vlm-cache cache`.
+fn grasp_agent(base_url: &str, out: &Path, cache: &Path) -> Value {
+    let o = Command::new(python())
+        .arg(root().join("interop/grasp_agent.py"))
+        .arg(base_url)
+        .arg(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(["proxy", "mcp", "--record", s(out), "--vlm-cache", s(cache)])
+        .args(["--episode-boundary", "reset", "--", &python()])
+        .arg(root().join("interop/skill_server.py"))
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "the agent failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+#[test]
+fn an_agent_loop_is_recorded_through_both_proxies_and_reruns_offline_with_the_same_calls() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("vlm-cache");
+    let live_out = dir.path().join("live/episode.mcap");
+    std::fs::create_dir_all(live_out.parent().unwrap()).unwrap();
+    let live = {
+        let (_up, up_url) = upstream(None);
+        let (_vlm, url) = proxy(&["--upstream", &up_url, "--cache", s(&cache)]);
+        grasp_agent(&url, &live_out, &cache)
+    };
+    let tools: Vec<&str> = live["calls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["tool"].as_str().unwrap())
+        .collect();
+    assert_eq!(tools, ["push", "grasp", "grasp", "reset"], "{live}");
+    assert_eq!(live["calls"][1]["isError"], true, "the first grasp slips");
+
+    // The recording: every tools/call a step, the skill steps joined with
+    // the exchange that asked for them.
+    let o = cleartrace(&["validate", s(&live_out)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let ep = cleartrace_record::read_episode(&live_out).unwrap();
+    let names: Vec<String> = ep
+        .steps
+        .iter()
+        .map(|st| st.action.tool_call.as_ref().unwrap().name.clone())
+        .collect();
+    assert_eq!(
+        names,
+        ["observe", "push", "observe", "grasp", "observe", "grasp", "reset"]
+    );
+    let push = &ep.steps[1];
+    assert_eq!(
+        push.vlm.source,
+        cleartrace_schemas::ResponseSource::External
+    );
+    assert_eq!(
+        push.action.action,
+        Some(cleartrace_schemas::Action::Push {
+            side: cleartrace_schemas::Side::Left,
+            dist_m: 0.05
+        })
+    );
+    assert_eq!(push.action.reason, "clear the left side");
+    assert!(push.vlm.raw_reply.as_deref().unwrap().contains("push"));
+    assert_eq!((push.image.width, push.image.height), (8, 8));
+    assert!(!push.prompt.messages.is_empty());
+    assert_eq!(
+        ep.steps[3].outcome.feedback.error,
+        Some(cleartrace_schemas::ErrorCode::GripperSlip)
+    );
+    assert!(ep.steps[5].outcome.feedback.success);
+    // Steps the VLM did not ask for carry no exchange.
+    assert_eq!(
+        ep.steps[0].vlm.source,
+        cleartrace_schemas::ResponseSource::Mcp
+    );
+
+    let o = cleartrace(&["inspect", "--json", s(&live_out)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dataset = dir.path().join("dataset");
+    let o = cleartrace(&[
+        "analyze",
+        "export",
+        s(live_out.parent().unwrap()),
+        "-o",
+        s(&dataset),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = Command::new(python())
+        .args([
+            "-c",
+            "import sys, pyarrow.dataset as ds; \
+             print(ds.dataset(sys.argv[1] + '/steps', format='parquet', partitioning='hive').count_rows())",
+            s(&dataset),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(String::from_utf8_lossy(&rows.stdout).trim(), "7");
+
+    // Offline: the upstream gone, every request answered from the cache.
+    let offline_out = dir.path().join("offline/episode.mcap");
+    std::fs::create_dir_all(offline_out.parent().unwrap()).unwrap();
+    let (_vlm, url) = proxy(&["--cache", s(&cache), "--miss", "fail"]);
+    let offline = grasp_agent(&url, &offline_out, &cache);
+    assert_eq!(offline["replies"], live["replies"]);
+    assert_eq!(offline["calls"], live["calls"]);
+    let again = cleartrace_record::read_episode(&offline_out).unwrap();
+    let calls = |e: &cleartrace_record::Episode| -> Vec<_> {
+        e.steps
+            .iter()
+            .map(|st| st.action.tool_call.clone())
+            .collect()
+    };
+    assert_eq!(calls(&again), calls(&ep));
 }

@@ -9,7 +9,7 @@
 //! entry, streamed or not as the client asked, so a first (live) run and a
 //! later offline run give the client the same bytes.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write as _;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -103,6 +103,10 @@ struct Shared {
     entries: Mutex<Entries>,
     upstream: Option<Arc<ChatClient>>,
     log: Option<Mutex<std::fs::File>>,
+    /// One upstream request at a time per key: a request that misses while
+    /// another with the same key is upstream waits for its reply, so that
+    /// every client is answered from the one stored entry.
+    flights: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
 }
 
 /// A started proxy.
@@ -185,6 +189,7 @@ impl Proxy {
             }),
             upstream,
             log,
+            flights: Mutex::new(HashMap::new()),
             config,
         });
         Ok(Proxy {
@@ -393,6 +398,20 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
     }
     match (s.config.miss, s.upstream.clone()) {
         (Miss::Live, Some(up)) => {
+            let flight = {
+                let mut f = s.flights.lock().unwrap_or_else(|p| p.into_inner());
+                f.entry(keyed.key.clone()).or_default().clone()
+            };
+            let _turn = flight.lock().await;
+            let answered = s
+                .entries
+                .lock()
+                .ok()
+                .and_then(|e| e.by_key.get(&keyed.key).cloned());
+            if let Some(entry) = answered {
+                line("hit", 200, None);
+                return answer(&entry, &keyed);
+            }
             let client_key = bearer(&headers);
             let stream = keyed.stream;
             let forwarded = body.clone();

@@ -202,6 +202,8 @@ fn instance(node: &Value, defs: &Value, k: usize, depth: usize) -> Value {
         Some("integer") => json!(7),
         Some("number") => json!(0.5),
         Some("boolean") => json!(true),
+        // A schema of any JSON value (tool-call arguments as sent).
+        None if types(node).is_empty() => json!({"sim.key": "text"}),
         _ => Value::Null,
     }
 }
