@@ -36,8 +36,11 @@ pub enum Command {
     /// Show what episode files hold: scene, method, steps and outcome.
     ///
     /// Reads the summary and the episode index only, so its time depends on
-    /// the number of files, not their size. Files without a summary (cut off
-    /// while recording) are read in full and marked as damaged.
+    /// the number of files, not their size. What it reads is checked (summary
+    /// CRC, statistics against the chunk index and the episode index, each
+    /// chunk header, the footer); a file where these disagree, or without a
+    /// summary (cut off while recording), is read in full and marked DAMAGED.
+    /// It does not decompress every chunk: `cleartrace validate` is the full check.
     Inspect(cmd::inspect::Args),
     /// Check episode files: MCAP structure, schemas, every message, and the
     /// integrity rules (steps from 0 without gaps, each step complete, one outcome).
@@ -228,6 +231,12 @@ pub fn run() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // `cleartrace inspect DIR | head -1`: end quietly when the reader goes
+    // away, as other Unix tools do. The MCP server keeps writes to a closed
+    // pipe as errors, so that it can still finish the episode it records.
+    if !matches!(cli.command, Command::Serve(_)) {
+        restore_default_sigpipe();
+    }
     let result = match cli.command {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Validate(a) => cmd::validate::run(a),
@@ -283,8 +292,41 @@ pub fn run() -> ExitCode {
     match result {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::from(exit::USAGE)
         }
     }
 }
+
+/// The error and its causes, `a: b: c`, leaving out a cause whose text the
+/// message before it already holds (library errors that name their path and
+/// OS error also carry that OS error as their source).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+/// Rust ignores SIGPIPE, so a write to a closed stdout is an error that
+/// `println!` turns into a panic; the default action ends the process
+/// silently instead (status 141 in a shell).
+#[cfg(unix)]
+fn restore_default_sigpipe() {
+    // SAFETY: called on the main thread before any other thread exists;
+    // SIG_DFL is a valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn restore_default_sigpipe() {}

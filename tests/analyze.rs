@@ -286,7 +286,8 @@ fn bad_input_gets_a_clear_error() {
     assert_eq!(m["runs"][0]["incomplete"], 1);
     assert_eq!(m["runs"][0]["skipped"].as_array().unwrap().len(), 1);
     // Replaces a dataset, and leaves nothing of the old one or of the staging
-    // behind, nor what a killed export left.
+    // behind, nor what a killed export left (the lock file, empty but for a
+    // pid, stays: docs/FORMAT.md, "One writer per directory").
     std::fs::create_dir_all(dir.path().join(".ds.partial-999999/episodes")).unwrap();
     let o = cleartrace(&["analyze", "export", p(&run), "-o", p(&ds)]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
@@ -294,6 +295,7 @@ fn bad_input_gets_a_clear_error() {
         .unwrap()
         .flatten()
         .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .filter(|e| e.file_name() != ".ds.lock")
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     // Nothing readable: an error, and the dataset already there is kept.

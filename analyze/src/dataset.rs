@@ -14,6 +14,7 @@ use arrow::array::{
     StringBuilder,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use cleartrace_record::durable::{self, DirLock};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
@@ -280,15 +281,20 @@ impl DatasetManifest {
 /// Reads `DATASET/dataset.json`, with a clear error when DATASET is not a dataset.
 pub fn read_manifest(dataset: &Path) -> Result<DatasetManifest> {
     let path = dataset.join(MANIFEST);
-    let text = fs::read_to_string(&path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            AnalyzeError::Input {
-                path: dataset.to_path_buf(),
-                message: "not a cleartrace dataset (no dataset.json); create one with `cleartrace analyze export RUNS... -o DATASET`".into(),
-            }
-        } else {
-            AnalyzeError::io(&path, e)
-        }
+    if !path.exists() {
+        return Err(AnalyzeError::Input {
+            path: dataset.to_path_buf(),
+            message: "not a cleartrace dataset (no dataset.json); create one with `cleartrace analyze export RUNS... -o DATASET`".into(),
+        });
+    }
+    let text = cleartrace_record::durable::read_bounded_text(
+        &path,
+        DATASET_MANIFEST_MAX_BYTES,
+        "dataset manifest",
+    )
+    .map_err(|e| AnalyzeError::Input {
+        path: path.clone(),
+        message: crate::error::without_path(&e.to_string(), &path),
     })?;
     let m: DatasetManifest = serde_json::from_str(&text).map_err(|e| AnalyzeError::Input {
         path: path.clone(),
@@ -303,6 +309,9 @@ pub fn read_manifest(dataset: &Path) -> Result<DatasetManifest> {
     Ok(m)
 }
 
+/// Largest `dataset.json` read, in bytes.
+pub const DATASET_MANIFEST_MAX_BYTES: u64 = 64 << 20;
+
 /// A run directory name that is a safe hive partition value.
 pub fn partition_name(name: &str) -> String {
     let s: String = name
@@ -315,11 +324,14 @@ pub fn partition_name(name: &str) -> String {
             }
         })
         .collect();
-    if s.is_empty() || s.starts_with('.') {
+    let s = if s.is_empty() || s.starts_with('.') {
         format!("run_{s}")
     } else {
         s
-    }
+    };
+    // Only ASCII is left: any byte boundary is a character boundary.
+    let max = cleartrace_schemas::FILE_NAME_MAX_BYTES - "run=".len();
+    s[..s.len().min(max)].to_string()
 }
 
 struct Table {
@@ -376,6 +388,8 @@ impl Table {
 pub struct DatasetWriter {
     out: PathBuf,
     staging: PathBuf,
+    /// Held from create to drop: one export per dataset path.
+    _lock: DirLock,
     taxonomy: TaxonomyConfig,
     runs: Vec<RunSummary>,
     current: Option<(Table, Table)>,
@@ -407,14 +421,35 @@ impl DatasetWriter {
             });
         };
         let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-        // Left by an export that was killed (Ctrl-C, out of power): never a dataset.
+        let parent = durable::parent_dir(&staging).to_path_buf();
+        fs::create_dir_all(&parent).map_err(|e| AnalyzeError::io(&parent, e))?;
+        // The dataset directory is replaced as a whole, so its lock lives beside it.
+        let lock =
+            DirLock::acquire_file(&parent.join(format!(".{name}.lock")), out).map_err(|e| {
+                AnalyzeError::Input {
+                    path: out.to_path_buf(),
+                    message: crate::error::without_path(&e.to_string(), out),
+                }
+            })?;
+        // An exchange that could not be atomic, interrupted between its two
+        // renames, left the old dataset beside the path: put it back.
+        if !out.exists() {
+            if let Ok(rd) = fs::read_dir(&parent) {
+                for e in rd.flatten() {
+                    let n = e.file_name().to_string_lossy().into_owned();
+                    if n.starts_with(&format!(".{name}.partial-"))
+                        && n.ends_with(".old")
+                        && e.path().join(MANIFEST).is_file()
+                    {
+                        fs::rename(e.path(), out).map_err(|err| AnalyzeError::io(out, err))?;
+                        break;
+                    }
+                }
+            }
+        }
+        // Left by an export that was killed (Ctrl-C, out of power), or the
+        // previous dataset left after a swap: never the dataset at `out`.
         let prefix = format!(".{name}.partial-");
-        let parent = staging.parent().map(Path::to_path_buf).unwrap_or_default();
-        let parent = if parent.as_os_str().is_empty() {
-            PathBuf::from(".")
-        } else {
-            parent
-        };
         if let Ok(rd) = fs::read_dir(&parent) {
             for e in rd.flatten() {
                 if e.file_name().to_string_lossy().starts_with(&prefix)
@@ -428,6 +463,7 @@ impl DatasetWriter {
         Ok(DatasetWriter {
             out: out.to_path_buf(),
             staging,
+            _lock: lock,
             taxonomy,
             runs: Vec::new(),
             current: None,
@@ -529,23 +565,20 @@ impl DatasetWriter {
         let path = self.staging.join(MANIFEST);
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
         fs::write(&path, text + "\n").map_err(|e| AnalyzeError::io(&path, e))?;
-        // Swap: the old dataset is moved aside first, so that at every
-        // moment one complete dataset exists.
-        let old = PathBuf::from(format!("{}.old", self.staging.display()));
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
-        }
-        let had_old = self.out.exists();
-        if had_old {
-            fs::rename(&self.out, &old).map_err(|e| AnalyzeError::io(&self.out, e))?;
-        }
-        if let Err(e) = fs::rename(&self.staging, &self.out) {
-            if had_old {
-                let _ = fs::rename(&old, &self.out);
-            }
-            return Err(AnalyzeError::io(&self.out, e));
-        }
-        if had_old {
+        // Everything on disk before the swap, so that a power loss right
+        // after it cannot leave an empty dataset in place of the old one.
+        let record = |e: cleartrace_record::RecordError| AnalyzeError::Input {
+            path: self.out.clone(),
+            message: e.to_string(),
+        };
+        durable::sync_tree(&self.staging).map_err(record)?;
+        cleartrace_record::test_hook("export-before-swap");
+        // One atomic exchange: the path holds the old or the new dataset at
+        // every moment; the old one is deleted only once the new one is there.
+        let old = durable::replace_dir(&self.staging, &self.out).map_err(record)?;
+        durable::sync_dir(durable::parent_dir(&self.out)).map_err(record)?;
+        cleartrace_record::test_hook("export-after-swap");
+        if let Some(old) = old {
             fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
         }
         Ok(manifest)
@@ -554,7 +587,7 @@ impl DatasetWriter {
 
 impl Drop for DatasetWriter {
     fn drop(&mut self) {
-        // Not finished: nothing of this export may remain.
+        // Not finished (or finished: the old dataset is here): nothing of it may remain.
         if self.staging.exists() {
             let _ = fs::remove_dir_all(&self.staging);
         }

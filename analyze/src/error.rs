@@ -38,3 +38,10 @@ impl AnalyzeError {
 }
 
 pub type Result<T> = std::result::Result<T, AnalyzeError>;
+
+/// `message` without a leading `path: ` (for wrapping an error that already
+/// names the path in an error that names it too).
+pub(crate) fn without_path(message: &str, path: &Path) -> String {
+    let prefix = format!("{}: ", path.display());
+    message.strip_prefix(&prefix).unwrap_or(message).to_string()
+}

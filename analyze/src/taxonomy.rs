@@ -59,11 +59,30 @@ impl TaxonomyConfig {
     /// Reads a JSON config; unknown keys are refused so a typo cannot
     /// silently fall back to a default.
     pub fn load(path: &Path) -> Result<TaxonomyConfig> {
-        let text = std::fs::read_to_string(path).map_err(|e| AnalyzeError::io(path, e))?;
-        let cfg: TaxonomyConfig = serde_json::from_str(&text).map_err(|e| AnalyzeError::Input {
+        let text = cleartrace_record::durable::read_bounded_text(
+            path,
+            TAXONOMY_CONFIG_MAX_BYTES,
+            "taxonomy config",
+        )
+        .map_err(|e| AnalyzeError::Input {
             path: path.to_path_buf(),
-            message: format!("taxonomy config: {e}"),
+            message: crate::error::without_path(&e.to_string(), path),
         })?;
+        let input = |message: String| AnalyzeError::Input {
+            path: path.to_path_buf(),
+            message,
+        };
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| input(format!("taxonomy config: {e}")))?;
+        // serde would read `[1, 2]` as the first two fields, in order.
+        if !value.is_object() {
+            return Err(input(format!(
+                "taxonomy config must be a JSON object of thresholds (docs/TAXONOMY.md), not {}",
+                json_kind(&value)
+            )));
+        }
+        let cfg: TaxonomyConfig =
+            serde_json::from_value(value).map_err(|e| input(format!("taxonomy config: {e}")))?;
         cfg.check().map_err(|message| AnalyzeError::Input {
             path: path.to_path_buf(),
             message,
@@ -102,6 +121,20 @@ impl TaxonomyConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// Largest taxonomy config file read, in bytes.
+pub const TAXONOMY_CONFIG_MAX_BYTES: u64 = 1 << 20;
+
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
     }
 }
 

@@ -686,7 +686,20 @@ pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
     }
     // No summary, or what the cheap reads found does not add up: read the
     // file in full for what it really holds, and say why.
-    let ep = read_episode(path)?;
+    let ep = match (read_episode(path), fast) {
+        (Ok(ep), _) => ep,
+        // The messages cannot be read either: show what the summary's
+        // index says, marked damaged with every reason.
+        (Err(e), Ok(Some(read))) => {
+            let mut damage = disagreements;
+            damage.push(format!("the messages cannot be read: {e}"));
+            return Ok(IndexRead {
+                damage: Some(damage.join("; ")),
+                ..read
+            });
+        }
+        (Err(e), _) => return Err(e),
+    };
     let mut damage: Vec<String> = disagreements;
     if let Some(d) = &ep.report.damage {
         damage.push(d.clone());

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use cleartrace_record::durable::Durability;
 use cleartrace_record::{encode_png_rgb, RecordOptions, RecordSummary};
 use cleartrace_schemas::{
     topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode,
@@ -53,6 +54,8 @@ pub struct EngineConfig {
     /// An extra line for the system prompt: a changed prompt, as an experiment.
     pub prompt_note: Option<String>,
     pub parser: crate::parse::ParseOptions,
+    /// When the recording is synced to the disk (default: every step).
+    pub durability: Durability,
 }
 
 impl EngineConfig {
@@ -72,6 +75,7 @@ impl EngineConfig {
             lineage: None,
             prompt_note: None,
             parser: crate::parse::ParseOptions::default(),
+            durability: Durability::default(),
         }
     }
 }
@@ -342,7 +346,9 @@ pub fn run_episode(
     let target = world.target().name.clone();
     let target_z0 = f64::from(world.pose(world.target().body).translation.z);
     let header = header(scene, planner, config);
-    let mut rec = RecordOptions::default().create(path, &header)?;
+    let mut rec = RecordOptions::default()
+        .durability(config.durability)
+        .create(path, &header)?;
     let request = header.planner.request.clone();
     let mut ep = Episode {
         world,
@@ -618,7 +624,9 @@ impl Session {
         let target = world.target().name.clone();
         let target_z0 = f64::from(world.pose(world.target().body).translation.z);
         let header = header(scene, planner, config);
-        let rec = RecordOptions::default().create(path, &header)?;
+        let rec = RecordOptions::default()
+            .durability(config.durability)
+            .create(path, &header)?;
         let ep = Episode {
             world,
             camera: Camera::front(),

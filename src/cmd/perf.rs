@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use base64::Engine as _;
+use cleartrace_record::durable::Durability;
 use cleartrace_record::synth::{self, SynthSpec};
 use cleartrace_record::{read_episode, read_index, RecordOptions};
 use cleartrace_schemas::StepRecord;
@@ -49,8 +50,11 @@ fn record(
     header: &cleartrace_schemas::EpisodeHeader,
     steps: &[StepRecord],
     outcome: &cleartrace_schemas::EpisodeOutcome,
+    durability: Durability,
 ) -> Result<u64> {
-    let mut rec = RecordOptions::default().create(path, header)?;
+    let mut rec = RecordOptions::default()
+        .durability(durability)
+        .create(path, header)?;
     for s in steps {
         rec.write_step(s)?;
     }
@@ -71,11 +75,19 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let (header, steps, outcome) = synth::episode(&spec);
     let path = dir.join("perf.mcap");
 
-    // Rust writer.
+    // Rust writer, without fsync (the peers do not sync either).
     let mut bytes = 0;
     let write_s = best(args.repeat, || {
-        bytes = record(&path, &header, &steps, &outcome)?;
+        bytes = record(&path, &header, &steps, &outcome, Durability::None)?;
         Ok(())
+    })?;
+    // The price of `--durability`: the same episode, synced per step and per file.
+    let synced = dir.join("synced.mcap");
+    let step_s = best(args.repeat, || {
+        record(&synced, &header, &steps, &outcome, Durability::Step).map(|_| ())
+    })?;
+    let episode_s = best(args.repeat, || {
+        record(&synced, &header, &steps, &outcome, Durability::Episode).map(|_| ())
     })?;
 
     // The messages exactly as written, for the peers.
@@ -152,6 +164,13 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
         mb / read_s
     );
 
+    println!(
+        "  fsync per step  {:>8.3} ms/step (--durability step, {:.3} ms/step with episode; in {})",
+        (step_s - write_s).max(0.0) / n * 1e3,
+        (episode_s - write_s).max(0.0) / n * 1e3,
+        dir.display()
+    );
+
     let py = python_peer(&args.python, &dir, args.repeat);
     match py {
         Ok((py_write_s, py_read_s)) => {
@@ -217,7 +236,7 @@ fn inspect_scaling(dir: &Path, total_mb: u64) -> Result<()> {
         };
         let (header, steps, outcome) = synth::episode(&spec);
         let first = d.join("ep-000.mcap");
-        let b = record(&first, &header, &steps, &outcome)?;
+        let b = record(&first, &header, &steps, &outcome, Durability::None)?;
         for i in 1..files {
             std::fs::copy(&first, d.join(format!("ep-{i:03}.mcap")))?;
         }
@@ -296,7 +315,7 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
         };
         let (h, steps, o) = synth::episode(&spec);
         let path = run_dir.join(format!("perf-{i:05}.mcap"));
-        record(&path, &h, &steps, &o)?;
+        record(&path, &h, &steps, &o, Durability::None)?;
         files.push(path);
     }
     let bytes: u64 = files

@@ -5,6 +5,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use clap::{Subcommand, ValueEnum};
+use cleartrace_record::durable::{self, DirLock, Durability};
 use cleartrace_replay::engine::{run_episode, EngineConfig};
 use cleartrace_replay::heuristic::Heuristic;
 use cleartrace_replay::source::{Cache, FaultInjection, MissPolicy, Planner, Scripted};
@@ -52,6 +53,32 @@ pub enum PlannerArg {
     /// A fixed list of replies (`--script`).
     Scripted,
 }
+
+/// `--durability`: when recordings are synced to the disk (docs/FORMAT.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DurabilityArg {
+    /// fsync each step's chunk: a power loss loses at most the step in progress.
+    Step,
+    /// fsync each episode file once, when it is finished.
+    Episode,
+    /// Never fsync (a killed process still loses nothing; a power loss may).
+    None,
+}
+
+impl From<DurabilityArg> for Durability {
+    fn from(d: DurabilityArg) -> Durability {
+        match d {
+            DurabilityArg::Step => Durability::Step,
+            DurabilityArg::Episode => Durability::Episode,
+            DurabilityArg::None => Durability::None,
+        }
+    }
+}
+
+/// Largest `--script` file read, in bytes.
+pub const SCRIPT_MAX_BYTES: u64 = 16 << 20;
+/// Largest reply-cache entry read, in bytes.
+pub const CACHE_ENTRY_MAX_BYTES: u64 = 16 << 20;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum MissArg {
@@ -122,6 +149,9 @@ pub struct Args {
     /// Skip episodes already recorded and valid.
     #[arg(long)]
     pub resume: bool,
+    /// When recordings are synced to the disk.
+    #[arg(long, value_enum, default_value_t = DurabilityArg::Episode)]
+    pub durability: DurabilityArg,
 }
 
 impl Args {
@@ -154,6 +184,7 @@ impl Args {
             limit,
             out: Some(out),
             resume: false,
+            durability: DurabilityArg::Episode,
         }
     }
 }
@@ -203,7 +234,7 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
                 .script
                 .as_ref()
                 .context("--planner scripted needs --script FILE")?;
-            Box::new(Scripted::from_file(path).map_err(anyhow::Error::msg)?)
+            Box::new(read_script(path)?)
         }
         PlannerArg::Vlm => {
             let url = a
@@ -228,6 +259,7 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     };
     let base: Box<dyn Planner> = match &a.cache {
         Some(dir) => {
+            check_cache_dir(dir)?;
             let policy = match a.miss_policy {
                 MissArg::Fail => MissPolicy::Fail,
                 MissArg::Live => MissPolicy::Live,
@@ -249,12 +281,75 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     })
 }
 
+/// One reply per non-blank line (a JSON string, or the raw line); at least one.
+fn read_script(path: &Path) -> Result<Scripted> {
+    let text = durable::read_bounded_text(path, SCRIPT_MAX_BYTES, "script")?;
+    let replies: Vec<String> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str::<String>(l).unwrap_or_else(|_| l.to_string()))
+        .collect();
+    if replies.is_empty() {
+        bail!(
+            "{}: the script is empty; give one reply per line",
+            path.display()
+        );
+    }
+    Ok(Scripted::new(replies))
+}
+
+/// A cache is a directory of small JSON files; say so before the cache reads it.
+fn check_cache_dir(dir: &Path) -> Result<()> {
+    match std::fs::metadata(dir) {
+        Ok(m) if !m.is_dir() => bail!(
+            "{}: --cache is a file; it must be a directory of cached replies (or not exist yet)",
+            dir.display()
+        ),
+        Ok(_) => {
+            for e in std::fs::read_dir(dir)
+                .with_context(|| format!("{}: cannot list the cache", dir.display()))?
+                .flatten()
+            {
+                let p = e.path();
+                let len = e.metadata().map(|m| m.len()).unwrap_or(0);
+                if p.extension().is_some_and(|x| x == "json") && len > CACHE_ENTRY_MAX_BYTES {
+                    bail!(
+                        "{}: cache entry is {len} bytes, over the {CACHE_ENTRY_MAX_BYTES} byte limit",
+                        p.display()
+                    );
+                }
+            }
+            Ok(())
+        }
+        Err(_) => Ok(()),
+    }
+}
+
+/// Scene ids name the episode files: each must be a plain file name, and
+/// unique in the run.
+fn check_scene_ids(files: &[PathBuf], scenes: &[SceneConfig]) -> Result<()> {
+    let mut seen: std::collections::BTreeMap<&str, &Path> = Default::default();
+    for (f, s) in files.iter().zip(scenes) {
+        if let Err(why) = cleartrace_schemas::check_file_name(&s.scene_id) {
+            bail!("{}: scene_id {why}", f.display());
+        }
+        if let Some(first) = seen.insert(&s.scene_id, f.as_path()) {
+            bail!(
+                "{}: scene_id {:?} is also the id of {}; scene ids must be unique in a run",
+                f.display(),
+                s.scene_id,
+                first.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
-fn write_manifest(dir: &Path, m: &Manifest<'_>) -> Result<()> {
-    let tmp = dir.join("manifest.json.partial");
-    std::fs::write(&tmp, serde_json::to_string_pretty(m)? + "\n")?;
-    std::fs::rename(&tmp, dir.join("manifest.json"))?;
+fn write_manifest(dir: &Path, m: &Manifest<'_>, durability: Durability) -> Result<()> {
+    let text = serde_json::to_string_pretty(m)? + "\n";
+    durable::write_atomic(&dir.join("manifest.json"), text.as_bytes(), durability)?;
     Ok(())
 }
 
@@ -271,9 +366,11 @@ pub fn run(args: Args) -> Result<u8> {
         .iter()
         .map(|f| read_scene(f))
         .collect::<std::result::Result<_, _>>()?;
+    check_scene_ids(&files, &scenes)?;
     if let Some(n) = args.limit {
         scenes.truncate(n);
     }
+    let durability: Durability = args.durability.into();
     if scenes.is_empty() {
         bail!("{}: no scenes", args.scenes.display());
     }
@@ -284,6 +381,9 @@ pub fn run(args: Args) -> Result<u8> {
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}", now_ns() / 1_000_000_000)));
     std::fs::create_dir_all(&run_dir)
         .with_context(|| format!("{}: cannot create", run_dir.display()))?;
+    // One process per run directory: two would interleave their writes.
+    let _lock = DirLock::acquire(&run_dir)?;
+    durable::remove_partials(&run_dir)?;
     let run_name = run_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -314,6 +414,7 @@ pub fn run(args: Args) -> Result<u8> {
                 episodes: &sorted,
                 interrupted,
             },
+            durability,
         )
     };
     let progress = Progress::new("recording", scenes.len() as u64);
@@ -360,6 +461,7 @@ pub fn run(args: Args) -> Result<u8> {
                 );
                 cfg.created_unix_ns = now_ns();
                 cfg.seed = scene.seed.unwrap_or(0);
+                cfg.durability = durability;
                 let r = run_episode(scene, planner.as_mut(), &cfg, &path)
                     .with_context(|| format!("episode {}", scene.scene_id))?;
                 recorded += 1;

@@ -2,7 +2,7 @@
 //! over stdio (the official Rust SDK), every call recorded as a planning step.
 //! stdout carries protocol messages only; logs go to stderr.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
@@ -177,6 +177,33 @@ pub struct ResetArgs {
     /// ...or a scene file.
     #[serde(default)]
     pub file: Option<String>,
+}
+
+/// A `reset` file, which an agent chooses: a relative path that stays in
+/// the `--scenes` directory (through links too).
+fn scene_in(dir: &Path, file: &str) -> Result<PathBuf, String> {
+    let rel = Path::new(file);
+    let plain = rel
+        .components()
+        .all(|c| matches!(c, std::path::Component::Normal(_)));
+    if !plain || file.is_empty() {
+        return Err(format!(
+            "file {file:?} must be a relative path inside the scenes directory {}",
+            dir.display()
+        ));
+    }
+    let path = dir.join(rel);
+    let inside = match (path.canonicalize(), dir.canonicalize()) {
+        (Ok(p), Ok(d)) => p.starts_with(d),
+        _ => return Err(format!("{}: no such scene file", path.display())),
+    };
+    if !inside {
+        return Err(format!(
+            "file {file:?} leads outside the scenes directory {}",
+            dir.display()
+        ));
+    }
+    Ok(path)
 }
 
 fn text(s: impl Into<String>) -> ContentBlock {
@@ -354,7 +381,19 @@ impl SkillServer {
             .lock()
             .map_err(|_| ErrorData::internal_error("state poisoned", None))?;
         let path = match (&a.file, &a.target) {
-            (Some(f), _) => PathBuf::from(f),
+            (Some(f), _) => match scene_in(&st.scenes, f) {
+                Ok(p) => p,
+                Err(e) => {
+                    return Ok(CallToolResult::error(vec![text(format!(
+                        "invalid args: {e}"
+                    ))]))
+                }
+            },
+            (None, Some(t)) if cleartrace_schemas::check_file_name(t).is_err() => {
+                return Ok(CallToolResult::error(vec![text(format!(
+                    "invalid args: target {t:?} is not an object name"
+                ))]))
+            }
             (None, Some(t)) => st.scenes.join(format!(
                 "{t}-l{}-{:02}.json",
                 a.level.unwrap_or(1),
@@ -394,9 +433,15 @@ impl ServerHandler for SkillServer {
 
 pub fn mcp(args: McpArgs) -> Result<u8> {
     let scene = cleartrace_sim::bench::read_scene(&args.scene)?;
-    if let Some(d) = &args.record_dir {
-        std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
-    }
+    // One server per recording directory: two would write the same episode files.
+    let _lock = match &args.record_dir {
+        Some(d) => {
+            std::fs::create_dir_all(d)
+                .with_context(|| format!("{}: cannot create", d.display()))?;
+            Some(cleartrace_record::durable::DirLock::acquire(d)?)
+        }
+        None => None,
+    };
     let state = State {
         session: None,
         scene,
@@ -422,4 +467,26 @@ pub fn mcp(args: McpArgs) -> Result<u8> {
         st.finish("the client disconnected");
     }
     Ok(exit::OK)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::scene_in;
+
+    #[test]
+    fn reset_files_stay_in_the_scenes_directory() {
+        let dir = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/fixtures/clutter-bench"
+        ));
+        assert!(scene_in(dir, "mug-l1-00.json").is_ok());
+        for bad in [
+            "../format/success.mcap",
+            "/etc/passwd",
+            "./mug-l1-00.json",
+            "",
+        ] {
+            assert!(scene_in(dir, bad).is_err(), "{bad:?} accepted");
+        }
+    }
 }
