@@ -2,7 +2,10 @@
 nothing but docs/FORMAT.md and the JSON Schemas in schemas/json/. The test
 suite then checks that `cleartrace validate` and the Rust reader accept it.
 
-usage: write_episode.py SCHEMA_DIR OUT.mcap [STEPS]
+usage: write_episode.py SCHEMA_DIR OUT.mcap [STEPS] [--foreign-object]
+
+--foreign-object puts an object outside the simulation catalog on the table
+(a valid file that `validate` warns cannot be replayed).
 """
 
 import hashlib
@@ -40,16 +43,36 @@ def pose(x, y, z, yaw=0.0):
     return {"translation_m": [x, y, z], "rotation_xyzw": [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]}
 
 
+def compact(value):
+    """Compact JSON as docs/FORMAT.md defines it for hashes and cache keys."""
+    return json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode()
+
+
+def index_action(action):
+    """The index's action string, by the grammar in docs/FORMAT.md ("[index]")."""
+    a = action["args"]
+    if action["action"] in ("push", "pull"):
+        return f"{action['action']}({a['side']}, {a['dist_m']:.3f})"
+    if action["action"] in ("lift", "lower"):
+        return f"{action['action']}({a['height_m']:.3f})"
+    if action["action"] == "move_to":
+        return f"move_to({a['name']})"
+    return f"{action['action']}()"
+
+
 def main():
-    schema_dir, out = sys.argv[1], sys.argv[2]
-    steps = int(sys.argv[3]) if len(sys.argv) > 3 else 3
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    foreign = "--foreign-object" in sys.argv
+    schema_dir, out = args[0], args[1]
+    steps = int(args[2]) if len(args) > 2 else 3
+    brick = ("cracker_box", "003_cracker_box") if foreign else ("foam_brick", "061_foam_brick")
     scene = {
         "benchmark": "clutter-bench",
         "scene_id": "python-mug-l1-00",
         "target": {"name": "mug", "object_id": "025_mug", "pose": {"x_m": 0.0, "y_m": 0.01, "yaw_rad": 0.3}},
         "obstacles": [
             {"name": "apple", "object_id": "013_apple", "pose": {"x_m": 0.07, "y_m": 0.0, "yaw_rad": 0.0}},
-            {"name": "foam_brick", "object_id": "061_foam_brick", "pose": {"x_m": -0.06, "y_m": 0.04, "yaw_rad": 1.0}},
+            {"name": brick[0], "object_id": brick[1], "pose": {"x_m": -0.06, "y_m": 0.04, "yaw_rad": 1.0}},
         ],
         "level": 1,
         "scene_index": 0,
@@ -101,7 +124,7 @@ def main():
             objects = [
                 {"name": "mug", "object_id": "025_mug", "role": "target", "world_from_object": pose(0.0, 0.01, 0.04, 0.3)},
                 {"name": "apple", "object_id": "013_apple", "role": "obstacle", "world_from_object": pose(0.07 + 0.02 * k, 0.0, 0.037)},
-                {"name": "foam_brick", "object_id": "061_foam_brick", "role": "obstacle", "world_from_object": pose(-0.06, 0.04, 0.025, 1.0)},
+                {"name": brick[0], "object_id": brick[1], "role": "obstacle", "world_from_object": pose(-0.06, 0.04, 0.025, 1.0)},
             ]
             obs = {
                 "step": k, "t_ns": t, "objects": objects,
@@ -119,7 +142,7 @@ def main():
                     {"type": "text", "text": f"Step {k}: the target is a mug. Output the next action in JSON."},
                 ]},
             ]
-            prompt_hash = sha256(json.dumps(messages, separators=(",", ":"), ensure_ascii=False).encode())
+            prompt_hash = sha256(compact(messages))
             put("/cleartrace/step/prompt", k, t, {"step": k, "template_version": "python-v1", "messages": messages, "sha256": prompt_hash})
             last = k == steps - 1
             if last:
@@ -127,12 +150,14 @@ def main():
             else:
                 action = {"action": "push", "args": {"side": "right", "dist_m": 0.05}}
                 reply = json.dumps({**action, "reason": "apple blocks the approach"})
+            # The cache key: "Cache key" in docs/FORMAT.md, request fields in its order.
+            request = {"model": "some-vlm", "temperature": 0.0, "seed": 0, "max_tokens": 256}
             put("/cleartrace/step/vlm", k, t, {
-                "step": k, "source": "external", "request": {"model": "some-vlm"}, "raw_reply": reply, "latency_s": 0.4,
-                "cache_key": sha256(prompt_hash.encode()), "cache": "bypass", "attempts": 1,
+                "step": k, "source": "live", "request": request, "raw_reply": reply, "latency_s": 0.4,
+                "cache_key": sha256(compact([request, messages])), "cache": "bypass", "attempts": 1,
             })
             put("/cleartrace/step/action", k, t, {"step": k, "action": action, "reason": "python", "error": None, "warnings": []})
-            put("/log", k, t, {"timestamp": stamp, "level": 2, "message": f"step {k}: {action['action']}", "name": "planner", "file": "", "line": k})
+            put("/log", k, t, {"timestamp": stamp, "level": 2, "message": f"step {k}: {index_action(action)} | python", "name": "planner", "file": "", "line": k})
             samples = []
             for i in range(10):
                 t += dt
@@ -146,7 +171,7 @@ def main():
             lift = 0.18 if last else 0.0
             feedback = {"action": action["action"], "success": True, "error": None, "message": "ok"}
             put("/cleartrace/step/outcome", k, t, {"step": k, "feedback": feedback, "t_end_ns": t, "target_lift_m": lift, "knocked_out": []})
-            index_steps.append({"step": k, "action": "grasp()" if last else "push(right, 0.050)", "success": True, "error": None, "t_end_ns": t})
+            index_steps.append({"step": k, "action": index_action(action), "success": feedback["success"], "error": feedback["error"], "t_end_ns": t})
         outcome = {
             "success": True, "termination": "success", "steps": steps, "replans": 0, "final_target_lift_m": 0.18,
             "max_target_lift_m": 0.18, "hold_time_s": 2.0, "episode_time_s": t / 1e9, "wall_time_s": 1.0, "message": "lifted and held",

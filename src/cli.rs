@@ -44,6 +44,12 @@ pub enum Command {
     Inspect(cmd::inspect::Args),
     /// Check episode files: MCAP structure, schemas, every message, and the
     /// integrity rules (steps from 0 without gaps, each step complete, one outcome).
+    ///
+    /// Each problem starts with the rule it breaks (`[index]`, `[steps]`,
+    /// `[times]`, ...: docs/FORMAT.md, "Validity") and names the step and
+    /// field. Warnings do not fail a file: `[objects]` for an object the
+    /// simulation cannot replay, `[fields]` for a field no schema defines.
+    /// Exit 0 when every file is valid, 1 otherwise.
     Validate(cmd::validate::Args),
     /// Salvage every complete planning step of a truncated or corrupt file
     /// into a new valid file. Exit 0 lossless, 3 lossy, 1 nothing recovered.

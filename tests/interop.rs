@@ -126,6 +126,34 @@ fn an_episode_written_by_python_from_the_docs_is_accepted() {
     assert!(ep.outcome.unwrap().success);
     let idx = cleartrace_record::read_index(&file).unwrap();
     assert!(idx.from_summary);
+    // The cache key, computed in Python from the rule in docs/FORMAT.md,
+    // is the key cleartrace's cache would look the request up by.
+    for st in &ep.steps {
+        assert_eq!(
+            st.vlm.cache_key,
+            cleartrace_vlm::cache_key(&st.vlm.request, &st.prompt.messages),
+            "step {}",
+            st.step()
+        );
+    }
+    assert!(!out.contains("warning"), "{out}");
+
+    // An object outside the simulation catalog: valid, with a warning that names it.
+    let foreign = dir.path().join("foreign.mcap");
+    run(Command::new(python())
+        .arg(root().join("interop/write_episode.py"))
+        .arg(root().join("schemas/json"))
+        .arg(&foreign)
+        .arg("2")
+        .arg("--foreign-object"));
+    let out = run(Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .arg("validate")
+        .arg(&foreign));
+    assert!(out.contains("1 valid, 0 with problems"), "{out}");
+    assert!(
+        out.contains("warning: [objects]") && out.contains("003_cracker_box"),
+        "{out}"
+    );
 }
 
 #[test]

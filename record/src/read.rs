@@ -1,4 +1,4 @@
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -57,7 +57,13 @@ pub struct ReadReport {
     pub incomplete_steps: Vec<(u32, Vec<&'static str>)>,
     pub saw_footer: bool,
     pub file_bytes: u64,
+    /// Fields the schemas do not define, as `topic: path`, each once
+    /// (at most [`MAX_UNKNOWN_FIELDS`]). Readers ignore them.
+    pub unknown_fields: BTreeSet<String>,
 }
+
+/// At most this many distinct unknown fields are kept per file.
+pub const MAX_UNKNOWN_FIELDS: usize = 50;
 
 /// A decoded episode: every complete planning step, in order.
 #[derive(Debug, Clone)]
@@ -205,9 +211,10 @@ struct Scan {
 const MAX_PROBLEMS: usize = 200;
 
 impl Scan {
-    fn problem(&mut self, p: String) {
+    /// A problem, tagged with the rule of `docs/FORMAT.md` ("Validity") it breaks.
+    fn problem(&mut self, rule: &str, p: String) {
         if self.report.problems.len() < MAX_PROBLEMS {
-            self.report.problems.push(p);
+            self.report.problems.push(format!("[{rule}] {p}"));
         } else if self.report.problems.len() == MAX_PROBLEMS {
             self.report
                 .problems
@@ -216,14 +223,29 @@ impl Scan {
     }
 
     fn decode<T: DeserializeOwned>(&mut self, topic: &str, seq: u32, data: &[u8]) -> Option<T> {
-        match serde_json::from_slice(data) {
+        let mut de = serde_json::Deserializer::from_slice(data);
+        let mut unknown = Vec::new();
+        let decoded = serde_ignored::deserialize(&mut de, |path| unknown.push(path.to_string()))
+            .and_then(|v| de.end().map(|()| v));
+        self.unknown(topic, unknown);
+        match decoded {
             Ok(v) => Some(v),
             Err(e) => {
-                self.problem(format!(
-                    "{topic} message {seq}: does not match its schema: {e}"
-                ));
+                self.problem(
+                    "schema",
+                    format!("{topic} message {seq}: does not match its schema: {e}"),
+                );
                 None
             }
+        }
+    }
+
+    fn unknown(&mut self, topic: &str, paths: Vec<String>) {
+        for p in paths {
+            if self.report.unknown_fields.len() >= MAX_UNKNOWN_FIELDS {
+                return;
+            }
+            self.report.unknown_fields.insert(format!("{topic}: {p}"));
         }
     }
 
@@ -238,10 +260,13 @@ impl Scan {
                     Some(s) => s.clone(),
                     None if c.schema_id == 0 => (String::new(), String::new()),
                     None => {
-                        self.problem(format!(
-                            "channel {} references schema {}, which is not defined",
-                            c.topic, c.schema_id
-                        ));
+                        self.problem(
+                            "mcap",
+                            format!(
+                                "channel {} references schema {}, which is not defined",
+                                c.topic, c.schema_id
+                            ),
+                        );
                         (String::new(), String::new())
                     }
                 };
@@ -326,42 +351,52 @@ impl Scan {
         if self.report.damage.is_none() {
             self.report.damage = Some(d);
         } else {
-            self.problem(format!("damaged: {d}"));
+            self.problem("mcap", format!("damaged: {d}"));
         }
     }
 
     fn message(&mut self, h: mcap::records::MessageHeader, data: &[u8]) {
         self.report.messages += 1;
         let Some(ch) = self.channels.get(&h.channel_id) else {
-            self.problem(format!(
-                "message {} on channel {}, which is not defined",
-                h.sequence, h.channel_id
-            ));
+            self.problem(
+                "mcap",
+                format!(
+                    "message {} on channel {}, which is not defined",
+                    h.sequence, h.channel_id
+                ),
+            );
             return;
         };
         let topic = ch.topic.clone();
         *self.report.topic_counts.entry(topic.clone()).or_default() += 1;
         if ch.encoding != "json" {
             let enc = ch.encoding.clone();
-            self.problem(format!(
-                "{topic}: message encoding {enc:?}, expected \"json\""
-            ));
+            self.problem(
+                "schema",
+                format!("{topic}: message encoding {enc:?}, expected \"json\""),
+            );
             return;
         }
         match topics::schema_for_topic(&topic) {
             Some(expected) if expected != ch.schema_name => {
                 let found = ch.schema_name.clone();
-                self.problem(format!("{topic}: schema {found:?}, expected {expected:?}"));
+                self.problem(
+                    "schema",
+                    format!("{topic}: schema {found:?}, expected {expected:?}"),
+                );
                 return;
             }
             _ => {}
         }
         if let Some(&last) = self.last_log_time.get(&h.channel_id) {
             if h.log_time < last {
-                self.problem(format!(
-                    "{topic} message {}: log time goes backwards ({} < {last})",
-                    h.sequence, h.log_time
-                ));
+                self.problem(
+                    "times",
+                    format!(
+                        "{topic} message {}: log time goes backwards ({} < {last})",
+                        h.sequence, h.log_time
+                    ),
+                );
             }
         }
         self.last_log_time.insert(h.channel_id, h.log_time);
@@ -370,26 +405,29 @@ impl Scan {
         self.first_message_seen = true;
         if topic == topics::EPISODE {
             if !first {
-                self.problem("the episode header is not the first message".into());
+                self.problem(
+                    "header",
+                    "the episode header is not the first message".into(),
+                );
             }
             if self.header.is_some() {
-                self.problem("more than one episode header".into());
+                self.problem("header", "more than one episode header".into());
                 return;
             }
             self.read_header(data);
             return;
         }
         if first {
-            self.problem(format!(
-                "the first message is on {topic}, not {}",
-                topics::EPISODE
-            ));
+            self.problem(
+                "header",
+                format!("the first message is on {topic}, not {}", topics::EPISODE),
+            );
         }
         let seq = h.sequence;
         match topic.as_str() {
             topics::EPISODE_OUTCOME => {
                 if self.outcome.is_some() {
-                    self.problem("more than one episode outcome".into());
+                    self.problem("outcome", "more than one episode outcome".into());
                 }
                 self.outcome = self.decode(&topic, seq, data);
             }
@@ -452,7 +490,10 @@ impl Scan {
                 return;
             }
         }
-        match serde_json::from_value::<EpisodeHeader>(value) {
+        let mut unknown = Vec::new();
+        let decoded = serde_ignored::deserialize(value, |path| unknown.push(path.to_string()));
+        self.unknown(topics::EPISODE, unknown);
+        match decoded {
             Ok(h) => self.header = Some(h),
             Err(e) => {
                 self.header_error = Some(RecordError::NotAnEpisode {
@@ -468,24 +509,30 @@ impl Scan {
         // field; the cleartrace messages also carry it as `step`.
         let step = seq;
         if step < self.current_step {
-            self.problem(format!(
-                "{topic}: a message of step {step} comes after step {}",
-                self.current_step
-            ));
+            self.problem(
+                "steps",
+                format!(
+                    "{topic}: a message of step {step} comes after step {}",
+                    self.current_step
+                ),
+            );
         }
         self.current_step = self.current_step.max(step);
         macro_rules! put {
             ($field:ident, $ty:ty) => {{
                 if let Some(v) = self.decode::<$ty>(topic, seq, data) {
                     if v.step != step {
-                        self.problem(format!(
-                            "{topic}: message sequence {seq} holds step {}",
-                            v.step
-                        ));
+                        self.problem(
+                            "steps",
+                            format!("{topic}: message sequence {seq} holds step {}", v.step),
+                        );
                     }
                     let slot = &mut self.steps.entry(step).or_default().$field;
                     if slot.is_some() {
-                        self.problem(format!("step {step}: more than one {topic} message"));
+                        self.problem(
+                            "steps",
+                            format!("step {step}: more than one {topic} message"),
+                        );
                     } else {
                         *slot = Some(v);
                     }
@@ -516,17 +563,21 @@ impl Scan {
                             &mut entry.depth
                         };
                         if slot.is_some() {
-                            self.problem(format!("step {step}: more than one {topic} message"));
+                            self.problem(
+                                "steps",
+                                format!("step {step}: more than one {topic} message"),
+                            );
                         } else {
                             *slot = Some(bytes);
                         }
                     }
-                    Err(e) => self.problem(format!(
-                        "{topic} message {seq}: image data is not base64: {e}"
-                    )),
+                    Err(e) => self.problem(
+                        "schema",
+                        format!("{topic} message {seq}: image data is not base64: {e}"),
+                    ),
                 }
             }
-            other => self.problem(format!("{other}: unknown step topic")),
+            other => self.problem("schema", format!("{other}: unknown step topic")),
         }
     }
 }
@@ -628,23 +679,27 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
     let mut expected = 0u32;
     let partials = std::mem::take(&mut scan.steps);
     for (index, partial) in partials {
-        let missing = partial.missing();
-        if !missing.is_empty() {
-            scan.report.incomplete_steps.push((index, missing));
-            continue;
-        }
         if index != expected {
             let gap = if index - expected == 1 {
                 format!("step {expected} is")
             } else {
                 format!("steps {expected}..{} are", index - 1)
             };
-            scan.problem(format!(
-                "step {index} follows step {} ({gap} missing)",
-                expected as i64 - 1
-            ));
+            scan.problem(
+                "steps",
+                format!(
+                    "step {index} follows step {} ({gap} missing)",
+                    expected as i64 - 1
+                ),
+            );
         }
         expected = index + 1;
+        let missing = partial.missing();
+        if !missing.is_empty() {
+            // Reported once, as incomplete (not also as missing).
+            scan.report.incomplete_steps.push((index, missing));
+            continue;
+        }
         if let Some(rec) = partial.into_record() {
             steps.push(rec);
         }
@@ -669,6 +724,9 @@ pub struct IndexRead {
     pub messages: u64,
     /// Damage found while falling back to a full read.
     pub damage: Option<String>,
+    /// Why the file was read in full, when it was: `no summary` or
+    /// `no cleartrace.index record`.
+    pub full_read_reason: Option<&'static str>,
 }
 
 /// Reads the episode overview from the summary and the `cleartrace.index`
@@ -686,6 +744,11 @@ pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
     }
     // No summary, or what the cheap reads found does not add up: read the
     // file in full for what it really holds, and say why.
+    let reason = if has_summary(path) {
+        "no cleartrace.index record"
+    } else {
+        "no summary"
+    };
     let ep = match (read_episode(path), fast) {
         (Ok(ep), _) => ep,
         // The messages cannot be read either: show what the summary's
@@ -710,6 +773,7 @@ pub fn read_index(path: impl AsRef<Path>) -> Result<IndexRead> {
         file_bytes: ep.report.file_bytes,
         messages: ep.report.messages,
         damage: (!damage.is_empty()).then(|| damage.join("; ")),
+        full_read_reason: Some(reason),
     })
 }
 
@@ -908,6 +972,23 @@ fn summary_groups(
     Some((indexes, messages))
 }
 
+/// Whether the footer points at a summary section.
+fn has_summary(path: &Path) -> bool {
+    let Ok(mut file) = File::open(path) else {
+        return false;
+    };
+    let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
+    // Footer record: opcode, length, summary_start, summary_offset_start, crc; then the magic.
+    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+    let Some(at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
+        return false;
+    };
+    match read_at(&mut file, file_bytes, at, FOOTER_AND_MAGIC, 64) {
+        Some(b) if b[0] == 0x02 => u64::from_le_bytes(b[9..17].try_into().unwrap_or([0; 8])) != 0,
+        _ => false,
+    }
+}
+
 fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
     let mut file = File::open(path).map_err(io_err(path))?;
     let file_bytes = file.metadata().map_err(io_err(path))?.len();
@@ -988,6 +1069,7 @@ fn read_index_from_summary(path: &Path) -> Result<Option<IndexRead>> {
     Ok(Some(IndexRead {
         index,
         from_summary: true,
+        full_read_reason: None,
         file_bytes,
         messages,
         damage: None,

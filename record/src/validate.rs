@@ -8,12 +8,17 @@ use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryRead
 
 use crate::read::read_episode;
 
-/// Every problem found in one file; empty means valid.
+/// Every problem found in one file; empty means valid. Each problem starts
+/// with the rule it breaks in brackets (`[index] step 3: ...`), the rules of
+/// `docs/FORMAT.md` ("Validity"). Warnings do not make a file invalid.
 #[derive(Debug, Clone)]
 pub struct ValidationReport {
     pub path: PathBuf,
     pub steps: u32,
     pub problems: Vec<String>,
+    pub warnings: Vec<String>,
+    /// The episode header, when the file has a readable one.
+    pub header: Option<cleartrace_schemas::EpisodeHeader>,
 }
 
 impl ValidationReport {
@@ -38,44 +43,53 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
             return ValidationReport {
                 path: path.to_path_buf(),
                 steps: 0,
-                problems: vec![e.to_string()],
+                problems: vec![format!("[mcap] {e}")],
+                warnings: Vec::new(),
+                header: None,
             };
         }
     };
     let r = &ep.report;
     if let Some(d) = &r.damage {
         problems.push(format!(
-            "damaged: {d}; `cleartrace recover` can salvage the complete steps"
+            "[mcap] damaged: {d}; `cleartrace recover` can salvage the complete steps"
         ));
     }
     problems.extend(r.problems.iter().cloned());
     for (topic, (schema, schema_enc, _)) in &r.channels {
         if topics::schema_for_topic(topic).is_some() && schema_enc != "jsonschema" {
             problems.push(format!(
-                "{topic}: schema {schema} has encoding {schema_enc:?}, expected \"jsonschema\""
+                "[schema] {topic}: schema {schema} has encoding {schema_enc:?}, expected \"jsonschema\""
             ));
         }
     }
     for (step, missing) in &r.incomplete_steps {
         problems.push(format!(
-            "step {step} is incomplete: no {}",
+            "[steps] step {step} is incomplete: no {}",
             missing.join(", ")
         ));
     }
     let joints = ep.header.robot.joint_names.len();
     if joints != cleartrace_schemas::NUM_JOINTS {
         problems.push(format!(
-            "robot has {joints} joint names, expected {}",
+            "[header] robot has {joints} joint names, expected {}",
             cleartrace_schemas::NUM_JOINTS
         ));
     }
     let header_absent = &ep.header.absent;
     if header_absent.windows(2).any(|w| w[0] >= w[1]) {
-        problems.push("header.absent is not sorted without repeats".into());
+        problems.push("[absent] header.absent is not sorted without repeats".into());
     }
     for s in &ep.steps {
         for p in s.problems(joints) {
-            problems.push(format!("step {}: {p}", s.step()));
+            let rule = if p.contains("absent") {
+                "absent"
+            } else if p.starts_with("action") {
+                "action"
+            } else {
+                "step"
+            };
+            problems.push(format!("[{rule}] step {}: {p}", s.step()));
         }
         // What the header says no step has, no step may have.
         for part in header_absent
@@ -84,7 +98,7 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
         {
             if !s.observation.is_absent(*part) {
                 problems.push(format!(
-                    "step {}: the header lists {} as absent but the step does not",
+                    "[absent] step {}: the header lists {} as absent but the step does not",
                     s.step(),
                     part.as_str()
                 ));
@@ -94,16 +108,18 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     for w in ep.steps.windows(2) {
         if w[1].observation.t_ns < w[0].outcome.t_end_ns {
             problems.push(format!(
-                "step {} starts before step {} ended",
+                "[times] step {} starts before step {} ended",
                 w[1].step(),
                 w[0].step()
             ));
         }
     }
     match &ep.outcome {
-        None => problems.push("no episode outcome (the recording was not finished)".into()),
+        None => {
+            problems.push("[outcome] no episode outcome (the recording was not finished)".into())
+        }
         Some(o) if o.steps as usize != ep.steps.len() => problems.push(format!(
-            "episode outcome counts {} steps, the file holds {} complete steps",
+            "[outcome] episode outcome counts {} steps, the file holds {} complete steps",
             o.steps,
             ep.steps.len()
         )),
@@ -114,12 +130,15 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
         .iter()
         .find(|(n, _)| n == topics::SCENE_ATTACHMENT)
     {
-        None => problems.push(format!("no {} attachment", topics::SCENE_ATTACHMENT)),
+        None => problems.push(format!(
+            "[scene] no {} attachment",
+            topics::SCENE_ATTACHMENT
+        )),
         Some((_, bytes)) => match serde_json::from_slice::<SceneConfig>(bytes) {
             Ok(scene) => {
                 for d in field_differences("scene", &scene, &ep.header.scene) {
                     problems.push(format!(
-                        "{} differs from the header's scene at {}: attachment {}, header {}",
+                        "[scene] {} differs from the header's scene at {}: attachment {}, header {}",
                         topics::SCENE_ATTACHMENT,
                         d.path,
                         d.left.show(80),
@@ -127,28 +146,68 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
                     ));
                 }
             }
-            Err(e) => problems.push(format!("{} is not a scene: {e}", topics::SCENE_ATTACHMENT)),
+            Err(e) => problems.push(format!(
+                "[scene] {} is not a scene: {e}",
+                topics::SCENE_ATTACHMENT
+            )),
         },
     }
     match r.metadata.iter().find(|(n, _)| n == topics::INDEX_METADATA) {
-        None => problems.push(format!("no {} metadata record", topics::INDEX_METADATA)),
+        None => problems.push(format!(
+            "[index] no {} metadata record",
+            topics::INDEX_METADATA
+        )),
         Some((_, m)) => match m
             .get("index")
             .map(|j| serde_json::from_str::<EpisodeIndex>(j))
         {
             Some(Ok(index)) => check_index(&index, &ep.index(), &mut problems),
-            Some(Err(e)) => problems.push(format!("{} is not valid: {e}", topics::INDEX_METADATA)),
-            None => problems.push(format!("{} has no `index` entry", topics::INDEX_METADATA)),
+            Some(Err(e)) => problems.push(format!(
+                "[index] {} is not valid: {e}",
+                topics::INDEX_METADATA
+            )),
+            None => problems.push(format!(
+                "[index] {} has no `index` entry",
+                topics::INDEX_METADATA
+            )),
         },
     }
     if r.damage.is_none() {
-        check_summary(path, r, &mut problems);
+        let mut summary = Vec::new();
+        check_summary(path, r, &mut summary);
+        problems.extend(summary.into_iter().map(|p| format!("[mcap] {p}")));
     }
     ValidationReport {
         path: path.to_path_buf(),
         steps: ep.steps.len() as u32,
         problems,
+        warnings: unknown_field_warnings(&ep),
+        header: Some(ep.header.clone()),
     }
+}
+
+/// Fields no schema of this build defines, unless the file is of a newer
+/// minor version (whose new fields are expected).
+fn unknown_field_warnings(ep: &crate::Episode) -> Vec<String> {
+    let newer = ep.header.format_version.minor > cleartrace_schemas::FORMAT_VERSION.minor;
+    if newer {
+        return Vec::new();
+    }
+    let mut out: Vec<String> = ep
+        .report
+        .unknown_fields
+        .iter()
+        .map(|f| {
+            format!(
+                "[fields] {f} is not a field of format {}; readers ignore it",
+                cleartrace_schemas::FORMAT_VERSION
+            )
+        })
+        .collect();
+    if ep.report.unknown_fields.len() >= crate::read::MAX_UNKNOWN_FIELDS {
+        out.push("[fields] ... further unknown fields not listed".into());
+    }
+    out
 }
 
 /// At most this many differing fields are listed per comparison.
@@ -183,13 +242,13 @@ fn check_index(index: &EpisodeIndex, messages: &EpisodeIndex, problems: &mut Vec
         } else {
             format!("{name} has {field} = {a}, the messages say {b}")
         };
-        problems.push(what);
+        problems.push(format!("[index] {what}"));
     }
 }
 
 /// The episode outcome against the steps: what can be checked without physics.
 fn check_outcome(ep: &crate::Episode, o: &EpisodeOutcome, problems: &mut Vec<String>) {
-    let mut bad = |p: String| problems.push(format!("episode outcome: {p}"));
+    let mut bad = |p: String| problems.push(format!("[outcome] episode outcome: {p}"));
     if o.success != (o.termination == Termination::Success) {
         bad(format!(
             "success is {} but termination is {:?}",

@@ -332,10 +332,9 @@ fn a_message_that_does_not_match_its_schema_is_named() {
     });
     let v = validate_file(&p);
     assert!(
-        v.problems
-            .iter()
-            .any(|p| p
-                .starts_with("/cleartrace/step/trajectory message 2: does not match its schema")),
+        v.problems.iter().any(|p| p.starts_with(
+            "[schema] /cleartrace/step/trajectory message 2: does not match its schema"
+        )),
         "{:?}",
         v.problems
     );

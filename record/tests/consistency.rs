@@ -176,3 +176,88 @@ fn the_scene_attachment_is_checked_field_by_field() {
         "{p:?}"
     );
 }
+
+#[test]
+fn every_problem_names_its_rule() {
+    let p = problems(Edit {
+        index: Some(|i| i.steps[1].action = "push(left, 0.051)".into()),
+        topic: Some((topics::EPISODE_OUTCOME, |v| {
+            v["replans"] = 99.into();
+        })),
+        scene: Some(|v| v["level"] = 3.into()),
+    });
+    assert!(
+        has(
+            &p,
+            "[index] step 1: cleartrace.index has steps[1].action = "
+        ),
+        "{p:?}"
+    );
+    assert!(has(&p, "[outcome] episode outcome: replans is 99"), "{p:?}");
+    assert!(has(&p, "[scene] scene.json differs"), "{p:?}");
+    let known = [
+        "[mcap]",
+        "[schema]",
+        "[header]",
+        "[steps]",
+        "[step]",
+        "[action]",
+        "[absent]",
+        "[times]",
+        "[outcome]",
+        "[index]",
+        "[scene]",
+    ];
+    for problem in &p {
+        assert!(
+            known.iter().any(|k| problem.starts_with(k)),
+            "no rule named: {problem}"
+        );
+    }
+}
+
+#[test]
+fn unknown_fields_are_warnings_that_name_the_topic_and_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = good_file(dir.path());
+    let r = validate_file(&src);
+    assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+    let dst = dir.path().join("extra.mcap");
+    let mut edit = Edit {
+        topic: Some((topics::ACTION, |v| {
+            v["confidence"] = 0.9.into();
+        })),
+        ..Edit::default()
+    };
+    rewrite(&src, &dst, &mut edit).unwrap();
+    let r = validate_file(&dst);
+    assert!(r.is_valid(), "{:?}", r.problems);
+    let w = r.warnings.join("\n");
+    assert!(
+        w.contains("[fields] /cleartrace/step/action: confidence is not a field"),
+        "{w}"
+    );
+}
+
+#[test]
+fn an_incomplete_step_is_reported_once() {
+    struct DropTrajectory;
+    impl Editor for DropTrajectory {
+        fn message(&mut self, topic: &str, seq: u32, data: Vec<u8>) -> Option<Vec<u8>> {
+            (topic != topics::TRAJECTORY || seq != 1).then_some(data)
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let src = good_file(dir.path());
+    let dst = dir.path().join("incomplete.mcap");
+    rewrite(&src, &dst, &mut DropTrajectory).unwrap();
+    let p = validate_file(&dst).problems;
+    assert!(
+        has(
+            &p,
+            "[steps] step 1 is incomplete: no /cleartrace/step/trajectory"
+        ),
+        "{p:?}"
+    );
+    assert!(!has(&p, "missing"), "{p:?}");
+}

@@ -126,10 +126,9 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
         human_bytes(read.file_bytes),
         read.messages,
         duration_s(read),
-        if read.from_summary {
-            ""
-        } else {
-            " (no summary: read in full)"
+        match read.full_read_reason {
+            Some(why) => format!(" ({why}: read in full)"),
+            None => String::new(),
         }
     );
     if let Some(d) = &read.damage {

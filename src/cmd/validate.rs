@@ -22,18 +22,25 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
-    let reports = parallel_map(&files, |f| validate_file(f));
+    let reports = parallel_map(&files, |f| {
+        let mut r = validate_file(f);
+        if let Some(h) = &r.header {
+            r.warnings
+                .extend(cleartrace_replay::replay::catalog_warnings(h));
+        }
+        r
+    });
     let bad = reports.iter().filter(|r| !r.is_valid()).count();
     if args.json {
         let v: Vec<_> = reports
             .iter()
-            .map(|r| json!({"path": r.path, "valid": r.is_valid(), "steps": r.steps, "problems": r.problems}))
+            .map(|r| json!({"path": r.path, "valid": r.is_valid(), "steps": r.steps, "problems": r.problems, "warnings": r.warnings}))
             .collect();
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for r in &reports {
             if r.is_valid() {
-                if !args.quiet {
+                if !args.quiet || !r.warnings.is_empty() {
                     println!("ok    {} ({} steps)", r.path.display(), r.steps);
                 }
             } else {
@@ -41,6 +48,9 @@ pub fn run(args: Args) -> Result<u8> {
                 for p in &r.problems {
                     println!("        - {p}");
                 }
+            }
+            for w in &r.warnings {
+                println!("        warning: {w}");
             }
         }
         println!(
