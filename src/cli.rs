@@ -121,6 +121,13 @@ pub enum AnalyzeCommand {
     /// Write report.md and a self-contained report.html (SVG charts) from a
     /// dataset: Table I, the ablation with exact tests, per-object grasp
     /// rates, root causes, step errors, cumulative success, recovery, planner cost.
+    ///
+    /// Also writes REPORT/episodes/: a page per episode (camera frames,
+    /// actions, reasons, feedback, labels, trajectory plots) and an index by
+    /// Table I cell, and puts failure examples (the frames before and after
+    /// the failing step) for every root cause and step-error label in
+    /// report.html (docs/REPORT.md). Run directories are exported to a
+    /// temporary dataset first.
     Report(cmd::analyze::ReportArgs),
     /// Compare two datasets cell by cell (target x level x method) with exact
     /// tests, paired on scenes where both ran the same scenes, Holm-corrected.

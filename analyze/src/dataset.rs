@@ -5,6 +5,7 @@
 //! The `run` column lives in the directory names only, as hive partitioning
 //! expects: DuckDB, pyarrow and Polars add it when they read the dataset.
 
+use std::collections::BTreeSet;
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -257,6 +258,10 @@ pub struct RunSummary {
     /// Episodes without an outcome, or with damage (truncated files).
     pub incomplete: u64,
     pub skipped: Vec<Skipped>,
+    /// The run directory that the `file` column is relative to, as it was
+    /// when exported (episode pages read the recordings from there).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub root: Option<PathBuf>,
 }
 
 /// `dataset.json`.
@@ -391,6 +396,8 @@ pub struct DatasetWriter {
     /// Held from create to drop: one export per dataset path.
     _lock: DirLock,
     taxonomy: TaxonomyConfig,
+    /// Appending: the runs already in the dataset, kept as they are.
+    existing: Option<Vec<RunSummary>>,
     runs: Vec<RunSummary>,
     current: Option<(Table, Table)>,
     episodes: Vec<EpisodeRow>,
@@ -465,6 +472,7 @@ impl DatasetWriter {
             staging,
             _lock: lock,
             taxonomy,
+            existing: None,
             runs: Vec::new(),
             current: None,
             episodes: Vec::new(),
@@ -472,11 +480,69 @@ impl DatasetWriter {
         })
     }
 
+    /// Prepares to add runs to the dataset at `out` without rewriting the
+    /// runs already there. The new partitions are written beside them and
+    /// moved in, then `dataset.json` is replaced in one rename: a killed
+    /// append leaves the dataset as it was (partitions not in `dataset.json`
+    /// are not read, and the next export or append removes them). The rows
+    /// are derived with the dataset's own taxonomy thresholds.
+    pub fn append(out: &Path) -> Result<DatasetWriter> {
+        let manifest = read_manifest(out)?;
+        let Some(name) = out.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+            return Err(AnalyzeError::Input {
+                path: out.to_path_buf(),
+                message: "not a dataset directory".into(),
+            });
+        };
+        let parent = durable::parent_dir(out).to_path_buf();
+        // The same lock as a full export: appends and exports take turns.
+        let lock =
+            DirLock::acquire_file(&parent.join(format!(".{name}.lock")), out).map_err(|e| {
+                AnalyzeError::Input {
+                    path: out.to_path_buf(),
+                    message: crate::error::without_path(&e.to_string(), out),
+                }
+            })?;
+        remove_unlisted(out, &manifest)?;
+        let staging = out.join(format!(".append-{}", std::process::id()));
+        fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
+        Ok(DatasetWriter {
+            out: out.to_path_buf(),
+            staging,
+            _lock: lock,
+            taxonomy: manifest.taxonomy.clone(),
+            existing: Some(manifest.runs),
+            runs: Vec::new(),
+            current: None,
+            episodes: Vec::new(),
+            steps: Vec::new(),
+        })
+    }
+
+    /// The thresholds the rows are derived with.
+    pub fn taxonomy(&self) -> &TaxonomyConfig {
+        &self.taxonomy
+    }
+
     /// Starts a new run (a hive partition). Two runs may not share a name.
     pub fn begin_run(&mut self, name: &str) -> Result<()> {
         self.end_run()?;
         let part = partition_name(name);
         // Case-insensitive file systems would put `Run` and `run` in one directory.
+        if let Some(r) = self
+            .existing
+            .iter()
+            .flatten()
+            .find(|r| r.name.eq_ignore_ascii_case(&part))
+        {
+            return Err(AnalyzeError::Input {
+                path: self.out.clone(),
+                message: format!(
+                    "already holds a run named `{}`; give the new one another name (--run-name)",
+                    r.name
+                ),
+            });
+        }
         if self.runs.iter().any(|r| r.name.eq_ignore_ascii_case(&part)) {
             return Err(AnalyzeError::Input {
                 path: PathBuf::from(name),
@@ -498,8 +564,16 @@ impl DatasetWriter {
             steps: 0,
             incomplete: 0,
             skipped: Vec::new(),
+            root: None,
         });
         Ok(())
+    }
+
+    /// Records the directory the current run's `file` column is relative to.
+    pub fn set_run_root(&mut self, root: &Path) {
+        if let Some(run) = self.runs.last_mut() {
+            run.root = Some(root.to_path_buf());
+        }
     }
 
     /// Adds one episode and its steps to the current run.
@@ -555,6 +629,9 @@ impl DatasetWriter {
     /// Closes the tables, writes `dataset.json` and moves the dataset into place.
     pub fn finish(mut self) -> Result<DatasetManifest> {
         self.end_run()?;
+        if let Some(existing) = self.existing.take() {
+            return self.finish_append(existing);
+        }
         let manifest = DatasetManifest {
             format: "cleartrace-dataset".into(),
             version: DATASET_VERSION,
@@ -583,6 +660,78 @@ impl DatasetWriter {
         }
         Ok(manifest)
     }
+}
+
+impl DatasetWriter {
+    fn finish_append(&mut self, existing: Vec<RunSummary>) -> Result<DatasetManifest> {
+        let mut runs = existing;
+        runs.append(&mut self.runs);
+        let manifest = DatasetManifest {
+            format: "cleartrace-dataset".into(),
+            version: DATASET_VERSION,
+            created_by: format!("cleartrace {}", env!("CARGO_PKG_VERSION")),
+            taxonomy: self.taxonomy.clone(),
+            runs,
+        };
+        let record = |e: cleartrace_record::RecordError| AnalyzeError::Input {
+            path: self.out.clone(),
+            message: e.to_string(),
+        };
+        durable::sync_tree(&self.staging).map_err(record)?;
+        for table in ["episodes", "steps"] {
+            let from = self.staging.join(table);
+            let Ok(rd) = fs::read_dir(&from) else {
+                continue;
+            };
+            let to = self.out.join(table);
+            fs::create_dir_all(&to).map_err(|e| AnalyzeError::io(&to, e))?;
+            for e in rd.flatten() {
+                let dst = to.join(e.file_name());
+                fs::rename(e.path(), &dst).map_err(|err| AnalyzeError::io(&dst, err))?;
+            }
+            durable::sync_dir(&to).map_err(record)?;
+            cleartrace_record::test_hook("append-after-partitions");
+        }
+        let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises") + "\n";
+        durable::write_atomic(
+            &self.out.join(MANIFEST),
+            text.as_bytes(),
+            durable::Durability::Step,
+        )
+        .map_err(record)?;
+        cleartrace_record::test_hook("append-after-manifest");
+        Ok(manifest)
+    }
+}
+
+/// Removes what a killed append left: partitions of runs that
+/// `dataset.json` does not list, and append staging directories.
+fn remove_unlisted(out: &Path, manifest: &DatasetManifest) -> Result<()> {
+    let listed: BTreeSet<String> = manifest
+        .runs
+        .iter()
+        .map(|r| format!("run={}", r.name))
+        .collect();
+    for table in ["episodes", "steps"] {
+        let dir = out.join(table);
+        let Ok(rd) = fs::read_dir(&dir) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with("run=") && !listed.contains(&n) {
+                fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
+            }
+        }
+    }
+    if let Ok(rd) = fs::read_dir(out) {
+        for e in rd.flatten() {
+            if e.file_name().to_string_lossy().starts_with(".append-") {
+                fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
+            }
+        }
+    }
+    Ok(())
 }
 
 impl Drop for DatasetWriter {
@@ -616,10 +765,37 @@ pub struct ExportOptions<'a> {
 /// are skipped and listed in `dataset.json`; truncated files contribute
 /// their complete steps and are marked `complete = false`.
 pub fn export(runs: &[RunInput], out: &Path, opts: &ExportOptions<'_>) -> Result<DatasetManifest> {
-    let mut writer = DatasetWriter::create(out, opts.taxonomy.clone())?;
+    let writer = DatasetWriter::create(out, opts.taxonomy.clone())?;
+    write_runs(writer, runs, opts)
+}
+
+/// Adds `runs` to the dataset at `out` as new partitions, leaving the runs
+/// already there untouched ([`DatasetWriter::append`]). `opts.taxonomy` must
+/// be the dataset's own (the rows of one dataset share their thresholds).
+pub fn export_append(
+    runs: &[RunInput],
+    out: &Path,
+    opts: &ExportOptions<'_>,
+) -> Result<DatasetManifest> {
+    let writer = DatasetWriter::append(out)?;
+    if writer.taxonomy() != &opts.taxonomy {
+        return Err(AnalyzeError::Input {
+            path: out.to_path_buf(),
+            message: "was derived with other taxonomy thresholds than the ones given; append with the dataset's own (leave out --taxonomy-config, or give the one it was made with)".into(),
+        });
+    }
+    write_runs(writer, runs, opts)
+}
+
+fn write_runs(
+    mut writer: DatasetWriter,
+    runs: &[RunInput],
+    opts: &ExportOptions<'_>,
+) -> Result<DatasetManifest> {
     let jobs = opts.jobs.max(1);
     for run in runs {
         writer.begin_run(&run.name)?;
+        writer.set_run_root(&run.root);
         // Windows of files keep memory bounded and the output in file order.
         for window in run.files.chunks(jobs * 4) {
             let results = parallel_rows(window, &run.root, jobs, &opts.taxonomy, opts.on_file);

@@ -20,6 +20,7 @@
 pub mod dataset;
 pub mod diff;
 mod error;
+pub mod pages;
 pub mod query;
 pub mod render;
 pub mod report;

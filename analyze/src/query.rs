@@ -53,12 +53,25 @@ impl Dataset {
 
     /// A lazy scan of `episodes` (with the `run` column).
     pub fn episodes(&self) -> Result<LazyFrame> {
-        scan(&self.path.join("episodes")).map_err(|e| self.err(e))
+        let lf = scan(&self.path.join("episodes")).map_err(|e| self.err(e))?;
+        Ok(lf.filter(self.listed_runs()))
     }
 
     /// A lazy scan of `steps` (with the `run` column).
     pub fn steps(&self) -> Result<LazyFrame> {
-        scan(&self.path.join("steps")).map_err(|e| self.err(e))
+        let lf = scan(&self.path.join("steps")).map_err(|e| self.err(e))?;
+        Ok(lf.filter(self.listed_runs()))
+    }
+
+    /// Rows of the runs `dataset.json` lists: a partition that a killed
+    /// append moved in before it could list it is not part of the dataset.
+    fn listed_runs(&self) -> Expr {
+        self.manifest
+            .runs
+            .iter()
+            .map(|r| col("run").eq(lit(r.name.clone())))
+            .reduce(|a, b| a.or(b))
+            .unwrap_or_else(|| lit(false))
     }
 
     fn collect(&self, lf: LazyFrame) -> Result<DataFrame> {
@@ -203,6 +216,95 @@ impl Dataset {
             .collect();
         out.sort();
         Ok(out)
+    }
+
+    /// Every episode, in run and episode order.
+    pub fn episode_refs(&self) -> Result<Vec<EpisodeRef>> {
+        let df = self.collect(
+            self.episodes()?
+                .select([
+                    col("run"),
+                    col("episode_id"),
+                    col("file"),
+                    col("method"),
+                    col("target"),
+                    col("level").cast(DataType::Int64),
+                    col("scene"),
+                    col("success"),
+                    col("root_cause"),
+                    col("root_cause_detail"),
+                    col("first_failure_step").cast(DataType::Int64),
+                    col("steps").cast(DataType::Int64),
+                ])
+                .sort(["run", "episode_id"], SortMultipleOptions::default()),
+        )?;
+        let (run, id, file, m, t) = (
+            strs(&df, "run")?,
+            strs(&df, "episode_id")?,
+            strs(&df, "file")?,
+            strs(&df, "method")?,
+            strs(&df, "target")?,
+        );
+        let (l, scene, ok) = (
+            ints(&df, "level")?,
+            strs(&df, "scene")?,
+            bools(&df, "success")?,
+        );
+        let (cause, detail) = (
+            opt_strs(&df, "root_cause")?,
+            opt_strs(&df, "root_cause_detail")?,
+        );
+        let (first, steps) = (opt_ints(&df, "first_failure_step")?, ints(&df, "steps")?);
+        Ok((0..df.height())
+            .map(|i| EpisodeRef {
+                run: run[i].clone(),
+                episode_id: id[i].clone(),
+                file: file[i].clone(),
+                method: m[i].clone(),
+                target: t[i].clone(),
+                level: l[i] as i32,
+                scene: scene[i].clone(),
+                success: ok[i],
+                root_cause: cause[i].clone(),
+                root_cause_detail: detail[i].clone(),
+                first_failure_step: first[i].map(|v| v as i32),
+                steps: steps[i] as i32,
+            })
+            .collect())
+    }
+
+    /// Every step-error label: (run, episode, step, label), in that order.
+    pub fn labelled_steps(&self) -> Result<Vec<(String, String, i32, String)>> {
+        let df = self.collect(
+            self.steps()?
+                .select([
+                    col("run"),
+                    col("episode_id"),
+                    col("step").cast(DataType::Int64),
+                    col("labels"),
+                ])
+                .explode(
+                    cols(["labels"]),
+                    ExplodeOptions {
+                        empty_as_null: false,
+                        keep_nulls: false,
+                    },
+                )
+                .filter(col("labels").is_not_null())
+                .sort(
+                    ["run", "episode_id", "step", "labels"],
+                    SortMultipleOptions::default(),
+                ),
+        )?;
+        let (r, e, s, l) = (
+            strs(&df, "run")?,
+            strs(&df, "episode_id")?,
+            ints(&df, "step")?,
+            strs(&df, "labels")?,
+        );
+        Ok((0..df.height())
+            .map(|i| (r[i].clone(), e[i].clone(), s[i] as i32, l[i].clone()))
+            .collect())
     }
 
     /// Per method: planning steps, VLM calls, latency (median, p95, max,
@@ -377,6 +479,24 @@ pub struct Outcome {
     pub success: bool,
 }
 
+/// What an episode page and the report's examples need of one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRef {
+    pub run: String,
+    pub episode_id: String,
+    /// The recording, as the export was given it.
+    pub file: String,
+    pub method: String,
+    pub target: String,
+    pub level: i32,
+    pub scene: String,
+    pub success: bool,
+    pub root_cause: Option<String>,
+    pub root_cause_detail: Option<String>,
+    pub first_failure_step: Option<i32>,
+    pub steps: i32,
+}
+
 /// Planner cost of one method.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Costs {
@@ -413,6 +533,20 @@ fn strs(df: &DataFrame, name: &str) -> Result<Vec<String>> {
     Ok((0..ca.len())
         .map(|i| ca.get(i).unwrap_or("").to_string())
         .collect())
+}
+
+fn opt_strs(df: &DataFrame, name: &str) -> Result<Vec<Option<String>>> {
+    let c = column(df, name, DataType::String)?;
+    let ca = c.str().map_err(|e| wrong_type(name, e))?;
+    Ok((0..ca.len())
+        .map(|i| ca.get(i).map(str::to_string))
+        .collect())
+}
+
+fn opt_ints(df: &DataFrame, name: &str) -> Result<Vec<Option<i64>>> {
+    let c = column(df, name, DataType::Int64)?;
+    let ca = c.i64().map_err(|e| wrong_type(name, e))?;
+    Ok((0..ca.len()).map(|i| ca.get(i)).collect())
 }
 
 fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {

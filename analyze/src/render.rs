@@ -432,6 +432,12 @@ impl Report {
 
     /// `report.html`: the same tables and the charts, with no external resources.
     pub fn html(&self) -> String {
+        self.html_with(&crate::pages::HtmlExtras::default())
+    }
+
+    /// `report.html` with links from Table I to the episodes and the
+    /// failure examples of [`crate::pages::write_pages`].
+    pub fn html_with(&self, extras: &crate::pages::HtmlExtras) -> String {
         let mut out = String::new();
         out.push_str("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>cleartrace report</title>\n<style>\n");
         out.push_str(CSS);
@@ -446,6 +452,9 @@ impl Report {
                 t.name,
                 escape(&t.title)
             );
+        }
+        if !extras.examples_html.is_empty() {
+            out.push_str("<li><a href=\"#examples\">Failure examples</a></li>\n");
         }
         out.push_str("</ul></nav>\n");
         for t in self.tables() {
@@ -462,9 +471,23 @@ impl Report {
                     out.push('\n');
                 }
             }
-            out.push_str(&html_table(&t));
+            if t.name == "table1" {
+                out.push_str(&html_table_linked(&t, &|row, col| {
+                    let target = self.targets.get(row)?;
+                    let per_level = self.methods.len().max(1);
+                    let level = *self.levels.get(col.checked_sub(1)? / per_level)?;
+                    let method = self.methods.get((col - 1) % per_level)?;
+                    extras
+                        .table1_links
+                        .get(&(target.clone(), level, method.clone()))
+                        .cloned()
+                }));
+            } else {
+                out.push_str(&html_table(&t));
+            }
             out.push_str("</section>\n");
         }
+        out.push_str(&extras.examples_html);
         out.push_str("</body>\n</html>\n");
         out
     }
@@ -622,6 +645,16 @@ pub enum Format {
 
 /// Writes the report into `dir`; returns the files written.
 pub fn write_report(report: &Report, dir: &Path, formats: &[Format]) -> Result<Vec<PathBuf>> {
+    write_report_with(report, dir, formats, &crate::pages::HtmlExtras::default())
+}
+
+/// [`write_report`], with the episode links and examples in `report.html`.
+pub fn write_report_with(
+    report: &Report,
+    dir: &Path,
+    formats: &[Format],
+    extras: &crate::pages::HtmlExtras,
+) -> Result<Vec<PathBuf>> {
     fs::create_dir_all(dir).map_err(|e| AnalyzeError::io(dir, e))?;
     let mut written = Vec::new();
     let mut put = |path: PathBuf, text: &str| -> Result<()> {
@@ -630,7 +663,7 @@ pub fn write_report(report: &Report, dir: &Path, formats: &[Format]) -> Result<V
         Ok(())
     };
     put(dir.join("report.md"), &report.markdown())?;
-    put(dir.join("report.html"), &report.html())?;
+    put(dir.join("report.html"), &report.html_with(extras))?;
     if formats.contains(&Format::Csv) {
         let csv_dir = dir.join("csv");
         fs::create_dir_all(&csv_dir).map_err(|e| AnalyzeError::io(&csv_dir, e))?;
@@ -677,16 +710,23 @@ pub fn markdown_table(t: &Table) -> String {
 }
 
 fn html_table(t: &Table) -> String {
+    html_table_linked(t, &|_, _| None)
+}
+
+/// A table whose cell (row, column) links to `href(row, column)` when given.
+fn html_table_linked(t: &Table, href: &dyn Fn(usize, usize) -> Option<String>) -> String {
     let mut out = String::from("<table>\n<thead><tr>");
     for h in &t.header {
         let _ = write!(out, "<th>{}</th>", escape(h));
     }
     out.push_str("</tr></thead>\n<tbody>\n");
-    for r in &t.rows {
+    for (ri, r) in t.rows.iter().enumerate() {
         out.push_str("<tr>");
         for (i, c) in r.iter().enumerate() {
             if i == 0 {
                 let _ = write!(out, "<th scope=\"row\">{}</th>", escape(c));
+            } else if let Some(h) = href(ri, i) {
+                let _ = write!(out, "<td><a href=\"{}\">{}</a></td>", escape(&h), escape(c));
             } else {
                 let _ = write!(out, "<td>{}</td>", escape(c));
             }
@@ -721,4 +761,10 @@ tbody th{text-align:left;font-weight:normal}
 section{margin-bottom:2.5em;overflow-x:auto}
 svg{display:block;margin:0.5em 0}
 svg text{font-family:system-ui,sans-serif}
+.pair{display:flex;gap:8px;align-items:flex-start}
+figure{margin:0;width:260px;font-size:12px}
+figure img,.noframe{width:256px;height:auto;image-rendering:pixelated;border:1px solid #ccc}
+.noframe{height:120px;display:flex;align-items:center;justify-content:center;color:#777;background:#f6f6f6;text-align:center}
+.example{margin:0.5em 0 1em}
+.fail{color:#b00}
 ";

@@ -1,6 +1,7 @@
 //! Inline SVG charts for `report.html`: grouped bars with Wilson intervals,
 //! stacked bars and step curves. Plain SVG 1.1, no scripts, no fonts to load.
 
+use std::collections::BTreeSet;
 use std::fmt::Write as _;
 
 use crate::render::escape;
@@ -52,24 +53,39 @@ fn open(out: &mut String, f: &Frame, title: &str) {
     );
 }
 
+/// The labels of `ticks + 1` evenly spaced ticks from 0 to `max`, with the
+/// fewest decimals that tell every tick apart.
+pub fn tick_labels(max: f64, ticks: u32) -> Vec<String> {
+    let values: Vec<f64> = (0..=ticks)
+        .map(|i| max * f64::from(i) / f64::from(ticks.max(1)))
+        .collect();
+    (0..=6)
+        .map(|decimals| {
+            values
+                .iter()
+                .map(|v| format!("{v:.decimals$}"))
+                .collect::<Vec<_>>()
+        })
+        .find(|labels| {
+            let distinct: BTreeSet<&String> = labels.iter().collect();
+            distinct.len() == labels.len()
+        })
+        .unwrap_or_else(|| values.iter().map(|v| format!("{v:e}")).collect())
+}
+
 fn y_axis(out: &mut String, f: &Frame, max: f64, label: &str) {
     let ticks = 5;
-    for i in 0..=ticks {
-        let v = max * f64::from(i) / f64::from(ticks);
+    for (i, text) in tick_labels(max, ticks).iter().enumerate() {
+        let v = max * i as f64 / f64::from(ticks);
         let y = f.y(v, max);
         let _ = write!(
             out,
             "<line x1=\"{l}\" x2=\"{r}\" y1=\"{y:.1}\" y2=\"{y:.1}\" stroke=\"#e5e5e5\"/>\
-             <text x=\"{tx}\" y=\"{ty:.1}\" font-size=\"10\" text-anchor=\"end\">{v}</text>",
+             <text class=\"tick-y\" x=\"{tx}\" y=\"{ty:.1}\" font-size=\"10\" text-anchor=\"end\">{text}</text>",
             l = f.left,
             r = f.left + f.plot_w(),
             tx = f.left - 4.0,
             ty = y + 3.0,
-            v = if max <= 1.0 {
-                format!("{v:.1}")
-            } else {
-                format!("{v:.0}")
-            }
         );
     }
     let _ = write!(
@@ -180,6 +196,26 @@ fn grouped_bars(
     out
 }
 
+/// The unit a duration of up to `longest_s` seconds reads best in, and the
+/// factor from seconds to it.
+pub fn time_unit(longest_s: f64) -> (&'static str, f64) {
+    if longest_s >= 1.0 {
+        ("s", 1.0)
+    } else if longest_s >= 1e-3 {
+        ("ms", 1e3)
+    } else {
+        ("µs", 1e6)
+    }
+}
+
+fn unit_name(unit: &str) -> &'static str {
+    match unit {
+        "s" => "seconds",
+        "ms" => "milliseconds",
+        _ => "microseconds",
+    }
+}
+
 fn nice_max(m: f64) -> f64 {
     if m <= 0.0 {
         return 1.0;
@@ -273,10 +309,11 @@ fn curves(
     let mut out = String::new();
     open(&mut out, &f, title);
     y_axis(&mut out, &f, 1.0, y_label);
-    for s in [0, max_x / 4, max_x / 2, 3 * max_x / 4, max_x] {
+    let ticks: BTreeSet<i32> = [0, max_x / 4, max_x / 2, 3 * max_x / 4, max_x].into();
+    for s in ticks {
         let _ = write!(
             out,
-            "<text x=\"{x:.1}\" y=\"{y:.1}\" font-size=\"10\" text-anchor=\"middle\">{s}</text>",
+            "<text class=\"tick-x\" x=\"{x:.1}\" y=\"{y:.1}\" font-size=\"10\" text-anchor=\"middle\">{s}</text>",
             x = x(s),
             y = f.top + f.plot_h() + 14.0
         );
@@ -310,6 +347,55 @@ fn curves(
     }
     legend(&mut out, &f, series);
     out.push_str("</svg>");
+    out
+}
+
+/// A line over episode time (s): the plots of an episode page. Values below
+/// zero are drawn at zero.
+pub fn line_plot(title: &str, y_label: &str, points: &[(f64, f64)]) -> String {
+    let f = Frame {
+        width: 560.0,
+        height: 200.0,
+        left: 56.0,
+        right: 16.0,
+        top: 28.0,
+        bottom: 40.0,
+    };
+    let max_x = points.iter().map(|p| p.0).fold(0.0f64, f64::max).max(1e-9);
+    let max_y = nice_max(points.iter().map(|p| p.1).fold(0.0f64, f64::max));
+    let x = |t: f64| f.left + f.plot_w() * (t / max_x).clamp(0.0, 1.0);
+    let mut out = String::new();
+    open(&mut out, &f, title);
+    y_axis(&mut out, &f, max_y, y_label);
+    for (i, text) in tick_labels(max_x, 4).iter().enumerate() {
+        let _ = write!(
+            out,
+            "<text class=\"tick-x\" x=\"{:.1}\" y=\"{:.1}\" font-size=\"10\" text-anchor=\"middle\">{text}</text>",
+            x(max_x * i as f64 / 4.0),
+            f.top + f.plot_h() + 14.0
+        );
+    }
+    let _ = write!(
+        out,
+        "<text x=\"{:.1}\" y=\"{:.1}\" font-size=\"11\" text-anchor=\"middle\">episode time (s)</text>",
+        f.left + f.plot_w() / 2.0,
+        f.top + f.plot_h() + 30.0
+    );
+    let mut d = String::new();
+    for (i, &(t, v)) in points.iter().enumerate() {
+        let _ = write!(
+            d,
+            "{}{:.1},{:.1}",
+            if i == 0 { "M" } else { " L" },
+            x(t),
+            f.y(v.max(0.0), max_y)
+        );
+    }
+    let _ = write!(
+        out,
+        "<path d=\"{d}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/></svg>",
+        colour(0)
+    );
     out
 }
 
@@ -457,20 +543,56 @@ pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
     if !with_calls.is_empty() {
         let names: Vec<String> = with_calls.iter().map(|c| c.method.clone()).collect();
         let stats = ["median".to_string(), "p95".to_string(), "max".to_string()];
+        let longest = with_calls
+            .iter()
+            .filter_map(|c| c.latency_max_s)
+            .fold(0.0f64, f64::max);
+        let (unit, scale) = time_unit(longest);
         out.push((
             "costs",
             grouped_bars(
-                "Planner latency per call (s)",
-                "seconds",
+                &format!("Planner latency per call ({unit})"),
+                unit_name(unit),
                 &names,
                 &stats,
                 None,
                 |g, s| {
                     let c = with_calls[g];
-                    [c.latency_median_s, c.latency_p95_s, c.latency_max_s][s].map(|v| (v, None))
+                    [c.latency_median_s, c.latency_p95_s, c.latency_max_s][s]
+                        .map(|v| (v * scale, None))
                 },
             ),
         ));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tick_labels_never_repeat() {
+        for max in [
+            1e-6, 3e-4, 0.0012, 0.02, 0.25, 0.5, 1.0, 2.5, 7.0, 40.0, 1234.0,
+        ] {
+            for ticks in [4, 5] {
+                let l = tick_labels(max, ticks);
+                let distinct: BTreeSet<&String> = l.iter().collect();
+                assert_eq!(distinct.len(), l.len(), "{max}: {l:?}");
+            }
+        }
+        assert_eq!(
+            tick_labels(1.0, 5),
+            ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]
+        );
+        assert_eq!(tick_labels(50.0, 5), ["0", "10", "20", "30", "40", "50"]);
+    }
+
+    #[test]
+    fn durations_get_a_unit_that_fits_them() {
+        assert_eq!(time_unit(0.0004).0, "µs");
+        assert_eq!(time_unit(0.004).0, "ms");
+        assert_eq!(time_unit(4.0).0, "s");
+    }
 }

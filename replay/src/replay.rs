@@ -78,6 +78,39 @@ pub fn not_simulable(header: &cleartrace_schemas::EpisodeHeader) -> Option<Strin
     ))
 }
 
+/// The front camera's frame at the end of step `k` of a simulated
+/// recording: its actions re-run from its scene, as `replay --mode actions`
+/// does, checked against the recorded state digest of every step on the way.
+/// For the report's examples, whose last step has no recorded frame after it.
+pub fn frame_after_step(ep: &Episode, k: u32) -> Result<cleartrace_schemas::Image, String> {
+    if ep.header.source != cleartrace_schemas::Source::Sim {
+        return Err("recorded outside the simulation".into());
+    }
+    let config = config_of(ep);
+    let mut world =
+        cleartrace_sim::SimWorld::with_robot(&ep.header.scene, &config.sim, &config.robot)
+            .map_err(|e| e.to_string())?;
+    let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+    for s in ep.steps.iter().take_while(|s| s.step() <= k) {
+        if let Some(action) = &s.action.action {
+            world.execute(action, &config.skills, target_z0);
+        }
+        if world.digest() != s.trajectory.final_digest.0 {
+            return Err(format!(
+                "the simulation no longer reproduces step {} (its state digest differs)",
+                s.step()
+            ));
+        }
+    }
+    let frame = cleartrace_sim::camera::Camera::front().render(&world);
+    Ok(cleartrace_schemas::Image {
+        format: cleartrace_schemas::ImageFormat::Png,
+        width: frame.width,
+        height: frame.height,
+        data: cleartrace_record::encode_png_rgb(&frame.rgb, frame.width, frame.height),
+    })
+}
+
 /// The objects of an episode that the simulation's catalog does not hold,
 /// as `validate` warnings: such an episode is valid but cannot be replayed.
 pub fn catalog_warnings(header: &cleartrace_schemas::EpisodeHeader) -> Vec<String> {

@@ -27,6 +27,7 @@ mod names;
 mod robot;
 mod scene;
 pub mod schema;
+mod shard;
 mod stats;
 mod step;
 pub mod topics;
@@ -42,6 +43,7 @@ pub use index::{EpisodeIndex, StepSummary};
 pub use names::{check_file_name, FILE_NAME_MAX_BYTES};
 pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
 pub use scene::{PlanarPose, SceneConfig, SceneObject};
+pub use shard::Shard;
 pub use stats::wilson;
 pub use step::{
     AbsentPart, CacheStatus, CameraInfo, ChatMessage, ChatRole, ContentPart, DetectedObject,

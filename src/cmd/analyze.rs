@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use cleartrace_analyze::dataset::{self, DatasetManifest, ExportOptions, RunInput};
 use cleartrace_analyze::diff::Diff;
+use cleartrace_analyze::pages::{write_pages, PagesOptions, Selection};
 use cleartrace_analyze::query::Dataset;
 use cleartrace_analyze::render::{self, markdown_table, Format};
 use cleartrace_analyze::report::Report;
@@ -31,6 +32,21 @@ pub struct ExportArgs {
     /// Taxonomy thresholds (JSON; any subset of the keys in docs/TAXONOMY.md).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// Add the runs to the existing dataset at --out as new partitions,
+    /// without rewriting the runs already there. Atomic: a killed append
+    /// leaves the dataset as it was. A run name already in the dataset is
+    /// refused.
+    #[arg(long)]
+    pub append: bool,
+    /// Name of the run (the `run` partition) instead of its directory's
+    /// name; only with one run.
+    #[arg(long)]
+    pub run_name: Option<String>,
+    /// Export only shard I of N (0-based) of the files, chosen by their path
+    /// in the run: each shard's dataset is complete on its own, and
+    /// `--append` gathers them into one (docs/SCALE.md).
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<cleartrace_schemas::Shard>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -41,16 +57,39 @@ pub enum FormatArg {
     Json,
 }
 
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum EpisodesArg {
+    /// A page for every episode.
+    All,
+    /// A page for every failed episode (and the examples).
+    Failed,
+    /// Pages for the report's examples only.
+    Examples,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// A dataset written by `analyze export`.
-    pub dataset: PathBuf,
-    /// Report directory (default: `report` beside the dataset).
+    /// A dataset written by `analyze export`, or run directories and episode
+    /// files (exported to a temporary dataset first).
+    #[arg(required = true)]
+    pub dataset: Vec<PathBuf>,
+    /// Report directory (default: `report` beside the dataset, or in the
+    /// current directory for runs).
     #[arg(short, long)]
     pub out: Option<PathBuf>,
     /// Also write the tables in these formats (report.md and report.html are always written).
     #[arg(long, value_enum, value_delimiter = ',')]
     pub format: Vec<FormatArg>,
+    /// Which episodes get a page in REPORT/episodes/ (default: all up to 200
+    /// episodes, the examples above).
+    #[arg(long, value_enum)]
+    pub episodes: Option<EpisodesArg>,
+    /// Example episodes shown per root cause and per step-error label.
+    #[arg(long, default_value_t = 3)]
+    pub examples: usize,
+    /// Seed of the choice of examples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -120,19 +159,31 @@ pub fn export_runs(
     jobs: usize,
     taxonomy: TaxonomyConfig,
 ) -> Result<DatasetManifest> {
+    export_runs_with(runs, out, jobs, taxonomy, false)
+}
+
+/// [`export_runs`], or with `append` adding the runs to the dataset at `out`.
+pub fn export_runs_with(
+    runs: &[RunInput],
+    out: &Path,
+    jobs: usize,
+    taxonomy: TaxonomyConfig,
+    append: bool,
+) -> Result<DatasetManifest> {
     let total: usize = runs.iter().map(|r| r.files.len()).sum();
     let progress = Progress::new("exporting", total as u64);
     let on_file = || progress.inc();
     let start = Instant::now();
-    let manifest = dataset::export(
-        runs,
-        out,
-        &ExportOptions {
-            jobs,
-            taxonomy,
-            on_file: Some(&on_file),
-        },
-    )?;
+    let opts = ExportOptions {
+        jobs,
+        taxonomy,
+        on_file: Some(&on_file),
+    };
+    let manifest = if append {
+        dataset::export_append(runs, out, &opts)?
+    } else {
+        dataset::export(runs, out, &opts)?
+    };
     progress.finish();
     let secs = start.elapsed().as_secs_f64();
     let skipped: Vec<_> = manifest
@@ -160,25 +211,69 @@ pub fn export_runs(
 }
 
 pub fn export(args: ExportArgs) -> Result<u8> {
-    let taxonomy = match &args.taxonomy_config {
-        Some(p) => TaxonomyConfig::load(p)?,
-        None => TaxonomyConfig::default(),
+    let taxonomy = match (&args.taxonomy_config, args.append) {
+        (Some(p), _) => TaxonomyConfig::load(p)?,
+        // Appended rows use the thresholds the dataset was made with.
+        (None, true) => dataset::read_manifest(&args.out)?.taxonomy,
+        (None, false) => TaxonomyConfig::default(),
     };
-    let runs = runs_of(&args.runs)?;
-    export_runs(
+    let mut runs = runs_of(&args.runs)?;
+    if let Some(name) = &args.run_name {
+        if runs.len() != 1 {
+            bail!("--run-name names one run, and {} were given", runs.len());
+        }
+        if let Err(why) = cleartrace_schemas::check_file_name(name) {
+            bail!("--run-name {why}");
+        }
+        runs[0].name = name.clone();
+    }
+    if let Some(shard) = args.shard {
+        for r in &mut runs {
+            let root = r.root.clone();
+            r.files.retain(|f| {
+                let key = f
+                    .strip_prefix(&root)
+                    .unwrap_or(f)
+                    .to_string_lossy()
+                    .into_owned();
+                shard.contains(&key)
+            });
+        }
+    }
+    export_runs_with(
         &runs,
         &args.out,
         cleartrace_record::parallel::jobs_or_all_cores(args.jobs),
         taxonomy,
+        args.append,
     )?;
     Ok(exit::OK)
 }
 
-/// Builds and writes a report; returns it with the path of report.html.
-pub fn write_report(dataset: &Path, out: &Path, formats: &[Format]) -> Result<(Report, PathBuf)> {
+/// Builds and writes a report with its episode pages; returns it with the
+/// path of report.html. Without a selection, pages are written for the
+/// default of the dataset's size.
+pub fn write_report(
+    dataset: &Path,
+    out: &Path,
+    formats: &[Format],
+    selection: Option<Selection>,
+    pages: PagesOptions,
+) -> Result<(Report, PathBuf)> {
     let ds = Dataset::open(dataset)?;
     let report = Report::build(&ds)?;
-    let written = render::write_report(&report, out, formats)?;
+    let pages = PagesOptions {
+        selection: selection
+            .unwrap_or_else(|| Selection::default_for(report.summary.episodes as usize)),
+        ..pages
+    };
+    let extras = write_pages(
+        &ds,
+        out,
+        &pages,
+        Some(&cleartrace_replay::replay::frame_after_step),
+    )?;
+    let written = render::write_report_with(&report, out, formats, &extras)?;
     let html = written
         .iter()
         .find(|p| p.extension().is_some_and(|e| e == "html"))
@@ -188,11 +283,41 @@ pub fn write_report(dataset: &Path, out: &Path, formats: &[Format]) -> Result<(R
 }
 
 pub fn report(args: ReportArgs) -> Result<u8> {
+    // A dataset, or runs to export into a temporary one first.
+    let is_dataset = args.dataset.len() == 1 && args.dataset[0].join("dataset.json").is_file();
+    let temporary = if is_dataset {
+        None
+    } else {
+        let not_either = |why: String| {
+            anyhow::anyhow!(
+                "{}: not a cleartrace dataset (no dataset.json), nor runs with episode files to export ({why})",
+                args.dataset[0].display()
+            )
+        };
+        let runs = runs_of(&args.dataset).map_err(|e| not_either(e.to_string()))?;
+        if runs.iter().all(|r| r.files.is_empty()) {
+            return Err(not_either("no .mcap files".into()));
+        }
+        let tmp = tempfile::tempdir().context("cannot create a temporary directory")?;
+        let ds = tmp.path().join("dataset");
+        export_runs(
+            &runs,
+            &ds,
+            cleartrace_record::parallel::jobs_or_all_cores(None),
+            TaxonomyConfig::default(),
+        )?;
+        Some((tmp, ds))
+    };
+    let dataset = match &temporary {
+        Some((_, ds)) => ds.clone(),
+        None => args.dataset[0].clone(),
+    };
     let out = args.out.clone().unwrap_or_else(|| {
-        args.dataset
-            .parent()
-            .unwrap_or(Path::new("."))
-            .join("report")
+        if temporary.is_some() {
+            PathBuf::from("report")
+        } else {
+            dataset.parent().unwrap_or(Path::new(".")).join("report")
+        }
     });
     let formats: Vec<Format> = args
         .format
@@ -203,7 +328,17 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         })
         .collect();
     let start = Instant::now();
-    let (report, html) = write_report(&args.dataset, &out, &formats)?;
+    let selection = args.episodes.map(|e| match e {
+        EpisodesArg::All => Selection::All,
+        EpisodesArg::Failed => Selection::Failed,
+        EpisodesArg::Examples => Selection::Examples,
+    });
+    let pages = PagesOptions {
+        per_group: args.examples,
+        seed: args.seed,
+        ..PagesOptions::default()
+    };
+    let (report, html) = write_report(&dataset, &out, &formats, selection, pages)?;
     print_summary(&report);
     println!(
         "report: {} and {} ({:.2} s)",

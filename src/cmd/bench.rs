@@ -105,6 +105,11 @@ pub struct BenchArgs {
     /// Taxonomy thresholds for the export (JSON, see docs/TAXONOMY.md).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// Run only shard I of N (0-based) of the scenes, by scene id, every
+    /// method on the same scenes; each shard's run directory holds a
+    /// complete dataset and report of its own (docs/SCALE.md).
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<cleartrace_schemas::Shard>,
 }
 
 /// `20261213T104500Z` for a time in seconds since the Unix epoch (UTC).
@@ -165,6 +170,7 @@ pub fn run(args: BenchArgs) -> Result<u8> {
             method,
             args.jobs,
             args.limit,
+            args.shard,
             dir,
         ))?;
         if code != exit::OK {
@@ -192,6 +198,8 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         &dataset,
         &out.join("report"),
         &[cleartrace_analyze::render::Format::Csv],
+        None,
+        cleartrace_analyze::pages::PagesOptions::default(),
     )?;
     print_table1(&report);
     crate::cmd::analyze::print_summary(&report);

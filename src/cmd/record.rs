@@ -152,6 +152,11 @@ pub struct Args {
     /// When recordings are synced to the disk.
     #[arg(long, value_enum, default_value_t = DurabilityArg::Episode)]
     pub durability: DurabilityArg,
+    /// Record only shard I of N (0-based) of the scenes, chosen by scene id
+    /// (after --limit): `--shard 0/4` ... `--shard 3/4` together record every
+    /// scene once (docs/SCALE.md).
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<cleartrace_schemas::Shard>,
 }
 
 impl Args {
@@ -161,6 +166,7 @@ impl Args {
         method: MethodArg,
         jobs: Option<usize>,
         limit: Option<usize>,
+        shard: Option<cleartrace_schemas::Shard>,
         out: PathBuf,
     ) -> Args {
         Args {
@@ -185,6 +191,7 @@ impl Args {
             out: Some(out),
             resume: false,
             durability: DurabilityArg::Episode,
+            shard,
         }
     }
 }
@@ -370,10 +377,18 @@ pub fn run(args: Args) -> Result<u8> {
     if let Some(n) = args.limit {
         scenes.truncate(n);
     }
-    let durability: Durability = args.durability.into();
     if scenes.is_empty() {
         bail!("{}: no scenes", args.scenes.display());
     }
+    if let Some(shard) = args.shard {
+        let all = scenes.len();
+        scenes.retain(|s| shard.contains(&s.scene_id));
+        if scenes.is_empty() {
+            bail!("shard {shard} holds none of the {all} scenes; use fewer shards");
+        }
+        eprintln!("shard {shard}: {} of {all} scenes", scenes.len());
+    }
+    let durability: Durability = args.durability.into();
     let method: Method = args.method.into();
     let run_dir = args
         .out

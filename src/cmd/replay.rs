@@ -63,6 +63,10 @@ pub struct Args {
     /// Angles (rotations, joint angles) closer than this count as equal (radians).
     #[arg(long, default_value_t = 1e-6)]
     pub tolerance_rad: f64,
+    /// Replay only shard I of N (0-based) of the files, chosen by file name:
+    /// the shards of a suite together replay every file once (docs/SCALE.md).
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<cleartrace_schemas::Shard>,
 }
 
 fn parse_perturb(spec: &str) -> Result<f64> {
@@ -174,8 +178,20 @@ fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
     Ok(if gap.iter().all(|g| g.agree) { 0 } else { 1 })
 }
 
+/// What a file is sharded by: its name, the same wherever the suite lives.
+pub fn shard_key(f: &std::path::Path) -> String {
+    f.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
 pub fn run(args: Args) -> Result<u8> {
-    let files = expand_mcap_paths(&args.paths)?;
+    let mut files = expand_mcap_paths(&args.paths)?;
+    if let Some(shard) = args.shard {
+        let all = files.len();
+        files.retain(|f| shard.contains(&shard_key(f)));
+        eprintln!("shard {shard}: {} of {all} files", files.len());
+    }
     if args.method.is_some() || args.planner.is_some() || args.perturb.is_some() || args.trials > 1
     {
         return what_if(&args, &files);

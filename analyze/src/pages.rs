@@ -1,0 +1,694 @@
+//! Episode pages and failure examples: what a report shows of the
+//! recordings themselves. One self-contained HTML page per chosen episode
+//! (a filmstrip of its camera frames, each step's action, reason, feedback
+//! and error labels, plots over its trajectory), an index of every episode
+//! by Table I cell, and for the report, up to N examples of every root
+//! cause and step-error label with the frames before and after the step.
+//! Everything comes from the recordings the dataset names; a recording
+//! that is gone is said to be gone.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use base64::Engine as _;
+use cleartrace_record::Episode;
+use cleartrace_schemas::{sha256_hex, Image, ImageFormat, ObjectRole, StepRecord};
+
+use crate::dataset::partition_name;
+use crate::error::{AnalyzeError, Result};
+use crate::query::{Dataset, EpisodeRef};
+use crate::render::escape;
+use crate::svg;
+use crate::taxonomy::ROOT_CAUSES;
+
+/// Which episodes get a page of their own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Selection {
+    All,
+    Failed,
+    /// Only the report's examples.
+    Examples,
+}
+
+impl Selection {
+    /// The default: every episode up to 200, only the examples above.
+    pub fn default_for(episodes: usize) -> Selection {
+        if episodes > 200 {
+            Selection::Examples
+        } else {
+            Selection::All
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PagesOptions {
+    pub selection: Selection,
+    /// Examples per root cause and per step-error label.
+    pub per_group: usize,
+    /// Seeds the choice of examples (the same seed, the same examples).
+    pub seed: u64,
+    pub jobs: usize,
+}
+
+impl Default for PagesOptions {
+    fn default() -> Self {
+        PagesOptions {
+            selection: Selection::Examples,
+            per_group: 3,
+            seed: 0,
+            jobs: cleartrace_record::parallel::jobs_or_all_cores(None),
+        }
+    }
+}
+
+/// What the pages add to `report.html`.
+#[derive(Debug, Clone, Default)]
+pub struct HtmlExtras {
+    /// Table I cell (target, level, method) to the index of its episodes.
+    pub table1_links: BTreeMap<(String, i32, String), String>,
+    /// The "Failure examples" section.
+    pub examples_html: String,
+    /// Episode pages written.
+    pub pages: usize,
+}
+
+/// One example: an episode and the step that shows the failure.
+struct Example {
+    episode: usize,
+    step: i32,
+}
+
+struct Group {
+    kind: &'static str,
+    name: String,
+    examples: Vec<Example>,
+}
+
+/// Renders the camera frame at the end of a step that the recording has no
+/// later frame of (the CLI passes the simulation's replay).
+pub type RenderAfter = dyn Fn(&Episode, u32) -> std::result::Result<Image, String> + Sync;
+
+/// The directory of the pages, inside the report directory.
+pub const PAGES_DIR: &str = "episodes";
+
+/// Writes the episode pages and their index under `dir/episodes/`, and
+/// returns what `report.html` links to and shows.
+pub fn write_pages(
+    ds: &Dataset,
+    dir: &Path,
+    opts: &PagesOptions,
+    render_after: Option<&RenderAfter>,
+) -> Result<HtmlExtras> {
+    let refs = ds.episode_refs()?;
+    let mut labels: BTreeMap<(String, String), BTreeMap<i32, Vec<String>>> = BTreeMap::new();
+    for (run, id, step, label) in ds.labelled_steps()? {
+        labels
+            .entry((run, id))
+            .or_default()
+            .entry(step)
+            .or_default()
+            .push(label);
+    }
+    let groups = choose_examples(&refs, &labels, opts);
+
+    let mut chosen: BTreeSet<usize> = groups
+        .iter()
+        .flat_map(|g| g.examples.iter().map(|e| e.episode))
+        .collect();
+    match opts.selection {
+        Selection::All => chosen.extend(0..refs.len()),
+        Selection::Failed => chosen.extend((0..refs.len()).filter(|&i| !refs[i].success)),
+        Selection::Examples => {}
+    }
+    let chosen: Vec<usize> = chosen.into_iter().collect();
+    let roots: BTreeMap<String, PathBuf> = ds
+        .manifest
+        .runs
+        .iter()
+        .filter_map(|r| Some((r.name.clone(), r.root.clone()?)))
+        .collect();
+    let base = ds.path.parent().map(Path::to_path_buf).unwrap_or_default();
+    let files: Vec<PathBuf> = chosen
+        .iter()
+        .map(|&i| resolve(&refs[i].file, roots.get(&refs[i].run), &base))
+        .collect();
+    let episodes: Vec<std::result::Result<Episode, String>> =
+        cleartrace_record::parallel::map(&files, opts.jobs, |f| {
+            cleartrace_record::read_episode(f).map_err(|e| e.to_string())
+        });
+    let read: BTreeMap<usize, &std::result::Result<Episode, String>> =
+        chosen.iter().copied().zip(episodes.iter()).collect();
+    let paths: BTreeMap<usize, &PathBuf> = chosen.iter().copied().zip(files.iter()).collect();
+
+    let pages_dir = dir.join(PAGES_DIR);
+    fs::create_dir_all(&pages_dir).map_err(|e| AnalyzeError::io(&pages_dir, e))?;
+    let mut hrefs: BTreeMap<usize, String> = BTreeMap::new();
+    for (&i, ep) in &read {
+        let r = &refs[i];
+        let rel = page_path(r);
+        let path = pages_dir.join(&rel);
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).map_err(|e| AnalyzeError::io(parent, e))?;
+        }
+        let no_labels = BTreeMap::new();
+        let step_labels = labels
+            .get(&(r.run.clone(), r.episode_id.clone()))
+            .unwrap_or(&no_labels);
+        let html = episode_page(r, paths[&i], ep.as_ref(), step_labels);
+        fs::write(&path, html).map_err(|e| AnalyzeError::io(&path, e))?;
+        hrefs.insert(i, format!("{PAGES_DIR}/{rel}"));
+    }
+    let index = pages_dir.join("index.html");
+    fs::write(&index, index_page(&refs, &hrefs)).map_err(|e| AnalyzeError::io(&index, e))?;
+
+    // Frames after a last step, which no recording holds: re-simulated.
+    let wanted: Vec<(usize, i32)> = groups
+        .iter()
+        .flat_map(|g| g.examples.iter())
+        .filter(|e| matches!(read.get(&e.episode), Some(Ok(ep)) if !ep.steps.iter().any(|s| s.step() as i32 == e.step + 1)))
+        .map(|e| (e.episode, e.step))
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let rendered: BTreeMap<(usize, i32), std::result::Result<Image, String>> = match render_after {
+        Some(render) => {
+            let frames = cleartrace_record::parallel::map(&wanted, opts.jobs, |&(i, step)| {
+                match read.get(&i) {
+                    Some(Ok(ep)) => render(ep, step.max(0) as u32),
+                    _ => Err("the recording cannot be read".into()),
+                }
+            });
+            wanted.iter().copied().zip(frames).collect()
+        }
+        None => BTreeMap::new(),
+    };
+    let mut table1_links = BTreeMap::new();
+    for r in &refs {
+        table1_links
+            .entry((r.target.clone(), r.level, r.method.clone()))
+            .or_insert_with(|| format!("{PAGES_DIR}/index.html#{}", cell_anchor(r)));
+    }
+    Ok(HtmlExtras {
+        table1_links,
+        examples_html: examples_section(&refs, &groups, &read, &hrefs, &rendered),
+        pages: hrefs.len(),
+    })
+}
+
+/// A recording: in its run directory as exported, else as named from the
+/// current directory, else beside the dataset.
+fn resolve(file: &str, root: Option<&PathBuf>, base: &Path) -> PathBuf {
+    let p = PathBuf::from(file);
+    let candidates = [
+        root.map(|r| r.join(&p)),
+        Some(p.clone()),
+        Some(base.join(&p)),
+    ];
+    candidates
+        .into_iter()
+        .flatten()
+        .find(|c| c.exists())
+        .unwrap_or_else(|| root.map_or(p.clone(), |r| r.join(&p)))
+}
+
+/// `RUN/EPISODE.html`, both made safe as file names.
+fn page_path(r: &EpisodeRef) -> String {
+    format!(
+        "{}/{}.html",
+        partition_name(&r.run),
+        partition_name(&r.episode_id)
+    )
+}
+
+fn cell_anchor(r: &EpisodeRef) -> String {
+    partition_name(&format!("cell-{}-L{}-{}", r.target, r.level, r.method))
+}
+
+/// Up to `per_group` episodes for every root cause (the first failed step,
+/// or the last step when none failed before it) and every step-error label
+/// (the labelled step), in an order fixed by the seed.
+fn choose_examples(
+    refs: &[EpisodeRef],
+    labels: &BTreeMap<(String, String), BTreeMap<i32, Vec<String>>>,
+    opts: &PagesOptions,
+) -> Vec<Group> {
+    let order = |i: usize| {
+        sha256_hex(format!("{}/{}/{}", opts.seed, refs[i].run, refs[i].episode_id).as_bytes())
+    };
+    let pick = |mut candidates: Vec<(usize, i32)>| -> Vec<Example> {
+        candidates.sort_by_cached_key(|&(i, step)| (order(i), step));
+        candidates.dedup_by_key(|c| c.0);
+        candidates
+            .into_iter()
+            .take(opts.per_group)
+            .map(|(episode, step)| Example { episode, step })
+            .collect()
+    };
+    let mut by_cause: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
+    for (i, r) in refs.iter().enumerate().filter(|(_, r)| !r.success) {
+        let cause = r
+            .root_cause
+            .clone()
+            .unwrap_or_else(|| "unclassified".into());
+        let last = (r.steps - 1).max(0);
+        let step = r.first_failure_step.filter(|&s| s <= last).unwrap_or(last);
+        by_cause.entry(cause).or_default().push((i, step));
+    }
+    let mut causes: Vec<String> = by_cause.keys().cloned().collect();
+    causes.sort_by_key(|c| {
+        (
+            ROOT_CAUSES
+                .iter()
+                .position(|k| k == c)
+                .unwrap_or(usize::MAX),
+            c.clone(),
+        )
+    });
+    let index: BTreeMap<(&str, &str), usize> = refs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| ((r.run.as_str(), r.episode_id.as_str()), i))
+        .collect();
+    let mut by_label: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
+    for ((run, id), steps) in labels {
+        let Some(&i) = index.get(&(run.as_str(), id.as_str())) else {
+            continue;
+        };
+        for (&step, ls) in steps {
+            for l in ls {
+                by_label.entry(l.clone()).or_default().push((i, step));
+            }
+        }
+    }
+    let mut groups: Vec<Group> = causes
+        .into_iter()
+        .map(|c| Group {
+            kind: "root cause",
+            examples: pick(by_cause.remove(&c).unwrap_or_default()),
+            name: c,
+        })
+        .collect();
+    groups.extend(by_label.into_iter().map(|(name, c)| Group {
+        kind: "step error",
+        name,
+        examples: pick(c),
+    }));
+    groups
+}
+
+fn data_uri(image: &Image) -> Option<String> {
+    if image.data.is_empty() {
+        return None;
+    }
+    let mime = match image.format {
+        ImageFormat::Jpeg => "image/jpeg",
+        _ => "image/png",
+    };
+    Some(format!(
+        "data:{mime};base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(&image.data)
+    ))
+}
+
+fn frame(image: Option<&Image>, alt: &str, missing: &str) -> String {
+    match image.and_then(|i| data_uri(i).map(|u| (i, u))) {
+        Some((i, uri)) => format!(
+            "<img src=\"{uri}\" width=\"{}\" height=\"{}\" alt=\"{}\">",
+            i.width,
+            i.height,
+            escape(alt)
+        ),
+        None => format!("<div class=\"noframe\">{}</div>", escape(missing)),
+    }
+}
+
+fn action_text(s: &StepRecord) -> String {
+    let a = &s.action;
+    let what = a.display();
+    if a.reason.is_empty() {
+        what
+    } else {
+        format!("{what} | {}", a.reason)
+    }
+}
+
+fn feedback_text(s: &StepRecord) -> String {
+    let f = &s.outcome.feedback;
+    let head = if f.success {
+        "ok".to_string()
+    } else {
+        f.error
+            .map(|e| e.as_str().to_string())
+            .unwrap_or_else(|| "failed".into())
+    };
+    if f.message.is_empty() {
+        head
+    } else {
+        format!("{head}: {}", f.message)
+    }
+}
+
+fn outcome_text(r: &EpisodeRef) -> String {
+    if r.success {
+        return "succeeded".into();
+    }
+    let cause = r.root_cause.as_deref().unwrap_or("unclassified");
+    match &r.root_cause_detail {
+        Some(d) if !d.is_empty() => format!("failed: {cause} ({d})"),
+        _ => format!("failed: {cause}"),
+    }
+}
+
+const CSS: &str = "body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:13px}
+th,td{border:1px solid #ccc;padding:3px 6px;text-align:left;vertical-align:top}
+.strip{display:flex;flex-wrap:wrap;gap:12px}
+figure{margin:0;width:260px;font-size:12px}
+figure img,.noframe{width:256px;height:auto;image-rendering:pixelated;border:1px solid #ccc}
+.noframe{height:120px;display:flex;align-items:center;justify-content:center;color:#777;background:#f6f6f6;text-align:center}
+.fail{color:#b00}
+.ok{color:#070}
+.label{display:inline-block;background:#fde2e1;border-radius:3px;padding:0 4px;margin:1px}
+.pair{display:flex;gap:8px;align-items:flex-start}
+.note{color:#555;font-size:14px}
+svg{display:block;margin:0.5em 0}
+svg text{font-family:system-ui,sans-serif}
+";
+
+fn head(title: &str) -> String {
+    format!(
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n<style>\n{CSS}</style>\n</head>\n<body>\n",
+        escape(title)
+    )
+}
+
+/// One episode's page.
+fn episode_page(
+    r: &EpisodeRef,
+    file: &Path,
+    ep: std::result::Result<&Episode, &String>,
+    labels: &BTreeMap<i32, Vec<String>>,
+) -> String {
+    let mut out = head(&format!("episode {}", r.episode_id));
+    out.push_str("<p><a href=\"../../report.html\">report</a> · <a href=\"../index.html\">all episodes</a></p>\n");
+    let _ = writeln!(out, "<h1>{}</h1>", escape(&r.episode_id));
+    let class = if r.success { "ok" } else { "fail" };
+    let _ = writeln!(
+        out,
+        "<table>\n<tr><th>run</th><td>{}</td></tr>\n<tr><th>method</th><td>{}</td></tr>\n<tr><th>target, level</th><td>{}, level {}</td></tr>\n<tr><th>scene</th><td>{}</td></tr>\n<tr><th>outcome</th><td class=\"{class}\">{}</td></tr>\n<tr><th>steps</th><td>{}</td></tr>\n<tr><th>recording</th><td><code>{}</code></td></tr>\n</table>",
+        escape(&r.run),
+        escape(&r.method),
+        escape(&r.target),
+        r.level,
+        escape(&r.scene),
+        escape(&outcome_text(r)),
+        r.steps,
+        escape(&file.display().to_string())
+    );
+    let ep = match ep {
+        Ok(ep) => ep,
+        Err(e) => {
+            let _ = writeln!(
+                out,
+                "<p class=\"fail\">The recording cannot be read: {}. This page shows only what the dataset holds.</p>\n</body>\n</html>",
+                escape(e)
+            );
+            return out;
+        }
+    };
+    if let Some(o) = &ep.outcome {
+        let _ = writeln!(
+            out,
+            "<p>Termination: {} after {} steps, {:.1} s of episode time: {}</p>",
+            escape(
+                &serde_json::to_value(o.termination)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default()
+            ),
+            o.steps,
+            o.episode_time_s,
+            escape(&o.message)
+        );
+    }
+    let _ = writeln!(
+        out,
+        "<p class=\"note\">To play the recording back with the camera, the 3D scene, the log and the trajectory plots, open <code>{}</code> in Foxglove and import the layout <code>docs/foxglove-layout.json</code> (Layouts, Import from file); set the layout variable <code>target</code> to <code>{}</code>.</p>",
+        escape(&file.display().to_string()),
+        escape(&r.target)
+    );
+    out.push_str("<h2>Over the episode</h2>\n");
+    for plot in trajectory_plots(ep) {
+        out.push_str(&plot);
+        out.push('\n');
+    }
+    out.push_str("<h2>Steps</h2>\n<div class=\"strip\">\n");
+    for s in &ep.steps {
+        let k = s.step() as i32;
+        let _ = write!(
+            out,
+            "<figure id=\"step-{k}\">{}<figcaption><b>step {k}</b>: {}<br>feedback: <span class=\"{}\">{}</span>",
+            frame(Some(&s.image), &format!("camera frame at step {k}"), "no camera frame recorded"),
+            escape(&action_text(s)),
+            if s.outcome.feedback.success { "ok" } else { "fail" },
+            escape(&feedback_text(s))
+        );
+        for l in labels.get(&k).into_iter().flatten() {
+            let _ = write!(out, " <span class=\"label\">{}</span>", escape(l));
+        }
+        out.push_str("</figcaption></figure>\n");
+    }
+    out.push_str("</div>\n</body>\n</html>\n");
+    out
+}
+
+/// Target height, finger contacts and obstacle displacement over the
+/// episode, from the control-rate samples and the step observations.
+fn trajectory_plots(ep: &Episode) -> Vec<String> {
+    let base = ep
+        .steps
+        .first()
+        .and_then(|s| s.trajectory.samples.first())
+        .map(|s| s.world_from_target.translation_m[2]);
+    let mut height = Vec::new();
+    let mut contacts = Vec::new();
+    for s in &ep.steps {
+        for x in &s.trajectory.samples {
+            let t = x.t_ns as f64 * 1e-9;
+            height.push((
+                t,
+                x.world_from_target.translation_m[2] - base.unwrap_or(0.0),
+            ));
+            contacts.push((t, f64::from(x.finger_contacts)));
+        }
+    }
+    let first: BTreeMap<&str, [f64; 3]> = ep
+        .steps
+        .first()
+        .map(|s| {
+            s.observation
+                .objects
+                .iter()
+                .filter(|o| o.role == ObjectRole::Obstacle)
+                .map(|o| (o.name.as_str(), o.world_from_object.translation_m))
+                .collect()
+        })
+        .unwrap_or_default();
+    let displacement: Vec<(f64, f64)> = ep
+        .steps
+        .iter()
+        .map(|s| {
+            let d = s
+                .observation
+                .objects
+                .iter()
+                .filter_map(|o| {
+                    let a = first.get(o.name.as_str())?;
+                    let b = o.world_from_object.translation_m;
+                    Some(((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt())
+                })
+                .fold(0.0f64, f64::max);
+            (s.observation.t_ns as f64 * 1e-9, d)
+        })
+        .collect();
+    let mut out = Vec::new();
+    if !height.is_empty() {
+        out.push(svg::line_plot(
+            "Target height above its start (m)",
+            "m",
+            &height,
+        ));
+        out.push(svg::line_plot(
+            "Finger contacts with the target",
+            "contacts",
+            &contacts,
+        ));
+    }
+    if displacement.len() > 1 {
+        out.push(svg::line_plot(
+            "Largest obstacle displacement at each step's start (m)",
+            "m",
+            &displacement,
+        ));
+    }
+    out
+}
+
+/// Above this many episodes the index lists only those with a page (and
+/// counts the rest), so that it stays a page a browser opens.
+pub const INDEX_MAX_ROWS: usize = 5000;
+
+/// Every episode by Table I cell, with a link to its page when it has one.
+fn index_page(refs: &[EpisodeRef], hrefs: &BTreeMap<usize, String>) -> String {
+    let mut out = head("cleartrace episodes");
+    out.push_str("<p><a href=\"../report.html\">report</a></p>\n<h1>Episodes by target, level and method</h1>\n");
+    let all = refs.len() <= INDEX_MAX_ROWS;
+    if !all {
+        let _ = writeln!(
+            out,
+            "<p class=\"note\">{} episodes: each cell lists the episodes that have a page; the dataset's <code>episodes</code> table holds them all.</p>",
+            refs.len()
+        );
+    }
+    let mut cells: BTreeMap<(String, i32, String), Vec<usize>> = BTreeMap::new();
+    for (i, r) in refs.iter().enumerate() {
+        cells
+            .entry((r.target.clone(), r.level, r.method.clone()))
+            .or_default()
+            .push(i);
+    }
+    for ((target, level, method), eps) in &cells {
+        let ok = eps.iter().filter(|&&i| refs[i].success).count();
+        let _ = writeln!(
+            out,
+            "<h2 id=\"{}\">{} · level {} · {}: {}/{} succeeded</h2>\n<table>\n<tr><th>episode</th><th>run</th><th>outcome</th><th>steps</th></tr>",
+            cell_anchor(&refs[eps[0]]),
+            escape(target),
+            level,
+            escape(method),
+            ok,
+            eps.len()
+        );
+        for &i in eps.iter().filter(|&&i| all || hrefs.contains_key(&i)) {
+            let r = &refs[i];
+            let name = match hrefs.get(&i) {
+                Some(h) => format!(
+                    "<a href=\"{}\">{}</a>",
+                    escape(h.trim_start_matches(&format!("{PAGES_DIR}/"))),
+                    escape(&r.episode_id)
+                ),
+                None => format!("{} <code>{}</code>", escape(&r.episode_id), escape(&r.file)),
+            };
+            let _ = writeln!(
+                out,
+                "<tr><td>{name}</td><td>{}</td><td class=\"{}\">{}</td><td>{}</td></tr>",
+                escape(&r.run),
+                if r.success { "ok" } else { "fail" },
+                escape(&outcome_text(r)),
+                r.steps
+            );
+        }
+        out.push_str("</table>\n");
+    }
+    out.push_str("</body>\n</html>\n");
+    out
+}
+
+/// The report's "Failure examples": per group, the frame at the step and
+/// the frame after it, side by side, linking to the episode's page.
+fn examples_section(
+    refs: &[EpisodeRef],
+    groups: &[Group],
+    read: &BTreeMap<usize, &std::result::Result<Episode, String>>,
+    hrefs: &BTreeMap<usize, String>,
+    rendered: &BTreeMap<(usize, i32), std::result::Result<Image, String>>,
+) -> String {
+    let mut out = String::from(
+        "<section id=\"examples\">\n<h2>Failure examples</h2>\n<p class=\"note\">For every root cause and every step-error label, example episodes (chosen in a seeded order, the same for the same dataset): the camera frame at the step that shows the failure and the frame after it. Each links to the episode's page.</p>\n",
+    );
+    if groups.is_empty() {
+        out.push_str("<p>No failed episode and no step error in this dataset.</p>\n");
+    }
+    for g in groups {
+        let _ = writeln!(
+            out,
+            "<h3 id=\"example-{}\">{} <code>{}</code></h3>",
+            partition_name(&g.name),
+            g.kind,
+            escape(&g.name)
+        );
+        for e in &g.examples {
+            let r = &refs[e.episode];
+            let link = hrefs
+                .get(&e.episode)
+                .map(|h| {
+                    format!(
+                        "<a href=\"{}\">{}</a>",
+                        escape(&format!("{h}#step-{}", e.step)),
+                        escape(&r.episode_id)
+                    )
+                })
+                .unwrap_or_else(|| escape(&r.episode_id));
+            let _ = write!(
+                out,
+                "<div class=\"example\"><p>{link}: {} · level {} · {}, step {}</p>",
+                escape(&r.target),
+                r.level,
+                escape(&r.method),
+                e.step
+            );
+            match read.get(&e.episode) {
+                Some(Ok(ep)) => {
+                    let at = ep.steps.iter().find(|s| s.step() as i32 == e.step);
+                    let next = ep.steps.iter().find(|s| s.step() as i32 == e.step + 1);
+                    let (after, note) = match (next, rendered.get(&(e.episode, e.step))) {
+                        (Some(n), _) => (frame(Some(&n.image), "after", ""), String::new()),
+                        (None, Some(Ok(img))) => (
+                            frame(Some(img), "after", ""),
+                            " (re-simulated: the recording ends with this step)".to_string(),
+                        ),
+                        (None, Some(Err(why))) => (
+                            frame(
+                                None,
+                                "after",
+                                &format!("no frame after the last step: {why}"),
+                            ),
+                            String::new(),
+                        ),
+                        (None, None) => (
+                            frame(
+                                None,
+                                "after",
+                                "the recording has no frame after its last step",
+                            ),
+                            String::new(),
+                        ),
+                    };
+                    let _ = write!(
+                        out,
+                        "<div class=\"pair\"><figure>{}<figcaption>before step {}: {}</figcaption></figure><figure>{after}<figcaption>{}{}</figcaption></figure></div>",
+                        frame(at.map(|s| &s.image), "before", "no frame recorded"),
+                        e.step,
+                        escape(&at.map(action_text).unwrap_or_default()),
+                        escape(&at.map(|s| format!("after: {}", feedback_text(s))).unwrap_or_default()),
+                        escape(&note)
+                    );
+                }
+                Some(Err(err)) => {
+                    let _ = write!(
+                        out,
+                        "<p class=\"fail\">The recording cannot be read: {}</p>",
+                        escape(err)
+                    );
+                }
+                None => {}
+            }
+            out.push_str("</div>\n");
+        }
+    }
+    out.push_str("</section>\n");
+    out
+}
