@@ -182,6 +182,46 @@ impl Dataset {
         Ok(out)
     }
 
+    /// Failed episodes by (method, level, root cause, detail), for the
+    /// episodes whose root cause has a detail.
+    pub fn root_cause_details(&self) -> Result<Vec<(String, i32, String, String, u64)>> {
+        let df = self.collect(
+            self.episodes()?
+                .filter(
+                    col("success")
+                        .not()
+                        .and(col("root_cause_detail").is_not_null()),
+                )
+                .group_by([
+                    col("method"),
+                    col("level"),
+                    col("root_cause"),
+                    col("root_cause_detail"),
+                ])
+                .agg([len().cast(DataType::Int64).alias("n")]),
+        )?;
+        let (m, l, c, d, n) = (
+            strs(&df, "method")?,
+            ints(&df, "level")?,
+            strs(&df, "root_cause")?,
+            strs(&df, "root_cause_detail")?,
+            ints(&df, "n")?,
+        );
+        let mut out: Vec<_> = (0..df.height())
+            .map(|i| {
+                (
+                    m[i].clone(),
+                    l[i] as i32,
+                    c[i].clone(),
+                    d[i].clone(),
+                    n[i] as u64,
+                )
+            })
+            .collect();
+        out.sort();
+        Ok(out)
+    }
+
     /// Step-error label counts by method: (method, label, on steps with a
     /// VLM call, on all steps).
     pub fn step_labels(&self) -> Result<Vec<(String, String, u64, u64)>> {

@@ -234,6 +234,43 @@ impl Report {
         }
     }
 
+    /// Knock-outs that came with a secured target, and the other details.
+    pub fn root_cause_details_view(&self) -> Table {
+        let header = [
+            "method",
+            "level",
+            "root cause",
+            "detail",
+            "episodes",
+            "share of failures",
+            "share of episodes",
+        ]
+        .map(String::from)
+        .to_vec();
+        let rows = self
+            .root_cause_details
+            .iter()
+            .map(|r| {
+                vec![
+                    r.method.clone(),
+                    format!("L{}", r.level),
+                    r.root_cause.clone(),
+                    r.detail.clone(),
+                    r.count.to_string(),
+                    Rate::new(r.count, r.failures).cell(),
+                    Rate::new(r.count, r.episodes).cell(),
+                ]
+            })
+            .collect();
+        Table {
+            name: "root_cause_details",
+            title: "What the failed episodes achieved: root causes in detail".into(),
+            note: "obstacle_knocked_out / target_secured: would have succeeded but for a knock-out (the target reached the success height and was held for the hold time, and an obstacle left the workspace; the paper's rule fails the trial). target_knocked_out / after_lift: the target was lifted, then lost out of the workspace. Other details as in docs/TAXONOMY.md.".into(),
+            header,
+            rows,
+        }
+    }
+
     pub fn step_errors_view(&self) -> Table {
         let header = [
             "method",
@@ -376,6 +413,7 @@ impl Report {
             self.comparisons_view(),
             self.objects_view(),
             self.root_causes_view(),
+            self.root_cause_details_view(),
             self.step_errors_view(),
             self.cumulative_view(),
             self.recovery_view(),

@@ -76,6 +76,20 @@ pub struct RootCauseCount {
     pub episodes: u64,
 }
 
+/// Failed episodes whose root cause has a detail (`target_secured`, ...).
+#[derive(Debug, Clone, Serialize)]
+pub struct RootCauseDetailCount {
+    pub method: String,
+    pub level: i32,
+    pub root_cause: String,
+    pub detail: String,
+    pub count: u64,
+    /// Failed episodes of the (method, level) group.
+    pub failures: u64,
+    /// Episodes of the group.
+    pub episodes: u64,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct StepErrorRate {
     pub method: String,
@@ -138,6 +152,9 @@ pub struct Report {
     pub comparisons: Vec<MethodComparison>,
     pub objects: Vec<ObjectRate>,
     pub root_causes: Vec<RootCauseCount>,
+    /// Root causes with their detail: among them the knock-outs of an
+    /// episode whose target was lifted and held (`target_secured`).
+    pub root_cause_details: Vec<RootCauseDetailCount>,
     pub step_errors: Vec<StepErrorRate>,
     pub cumulative: Vec<CumulativeRate>,
     pub cumulative_curve: Vec<CumulativeRate>,
@@ -349,6 +366,22 @@ impl Report {
             }
         }
 
+        let mut root_cause_details = Vec::new();
+        for (method, level, root_cause, detail, count) in ds.root_cause_details()? {
+            let group = root_causes
+                .iter()
+                .find(|r: &&RootCauseCount| r.method == method && r.level == level);
+            root_cause_details.push(RootCauseDetailCount {
+                failures: group.map_or(0, |g| g.failures),
+                episodes: group.map_or(0, |g| g.episodes),
+                method,
+                level,
+                root_cause,
+                detail,
+                count,
+            });
+        }
+
         let costs_raw: Vec<Costs> = ds.planner_costs()?;
         let mut step_errors = Vec::new();
         for (method, label, with_call, all) in ds.step_labels()? {
@@ -443,6 +476,7 @@ impl Report {
             comparisons,
             objects,
             root_causes,
+            root_cause_details,
             step_errors,
             cumulative,
             cumulative_curve,

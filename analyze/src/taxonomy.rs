@@ -243,7 +243,9 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Diagnosis {
     pub root_cause: &'static str,
-    /// `oscillation` for `no_grasp_attempt`, `hand_touched_obstacle` for `grasp_miss`.
+    /// `oscillation` for `no_grasp_attempt`, `hand_touched_obstacle` for
+    /// `grasp_miss`, `target_secured` for `obstacle_knocked_out`, `after_lift`
+    /// for `target_knocked_out`.
     pub detail: Option<&'static str>,
 }
 
@@ -272,11 +274,19 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
             .iter()
             .any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target))
     };
+    // What the grasp achieved beside the knock-out: by the paper's rule the
+    // trial fails, but "the target was held, the ball rolled away" points at
+    // another fix than "the target rolled away".
+    let max_lift_m = ep.max_lift_m.unwrap_or(0.0);
+    let secured = max_lift_m >= cfg.success_height_m && ep.hold_time_s.unwrap_or(0.0) >= cfg.hold_s;
     if knocked(true) || termination == Some("target_knocked_out") {
-        return d("target_knocked_out", None);
+        return d(
+            "target_knocked_out",
+            (max_lift_m >= cfg.lift_min_m).then_some("after_lift"),
+        );
     }
     if knocked(false) || termination == Some("obstacle_knocked_out") {
-        return d("obstacle_knocked_out", None);
+        return d("obstacle_knocked_out", secured.then_some("target_secured"));
     }
     // 4. Planner format failure.
     let mut run = 0u32;
@@ -510,6 +520,31 @@ mod tests {
         assert_eq!(
             cause(&ep, vec![s, grasp(1, 3)]),
             Some(("obstacle_knocked_out", None))
+        );
+    }
+
+    #[test]
+    fn a_knock_out_says_what_the_grasp_achieved() {
+        let mut ep = failed_episode();
+        ep.max_lift_m = Some(0.17);
+        ep.hold_time_s = Some(2.0);
+        let mut s = grasp(0, 4);
+        s.knocked_out = vec!["apple".into()];
+        assert_eq!(
+            cause(&ep, vec![s.clone()]),
+            Some(("obstacle_knocked_out", Some("target_secured")))
+        );
+        // Held too briefly: a knock-out, nothing more to say.
+        ep.hold_time_s = Some(0.5);
+        assert_eq!(
+            cause(&ep, vec![s.clone()]),
+            Some(("obstacle_knocked_out", None))
+        );
+        // The target itself lifted and then lost.
+        s.knocked_out = vec!["mug".into()];
+        assert_eq!(
+            cause(&ep, vec![s]),
+            Some(("target_knocked_out", Some("after_lift")))
         );
     }
 
