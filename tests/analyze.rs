@@ -193,6 +193,7 @@ fn report_tables_match_the_snapshot() {
         "comparisons",
         "objects",
         "root_causes",
+        "root_cause_details",
         "step_errors",
         "cumulative",
         "recovery",

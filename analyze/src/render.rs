@@ -620,6 +620,22 @@ impl Report {
         }
         out.push(("root_causes", s));
 
+        let mut s = String::from("method,level,root_cause,detail,count,failures,episodes\n");
+        for r in &self.root_cause_details {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{}",
+                csv(&r.method),
+                r.level,
+                csv(&r.root_cause),
+                csv(&r.detail),
+                r.count,
+                r.failures,
+                r.episodes
+            );
+        }
+        out.push(("root_cause_details", s));
+
         let mut s = String::from("method,label,per_100_calls,call_k,call_n,call_rate,call_lo,call_hi,step_k,step_n,step_rate,step_lo,step_hi\n");
         for e in &self.step_errors {
             let _ = writeln!(
