@@ -1,41 +1,16 @@
 //! Work split across machines: `--shard I/N` on bench, replay and export,
 //! and datasets grown run by run with `analyze export --append`.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn cleartrace(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-        .args(args)
-        .current_dir(root())
-        .output()
-        .unwrap()
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
+mod common;
+use common::{cleartrace, p, python, root, text};
 
 fn ok(args: &[&str]) -> String {
     let o = cleartrace(args);
     assert_eq!(o.status.code(), Some(0), "{args:?}: {}", text(&o));
     text(&o)
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
-
-fn python() -> String {
-    std::env::var("CLEARTRACE_PYTHON").unwrap_or_else(|_| "python3".into())
 }
 
 /// The rows of a dataset's two tables as pyarrow reads them, sorted, without

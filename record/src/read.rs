@@ -788,7 +788,6 @@ fn summary_disagreements(path: &Path, index: Option<&EpisodeIndex>) -> Vec<Strin
         return vec!["cannot reopen the file".into()];
     };
     let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
     let Some(footer_at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
         return out;
     };
@@ -928,7 +927,6 @@ fn summary_groups(
     file: &mut File,
     file_bytes: u64,
 ) -> Option<(Vec<mcap::records::MetadataIndex>, u64)> {
-    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
     let tail = read_at(
         file,
         file_bytes,
@@ -972,14 +970,16 @@ fn summary_groups(
     Some((indexes, messages))
 }
 
+/// The footer record (opcode, length, summary_start, summary_offset_start,
+/// crc) and the closing magic, in bytes.
+const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+
 /// Whether the footer points at a summary section.
 fn has_summary(path: &Path) -> bool {
     let Ok(mut file) = File::open(path) else {
         return false;
     };
     let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-    // Footer record: opcode, length, summary_start, summary_offset_start, crc; then the magic.
-    const FOOTER_AND_MAGIC: u64 = 1 + 8 + 8 + 8 + 4 + 8;
     let Some(at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
         return false;
     };
