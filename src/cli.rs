@@ -134,6 +134,16 @@ pub enum AnalyzeCommand {
     ///
     /// Exit 0, or 1 with --fail-on-regression when a regression is significant.
     Diff(cmd::analyze::DiffArgs),
+    /// For every failed episode of a run, the decisive step: the latest step
+    /// from which some other action still succeeds (docs/COUNTERFACTUAL.md).
+    ///
+    /// Each failure is replayed exactly up to a step, that step's action is
+    /// replaced by each alternative, and a planner carries the branch to its
+    /// end; steps are searched from the last back to the first. Writes
+    /// OUT/counterfactual.json, .csv and .md and the successful branches;
+    /// `analyze report --counterfactual OUT/counterfactual.json` adds the
+    /// tables to a report.
+    Counterfactual(cmd::analyze::CounterfactualArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -260,6 +270,7 @@ pub fn run() -> ExitCode {
         Command::Analyze(AnalyzeCommand::Export(a)) => cmd::analyze::export(a),
         Command::Analyze(AnalyzeCommand::Report(a)) => cmd::analyze::report(a),
         Command::Analyze(AnalyzeCommand::Diff(a)) => cmd::analyze::diff(a),
+        Command::Analyze(AnalyzeCommand::Counterfactual(a)) => cmd::analyze::counterfactual(a),
         Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
         Command::Proxy(ProxyCommand::Vlm(a)) => cmd::proxy::vlm(a),
         Command::Proxy(ProxyCommand::Mcp(a)) => cmd::proxy::mcp(a),

@@ -17,6 +17,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod counterfactual;
 pub mod dataset;
 pub mod diff;
 mod error;

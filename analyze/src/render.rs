@@ -407,7 +407,7 @@ impl Report {
 
     /// Every table, in report order.
     pub fn tables(&self) -> Vec<Table> {
-        vec![
+        let mut v = vec![
             self.table1_view(),
             self.ablation_view(),
             self.comparisons_view(),
@@ -419,7 +419,12 @@ impl Report {
             self.recovery_view(),
             self.costs_view(),
             self.taxonomy_view(),
-        ]
+        ];
+        if let Some(c) = &self.counterfactual {
+            v.push(c.decisive_view());
+            v.push(c.by_cause_view());
+        }
+        v
     }
 
     fn summary_line(&self) -> String {
@@ -681,6 +686,9 @@ impl Report {
             );
         }
         out.push(("costs", s));
+        if let Some(c) = &self.counterfactual {
+            out.push(("counterfactual", c.csv()));
+        }
         out
     }
 

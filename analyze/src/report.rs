@@ -160,6 +160,9 @@ pub struct Report {
     pub cumulative_curve: Vec<CumulativeRate>,
     pub recovery: Vec<RecoveryRate>,
     pub costs: Vec<CostRow>,
+    /// Decisive steps of the failures, when `analyze counterfactual` ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub counterfactual: Option<crate::counterfactual::Counterfactual>,
 }
 
 /// Methods in the paper's order, then any others alphabetically.
@@ -482,6 +485,7 @@ impl Report {
             cumulative_curve,
             recovery,
             costs,
+            counterfactual: None,
         })
     }
 

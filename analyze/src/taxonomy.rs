@@ -200,13 +200,13 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
         }
     }
     if let Some(code) = step.feedback_code.as_deref() {
+        // A code the taxonomy names is labelled once, by that name; every
+        // other feedback error code is a label of its own.
         match code {
             "no_such_object" => add("unknown_object"),
             "precondition_failed" | "invalid_args" => add("precondition_violation"),
-            _ => {}
+            _ => add(code),
         }
-        // Every feedback error code is a label of its own as well.
-        add(code);
     }
     if step.is_clearing() && step.valid {
         let moved_little = step
@@ -684,10 +684,8 @@ mod tests {
         let mut s = step(0, Some("lift"));
         s.success = false;
         s.feedback_code = Some("precondition_failed".into());
-        assert_eq!(
-            labels_of(s, None),
-            ["precondition_violation", "precondition_failed"]
-        );
+        // Once, by the taxonomy's name: not also under the code.
+        assert_eq!(labels_of(s, None), ["precondition_violation"]);
         let mut s = step(0, Some("push"));
         s.success = false;
         s.feedback_code = Some("stuck_detected".into());

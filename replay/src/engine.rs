@@ -101,7 +101,7 @@ impl EpisodeReport {
     }
 }
 
-fn detected(world: &SimWorld) -> Vec<DetectedObject> {
+pub(crate) fn detected(world: &SimWorld) -> Vec<DetectedObject> {
     world
         .objects()
         .iter()

@@ -67,7 +67,7 @@ impl Default for Heuristic {
     }
 }
 
-fn xy(o: &DetectedObject) -> [f64; 2] {
+pub(crate) fn xy(o: &DetectedObject) -> [f64; 2] {
     [
         o.world_from_object.translation_m[0],
         o.world_from_object.translation_m[1],
@@ -80,7 +80,7 @@ fn radius(o: &DetectedObject) -> f64 {
         .unwrap_or(0.04)
 }
 
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
@@ -99,7 +99,10 @@ const SWEEP_REACH_M: f64 = 0.13;
 
 /// The largest, over 12 closing directions, of the smallest gap between the
 /// fingers' sweep segment through the target and an obstacle's footprint.
-fn best_sweep_clearance(t: &DetectedObject, obstacles: &[(&DetectedObject, f64)]) -> f64 {
+pub(crate) fn best_sweep_clearance(
+    t: &DetectedObject,
+    obstacles: &[(&DetectedObject, f64)],
+) -> f64 {
     let c = xy(t);
     (0..12)
         .map(|k| {

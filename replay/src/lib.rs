@@ -13,9 +13,11 @@
 //! println!("{:?} after {} steps", report.outcome.termination, report.outcome.steps);
 //! ```
 
+pub mod branch;
 pub mod compare;
 pub mod engine;
 pub mod heuristic;
+pub mod lookahead;
 pub mod parse;
 pub mod prompt;
 pub mod replay;

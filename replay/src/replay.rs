@@ -188,6 +188,9 @@ pub fn config_of(ep: &Episode) -> EngineConfig {
     c.created_unix_ns = h.created_unix_ns;
     c.seed = h.seed;
     c.source = h.source;
+    // The simulation parameters the episode was recorded with (an unreadable
+    // value keeps the default, and the replay then says where it diverges).
+    let _ = c.sim.apply_settings(&h.settings);
     c
 }
 
@@ -235,7 +238,7 @@ fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
     d.sqrt() * 1e3
 }
 
-fn action_json(a: &Action, reason: &str) -> String {
+pub(crate) fn action_json(a: &Action, reason: &str) -> String {
     let mut v = serde_json::to_value(a).unwrap_or_default();
     v["reason"] = reason.into();
     v.to_string()

@@ -50,6 +50,8 @@ impl Method {
 pub enum PlannerKind {
     Vlm,
     Heuristic,
+    /// The built-in planner that simulates its candidates (`--planner lookahead`).
+    Lookahead,
     Scripted,
     FaultInjected,
     /// A planner outside cleartrace (a real-robot stack, an MCP client).

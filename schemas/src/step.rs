@@ -324,7 +324,7 @@ pub enum ResponseSource {
     Live,
     /// A cached VLM reply.
     Cache,
-    /// The built-in heuristic planner.
+    /// A built-in planner: the heuristic or the lookahead planner.
     Heuristic,
     /// A fixed script of replies.
     Scripted,

@@ -84,6 +84,35 @@ impl SimParams {
     }
 }
 
+impl SimParams {
+    /// The parameters an episode header's `sim.*` settings name (as
+    /// [`SimParams::settings`] writes them); the others keep their values.
+    pub fn apply_settings(
+        &mut self,
+        settings: &std::collections::BTreeMap<String, String>,
+    ) -> std::result::Result<(), String> {
+        fn parse<T: std::str::FromStr>(key: &str, v: &str) -> std::result::Result<T, String> {
+            v.parse()
+                .map_err(|_| format!("setting {key} = {v:?} is not a valid number"))
+        }
+        for (key, v) in settings {
+            match key.as_str() {
+                "sim.clutter_friction" => self.clutter_friction = parse(key, v)?,
+                "sim.damping" => self.damping = parse(key, v)?,
+                "sim.drop_height_m" => self.drop_height_m = parse(key, v)?,
+                "sim.physics_dt_s" => self.physics_dt_s = parse(key, v)?,
+                "sim.solver_iterations" => self.solver_iterations = parse(key, v)?,
+                "sim.substeps" => self.substeps = parse(key, v)?,
+                "sim.table_friction" => self.table_friction = parse(key, v)?,
+                "sim.table_region_half_m" => self.table_region_half_m = parse(key, v)?,
+                "sim.target_friction" => self.target_friction = parse(key, v)?,
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Table top half extents (x, y); its top surface is at z = 0.
 pub const TABLE_HALF_M: [f32; 2] = [0.6, 0.5];
 const TABLE_THICKNESS_M: f32 = 0.04;

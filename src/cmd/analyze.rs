@@ -90,6 +90,32 @@ pub struct ReportArgs {
     /// Seed of the choice of examples.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Add the decisive-mistake tables of `analyze counterfactual` (its
+    /// counterfactual.json).
+    #[arg(long, value_name = "FILE")]
+    pub counterfactual: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CounterfactualArgs {
+    /// A run directory or episode files; its failed episodes are branched.
+    #[arg(required = true)]
+    pub run: Vec<PathBuf>,
+    /// Output directory: counterfactual.json, .csv, .md and branches/.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// The planner that carries each branch to its end.
+    #[arg(long, value_enum, default_value_t = crate::cmd::replay::WhatIfPlanner::Heuristic)]
+    pub planner: crate::cmd::replay::WhatIfPlanner,
+    /// At most this many alternatives per step (default: all 18).
+    #[arg(long, value_name = "N")]
+    pub candidates: Option<usize>,
+    /// Only the failures of this method.
+    #[arg(long, value_enum)]
+    pub method: Option<crate::cmd::record::MethodArg>,
+    /// Failed episodes branched in parallel (default: all cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -259,9 +285,11 @@ pub fn write_report(
     formats: &[Format],
     selection: Option<Selection>,
     pages: PagesOptions,
+    counterfactual: Option<cleartrace_analyze::counterfactual::Counterfactual>,
 ) -> Result<(Report, PathBuf)> {
     let ds = Dataset::open(dataset)?;
-    let report = Report::build(&ds)?;
+    let mut report = Report::build(&ds)?;
+    report.counterfactual = counterfactual;
     let pages = PagesOptions {
         selection: selection
             .unwrap_or_else(|| Selection::default_for(report.summary.episodes as usize)),
@@ -338,7 +366,12 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         seed: args.seed,
         ..PagesOptions::default()
     };
-    let (report, html) = write_report(&dataset, &out, &formats, selection, pages)?;
+    let counterfactual = args
+        .counterfactual
+        .as_deref()
+        .map(cleartrace_analyze::counterfactual::Counterfactual::read)
+        .transpose()?;
+    let (report, html) = write_report(&dataset, &out, &formats, selection, pages, counterfactual)?;
     print_summary(&report);
     println!(
         "report: {} and {} ({:.2} s)",
@@ -407,4 +440,140 @@ pub fn peak_memory_kb() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// `analyze counterfactual RUN -o OUT`.
+pub fn counterfactual(args: CounterfactualArgs) -> Result<u8> {
+    let c = run_counterfactual(
+        &args.run,
+        &args.out,
+        args.planner,
+        args.candidates,
+        args.method.map(Into::into),
+        args.jobs,
+    )?;
+    println!("{}", markdown_table(&c.decisive_view()));
+    println!("{}", markdown_table(&c.by_cause_view()));
+    println!(
+        "{} of {} failures recoverable, {} branches in {:.0} s; written to {}",
+        c.recoverable(),
+        c.rows.len(),
+        c.rows.iter().map(|r| r.branches).sum::<u32>(),
+        c.wall_time_s,
+        args.out.display()
+    );
+    Ok(exit::OK)
+}
+
+/// Searches the decisive step of every failed episode of `paths` and writes
+/// OUT/counterfactual.{json,csv,md} and the successful branches.
+pub fn run_counterfactual(
+    paths: &[PathBuf],
+    out: &Path,
+    planner: crate::cmd::replay::WhatIfPlanner,
+    candidates: Option<usize>,
+    method: Option<cleartrace_schemas::Method>,
+    jobs: Option<usize>,
+) -> Result<cleartrace_analyze::counterfactual::Counterfactual> {
+    use cleartrace_analyze::counterfactual::{Counterfactual, CounterfactualRow};
+    use cleartrace_replay::branch::{alternatives, decisive_step, Continuation};
+    let t = Instant::now();
+    let files = crate::files::expand_mcap_paths(paths)?;
+    let root = match paths {
+        [p] if p.is_dir() => p.clone(),
+        _ => PathBuf::new(),
+    };
+    let branches = out.join("branches");
+    std::fs::create_dir_all(&branches)
+        .with_context(|| format!("{}: cannot create", branches.display()))?;
+    let continuation: Continuation = planner.into();
+    let jobs = crate::cmd::validate::jobs_or_all_cores(jobs);
+    // The failures: complete, simulated, failed episodes (of one method if asked).
+    let scan = Progress::new("reading", files.len() as u64);
+    let failures: Vec<PathBuf> = crate::cmd::validate::parallel_map_jobs(&files, jobs, |f| {
+        let r = cleartrace_record::read_index(f).ok().filter(|i| {
+            let h = &i.index.header;
+            i.index.outcome.as_ref().is_some_and(|o| !o.success)
+                && cleartrace_replay::replay::not_simulable(h).is_none()
+                && method.is_none_or(|m| h.method == m)
+        });
+        scan.inc();
+        r.map(|_| f.clone())
+    })
+    .into_iter()
+    .flatten()
+    .collect();
+    scan.finish();
+    if failures.is_empty() {
+        eprintln!("no failed simulated episodes in {}", paths[0].display());
+    }
+    let progress = Progress::new("branching failures", failures.len() as u64);
+    let rows = crate::cmd::validate::parallel_map_jobs(
+        &failures,
+        jobs,
+        |f| -> Result<CounterfactualRow> {
+            let ep = cleartrace_record::read_episode(f)?;
+            let rel = f
+                .strip_prefix(&root)
+                .unwrap_or(f)
+                .to_string_lossy()
+                .into_owned();
+            let (row, _) =
+                cleartrace_analyze::rows::episode_rows(&ep, &rel, &TaxonomyConfig::default());
+            let d = decisive_step(&ep, continuation, candidates, &branches)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+            progress.inc();
+            let b = d.branch.as_ref();
+            Ok(CounterfactualRow {
+                file: rel,
+                episode_id: row.episode_id,
+                method: row.method,
+                level: row.level,
+                target: row.target,
+                root_cause: row.root_cause,
+                steps: ep.steps.len() as u32,
+                decisive_step: d.step,
+                recorded_action: b.and_then(|b| b.replaced.as_ref().map(|a| a.display())),
+                alternative: b.map(|b| b.action.display()),
+                alternative_kind: b.map(|b| b.action.kind().as_str().to_string()),
+                branches: d.branches,
+                branch_file: b.and_then(|b| {
+                    b.path
+                        .strip_prefix(out)
+                        .ok()
+                        .map(|p| p.to_string_lossy().into_owned())
+                }),
+            })
+        },
+    );
+    progress.finish();
+    let mut c = Counterfactual {
+        run: root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into()),
+        continuation: continuation.as_str().into(),
+        alternatives_per_step: alternatives(None, candidates).len(),
+        rows: rows.into_iter().collect::<Result<Vec<_>>>()?,
+        wall_time_s: 0.0,
+    };
+    c.rows.sort_by(|a, b| a.file.cmp(&b.file));
+    c.wall_time_s = t.elapsed().as_secs_f64();
+    let put = |name: &str, text: String| -> Result<()> {
+        let p = out.join(name);
+        std::fs::write(&p, text).with_context(|| format!("{}: cannot write", p.display()))
+    };
+    put(
+        "counterfactual.json",
+        serde_json::to_string_pretty(&c)? + "\n",
+    )?;
+    put("counterfactual.csv", c.csv())?;
+    let mut md = String::from("# Decisive mistakes\n\n");
+    for t in [c.decisive_view(), c.by_cause_view()] {
+        md.push_str(&format!("## {}\n\n{}\n\n", t.title, t.note));
+        md.push_str(&markdown_table(&t));
+        md.push('\n');
+    }
+    put("counterfactual.md", md)?;
+    Ok(c)
 }

@@ -95,6 +95,15 @@ pub struct BenchArgs {
         crate::cmd::record::MethodArg::NoVlm,
     ])]
     pub methods: Vec<crate::cmd::record::MethodArg>,
+    /// The planner of `full` and `no-replan` (`no-vlm` consults none):
+    /// `heuristic` (fast) or `lookahead` (simulates its candidates; about
+    /// ten times slower, docs/VALIDATION.md).
+    #[arg(long, value_enum, default_value_t = BenchPlanner::Heuristic)]
+    pub planner: BenchPlanner,
+    /// An object counts as knocked out when its centre leaves |x|, |y| <=
+    /// this (metres), or `table` for the table's edge (docs/VALIDATION.md).
+    #[arg(long, value_name = "METRES|table", default_value = "0.25", value_parser = crate::cmd::record::parse_knockout_bound)]
+    pub knockout_bound: f32,
     /// Episodes run in parallel (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -105,11 +114,34 @@ pub struct BenchArgs {
     /// Taxonomy thresholds for the export (JSON, see docs/TAXONOMY.md).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// Also search the decisive step of every failure of `full` (analyze
+    /// counterfactual, with the heuristic carrying the branches on) and put
+    /// the decisive-mistake tables in the report. Slow: tens of branches per
+    /// failure.
+    #[arg(long)]
+    pub counterfactual: bool,
     /// Run only shard I of N (0-based) of the scenes, by scene id, every
     /// method on the same scenes; each shard's run directory holds a
     /// complete dataset and report of its own (docs/SCALE.md).
     #[arg(long, value_name = "I/N")]
     pub shard: Option<cleartrace_schemas::Shard>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchPlanner {
+    /// The offline geometric planner.
+    Heuristic,
+    /// The planner that simulates every candidate in a model of the observed scene.
+    Lookahead,
+}
+
+impl From<BenchPlanner> for crate::cmd::record::PlannerArg {
+    fn from(p: BenchPlanner) -> Self {
+        match p {
+            BenchPlanner::Heuristic => crate::cmd::record::PlannerArg::Heuristic,
+            BenchPlanner::Lookahead => crate::cmd::record::PlannerArg::Lookahead,
+        }
+    }
 }
 
 /// `20261213T104500Z` for a time in seconds since the Unix epoch (UTC).
@@ -165,14 +197,8 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         let m: cleartrace_schemas::Method = method.into();
         let dir = out.join("episodes").join(m.as_str());
         eprintln!("recording {} on {}", m.as_str(), args.scenes.display());
-        let code = crate::cmd::record::run(crate::cmd::record::Args::for_bench(
-            &args.scenes,
-            method,
-            args.jobs,
-            args.limit,
-            args.shard,
-            dir,
-        ))?;
+        let code =
+            crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args, method, dir))?;
         if code != exit::OK {
             eprintln!(
                 "stopped: the episodes recorded so far are in {}",
@@ -194,12 +220,27 @@ pub fn run(args: BenchArgs) -> Result<u8> {
     let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
     let dataset = out.join("dataset");
     crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
+    let full = out.join("episodes").join("full");
+    let counterfactual = if args.counterfactual && full.is_dir() {
+        eprintln!("searching the decisive steps of the failures of full");
+        Some(crate::cmd::analyze::run_counterfactual(
+            &[full],
+            &out.join("counterfactual"),
+            crate::cmd::replay::WhatIfPlanner::Heuristic,
+            None,
+            None,
+            args.jobs,
+        )?)
+    } else {
+        None
+    };
     let (report, html) = crate::cmd::analyze::write_report(
         &dataset,
         &out.join("report"),
         &[cleartrace_analyze::render::Format::Csv],
         None,
         cleartrace_analyze::pages::PagesOptions::default(),
+        counterfactual,
     )?;
     print_table1(&report);
     crate::cmd::analyze::print_summary(&report);

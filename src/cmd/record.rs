@@ -8,6 +8,7 @@ use clap::{Subcommand, ValueEnum};
 use cleartrace_record::durable::{self, DirLock, Durability};
 use cleartrace_replay::engine::{run_episode, EngineConfig};
 use cleartrace_replay::heuristic::Heuristic;
+use cleartrace_replay::lookahead::{Lookahead, LookaheadParams};
 use cleartrace_replay::source::{Cache, FaultInjection, MissPolicy, Planner, Scripted};
 use cleartrace_replay::vlm::{VlmClient, VlmConfig};
 use cleartrace_schemas::{Method, SceneConfig};
@@ -48,6 +49,9 @@ impl From<MethodArg> for Method {
 pub enum PlannerArg {
     /// The offline geometric planner (no network).
     Heuristic,
+    /// Simulates every candidate action in a model of the observed scene and
+    /// takes the best (no network; slow by design, docs/VALIDATION.md).
+    Lookahead,
     /// An OpenAI-compatible endpoint (`--vlm-url`, `--model`).
     Vlm,
     /// A fixed list of replies (`--script`).
@@ -123,6 +127,16 @@ pub struct Args {
     /// Seconds allowed for one VLM request, body included.
     #[arg(long, default_value_t = 120.0, value_name = "SECONDS")]
     pub vlm_timeout: f64,
+    /// An object counts as knocked out of the workspace when its centre
+    /// leaves |x|, |y| <= this (metres), or `table` for the table's edge
+    /// (0.6 m: only objects that leave the table count). Recorded in the
+    /// header with every simulation parameter; replays use it.
+    #[arg(long, value_name = "METRES|table", default_value = "0.25", value_parser = parse_knockout_bound)]
+    pub knockout_bound: f32,
+    /// For `--planner lookahead`: 1 scores the scene after each candidate,
+    /// 2 follows each clearing move with a grasp and scores the result.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub lookahead_depth: u8,
     /// Replies for `--planner scripted`, one per line.
     #[arg(long)]
     pub script: Option<PathBuf>,
@@ -160,20 +174,30 @@ pub struct Args {
 }
 
 impl Args {
-    /// Heuristic planner, no faults, no cache: what `cleartrace bench` runs.
+    /// A built-in planner, no faults, no cache: what `cleartrace bench`
+    /// runs for one method of `bench`, into `out`.
     pub fn for_bench(
-        scenes: &std::path::Path,
+        bench: &crate::cmd::bench::BenchArgs,
         method: MethodArg,
-        jobs: Option<usize>,
-        limit: Option<usize>,
-        shard: Option<cleartrace_schemas::Shard>,
         out: PathBuf,
     ) -> Args {
+        let crate::cmd::bench::BenchArgs {
+            scenes,
+            limit,
+            jobs,
+            shard,
+            knockout_bound,
+            ..
+        } = bench;
+        let (planner, knockout_bound) = (bench.planner.into(), *knockout_bound);
+        let (jobs, limit, shard) = (*jobs, *limit, *shard);
         Args {
             command: None,
-            scenes: scenes.to_path_buf(),
+            scenes: scenes.clone(),
             method,
-            planner: PlannerArg::Heuristic,
+            planner,
+            knockout_bound,
+            lookahead_depth: 2,
             vlm_url: None,
             model: None,
             api_key_env: "OPENAI_API_KEY".into(),
@@ -236,6 +260,15 @@ fn now_ns() -> u64 {
 fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     let base: Box<dyn Planner> = match a.planner {
         PlannerArg::Heuristic => Box::new(Heuristic::new()),
+        PlannerArg::Lookahead => {
+            let mut l = Lookahead::with_params(LookaheadParams {
+                depth: a.lookahead_depth,
+                ..LookaheadParams::default()
+            });
+            // The model judges knock-outs as the episode does.
+            l.sim.table_region_half_m = a.knockout_bound;
+            Box::new(l)
+        }
         PlannerArg::Scripted => {
             let path = a
                 .script
@@ -286,6 +319,19 @@ fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     } else {
         base
     })
+}
+
+/// `--knockout-bound`: metres, or `table` for the table's edge.
+pub fn parse_knockout_bound(s: &str) -> std::result::Result<f32, String> {
+    if s == "table" {
+        return Ok(cleartrace_sim::TABLE_HALF_M[0]);
+    }
+    match s.parse::<f32>() {
+        Ok(v) if (0.05..=2.0).contains(&v) => Ok(v),
+        _ => Err(format!(
+            "{s:?}: expected metres between 0.05 and 2, or `table`"
+        )),
+    }
 }
 
 /// One reply per non-blank line (a JSON string, or the raw line); at least one.
@@ -477,6 +523,7 @@ pub fn run(args: Args) -> Result<u8> {
                 cfg.created_unix_ns = now_ns();
                 cfg.seed = scene.seed.unwrap_or(0);
                 cfg.durability = durability;
+                cfg.sim.table_region_half_m = args.knockout_bound;
                 let r = run_episode(scene, planner.as_mut(), &cfg, &path)
                     .with_context(|| format!("episode {}", scene.scene_id))?;
                 recorded += 1;

@@ -20,7 +20,26 @@ pub enum ModeArg {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum WhatIfPlanner {
+    /// The offline geometric planner.
     Heuristic,
+    /// The planner that simulates every candidate in a model of the observed scene.
+    Lookahead,
+}
+
+impl WhatIfPlanner {
+    pub fn name(self) -> &'static str {
+        match self {
+            WhatIfPlanner::Heuristic => "heuristic",
+            WhatIfPlanner::Lookahead => "lookahead",
+        }
+    }
+
+    pub fn make(self) -> fn() -> Box<dyn cleartrace_replay::source::Planner> {
+        match self {
+            WhatIfPlanner::Heuristic => || Box::new(cleartrace_replay::heuristic::Heuristic::new()),
+            WhatIfPlanner::Lookahead => || Box::new(cleartrace_replay::lookahead::Lookahead::new()),
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -45,9 +64,21 @@ pub struct Args {
     /// What-if: replay the scene under this method (with the heuristic planner).
     #[arg(long, value_enum)]
     pub method: Option<crate::cmd::record::MethodArg>,
-    /// What-if: replay the scene with this planner instead of the recorded replies.
+    /// What-if: replay the scene with this planner instead of the recorded
+    /// replies. With --branch: the planner that carries each branch to its
+    /// end (default: heuristic).
     #[arg(long, value_enum)]
     pub planner: Option<WhatIfPlanner>,
+    /// Counterfactual branches (docs/COUNTERFACTUAL.md): replay up to step
+    /// STEP exactly, replace its action by each alternative of the bounded
+    /// action space, and carry every branch to its end with --planner; `all`
+    /// branches at every step. Each branch is recorded in --out with lineage.
+    #[arg(long, value_name = "STEP|all")]
+    pub branch: Option<String>,
+    /// With --branch: at most this many alternatives per step (in the
+    /// lookahead planner's candidate order: grasp, pushes, pulls).
+    #[arg(long, value_name = "N")]
+    pub candidates: Option<usize>,
     /// What-if: Gaussian noise on the initial object poses, `poses:sigma=0.005` (metres).
     #[arg(long)]
     pub perturb: Option<String>,
@@ -96,8 +127,12 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
         .unwrap_or_else(|| PathBuf::from("runs/what-if"));
     let w = WhatIf {
         method: args.method.map(Into::into),
-        planner: None,
-        planner_name: "heuristic".into(),
+        planner: args.planner.map(WhatIfPlanner::make),
+        planner_name: args
+            .planner
+            .unwrap_or(WhatIfPlanner::Heuristic)
+            .name()
+            .into(),
         pose_sigma_m: sigma,
         trials: args.trials.max(1),
         seed: args.seed,
@@ -128,6 +163,122 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&reports)?);
+    }
+    Ok(0)
+}
+
+impl From<WhatIfPlanner> for cleartrace_replay::branch::Continuation {
+    fn from(p: WhatIfPlanner) -> Self {
+        match p {
+            WhatIfPlanner::Heuristic => cleartrace_replay::branch::Continuation::Heuristic,
+            WhatIfPlanner::Lookahead => cleartrace_replay::branch::Continuation::Lookahead,
+        }
+    }
+}
+
+/// `replay EPISODE --branch STEP|all`.
+fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
+    use cleartrace_replay::branch::{alternatives, branch_path, run_branch};
+    if args.method.is_some() || args.perturb.is_some() || args.trials > 1 {
+        anyhow::bail!("--branch does not combine with --method, --perturb or --trials");
+    }
+    let at: Option<u32> = match spec {
+        "all" => None,
+        s => Some(s.parse().map_err(|_| {
+            anyhow::anyhow!("--branch {s:?}: expected a step number (from 0) or `all`")
+        })?),
+    };
+    let continuation: cleartrace_replay::branch::Continuation =
+        args.planner.unwrap_or(WhatIfPlanner::Heuristic).into();
+    let out_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/branches"));
+    std::fs::create_dir_all(&out_dir)?;
+    let mut all = Vec::new();
+    for f in files {
+        let ep = cleartrace_record::read_episode(f)?;
+        if let Some(m) = cleartrace_replay::replay::not_simulable(&ep.header) {
+            anyhow::bail!("{}: {m}", f.display());
+        }
+        let n = ep.steps.len() as u32;
+        let steps: Vec<u32> = match at {
+            Some(k) if k >= n => anyhow::bail!(
+                "{}: --branch {k}: the episode has {n} steps (0 to {})",
+                f.display(),
+                n.saturating_sub(1)
+            ),
+            Some(k) => vec![k],
+            None => (0..n).collect(),
+        };
+        let work: Vec<(u32, usize, cleartrace_schemas::Action)> = steps
+            .iter()
+            .flat_map(|&k| {
+                let recorded = ep.steps[k as usize].action.action.clone();
+                let mut alts = alternatives(recorded.as_ref(), args.candidates);
+                // The recorded action itself comes first: the branch that must
+                // reproduce the recording.
+                if let Some(r) = recorded {
+                    alts.insert(0, r);
+                }
+                alts.into_iter().enumerate().map(move |(i, a)| (k, i, a))
+            })
+            .collect();
+        let progress = Progress::new("branching", work.len() as u64);
+        let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
+        let results = parallel_map_jobs(&work, jobs, |(k, i, a)| {
+            let r = run_branch(&ep, *k, a, continuation, &branch_path(&out_dir, f, *k, *i));
+            progress.inc();
+            r
+        });
+        progress.finish();
+        let recorded_success = ep.outcome.as_ref().map(|o| o.success);
+        if !args.json {
+            println!(
+                "{}: recorded {} in {n} steps; {} branch{} carried on by the {} planner, in {}",
+                f.display(),
+                match recorded_success {
+                    Some(true) => "success",
+                    Some(false) => "failure",
+                    None => "no outcome",
+                },
+                work.len(),
+                if work.len() == 1 { "" } else { "es" },
+                continuation.as_str(),
+                out_dir.display()
+            );
+            println!(
+                "  step  replaced              by                    result                 steps"
+            );
+        }
+        for r in results {
+            let b = r.map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+            if !args.json {
+                println!(
+                    "  {:>4}  {:<20}  {:<20}  {:<21}  {:>5}",
+                    b.step,
+                    b.replaced
+                        .as_ref()
+                        .map(|a| a.display())
+                        .unwrap_or_else(|| "(rejected)".into()),
+                    if b.replaced.as_ref() == Some(&b.action) {
+                        "(as recorded)".to_string()
+                    } else {
+                        b.action.display()
+                    },
+                    if b.success {
+                        "success".to_string()
+                    } else {
+                        cleartrace_analyze::rows::serde_name(&b.termination)
+                    },
+                    b.steps
+                );
+            }
+            all.push(b);
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&all)?);
     }
     Ok(0)
 }
@@ -191,6 +342,12 @@ pub fn run(args: Args) -> Result<u8> {
         let all = files.len();
         files.retain(|f| shard.contains(&shard_key(f)));
         eprintln!("shard {shard}: {} of {all} files", files.len());
+    }
+    if let Some(spec) = &args.branch {
+        return branch(&args, spec, &files);
+    }
+    if args.candidates.is_some() {
+        anyhow::bail!("--candidates is for --branch");
     }
     if args.method.is_some() || args.planner.is_some() || args.perturb.is_some() || args.trials > 1
     {
