@@ -200,13 +200,7 @@ impl Counterfactual {
         let mut out = String::from(
             "file,episode_id,method,level,target,root_cause,steps,decisive_step,recorded_action,alternative,alternative_kind,branches,branch_file\n",
         );
-        let q = |s: &str| {
-            if s.contains([',', '"', '\n']) {
-                format!("\"{}\"", s.replace('"', "\"\""))
-            } else {
-                s.to_string()
-            }
-        };
+        let q = crate::render::csv;
         let o = |s: &Option<String>| s.as_deref().map(q).unwrap_or_default();
         for r in &self.rows {
             out.push_str(&format!(

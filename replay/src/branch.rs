@@ -12,8 +12,8 @@ use cleartrace_schemas::{
 use serde::Serialize;
 
 use crate::engine::{run_episode, EngineError};
-use crate::replay::{action_json, config_of, not_simulable, source_of, ReplayMode};
-use crate::source::{PlanRequest, Planner, Reply, Scripted};
+use crate::replay::{config_of, not_simulable, source_of, ReplayMode};
+use crate::source::{action_reply, PlanRequest, Planner, Reply, Scripted};
 
 /// The planner that carries a branch to its end.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -154,7 +154,7 @@ pub fn run_branch(
                     s.action
                         .action
                         .as_ref()
-                        .map(|a| action_json(a, &s.action.reason))
+                        .map(|a| action_reply(a, &s.action.reason).to_string())
                 })
                 .collect(),
         ))
@@ -177,7 +177,7 @@ pub fn run_branch(
         prefix,
         at,
         replacement: (!same).then(|| {
-            action_json(
+            action_reply(
                 action,
                 &format!(
                     "counterfactual branch at step {at}: {} instead of {}",
@@ -188,6 +188,7 @@ pub fn run_branch(
                         .unwrap_or_else(|| "the rejected reply".into())
                 ),
             )
+            .to_string()
         }),
         then: continuation.planner(),
         kind: ep.header.planner.kind,

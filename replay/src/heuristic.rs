@@ -20,7 +20,7 @@ use cleartrace_schemas::{
 };
 use cleartrace_sim::{clearing_path, SkillParams, HAND_RADIUS_M};
 
-use crate::source::{PlanRequest, Planner, Reply};
+use crate::source::{action_reply, PlanRequest, Planner, Reply};
 
 /// Tunables of the heuristic planner.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,14 +82,6 @@ fn radius(o: &DetectedObject) -> f64 {
 
 pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
-}
-
-fn reply(action: &Action, reason: String) -> String {
-    let mut v = serde_json::to_value(action).unwrap_or_default();
-    if let Some(m) = v.as_object_mut() {
-        m.insert("reason".into(), reason.into());
-    }
-    v.to_string()
 }
 
 const ROBOT_BASE_XY: [f64; 2] = [-0.45, 0.0];
@@ -375,13 +367,13 @@ impl Planner for Heuristic {
         let raw = if req.whole_plan {
             let plan: Vec<serde_json::Value> = self
                 .plan(req.target, req.objects)
-                .into_iter()
-                .filter_map(|(a, why)| serde_json::from_str(&reply(&a, why)).ok())
+                .iter()
+                .map(|(a, why)| action_reply(a, why))
                 .collect();
             serde_json::Value::Array(plan).to_string()
         } else {
             let (a, why) = self.decide(req.target, req.objects, req.history);
-            reply(&a, why)
+            action_reply(&a, &why).to_string()
         };
         Reply::text(ResponseSource::Heuristic, raw)
     }

@@ -45,13 +45,13 @@
 use std::collections::BTreeMap;
 
 use cleartrace_schemas::{
-    Action, DetectedObject, Feedback, ObjectRole, PlanarPose, PlannerKind, Pose3, ResponseSource,
-    SceneConfig, SceneObject, Side, VlmRequest,
+    Action, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, SceneConfig,
+    SceneObject, Side, VlmRequest,
 };
 use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
 
 use crate::heuristic::{best_sweep_clearance, dist, xy, HeuristicParams};
-use crate::source::{PlanRequest, Planner, Reply};
+use crate::source::{action_reply, PlanRequest, Planner, Reply};
 
 /// Tunables of the lookahead planner.
 #[derive(Debug, Clone, PartialEq)]
@@ -187,21 +187,11 @@ impl Default for Lookahead {
 
 /// A scene whose objects rest at the observed poses (target first).
 pub fn observed_scene(target: &str, objects: &[DetectedObject]) -> Option<SceneConfig> {
-    let as_scene = |d: &DetectedObject| {
-        let Pose3 {
-            translation_m: [x, y, _],
-            rotation_xyzw: [qx, qy, qz, qw],
-        } = d.world_from_object;
-        SceneObject {
-            name: d.name.clone(),
-            object_id: d.object_id.clone(),
-            pose: PlanarPose {
-                x_m: x,
-                y_m: y,
-                yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
-            },
-            settled: Some(d.world_from_object),
-        }
+    let as_scene = |d: &DetectedObject| SceneObject {
+        name: d.name.clone(),
+        object_id: d.object_id.clone(),
+        pose: crate::replay::planar_pose(&d.world_from_object),
+        settled: Some(d.world_from_object),
     };
     let t = objects
         .iter()
@@ -225,23 +215,13 @@ pub fn observed_scene(target: &str, objects: &[DetectedObject]) -> Option<SceneC
 /// with every object moved by a fixed pseudo-random offset (the same
 /// offsets at every step, so the same observation gives the same models).
 pub fn model_scenes(observed: &SceneConfig, models: u32, noise_m: f64) -> Vec<SceneConfig> {
-    let mut out = vec![observed.clone()];
     let mut rng = cleartrace_sim::SplitMix64::new(0x6c6f_6f6b_6168_6561);
-    for _ in 1..models.max(1) {
-        let mut s = observed.clone();
-        for o in std::iter::once(&mut s.target).chain(s.obstacles.iter_mut()) {
-            let dx = (noise_m * rng.gaussian()).clamp(-2.0 * noise_m, 2.0 * noise_m);
-            let dy = (noise_m * rng.gaussian()).clamp(-2.0 * noise_m, 2.0 * noise_m);
-            o.pose.x_m += dx;
-            o.pose.y_m += dy;
-            if let Some(p) = o.settled.as_mut() {
-                p.translation_m[0] += dx;
-                p.translation_m[1] += dy;
-            }
-        }
-        out.push(s);
-    }
-    out
+    std::iter::once(observed.clone())
+        .chain(
+            (1..models.max(1))
+                .map(|_| crate::replay::perturbed(observed, noise_m, 2.0 * noise_m, &mut rng)),
+        )
+        .collect()
 }
 
 /// One candidate over its models: the mean score, held only if held in all.
@@ -471,14 +451,6 @@ impl Lookahead {
     }
 }
 
-fn reply(action: &Action, reason: String) -> serde_json::Value {
-    let mut v = serde_json::to_value(action).unwrap_or_default();
-    if let Some(m) = v.as_object_mut() {
-        m.insert("reason".into(), reason.into());
-    }
-    v
-}
-
 impl Planner for Lookahead {
     fn kind(&self) -> PlannerKind {
         PlannerKind::Lookahead
@@ -520,13 +492,13 @@ impl Planner for Lookahead {
         let raw = if req.whole_plan {
             let plan: Vec<serde_json::Value> = self
                 .plan(req.target, req.objects)
-                .into_iter()
-                .map(|(a, why)| reply(&a, why))
+                .iter()
+                .map(|(a, why)| action_reply(a, why))
                 .collect();
             serde_json::Value::Array(plan).to_string()
         } else {
             let (a, _, why) = self.decide(req.target, req.objects, req.history);
-            reply(&a, why).to_string()
+            action_reply(&a, &why).to_string()
         };
         Reply::text(ResponseSource::Heuristic, raw)
     }

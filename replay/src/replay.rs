@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use cleartrace_record::{read_episode, Episode};
-use cleartrace_schemas::{Action, Lineage, Pose3};
+use cleartrace_schemas::{Lineage, Pose3};
 use serde::Serialize;
 
 pub use crate::compare::{
@@ -222,7 +222,7 @@ pub fn source_of(ep: &Episode, mode: ReplayMode) -> Box<dyn Planner> {
                 .steps
                 .iter()
                 .map(|s| match &s.action.action {
-                    Some(a) => Some(action_json(a, &s.action.reason)),
+                    Some(a) => Some(crate::source::action_reply(a, &s.action.reason).to_string()),
                     None => s.vlm.raw_reply.clone(),
                 })
                 .collect();
@@ -236,12 +236,6 @@ fn dist_mm(a: &Pose3, b: &Pose3) -> f64 {
         .map(|i| (a.translation_m[i] - b.translation_m[i]).powi(2))
         .sum();
     d.sqrt() * 1e3
-}
-
-pub(crate) fn action_json(a: &Action, reason: &str) -> String {
-    let mut v = serde_json::to_value(a).unwrap_or_default();
-    v["reason"] = reason.into();
-    v.to_string()
 }
 
 /// Replays one recording and compares.
@@ -389,14 +383,18 @@ pub struct WhatIfReport {
 
 pub use cleartrace_schemas::wilson;
 
-fn perturbed(
+/// `scene` with Gaussian noise of `sigma` on every object's x and y, each
+/// offset clamped to `limit`.
+pub(crate) fn perturbed(
     scene: &cleartrace_schemas::SceneConfig,
     sigma: f64,
+    limit: f64,
     rng: &mut cleartrace_sim::SplitMix64,
 ) -> cleartrace_schemas::SceneConfig {
     let mut s = scene.clone();
     for o in std::iter::once(&mut s.target).chain(s.obstacles.iter_mut()) {
-        let (dx, dy) = (sigma * rng.gaussian(), sigma * rng.gaussian());
+        let dx = (sigma * rng.gaussian()).clamp(-limit, limit);
+        let dy = (sigma * rng.gaussian()).clamp(-limit, limit);
         o.pose.x_m += dx;
         o.pose.y_m += dy;
         if let Some(p) = o.settled.as_mut() {
@@ -426,7 +424,7 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
     let mut trials = Vec::new();
     for trial in 0..w.trials.max(1) {
         let s = if w.pose_sigma_m > 0.0 {
-            perturbed(&scene, w.pose_sigma_m, &mut rng)
+            perturbed(&scene, w.pose_sigma_m, f64::INFINITY, &mut rng)
         } else {
             scene.clone()
         };
@@ -475,6 +473,17 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
     })
 }
 
+/// The planar pose (x, y, yaw about +z) of a full pose.
+pub(crate) fn planar_pose(p: &Pose3) -> cleartrace_schemas::PlanarPose {
+    let [x, y, _] = p.translation_m;
+    let [qx, qy, qz, qw] = p.rotation_xyzw;
+    cleartrace_schemas::PlanarPose {
+        x_m: x,
+        y_m: y,
+        yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
+    }
+}
+
 /// The scene to simulate: the recorded scene, or for real and external
 /// episodes the poses of the first observation (what the robot saw).
 pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
@@ -487,17 +496,8 @@ pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
     };
     for o in std::iter::once(&mut scene.target).chain(scene.obstacles.iter_mut()) {
         if let Some(d) = first.observation.objects.iter().find(|d| d.name == o.name) {
-            let [x, y, z] = d.world_from_object.translation_m;
-            let [qx, qy, qz, qw] = d.world_from_object.rotation_xyzw;
-            o.pose = cleartrace_schemas::PlanarPose {
-                x_m: x,
-                y_m: y,
-                yaw_rad: libm::atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)),
-            };
-            o.settled = Some(Pose3 {
-                translation_m: [x, y, z],
-                rotation_xyzw: [qx, qy, qz, qw],
-            });
+            o.pose = planar_pose(&d.world_from_object);
+            o.settled = Some(d.world_from_object);
         }
     }
     scene

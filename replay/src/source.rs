@@ -11,6 +11,15 @@ use cleartrace_schemas::{
 pub use cleartrace_vlm::{cache_key, CachedReply};
 use cleartrace_vlm::{CacheDir, SentImage};
 
+/// A planner reply in the VLM's JSON: the action's fields and its reason.
+pub fn action_reply(action: &Action, reason: &str) -> serde_json::Value {
+    let mut v = serde_json::to_value(action).unwrap_or_default();
+    if let Some(m) = v.as_object_mut() {
+        m.insert("reason".into(), reason.into());
+    }
+    v
+}
+
 /// Everything a source may look at to answer one step.
 pub struct PlanRequest<'a> {
     pub step: u32,

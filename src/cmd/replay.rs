@@ -28,10 +28,7 @@ pub enum WhatIfPlanner {
 
 impl WhatIfPlanner {
     pub fn name(self) -> &'static str {
-        match self {
-            WhatIfPlanner::Heuristic => "heuristic",
-            WhatIfPlanner::Lookahead => "lookahead",
-        }
+        cleartrace_replay::branch::Continuation::from(self).as_str()
     }
 
     pub fn make(self) -> fn() -> Box<dyn cleartrace_replay::source::Planner> {
