@@ -15,6 +15,16 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 
+def best(repeat: int, fn) -> float:
+    """The shortest of `repeat` timed runs of `fn`."""
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
 def main() -> None:
     messages_path, rust_file, out_file, repeat = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     msgs = []
@@ -52,15 +62,7 @@ def main() -> None:
                 n += 1
         assert n == len(msgs), (n, len(msgs))
 
-    def best(fn) -> float:
-        times = []
-        for _ in range(repeat):
-            t = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t)
-        return min(times)
-
-    print(json.dumps({"write_s": best(write), "read_s": best(read), "messages": len(msgs)}))
+    print(json.dumps({"write_s": best(repeat, write), "read_s": best(repeat, read), "messages": len(msgs)}))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,4 @@
 use std::path::PathBuf;
-use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
@@ -247,8 +246,12 @@ pub enum PerfCommand {
     Analyze(cmd::perf::AnalyzeArgs),
 }
 
-pub fn run() -> ExitCode {
-    let cli = match Cli::try_parse() {
+pub fn run_from<I, T>(args: I) -> u8
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let cli = match Cli::try_parse_from(args) {
         Ok(cli) => cli,
         Err(e) => {
             let code = if e.use_stderr() {
@@ -257,7 +260,7 @@ pub fn run() -> ExitCode {
                 exit::OK
             };
             let _ = e.print();
-            return ExitCode::from(code);
+            return code;
         }
     };
     // `cleartrace inspect DIR | head -1`: end quietly when the reader goes
@@ -321,10 +324,10 @@ pub fn run() -> ExitCode {
         Command::Perf(PerfCommand::Analyze(a)) => cmd::perf::run_analyze(a),
     };
     match result {
-        Ok(code) => ExitCode::from(code),
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", error_chain(&e));
-            ExitCode::from(exit::USAGE)
+            exit::USAGE
         }
     }
 }

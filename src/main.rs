@@ -3,13 +3,8 @@
 //! Exit codes: 0 success; 1 failure (invalid file, divergence); 2 usage or
 //! input error; 3 completed with data loss (`recover` of a damaged file).
 
-mod cli;
-mod cmd;
-mod files;
-mod progress;
-
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    cli::run()
+    ExitCode::from(cleartrace::run_from(std::env::args_os()))
 }

@@ -191,21 +191,32 @@ fn convert_step(
     images_dir: Option<&Path>,
 ) -> std::result::Result<StepRecord, String> {
     let image = load_image(&s.image, images_dir, "image")?;
+    let depth = match &s.depth {
+        Some(d) => Some(load_image(d, images_dir, "depth")?),
+        None => None,
+    };
+    step_record(s, image, depth)
+}
+
+/// Builds the step record of an ingest step whose image bytes (and depth
+/// buffer) were read already: image references, the prompt hash and the
+/// final digest are computed, as `record ingest` does.
+pub fn step_record(
+    s: IngestStep,
+    image: Image,
+    depth: Option<Image>,
+) -> std::result::Result<StepRecord, String> {
     if image.format == ImageFormat::Depth32F {
         return Err(
             "image: format 32fc1 is for depth; the camera image must be png or jpeg".into(),
         );
     }
-    let depth = match &s.depth {
-        Some(d) => {
-            let img = load_image(d, images_dir, "depth")?;
-            if img.format != ImageFormat::Depth32F {
-                return Err("depth: format must be 32fc1".into());
-            }
-            Some(img)
-        }
-        None => None,
-    };
+    if depth
+        .as_ref()
+        .is_some_and(|d| d.format != ImageFormat::Depth32F)
+    {
+        return Err("depth: format must be 32fc1".into());
+    }
     let image_ref = image.reference(topics::CAMERA_RGB);
     let mut messages = s.prompt.messages;
     for m in &mut messages {
@@ -315,26 +326,40 @@ fn load_image(
             data
         }
     };
-    let (width, height) = match img.format {
+    image_from_bytes(img.format, data, img.width, img.height, what)
+}
+
+/// Checks image bytes against their format and finds their size: a PNG's
+/// from its header (`width` and `height`, when given, must agree), a JPEG's
+/// and a depth buffer's from `width` and `height`.
+pub fn image_from_bytes(
+    format: ImageFormat,
+    data: Vec<u8>,
+    want_width: Option<u32>,
+    want_height: Option<u32>,
+    what: &str,
+) -> std::result::Result<Image, String> {
+    let (width, height) = match format {
         ImageFormat::Png => {
             let info = png::Decoder::new(std::io::Cursor::new(&data))
                 .read_info()
                 .map_err(|e| format!("{what}: not a PNG: {e}"))?;
             let (w, h) = (info.info().width, info.info().height);
-            if img.width.is_some_and(|x| x != w) || img.height.is_some_and(|x| x != h) {
-                return Err(format!("{what}: PNG is {w}x{h}, the line says otherwise"));
+            if want_width.is_some_and(|x| x != w) || want_height.is_some_and(|x| x != h) {
+                return Err(format!(
+                    "{what}: PNG is {w}x{h}, the width and height given say otherwise"
+                ));
             }
             (w, h)
         }
-        ImageFormat::Jpeg => match (img.width, img.height) {
+        ImageFormat::Jpeg => match (want_width, want_height) {
             (Some(w), Some(h)) if data.starts_with(&[0xff, 0xd8]) => (w, h),
             (Some(_), Some(_)) => return Err(format!("{what}: not a JPEG")),
             _ => return Err(format!("{what}: jpeg images need width and height")),
         },
         ImageFormat::Depth32F => {
-            let (w, h) = img
-                .width
-                .zip(img.height)
+            let (w, h) = want_width
+                .zip(want_height)
                 .ok_or_else(|| format!("{what}: 32fc1 needs width and height"))?;
             let expected = u64::from(w) * u64::from(h) * 4;
             if data.len() as u64 != expected {
@@ -347,7 +372,7 @@ fn load_image(
         }
     };
     Ok(Image {
-        format: img.format,
+        format,
         width,
         height,
         data,

@@ -29,7 +29,7 @@ mod validate;
 mod write;
 
 pub use error::{RecordError, Result};
-pub use ingest::{ingest_jsonl, IngestOptions};
+pub use ingest::{image_from_bytes, ingest_jsonl, step_record, IngestOptions};
 pub use read::{
     read_episode, read_episode_with, read_index, Episode, IndexRead, ReadOptions, ReadReport,
 };

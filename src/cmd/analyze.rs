@@ -237,6 +237,12 @@ pub fn export_runs_with(
 }
 
 pub fn export(args: ExportArgs) -> Result<u8> {
+    export_manifest(&args)?;
+    Ok(exit::OK)
+}
+
+/// `analyze export`, returning the dataset's manifest.
+pub fn export_manifest(args: &ExportArgs) -> Result<DatasetManifest> {
     let taxonomy = match (&args.taxonomy_config, args.append) {
         (Some(p), _) => TaxonomyConfig::load(p)?,
         // Appended rows use the thresholds the dataset was made with.
@@ -272,8 +278,7 @@ pub fn export(args: ExportArgs) -> Result<u8> {
         cleartrace_record::parallel::jobs_or_all_cores(args.jobs),
         taxonomy,
         args.append,
-    )?;
-    Ok(exit::OK)
+    )
 }
 
 /// Builds and writes a report with its episode pages; returns it with the

@@ -70,7 +70,7 @@ fn duration_s(read: &IndexRead) -> f64 {
         .unwrap_or(0.0)
 }
 
-fn to_json(path: &std::path::Path, read: &IndexRead) -> serde_json::Value {
+pub(crate) fn to_json(path: &std::path::Path, read: &IndexRead) -> serde_json::Value {
     let h = &read.index.header;
     json!({
         "path": path,
