@@ -405,28 +405,37 @@ struct Recorder {
     path: PathBuf,
 }
 
+/// The recorder's lock is taken only with the interpreter released: a
+/// thread that held it while waiting for the interpreter, and a thread that
+/// held the interpreter while waiting for the lock, would wait for each
+/// other forever.
 impl Recorder {
-    fn with<T>(
+    fn with<T: Send>(
         &self,
-        f: impl FnOnce(&mut cleartrace_record::Recorder) -> PyResult<T>,
+        py: Python<'_>,
+        f: impl FnOnce(&mut cleartrace_record::Recorder) -> PyResult<T> + Send,
     ) -> PyResult<T> {
-        let mut guard = self.inner.lock().map_err(|_| err("recorder poisoned"))?;
-        let rec = guard.as_mut().ok_or_else(|| {
-            err(format!(
-                "{}: recorder already finished",
-                self.path.display()
-            ))
-        })?;
-        f(rec)
+        py.detach(|| {
+            let mut guard = self.inner.lock().map_err(|_| err("recorder poisoned"))?;
+            let rec = guard.as_mut().ok_or_else(|| {
+                err(format!(
+                    "{}: recorder already finished",
+                    self.path.display()
+                ))
+            })?;
+            f(rec)
+        })
     }
 
-    fn take(&self) -> PyResult<cleartrace_record::Recorder> {
-        let mut guard = self.inner.lock().map_err(|_| err("recorder poisoned"))?;
-        guard.take().ok_or_else(|| {
-            err(format!(
-                "{}: recorder already finished",
-                self.path.display()
-            ))
+    fn take(&self, py: Python<'_>) -> PyResult<cleartrace_record::Recorder> {
+        py.detach(|| {
+            let mut guard = self.inner.lock().map_err(|_| err("recorder poisoned"))?;
+            guard.take().ok_or_else(|| {
+                err(format!(
+                    "{}: recorder already finished",
+                    self.path.display()
+                ))
+            })
         })
     }
 }
@@ -453,13 +462,13 @@ impl Recorder {
     }
 
     /// The header as written, as JSON text.
-    fn header_json(&self) -> PyResult<String> {
-        self.with(|r| json_text(r.header()))
+    fn header_json(&self, py: Python<'_>) -> PyResult<String> {
+        self.with(py, |r| json_text(r.header()))
     }
 
     #[getter]
-    fn steps_written(&self) -> PyResult<u32> {
-        self.with(|r| Ok(r.steps_written()))
+    fn steps_written(&self, py: Python<'_>) -> PyResult<u32> {
+        self.with(py, |r| Ok(r.steps_written()))
     }
 
     #[getter]
@@ -546,7 +555,7 @@ impl Recorder {
             record.vlm.cache_key =
                 cleartrace_vlm::cache_key(&record.vlm.request, &record.prompt.messages);
         }
-        self.with(|r| py.detach(|| r.write_step(&record)).map_err(err))?;
+        self.with(py, |r| r.write_step(&record).map_err(err))?;
         if let Ok(mut seen) = self.seen.lock() {
             seen.step(&record);
         }
@@ -562,7 +571,7 @@ impl Recorder {
         let bad = |m: String| err(format!("{}: {m}", self.path.display()));
         let mut v: Value = serde_json::from_str(outcome_json)
             .map_err(|e| bad(format!("outcome is not valid JSON: {e}")))?;
-        let steps = self.with(|r| Ok(r.steps_written()))?;
+        let steps = self.with(py, |r| Ok(r.steps_written()))?;
         if let (Some(o), Ok(seen)) = (v.as_object_mut(), self.seen.lock()) {
             let mut default = |key: &str, value: Value| {
                 o.entry(key).or_insert(value);
@@ -578,7 +587,7 @@ impl Recorder {
         }
         let outcome: EpisodeOutcome =
             serde_json::from_value(v).map_err(|e| bad(format!("not a valid outcome: {e}")))?;
-        let rec = self.take()?;
+        let rec = self.take(py)?;
         let summary = py.detach(|| rec.finish(&outcome)).map_err(err)?;
         json_text(&summary_json(&summary))
     }
@@ -586,7 +595,7 @@ impl Recorder {
     /// Closes the file with an `interrupted` outcome that says why: what a
     /// `with` block does when the loop raises. Every step written stays.
     fn finish_interrupted(&self, py: Python<'_>, message: &str) -> PyResult<String> {
-        let rec = self.take()?;
+        let rec = self.take(py)?;
         let seen = self.seen.lock().map(|s| {
             (
                 s.last_lift_m,
@@ -616,14 +625,14 @@ impl Recorder {
 
     /// Closes the file without an outcome.
     fn abandon(&self, py: Python<'_>) -> PyResult<String> {
-        let rec = self.take()?;
+        let rec = self.take(py)?;
         let summary = py.detach(|| rec.abandon()).map_err(err)?;
         json_text(&summary_json(&summary))
     }
 
     #[getter]
-    fn finished(&self) -> bool {
-        self.inner.lock().map(|g| g.is_none()).unwrap_or(true)
+    fn finished(&self, py: Python<'_>) -> bool {
+        py.detach(|| self.inner.lock().map(|g| g.is_none()).unwrap_or(true))
     }
 }
 

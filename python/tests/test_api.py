@@ -275,6 +275,44 @@ def test_sigkill_while_recording_is_recovered(tmp_path):
     assert len(ct.read_episode(fixed).steps) >= flushed + 1
 
 
+THREADS = textwrap.dedent(
+    """
+    import sys, threading
+    import numpy as np
+    sys.path.insert(0, {tests!r})
+    import cleartrace as ct
+    from test_api import make_step, header
+    rng = np.random.default_rng(5)
+    steps = [make_step(k, rng) for k in range(30)]
+    rec = ct.Recorder(sys.argv[1], header=header(), durability="none")
+    stop, seen = threading.Event(), []
+    def poll():
+        while not stop.is_set():
+            seen.append(rec.steps_written)
+    t = threading.Thread(target=poll)
+    t.start()
+    for s in steps:
+        rec.write_step(s)
+    stop.set()
+    t.join()
+    rec.finish(success=False)
+    assert seen == sorted(seen), seen
+    print(len(ct.read_episode(sys.argv[1]).steps))
+    """
+)
+
+
+def test_recorder_used_from_two_threads(tmp_path):
+    """One thread writes while another asks how far it got: neither waits
+    for the other forever (the native calls release the interpreter)."""
+    script = tmp_path / "threads.py"
+    script.write_text(THREADS.format(tests=str(Path(__file__).parent)))
+    r = subprocess.run([sys.executable, str(script), str(tmp_path / "ep.mcap")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "30"
+
+
 def test_export_and_open_with_pyarrow(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
