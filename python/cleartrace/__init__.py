@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 
@@ -99,7 +98,6 @@ class Recorder:
     """
 
     def __init__(self, path: PathLike, header: Mapping[str, Any], durability: str = "step") -> None:
-        self._started = time.monotonic()
         self._inner = _native.Recorder(os.fspath(path), _dumps(dict(header)), durability)
         self.header: Dict[str, Any] = json.loads(self._inner.header_json())
         self.summary: Optional[Dict[str, Any]] = None

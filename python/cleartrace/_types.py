@@ -3,7 +3,6 @@ trajectories whose control-rate data are numpy arrays."""
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional
 
@@ -267,7 +266,3 @@ class ReplayResult:
             replayed=r.get("replayed"),
             raw=r,
         )
-
-
-def _as_dict(x: Any) -> Any:
-    return dataclasses.asdict(x) if dataclasses.is_dataclass(x) else x

@@ -334,12 +334,11 @@ fn summary_json(s: &RecordSummary) -> Value {
 
 /// What the recorder keeps to write an honest outcome for a loop that
 /// stopped on an exception.
-#[derive(Default)]
 struct Seen {
     last_lift_m: f64,
     max_lift_m: f64,
     episode_time_s: f64,
-    started: Option<std::time::Instant>,
+    started: std::time::Instant,
     /// The target's height at the first observation.
     target_z0: Option<f64>,
     /// Samples in the current run at or above the success height, and the longest run.
@@ -391,9 +390,7 @@ impl Seen {
     }
 
     fn wall_s(&self) -> f64 {
-        self.started
-            .map(|t| t.elapsed().as_secs_f64())
-            .unwrap_or(0.0)
+        self.started.elapsed().as_secs_f64()
     }
 }
 
@@ -454,8 +451,14 @@ impl Recorder {
         Ok(Recorder {
             inner: Mutex::new(Some(rec)),
             seen: Mutex::new(Seen {
-                started: Some(std::time::Instant::now()),
-                ..Seen::default()
+                started: std::time::Instant::now(),
+                last_lift_m: 0.0,
+                max_lift_m: 0.0,
+                episode_time_s: 0.0,
+                target_z0: None,
+                run: 0,
+                best: 0,
+                control_rate_hz: 0.0,
             }),
             path,
         })
