@@ -22,16 +22,49 @@ pub fn inspect(path: &Path) -> Result<Value> {
     Ok(cmd::inspect::to_json(path, &read))
 }
 
-/// `cleartrace validate` of one file: `{"path", "valid", "steps", "problems", "warnings"}`.
-pub fn validate(path: &Path) -> Result<Value> {
-    let r = cleartrace_record::validate_file(path);
-    Ok(json!({
+/// `cleartrace validate` of one file: the format's checks, and warnings
+/// for objects the simulation cannot replay.
+pub fn validate_file(path: &Path) -> cleartrace_record::ValidationReport {
+    let mut r = cleartrace_record::validate_file(path);
+    if let Some(h) = &r.header {
+        r.warnings
+            .extend(cleartrace_replay::replay::catalog_warnings(h));
+    }
+    r
+}
+
+/// A validation report as `cleartrace validate --json` prints it:
+/// `{"path", "valid", "steps", "problems", "warnings"}`.
+pub fn validation_json(r: &cleartrace_record::ValidationReport) -> Value {
+    json!({
         "path": r.path,
         "valid": r.is_valid(),
         "steps": r.steps,
         "problems": r.problems,
         "warnings": r.warnings,
-    }))
+    })
+}
+
+/// [`validate_file`] as [`validation_json`].
+pub fn validate(path: &Path) -> Result<Value> {
+    Ok(validation_json(&validate_file(path)))
+}
+
+/// Whether `replay` of this file is a sim-to-real comparison: recorded
+/// outside the simulation, with a scene to simulate.
+pub(crate) fn is_sim_to_real(path: &Path) -> bool {
+    cleartrace_record::read_index(path).is_ok_and(|idx| {
+        let h = &idx.index.header;
+        h.source != cleartrace_schemas::Source::Sim && h.is_simulable()
+    })
+}
+
+/// Where the simulated run of a sim-to-real comparison of `path` is written.
+pub(crate) fn sim_to_real_out(path: &Path, dir: &Path) -> PathBuf {
+    dir.join(format!(
+        "{}-sim.mcap",
+        path.file_stem().unwrap_or_default().to_string_lossy()
+    ))
 }
 
 /// Options of [`export`], as `cleartrace analyze export` takes them.
@@ -78,30 +111,25 @@ pub fn replay(path: &Path, mode: &str, out: Option<&Path>) -> Result<Value> {
     if !path.is_file() {
         anyhow::bail!("{}: no such episode file", path.display());
     }
-    if let Ok(idx) = cleartrace_record::read_index(path) {
-        let h = &idx.index.header;
-        if h.source != cleartrace_schemas::Source::Sim && h.is_simulable() {
-            let dir = out
-                .map(Path::to_path_buf)
-                .unwrap_or_else(std::env::temp_dir);
-            std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
-            let sim = dir.join(format!(
-                "{}-sim.mcap",
-                path.file_stem().unwrap_or_default().to_string_lossy()
-            ));
-            let gap = cleartrace_replay::replay::sim_to_real(path, &sim)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            let agree = gap.iter().all(|g| g.agree);
-            return Ok(json!({
-                "kind": "sim_to_real",
-                "source": path,
-                "episode_id": h.episode_id,
-                "replayed": sim,
-                "agree": agree,
-                "exit_code": if agree { 0 } else { 1 },
-                "steps": gap,
-            }));
-        }
+    if is_sim_to_real(path) {
+        let dir = out
+            .map(Path::to_path_buf)
+            .unwrap_or_else(std::env::temp_dir);
+        std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
+        let sim = sim_to_real_out(path, &dir);
+        let gap = cleartrace_replay::replay::sim_to_real(path, &sim)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let agree = gap.iter().all(|g| g.agree);
+        let episode_id = cleartrace_record::read_index(path)?.index.header.episode_id;
+        return Ok(json!({
+            "kind": "sim_to_real",
+            "source": path,
+            "episode_id": episode_id,
+            "replayed": sim,
+            "agree": agree,
+            "exit_code": if agree { 0 } else { 1 },
+            "steps": gap,
+        }));
     }
     let opts = ReplayOptions {
         mode,

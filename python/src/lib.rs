@@ -170,7 +170,7 @@ fn check_len(key: &str, got: usize, want: usize, item: usize) -> PyResult<()> {
 }
 
 /// Trajectory samples from the columns the Python layer sends (see
-/// `cleartrace/_columns.py` for the layout).
+/// `Trajectory` in `cleartrace/_types.py` for the layout).
 fn samples_from_columns(cols: &Bound<'_, PyDict>) -> PyResult<Vec<TrajectorySample>> {
     let n = usize_item(cols, "n")?;
     let joints = usize_item(cols, "joints")?;
@@ -647,7 +647,18 @@ fn le_f64(values: impl Iterator<Item = f64>) -> Vec<u8> {
     values.flat_map(f64::to_le_bytes).collect()
 }
 
-/// A trajectory's columns (the layout of `cleartrace/_columns.py`).
+/// The index of `name` in a name table, added at the end if new.
+fn intern<'a>(table: &mut Vec<&'a str>, name: &'a str) -> usize {
+    match table.iter().position(|x| *x == name) {
+        Some(k) => k,
+        None => {
+            table.push(name);
+            table.len() - 1
+        }
+    }
+}
+
+/// A trajectory's columns (the layout of `cleartrace/_types.py`, `Trajectory`).
 fn columns_of<'py>(py: Python<'py>, samples: &[TrajectorySample]) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let n = samples.len();
@@ -712,15 +723,13 @@ fn columns_of<'py>(py: Python<'py>, samples: &[TrajectorySample]) -> PyResult<Bo
         }
         rows.push(i);
         for p in &s.obstacle_poses {
-            if !names.contains(&p.name.as_str()) {
-                names.push(&p.name);
-            }
+            intern(&mut names, &p.name);
         }
     }
     let mut poses = vec![f64::NAN; rows.len() * names.len() * 7];
     for (r, &i) in rows.iter().enumerate() {
         for p in &samples[i].obstacle_poses {
-            let m = names.iter().position(|n| *n == p.name).unwrap_or(0);
+            let m = intern(&mut names, &p.name);
             let at = (r * names.len() + m) * 7;
             poses[at..at + 7].copy_from_slice(&pose(&p.world_from_object));
         }
@@ -739,20 +748,8 @@ fn columns_of<'py>(py: Python<'py>, samples: &[TrajectorySample]) -> PyResult<Bo
     let (mut at, mut obj, mut link, mut force) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for (i, s) in samples.iter().enumerate() {
         for c in &s.obstacle_contacts {
-            let o = match objects.iter().position(|x| *x == c.object) {
-                Some(k) => k,
-                None => {
-                    objects.push(&c.object);
-                    objects.len() - 1
-                }
-            };
-            let l = match links.iter().position(|x| *x == c.link) {
-                Some(k) => k,
-                None => {
-                    links.push(&c.link);
-                    links.len() - 1
-                }
-            };
+            let o = intern(&mut objects, &c.object);
+            let l = intern(&mut links, &c.link);
             at.extend_from_slice(&(i as u64).to_le_bytes());
             obj.extend_from_slice(&(o as u32).to_le_bytes());
             link.extend_from_slice(&(l as u32).to_le_bytes());

@@ -354,6 +354,21 @@ def test_errors_carry_the_command_lines_message(tmp_path):
         ct.replay(sorted(GOLDEN.glob("*.mcap"))[0], mode="fast")
 
 
+def test_validate_warns_about_objects_the_simulation_cannot_replay(tmp_path):
+    h = header()
+    h["scene"] = dict(SCENE, obstacles=[{"name": "banana", "object_id": "011_banana",
+                                         "pose": {"x_m": 0.08, "y_m": 0.0, "yaw_rad": 0.0}}])
+    out = tmp_path / "ep.mcap"
+    with ct.Recorder(out, header=h) as rec:
+        rec.write_step(make_step(0, np.random.default_rng(6)))
+        rec.finish(success=False)
+    (report,) = ct.validate(out)
+    assert report["valid"]
+    assert any(w.startswith("[objects]") and "banana" in w for w in report["warnings"]), report["warnings"]
+    (printed,) = json.loads(cli("validate", "--json", out).stdout)
+    assert printed["warnings"] == report["warnings"]
+
+
 def test_console_script_is_the_command_line():
     r = cli("--version")
     assert r.returncode == 0 and r.stdout.startswith("cleartrace ")

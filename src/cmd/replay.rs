@@ -283,10 +283,7 @@ fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
 fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
     let dir = args.out.clone().unwrap_or_else(std::env::temp_dir);
     std::fs::create_dir_all(&dir)?;
-    let out = dir.join(format!(
-        "{}-sim.mcap",
-        f.file_stem().unwrap_or_default().to_string_lossy()
-    ));
+    let out = crate::api::sim_to_real_out(f, &dir);
     let gap = cleartrace_replay::replay::sim_to_real(f, &out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
     if args.json {
@@ -350,14 +347,8 @@ pub fn run(args: Args) -> Result<u8> {
     {
         return what_if(&args, &files);
     }
-    if files.len() == 1 && !args.check {
-        if let Ok(idx) = cleartrace_record::read_index(&files[0]) {
-            if idx.index.header.source != cleartrace_schemas::Source::Sim
-                && idx.index.header.is_simulable()
-            {
-                return sim_to_real(&args, &files[0]);
-            }
-        }
+    if files.len() == 1 && !args.check && crate::api::is_sim_to_real(&files[0]) {
+        return sim_to_real(&args, &files[0]);
     }
     let mode = match args.mode {
         ModeArg::Strict => ReplayMode::Strict,

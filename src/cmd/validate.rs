@@ -1,8 +1,6 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use cleartrace_record::validate_file;
-use serde_json::json;
 
 use crate::cli::exit;
 use crate::files::expand_mcap_paths;
@@ -22,20 +20,10 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
-    let reports = parallel_map(&files, |f| {
-        let mut r = validate_file(f);
-        if let Some(h) = &r.header {
-            r.warnings
-                .extend(cleartrace_replay::replay::catalog_warnings(h));
-        }
-        r
-    });
+    let reports = parallel_map(&files, |f| crate::api::validate_file(f));
     let bad = reports.iter().filter(|r| !r.is_valid()).count();
     if args.json {
-        let v: Vec<_> = reports
-            .iter()
-            .map(|r| json!({"path": r.path, "valid": r.is_valid(), "steps": r.steps, "problems": r.problems, "warnings": r.warnings}))
-            .collect();
+        let v: Vec<_> = reports.iter().map(crate::api::validation_json).collect();
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for r in &reports {
