@@ -2,9 +2,14 @@
 library records the same messages and reads the Rust-written file.
 
 Write: from the messages as Python objects (dicts, as a Python recorder
-holds them) to a file: json.dumps each, zstd chunks of the same size, a
+holds them) to a file: json.dumps each (the trajectory as the JSON
+trajectory docs/FORMAT.md also allows), zstd chunks of the same size, a
 chunk closed at the end of every step as cleartrace does. Read: every
-message of the Rust-written file, each JSON decoded. Prints JSON timings."""
+message of the Rust-written file, JSON decoded with json.loads and the
+protobuf trajectory with mcap-protobuf-support (read_s); and every message of
+the file Python wrote, with json.loads (read_json_s); and the Rust-written
+file without the Foxglove view topics, which the Rust read into typed steps
+skips too (read_steps_s). Prints JSON timings."""
 
 import base64
 import json
@@ -12,7 +17,13 @@ import sys
 import time
 
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from mcap.writer import CompressionType, Writer
+
+
+# The Foxglove views the writer derives from the step messages; the Rust
+# read into typed steps does not decode them (validate does).
+VIEWS = {"/tf", "/scene", "/log"}
 
 
 def best(repeat: int, fn) -> float:
@@ -54,15 +65,29 @@ def main() -> None:
                 w.add_message(cid, m["log_time"], data, m["log_time"], sequence=m["sequence"])
             w.finish()
 
-    def read() -> None:
-        n = 0
-        with open(rust_file, "rb") as f:
-            for _schema, _channel, message in make_reader(f).iter_messages():
-                json.loads(message.data)
-                n += 1
-        assert n == len(msgs), (n, len(msgs))
+    def read(path: str, views: bool = True):
+        def run() -> None:
+            n = 0
+            factory, decoders = DecoderFactory(), {}
+            with open(path, "rb") as f:
+                for schema, channel, message in make_reader(f).iter_messages():
+                    if not views and channel.topic in VIEWS:
+                        n += 1
+                        continue
+                    if channel.message_encoding == "protobuf":
+                        if channel.id not in decoders:
+                            decoders[channel.id] = factory.decoder_for("protobuf", schema)
+                        decoders[channel.id](message.data)
+                    else:
+                        json.loads(message.data)
+                    n += 1
+            assert n == len(msgs), (n, len(msgs))
+        return run
 
-    print(json.dumps({"write_s": best(repeat, write), "read_s": best(repeat, read), "messages": len(msgs)}))
+    write_s = best(repeat, write)
+    print(json.dumps({"write_s": write_s, "read_s": best(repeat, read(rust_file)),
+                      "read_steps_s": best(repeat, read(rust_file, views=False)),
+                      "read_json_s": best(repeat, read(out_file)), "messages": len(msgs)}))
 
 
 if __name__ == "__main__":

@@ -6,10 +6,12 @@ trajectories, dicts, PNG bytes) are written again (a) through
 built as docs/FORMAT.md says (samples as dicts, hashes computed), json.dumps
 and zstd chunks closed after every step. Neither syncs to disk.
 
-Reading: every file in full (a) with `cleartrace.read_episode` into numpy
-arrays and (b) with the `mcap` reader and `json.loads` of every message;
-(c) is (b) plus the trajectory samples gathered into numpy arrays, which is
-what (a) hands out.
+Reading: every file cleartrace wrote, in full, (a) with
+`cleartrace.read_episode` into numpy arrays and (b) with the `mcap` reader,
+`json.loads` of every JSON message and the protobuf trajectory (format 1.2)
+decoded by mcap-protobuf-support; (c) is (b) plus the trajectories gathered
+into numpy arrays, which is what (a) hands out; (d) is the `mcap` reader and
+`json.loads` of the files Python wrote (JSON trajectories, as format 1.1).
 
 usage: python bench/python_api.py EPISODES_DIR [--repeat N]
 Prints the times and the ratios; docs/PERFORMANCE.md has the figures.
@@ -29,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from mcap.writer import CompressionType, Writer
 
 import cleartrace as ct
@@ -139,7 +142,10 @@ def write_python(path: str, ep: ct.Episode, steps: list) -> None:
 
 
 def write_cleartrace(path: str, ep: ct.Episode, steps: list) -> None:
-    with ct.Recorder(path, header=ep.header, durability="none") as rec:
+    # The current format (the golden episodes are 1.1 files; an older minor
+    # in the header would be written as that minor).
+    header = {**ep.header, "format_version": ct.FORMAT_VERSION}
+    with ct.Recorder(path, header=header, durability="none") as rec:
         for s in steps:
             rec.write_step(s)
         rec.finish(ep.outcome)
@@ -147,8 +153,20 @@ def write_cleartrace(path: str, ep: ct.Episode, steps: list) -> None:
 
 def read_python(path: str, arrays: bool) -> int:
     n = 0
+    factory, decoders = DecoderFactory(), {}
     with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages():
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "protobuf":
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for("protobuf", schema)
+                t = decoders[channel.id](message.data)
+                if arrays:
+                    np.array(t.q_rad).reshape(-1, 19)
+                    np.array(t.world_from_tcp).reshape(-1, 7)
+                    np.array(t.world_from_target).reshape(-1, 7)
+                    np.array(t.t_ns, dtype=np.uint64)
+                n += 1
+                continue
             m = json.loads(message.data)
             if arrays and channel.topic == "/cleartrace/step/trajectory":
                 smp = m["samples"]
@@ -175,23 +193,29 @@ def main() -> int:
     n_steps = sum(len(s) for _, s in inputs)
     samples = sum(len(s["trajectory"]) for _, st in inputs for s in st)
     with tempfile.TemporaryDirectory() as tmp:
-        def run(writer):
+        def run(writer, prefix):
             for i, (e, st) in enumerate(inputs):
-                writer(os.path.join(tmp, f"{i}.mcap"), e, st)
+                writer(os.path.join(tmp, f"{prefix}{i}.mcap"), e, st)
 
-        w_py = best(args.repeat, lambda: run(write_python))
-        w_ct = best(args.repeat, lambda: run(write_cleartrace))
-        sizes = sum(os.path.getsize(os.path.join(tmp, f"{i}.mcap")) for i in range(len(inputs)))
-        written = [os.path.join(tmp, f"{i}.mcap") for i in range(len(inputs))]
+        w_py = best(args.repeat, lambda: run(write_python, "py-"))
+        w_ct = best(args.repeat, lambda: run(write_cleartrace, "ct-"))
+        written = [os.path.join(tmp, f"ct-{i}.mcap") for i in range(len(inputs))]
+        by_python = [os.path.join(tmp, f"py-{i}.mcap") for i in range(len(inputs))]
+        sizes = sum(os.path.getsize(f) for f in written)
+        sizes_py = sum(os.path.getsize(f) for f in by_python)
         r_ct = best(args.repeat, lambda: [ct.read_episode(f) for f in written])
         r_py = best(args.repeat, lambda: [read_python(f, False) for f in written])
         r_np = best(args.repeat, lambda: [read_python(f, True) for f in written])
-    print(f"{len(inputs)} episodes, {n_steps} steps, {samples} trajectory samples, {sizes / 1e6:.1f} MB as cleartrace writes them")
+        r_json = best(args.repeat, lambda: [read_python(f, False) for f in by_python])
+    print(f"{len(inputs)} episodes, {n_steps} steps, {samples} trajectory samples, {sizes / 1e6:.1f} MB as cleartrace writes them"
+          f" ({sizes_py / 1e6:.1f} MB as the python writer does, JSON trajectories)")
     print(f"record  cleartrace.Recorder {w_ct:7.3f} s   python mcap writer {w_py:7.3f} s   ratio {w_py / w_ct:5.1f}x (goal >= 5x)")
-    print(f"read    cleartrace.read_episode {r_ct:7.3f} s   python mcap + json.loads {r_py:7.3f} s   ratio {r_py / r_ct:5.1f}x (goal >= 10x)")
-    print(f"        python mcap + json.loads + numpy arrays {r_np:7.3f} s   ratio {r_np / r_ct:5.1f}x")
+    print(f"read    cleartrace.read_episode {r_ct:7.3f} s   python mcap + json.loads + protobuf {r_py:7.3f} s   ratio {r_py / r_ct:5.1f}x")
+    print(f"        python mcap + json.loads + protobuf + numpy arrays {r_np:7.3f} s   ratio {r_np / r_ct:5.1f}x")
+    print(f"        python mcap + json.loads of the JSON files python wrote {r_json:7.3f} s   ratio {r_json / r_ct:5.1f}x (goal >= 10x)")
     print(json.dumps({"episodes": len(inputs), "steps": n_steps, "samples": samples, "record_cleartrace_s": w_ct,
-                      "record_python_s": w_py, "read_cleartrace_s": r_ct, "read_python_s": r_py, "read_python_numpy_s": r_np}))
+                      "record_python_s": w_py, "read_cleartrace_s": r_ct, "read_python_s": r_py, "read_python_numpy_s": r_np,
+                      "read_python_json_s": r_json, "bytes_cleartrace": sizes, "bytes_python": sizes_py}))
     return 0
 
 

@@ -2,10 +2,13 @@
 nothing but docs/FORMAT.md and the JSON Schemas in schemas/json/. The test
 suite then checks that `cleartrace validate` and the Rust reader accept it.
 
-usage: write_episode.py SCHEMA_DIR OUT.mcap [STEPS] [--foreign-object]
+usage: write_episode.py SCHEMA_DIR OUT.mcap [STEPS] [--foreign-object] [--protobuf-trajectory]
 
 --foreign-object puts an object outside the simulation catalog on the table
 (a valid file that `validate` warns cannot be replayed).
+--protobuf-trajectory writes a format 1.2 file whose trajectories are the
+protobuf columns of docs/FORMAT.md ("Trajectories"), compiling
+SCHEMA_DIR/../proto/cleartrace/trajectory.proto with protoc (grpcio-tools).
 """
 
 import hashlib
@@ -60,9 +63,47 @@ def index_action(action):
     return f"{action['action']}()"
 
 
+def trajectory_class(proto_dir):
+    """The protobuf class of cleartrace.Trajectory and its FileDescriptorSet
+    bytes, compiled from the committed .proto."""
+    import os
+    import tempfile
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from grpc_tools import protoc
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "set.bin")
+        rc = protoc.main(["protoc", f"-I{proto_dir}", f"--descriptor_set_out={out}", "cleartrace/trajectory.proto"])
+        assert rc == 0, "protoc failed"
+        with open(out, "rb") as f:
+            data = f.read()
+    fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("cleartrace.Trajectory")), data
+
+
+def trajectory_columns(cls, k, samples, final_digest):
+    """The JSON trajectory's samples as the protobuf columns."""
+    m = cls(step=k, control_rate_hz=60.0, final_digest=int(final_digest, 16))
+    for s in samples:
+        m.t_ns.append(s["t_ns"])
+        m.finger_contacts.append(s["finger_contacts"])
+        m.digest.append(int(s["digest"], 16))
+        m.q_rad_count.append(len(s["q_rad"]))
+        m.q_rad.extend(s["q_rad"])
+        tcp, target = s["world_from_tcp"], s["world_from_target"]
+        m.world_from_tcp.extend(tcp["translation_m"] + tcp["rotation_xyzw"])
+        m.world_from_target.extend(target["translation_m"] + target["rotation_xyzw"])
+    return m.SerializeToString()
+
+
 def main():
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     foreign = "--foreign-object" in sys.argv
+    binary = "--protobuf-trajectory" in sys.argv
     schema_dir, out = args[0], args[1]
     steps = int(args[2]) if len(args) > 2 else 3
     brick = ("banana", "011_banana") if foreign else ("foam_brick", "061_foam_brick")
@@ -78,7 +119,7 @@ def main():
         "scene_index": 0,
     }
     header = {
-        "format_version": "1.0",
+        "format_version": "1.2" if binary else "1.0",
         "episode_id": "python-written",
         "created_unix_ns": CREATED_NS,
         "source": "external",
@@ -106,12 +147,19 @@ def main():
         w.start(profile="cleartrace", library="python-interop")
         ch = {}
         for topic, schema in topics:
+            if binary and topic == "/cleartrace/step/trajectory":
+                import os
+                cls, descriptor_set = trajectory_class(os.path.join(schema_dir, "..", "proto"))
+                sid = w.register_schema(schema, "protobuf", descriptor_set)
+                ch[topic] = w.register_channel(topic, "protobuf", sid)
+                continue
             with open(f"{schema_dir}/{schema}.json", "rb") as s:
                 sid = w.register_schema(schema, "jsonschema", s.read())
             ch[topic] = w.register_channel(topic, "json", sid)
 
         def put(topic, seq, t_ns, msg):
-            w.add_message(ch[topic], CREATED_NS + t_ns, json.dumps(msg).encode(), CREATED_NS + t_ns, sequence=seq)
+            data = msg if isinstance(msg, bytes) else json.dumps(msg).encode()
+            w.add_message(ch[topic], CREATED_NS + t_ns, data, CREATED_NS + t_ns, sequence=seq)
 
         w.add_attachment(CREATED_NS, CREATED_NS, "scene.json", "application/json", json.dumps(scene).encode())
         put("/cleartrace/episode", 0, 0, header)
@@ -166,7 +214,10 @@ def main():
                     "world_from_tcp": pose(0.3, 0.0, 0.2 - 0.01 * i), "world_from_target": pose(0.0, 0.01, 0.04 + (0.02 * i if last else 0.0), 0.3),
                     "finger_contacts": 3 if last else 0, "digest": f"{(k * 1000 + i) * 2654435761 % (1 << 64):016x}",
                 })
-            put("/cleartrace/step/trajectory", k, t, {"step": k, "control_rate_hz": 60.0, "samples": samples, "final_digest": samples[-1]["digest"]})
+            if binary:
+                put("/cleartrace/step/trajectory", k, t, trajectory_columns(cls, k, samples, samples[-1]["digest"]))
+            else:
+                put("/cleartrace/step/trajectory", k, t, {"step": k, "control_rate_hz": 60.0, "samples": samples, "final_digest": samples[-1]["digest"]})
             t += dt
             lift = 0.18 if last else 0.0
             feedback = {"action": action["action"], "success": True, "error": None, "message": "ok"}
@@ -178,7 +229,7 @@ def main():
         }
         put("/cleartrace/episode/outcome", steps, t, outcome)
         w.add_metadata("cleartrace.index", {
-            "format_version": "1.0", "episode_id": header["episode_id"],
+            "format_version": header["format_version"], "episode_id": header["episode_id"],
             "index": json.dumps({"header": header, "steps": index_steps, "outcome": outcome}),
         })
         w.finish()

@@ -56,10 +56,13 @@ fn run(cmd: &mut Command) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// The format fixtures (format 1.2, protobuf trajectories) and a golden
+/// episode of format 1.1 (JSON trajectories).
 fn fixture_files() -> Vec<PathBuf> {
     ["success", "failure", "parse-error"]
         .iter()
         .map(|n| root().join(format!("fixtures/format/{n}.mcap")))
+        .chain([root().join("fixtures/episodes/00-pear-l3-00-full.mcap")])
         .collect()
 }
 
@@ -101,6 +104,21 @@ fn python_mcap_reads_our_episodes() {
         assert_eq!(l["steps"], ep.steps.len());
         assert_eq!(l["messages"], ep.report.messages);
         assert_eq!(l["topics"]["/cleartrace/step/trajectory"], ep.steps.len());
+        // The trajectories Python decodes (protobuf in format 1.2, with the
+        // descriptor set in the file) are the ones Rust reads.
+        let digests: Vec<Vec<String>> = ep
+            .steps
+            .iter()
+            .map(|s| {
+                let t = &s.trajectory;
+                t.samples
+                    .iter()
+                    .map(|x| x.digest.to_string())
+                    .chain([t.final_digest.to_string()])
+                    .collect()
+            })
+            .collect();
+        assert_eq!(l["digests"], serde_json::json!(digests), "{}", f.display());
     }
 }
 
@@ -138,6 +156,34 @@ fn an_episode_written_by_python_from_the_docs_is_accepted() {
     }
     assert!(!out.contains("warning"), "{out}");
 
+    // The same episode with protobuf trajectories (format 1.2), built in
+    // Python from the committed .proto compiled by protoc: valid, and the
+    // same trajectories as the JSON ones.
+    let binary = dir.path().join("protobuf.mcap");
+    run(Command::new(python())
+        .arg(root().join("interop/write_episode.py"))
+        .arg(root().join("schemas/json"))
+        .arg(&binary)
+        .arg("4")
+        .arg("--protobuf-trajectory"));
+    let out = run(Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .arg("validate")
+        .arg(&binary));
+    assert!(out.contains("1 valid, 0 with problems"), "{out}");
+    let pb = cleartrace_record::read_episode(&binary).unwrap();
+    assert_eq!(
+        pb.report.channels[cleartrace_schemas::topics::TRAJECTORY],
+        (
+            "cleartrace.Trajectory".into(),
+            "protobuf".into(),
+            "protobuf".into()
+        )
+    );
+    assert_eq!(pb.steps.len(), 4);
+    for (a, b) in pb.steps.iter().zip(&ep.steps) {
+        assert_eq!(a.trajectory, b.trajectory, "step {}", a.step());
+    }
+
     // An object outside the simulation catalog: valid, with a warning that names it.
     let foreign = dir.path().join("foreign.mcap");
     run(Command::new(python())
@@ -172,8 +218,16 @@ fn node_mcap_reads_our_episodes_and_foxglove_messages_match_the_official_schemas
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), files.len());
-    for l in &lines {
+    for (l, f) in lines.iter().zip(&files) {
         assert!(l["foxgloveMessages"].as_u64().unwrap() > 10, "{l}");
+        // Decoded from protobuf with the file's descriptor set (format 1.2).
+        let ep = cleartrace_record::read_episode(f).unwrap();
+        let samples: Vec<usize> = ep
+            .steps
+            .iter()
+            .map(|s| s.trajectory.samples.len())
+            .collect();
+        assert_eq!(l["trajectorySamples"], serde_json::json!(samples), "{l}");
         for topic in ["/camera/rgb", "/tf", "/scene", "/log"] {
             assert!(
                 l["topics"][topic].as_u64().unwrap_or(0) > 0,

@@ -16,6 +16,7 @@
 //! # Ok(()) }
 //! ```
 
+mod background;
 pub mod durable;
 mod error;
 mod foxglove_view;
@@ -28,6 +29,7 @@ pub mod synth;
 mod validate;
 mod write;
 
+pub use background::{BackgroundRecorder, DEFAULT_QUEUE_STEPS};
 pub use error::{RecordError, Result};
 pub use ingest::{image_from_bytes, ingest_jsonl, step_record, IngestOptions};
 pub use read::{

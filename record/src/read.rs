@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::foxglove::{CompressedImage, FrameTransforms, Log, RawImage, SceneUpdate};
 use cleartrace_schemas::{
-    topics, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion, Image,
-    ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord, StepSummary, Trajectory,
-    VlmExchange,
+    topics, trajectory_pb, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome, FormatVersion,
+    Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome, StepRecord, StepSummary,
+    Trajectory, VlmExchange,
 };
 use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -25,6 +25,11 @@ pub struct ReadOptions {
     pub record_length_limit: usize,
     /// Check chunk CRCs.
     pub validate_crcs: bool,
+    /// Decode the Foxglove view topics (`/tf`, `/scene`, `/log`) against
+    /// their schemas. They are views the writer derives from the step
+    /// messages and no part of the episode, so a read skips them by
+    /// default; `validate` checks them.
+    pub check_views: bool,
 }
 
 impl Default for ReadOptions {
@@ -32,6 +37,7 @@ impl Default for ReadOptions {
         ReadOptions {
             record_length_limit: 256 * 1024 * 1024,
             validate_crcs: true,
+            check_views: false,
         }
     }
 }
@@ -206,6 +212,7 @@ struct Scan {
     path: PathBuf,
     limit: usize,
     validate_crcs: bool,
+    check_views: bool,
 }
 
 const MAX_PROBLEMS: usize = 200;
@@ -369,11 +376,19 @@ impl Scan {
         };
         let topic = ch.topic.clone();
         *self.report.topic_counts.entry(topic.clone()).or_default() += 1;
-        if ch.encoding != "json" {
+        // Every topic is JSON; the trajectory may also be protobuf columns
+        // (format 1.2, docs/FORMAT.md "Trajectories").
+        let binary = topic == topics::TRAJECTORY && ch.encoding == trajectory_pb::ENCODING;
+        if ch.encoding != "json" && !binary {
             let enc = ch.encoding.clone();
+            let expected = if topic == topics::TRAJECTORY {
+                "\"json\" or \"protobuf\""
+            } else {
+                "\"json\""
+            };
             self.problem(
                 "schema",
-                format!("{topic}: message encoding {enc:?}, expected \"json\""),
+                format!("{topic}: message encoding {enc:?}, expected {expected}"),
             );
             return;
         }
@@ -431,6 +446,7 @@ impl Scan {
                 }
                 self.outcome = self.decode(&topic, seq, data);
             }
+            topics::TF | topics::SCENE | topics::LOG if !self.check_views => {}
             topics::TF => {
                 let _: Option<FrameTransforms> = self.decode(&topic, seq, data);
             }
@@ -444,7 +460,7 @@ impl Scan {
                 || t == topics::CAMERA_RGB
                 || t == topics::CAMERA_DEPTH =>
             {
-                self.step_part(&topic, seq, data)
+                self.step_part(&topic, seq, data, binary)
             }
             _ => {} // Other topics are allowed and ignored.
         }
@@ -504,7 +520,24 @@ impl Scan {
         }
     }
 
-    fn step_part(&mut self, topic: &str, seq: u32, data: &[u8]) {
+    /// Decodes a protobuf trajectory (format 1.2).
+    fn decode_binary_trajectory(&mut self, seq: u32, data: &[u8]) -> Option<Trajectory> {
+        match trajectory_pb::decode(data) {
+            Ok(t) => Some(t),
+            Err(e) => {
+                self.problem(
+                    "schema",
+                    format!(
+                        "{} message {seq}: does not match its schema: {e}",
+                        topics::TRAJECTORY
+                    ),
+                );
+                None
+            }
+        }
+    }
+
+    fn step_part(&mut self, topic: &str, seq: u32, data: &[u8], binary: bool) {
         // Every step message carries its step index in the MCAP sequence
         // field; the cleartrace messages also carry it as `step`.
         let step = seq;
@@ -519,8 +552,11 @@ impl Scan {
         }
         self.current_step = self.current_step.max(step);
         macro_rules! put {
-            ($field:ident, $ty:ty) => {{
-                if let Some(v) = self.decode::<$ty>(topic, seq, data) {
+            ($field:ident, $ty:ty) => {
+                put!($field, self.decode::<$ty>(topic, seq, data))
+            };
+            ($field:ident, $decoded:expr) => {{
+                if let Some(v) = $decoded {
                     if v.step != step {
                         self.problem(
                             "steps",
@@ -544,6 +580,9 @@ impl Scan {
             topics::PROMPT => put!(prompt, Prompt),
             topics::VLM => put!(vlm, VlmExchange),
             topics::ACTION => put!(action, StepAction),
+            topics::TRAJECTORY if binary => {
+                put!(trajectory, self.decode_binary_trajectory(seq, data))
+            }
             topics::TRAJECTORY => put!(trajectory, Trajectory),
             topics::OUTCOME => put!(outcome, StepOutcome),
             topics::CAMERA_RGB | topics::CAMERA_DEPTH => {
@@ -622,6 +661,7 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
         path: path.to_path_buf(),
         limit,
         validate_crcs: opts.validate_crcs,
+        check_views: opts.check_views,
     };
     let mut pos: u64 = 0;
     while let Some(event) = reader.next_event() {

@@ -8,16 +8,18 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
-use cleartrace_schemas::topics;
+use cleartrace_schemas::{topics, trajectory_pb};
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::{Attachment, WriteOptions};
 
-use crate::error::{io_err, mcap_err, Result};
+use crate::error::{io_err, mcap_err, RecordError, Result};
+use crate::write::schema_texts;
 
 /// What [`rewrite`] lets change. Every method keeps the record by default;
 /// returning `None` drops it.
 pub trait Editor {
     /// A message's JSON bytes, with its topic and step (the MCAP sequence).
+    /// A protobuf trajectory (format 1.2) is given, and copied, as JSON.
     fn message(&mut self, topic: &str, sequence: u32, data: Vec<u8>) -> Option<Vec<u8>> {
         let _ = (topic, sequence);
         Some(data)
@@ -50,16 +52,25 @@ pub fn rewrite(src: &Path, dst: &Path, editor: &mut dyn Editor) -> Result<()> {
         .create(BufWriter::new(file))
         .map_err(|e| mcap_err(dst, e))?;
     let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
-    let mut channels: BTreeMap<u16, (u16, String)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, (u16, String, bool)> = BTreeMap::new();
     let records = mcap::read::ChunkFlattener::new(&bytes).map_err(|e| mcap_err(src, e))?;
     for rec in records {
         match rec.map_err(|e| mcap_err(src, e))? {
             Record::Schema { header, data } => {
-                schemas.entry(header.id).or_insert((
-                    header.name,
-                    header.encoding,
-                    data.into_owned(),
-                ));
+                let schema = if header.encoding == trajectory_pb::ENCODING
+                    && header.name == trajectory_pb::SCHEMA_NAME
+                {
+                    // The editor sees JSON: a protobuf trajectory is copied
+                    // as the JSON trajectory every reader also accepts.
+                    let text = schema_texts()
+                        .get(trajectory_pb::SCHEMA_NAME)
+                        .cloned()
+                        .unwrap_or_default();
+                    (header.name, "jsonschema".into(), text.into_bytes())
+                } else {
+                    (header.name, header.encoding, data.into_owned())
+                };
+                schemas.entry(header.id).or_insert(schema);
             }
             Record::Channel(c) => {
                 if channels.contains_key(&c.id) {
@@ -71,16 +82,32 @@ pub fn rewrite(src: &Path, dst: &Path, editor: &mut dyn Editor) -> Result<()> {
                         .map_err(|e| mcap_err(dst, e))?,
                     None => 0,
                 };
+                let binary =
+                    c.topic == topics::TRAJECTORY && c.message_encoding == trajectory_pb::ENCODING;
+                let encoding = if binary { "json" } else { &c.message_encoding };
                 let cid = w
-                    .add_channel(sid, &c.topic, &c.message_encoding, &c.metadata)
+                    .add_channel(sid, &c.topic, encoding, &c.metadata)
                     .map_err(|e| mcap_err(dst, e))?;
-                channels.insert(c.id, (cid, c.topic));
+                channels.insert(c.id, (cid, c.topic, binary));
             }
             Record::Message { header, data } => {
-                let Some((cid, topic)) = channels.get(&header.channel_id) else {
+                let Some((cid, topic, binary)) = channels.get(&header.channel_id) else {
                     continue;
                 };
-                let Some(data) = editor.message(topic, header.sequence, data.into_owned()) else {
+                let data = if *binary {
+                    let t =
+                        trajectory_pb::decode(&data).map_err(|message| RecordError::Invalid {
+                            path: src.to_path_buf(),
+                            message: format!("{topic} message {}: {message}", header.sequence),
+                        })?;
+                    serde_json::to_vec(&t).map_err(|e| RecordError::Invalid {
+                        path: src.to_path_buf(),
+                        message: e.to_string(),
+                    })?
+                } else {
+                    data.into_owned()
+                };
+                let Some(data) = editor.message(topic, header.sequence, data) else {
                     continue;
                 };
                 let h = MessageHeader {

@@ -3,10 +3,12 @@ use std::io::{Read, Seek};
 use std::path::{Path, PathBuf};
 
 use cleartrace_schemas::fields::{differences, Difference, Rule, Tree};
-use cleartrace_schemas::{topics, EpisodeIndex, EpisodeOutcome, SceneConfig, Termination};
+use cleartrace_schemas::{
+    topics, trajectory_pb, EpisodeIndex, EpisodeOutcome, SceneConfig, Termination,
+};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 
-use crate::read::read_episode;
+use crate::read::{read_episode_with, ReadOptions};
 
 /// Every problem found in one file; empty means valid. Each problem starts
 /// with the rule it breaks in brackets (`[index] step 3: ...`), the rules of
@@ -37,7 +39,11 @@ impl ValidationReport {
 pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
     let path = path.as_ref();
     let mut problems = Vec::new();
-    let ep = match read_episode(path) {
+    let opts = ReadOptions {
+        check_views: true,
+        ..ReadOptions::default()
+    };
+    let ep = match read_episode_with(path, &opts) {
         Ok(ep) => ep,
         Err(e) => {
             return ValidationReport {
@@ -56,10 +62,16 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
         ));
     }
     problems.extend(r.problems.iter().cloned());
-    for (topic, (schema, schema_enc, _)) in &r.channels {
-        if topics::schema_for_topic(topic).is_some() && schema_enc != "jsonschema" {
+    for (topic, (schema, schema_enc, message_enc)) in &r.channels {
+        // JSON messages have a JSON Schema; the protobuf trajectory of
+        // format 1.2 has its descriptor set.
+        let expected = match message_enc.as_str() {
+            trajectory_pb::ENCODING if topic == topics::TRAJECTORY => trajectory_pb::ENCODING,
+            _ => "jsonschema",
+        };
+        if topics::schema_for_topic(topic).is_some() && schema_enc != expected {
             problems.push(format!(
-                "[schema] {topic}: schema {schema} has encoding {schema_enc:?}, expected \"jsonschema\""
+                "[schema] {topic}: schema {schema} has encoding {schema_enc:?}, expected {expected:?}"
             ));
         }
     }

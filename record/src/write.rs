@@ -6,8 +6,8 @@ use std::sync::OnceLock;
 
 use cleartrace_schemas::foxglove::Time;
 use cleartrace_schemas::{
-    schema, topics, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome, StepRecord,
-    StepSummary, FORMAT_VERSION,
+    schema, topics, trajectory_pb, AbsentPart, EpisodeHeader, EpisodeIndex, EpisodeOutcome,
+    StepRecord, StepSummary, Trajectory, FORMAT_VERSION,
 };
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions};
@@ -61,18 +61,8 @@ impl RecordOptions {
     /// Creates `path` (replacing it) and writes the episode header and scene.
     pub fn create(self, path: impl AsRef<Path>, header: &EpisodeHeader) -> Result<Recorder> {
         let path = path.as_ref().to_path_buf();
-        // An older minor of the same major is written as it is (a recovered
-        // or ingested 1.0 episode): every later addition is optional.
+        check_version(&path, header)?;
         let v = header.format_version;
-        if v.major != FORMAT_VERSION.major || v.minor > FORMAT_VERSION.minor {
-            return Err(RecordError::Version {
-                path,
-                message: format!(
-                    "this build writes format {}.0 to {FORMAT_VERSION}, header says {v}",
-                    FORMAT_VERSION.major
-                ),
-            });
-        }
         let file = File::create(&path).map_err(io_err(&path))?;
         let sync_file = match self.durability {
             Durability::None => None,
@@ -88,16 +78,26 @@ impl RecordOptions {
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(|e| mcap_err(&path, e))?;
         let mut channels = BTreeMap::new();
+        // Format 1.2 writes the trajectory as protobuf columns; an older
+        // minor keeps its JSON trajectory.
+        let binary_trajectory = v >= trajectory_pb::SINCE;
         for (topic, schema_name) in topics::TOPIC_SCHEMAS {
-            let text = schema_texts()
-                .get(schema_name)
-                .map(String::as_str)
-                .unwrap_or("{}");
+            let (schema_encoding, schema_data, encoding) =
+                if topic == topics::TRAJECTORY && binary_trajectory {
+                    let set = trajectory_pb::descriptor_set();
+                    (trajectory_pb::ENCODING, set, trajectory_pb::ENCODING)
+                } else {
+                    let text = schema_texts()
+                        .get(schema_name)
+                        .map(String::as_str)
+                        .unwrap_or("{}");
+                    ("jsonschema", text.as_bytes().to_vec(), "json")
+                };
             let sid = writer
-                .add_schema(schema_name, "jsonschema", text.as_bytes())
+                .add_schema(schema_name, schema_encoding, &schema_data)
                 .map_err(|e| mcap_err(&path, e))?;
             let cid = writer
-                .add_channel(sid, topic, "json", &BTreeMap::new())
+                .add_channel(sid, topic, encoding, &BTreeMap::new())
                 .map_err(|e| mcap_err(&path, e))?;
             channels.insert(topic, cid);
         }
@@ -108,6 +108,7 @@ impl RecordOptions {
             durability: self.durability,
             failed: false,
             channels,
+            binary_trajectory,
             header: header.clone(),
             next_step: 0,
             last_t_end_ns: 0,
@@ -135,7 +136,7 @@ impl RecordOptions {
     }
 }
 
-fn schema_texts() -> &'static BTreeMap<&'static str, String> {
+pub(crate) fn schema_texts() -> &'static BTreeMap<&'static str, String> {
     static TEXTS: OnceLock<BTreeMap<&'static str, String>> = OnceLock::new();
     // Compact: the summary repeats every schema uncompressed.
     TEXTS.get_or_init(|| {
@@ -144,6 +145,75 @@ fn schema_texts() -> &'static BTreeMap<&'static str, String> {
             .map(|(n, s)| (n, serde_json::to_string(&s).unwrap_or_default()))
             .collect()
     })
+}
+
+/// Refuses a header this build cannot write. An older minor of the same
+/// major is written as it is (a recovered or ingested 1.0 episode): every
+/// later addition is optional.
+pub(crate) fn check_version(path: &Path, header: &EpisodeHeader) -> Result<()> {
+    let v = header.format_version;
+    if v.major != FORMAT_VERSION.major || v.minor > FORMAT_VERSION.minor {
+        return Err(RecordError::Version {
+            path: path.to_path_buf(),
+            message: format!(
+                "this build writes format {}.0 to {FORMAT_VERSION}, header says {v}",
+                FORMAT_VERSION.major
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// What a step must keep to be written after the steps before it: its
+/// number, its parts' consistency, its times. Checked before anything of
+/// the step is written.
+#[derive(Debug, Clone)]
+pub(crate) struct StepRules {
+    path: PathBuf,
+    next_step: u32,
+    last_t_end_ns: u64,
+    joints: usize,
+}
+
+impl StepRules {
+    /// The rules of the first step of an episode with `header`.
+    pub(crate) fn first(path: &Path, header: &EpisodeHeader) -> StepRules {
+        StepRules {
+            path: path.to_path_buf(),
+            next_step: 0,
+            last_t_end_ns: 0,
+            joints: header.robot.joint_names.len(),
+        }
+    }
+
+    /// Checks `step`; on success the rules move on to the step after it.
+    pub(crate) fn check(&mut self, step: &StepRecord) -> Result<()> {
+        let index = step.step();
+        let refuse = |message: String| RecordError::InvalidStep {
+            path: self.path.clone(),
+            step: index,
+            message,
+        };
+        if index != self.next_step {
+            return Err(refuse(format!(
+                "expected step {} next (steps are numbered from 0 without gaps)",
+                self.next_step
+            )));
+        }
+        let problems = step.problems(self.joints);
+        if !problems.is_empty() {
+            return Err(refuse(problems.join("; ")));
+        }
+        if step.observation.t_ns < self.last_t_end_ns {
+            return Err(refuse(format!(
+                "starts at {} ns, before the previous step ended ({} ns)",
+                step.observation.t_ns, self.last_t_end_ns
+            )));
+        }
+        self.next_step += 1;
+        self.last_t_end_ns = step.outcome.t_end_ns;
+        Ok(())
+    }
 }
 
 /// What [`Recorder::finish`] wrote.
@@ -168,6 +238,8 @@ pub struct Recorder {
     /// A write failed and its error was returned: the file cannot be closed.
     failed: bool,
     channels: BTreeMap<&'static str, u16>,
+    /// The trajectory channel is protobuf (format 1.2 and later).
+    binary_trajectory: bool,
     header: EpisodeHeader,
     next_step: u32,
     last_t_end_ns: u64,
@@ -187,6 +259,16 @@ impl Recorder {
     /// Steps written so far.
     pub fn steps_written(&self) -> u32 {
         self.next_step
+    }
+
+    /// The rules the next step must keep.
+    pub(crate) fn rules(&self) -> StepRules {
+        StepRules {
+            path: self.path.clone(),
+            next_step: self.next_step,
+            last_t_end_ns: self.last_t_end_ns,
+            joints: self.header.robot.joint_names.len(),
+        }
     }
 
     fn sync_data(&mut self) -> Result<()> {
@@ -228,20 +310,37 @@ impl Recorder {
     ) -> Result<()> {
         let mut buf = std::mem::take(&mut self.scratch);
         buf.clear();
-        let ser = serde_json::to_writer(&mut buf, msg);
-        let res = match ser {
-            Ok(()) => {
-                let channel_id = self.channels[topic];
-                let header = MessageHeader {
-                    channel_id,
-                    sequence,
-                    log_time: log_ns,
-                    publish_time: log_ns,
-                };
-                self.mcap(|w| w.write_to_known_channel(&header, &buf))
-            }
+        let res = match serde_json::to_writer(&mut buf, msg) {
+            Ok(()) => self.publish_bytes(topic, sequence, log_ns, &buf),
             Err(e) => Err(self.invalid(format!("cannot encode {topic}: {e}"))),
         };
+        self.scratch = buf;
+        res
+    }
+
+    fn publish_bytes(
+        &mut self,
+        topic: &'static str,
+        sequence: u32,
+        log_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        let header = MessageHeader {
+            channel_id: self.channels[topic],
+            sequence,
+            log_time: log_ns,
+            publish_time: log_ns,
+        };
+        self.mcap(|w| w.write_to_known_channel(&header, data))
+    }
+
+    fn publish_trajectory(&mut self, sequence: u32, log_ns: u64, t: &Trajectory) -> Result<()> {
+        if !self.binary_trajectory {
+            return self.publish(topics::TRAJECTORY, sequence, log_ns, t);
+        }
+        let mut buf = std::mem::take(&mut self.scratch);
+        trajectory_pb::encode(t, &mut buf);
+        let res = self.publish_bytes(topics::TRAJECTORY, sequence, log_ns, &buf);
         self.scratch = buf;
         res
     }
@@ -251,35 +350,8 @@ impl Recorder {
     /// with consistent parts; a step that breaks the rules is refused before
     /// anything of it is written.
     pub fn write_step(&mut self, step: &StepRecord) -> Result<()> {
+        self.rules().check(step)?;
         let index = step.step();
-        if index != self.next_step {
-            return Err(RecordError::InvalidStep {
-                path: self.path.clone(),
-                step: index,
-                message: format!(
-                    "expected step {} next (steps are numbered from 0 without gaps)",
-                    self.next_step
-                ),
-            });
-        }
-        let problems = step.problems(self.header.robot.joint_names.len());
-        if !problems.is_empty() {
-            return Err(RecordError::InvalidStep {
-                path: self.path.clone(),
-                step: index,
-                message: problems.join("; "),
-            });
-        }
-        if step.observation.t_ns < self.last_t_end_ns {
-            return Err(RecordError::InvalidStep {
-                path: self.path.clone(),
-                step: index,
-                message: format!(
-                    "starts at {} ns, before the previous step ended ({} ns)",
-                    step.observation.t_ns, self.last_t_end_ns
-                ),
-            });
-        }
         let base = self.header.created_unix_ns;
         let t0 = base.saturating_add(step.observation.t_ns);
         let t1 = base.saturating_add(step.outcome.t_end_ns);
@@ -320,7 +392,7 @@ impl Recorder {
         for (log_ns, tf) in foxglove_view::trajectory_transforms(step, base) {
             self.publish(topics::TF, index, log_ns, &tf)?;
         }
-        self.publish(topics::TRAJECTORY, index, t1, &step.trajectory)?;
+        self.publish_trajectory(index, t1, &step.trajectory)?;
         self.publish(topics::OUTCOME, index, t1, &step.outcome)?;
         self.mcap(|w| w.flush())?;
         if self.durability == Durability::Step {

@@ -29,14 +29,17 @@ fn rewrite(src: &Path, dst: &Path, edit: &mut Edit<'_>) {
     let mut w = mcap::WriteOptions::new()
         .create(std::io::BufWriter::new(std::fs::File::create(dst).unwrap()))
         .unwrap();
-    let mut channels: BTreeMap<(String, String), u16> = BTreeMap::new();
+    let mut channels: BTreeMap<(String, String, String), u16> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
+        // Messages keep their channel's encodings (the trajectory is protobuf).
+        let encoding = m.channel.message_encoding.clone();
+        let schema_encoding = m.channel.schema.as_ref().unwrap().encoding.clone();
         for (topic, schema, seq, data) in edit(&m.channel.topic, m.sequence, &m.data) {
-            let key = (topic.clone(), schema.clone());
+            let key = (topic.clone(), schema.clone(), encoding.clone());
             let cid = *channels.entry(key).or_insert_with(|| {
-                let sid = w.add_schema(&schema, "jsonschema", b"{}").unwrap();
-                w.add_channel(sid, &topic, "json", &BTreeMap::new())
+                let sid = w.add_schema(&schema, &schema_encoding, b"{}").unwrap();
+                w.add_channel(sid, &topic, &encoding, &BTreeMap::new())
                     .unwrap()
             });
             let header = mcap::records::MessageHeader {

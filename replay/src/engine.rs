@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use cleartrace_record::durable::Durability;
-use cleartrace_record::{encode_png_rgb, RecordOptions, RecordSummary};
+use cleartrace_record::{
+    encode_png_rgb, BackgroundRecorder, RecordOptions, RecordSummary, DEFAULT_QUEUE_STEPS,
+};
 use cleartrace_schemas::{
     topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode,
     Feedback, Image, ImageFormat, Lineage, Method, ObjectPose, Observation, PlannerConfig,
@@ -91,6 +93,11 @@ pub struct EpisodeReport {
     pub skill_time_s: f64,
     /// Wall time spent waiting for the response source.
     pub planner_time_s: f64,
+    /// Wall time of the observations (camera, PNG encoding, detections).
+    pub observe_time_s: f64,
+    /// Wall time the loop spent in the recorder (creating the file, checking
+    /// and queueing steps); the writer thread's encoding is not in it.
+    pub record_time_s: f64,
 }
 
 impl EpisodeReport {
@@ -99,6 +106,16 @@ impl EpisodeReport {
     pub fn overhead_per_step_s(&self) -> f64 {
         (self.outcome.wall_time_s - self.skill_time_s - self.planner_time_s).max(0.0)
             / f64::from(self.outcome.steps.max(1))
+    }
+
+    /// The part of the overhead that is the observation (camera, PNG).
+    pub fn observe_per_step_s(&self) -> f64 {
+        self.observe_time_s / f64::from(self.outcome.steps.max(1))
+    }
+
+    /// The part of the overhead that is recording, on the loop's thread.
+    pub fn record_per_step_s(&self) -> f64 {
+        self.record_time_s / f64::from(self.outcome.steps.max(1))
     }
 }
 
@@ -377,9 +394,17 @@ pub fn run_episode(
     let target = world.target().name.clone();
     let target_z0 = f64::from(world.pose(world.target().body).translation.z);
     let header = header(scene, planner, config);
-    let mut rec = RecordOptions::default()
-        .durability(config.durability)
-        .create(path, &header)?;
+    // The recorder runs on its own thread: the loop pays for a check and a
+    // move per step, not for encoding and compression.
+    let t = Instant::now();
+    let mut rec = BackgroundRecorder::create(
+        RecordOptions::default().durability(config.durability),
+        path,
+        &header,
+        DEFAULT_QUEUE_STEPS,
+    )?;
+    let mut record_time_s = t.elapsed().as_secs_f64();
+    let mut observe_time_s = 0.0;
     let request = header.planner.request.clone();
     let mut ep = Episode {
         world,
@@ -408,7 +433,9 @@ pub fn run_episode(
 
     while steps < config.max_steps {
         let step = steps;
+        let t = Instant::now();
         let (obs, image) = ep.observe(step);
+        observe_time_s += t.elapsed().as_secs_f64();
         let (prompt, reply, parsed) = match config.method {
             Method::NoVlm => {
                 let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/no-vlm"), Vec::new());
@@ -539,7 +566,9 @@ pub fn run_episode(
             trajectory,
             outcome,
         };
-        rec.write_step(&record)?;
+        let t = Instant::now();
+        rec.write_step(record)?;
+        record_time_s += t.elapsed().as_secs_f64();
         steps += 1;
         ep.history.push((
             parsed.as_ref().ok().map(|p| p.action.clone()),
@@ -621,6 +650,8 @@ pub fn run_episode(
         summary,
         skill_time_s: ep.skill_time_s,
         planner_time_s,
+        observe_time_s,
+        record_time_s,
     })
 }
 

@@ -31,6 +31,7 @@ mod shard;
 mod stats;
 mod step;
 pub mod topics;
+pub mod trajectory_pb;
 mod version;
 
 pub use action::{Action, ActionKind, Side, DIST_M_MAX, HEIGHT_M_MAX};

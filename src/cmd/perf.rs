@@ -12,7 +12,7 @@ use base64::Engine as _;
 use cleartrace_record::durable::Durability;
 use cleartrace_record::synth::{self, SynthSpec};
 use cleartrace_record::{read_episode, read_index, RecordOptions};
-use cleartrace_schemas::StepRecord;
+use cleartrace_schemas::{trajectory_pb, StepRecord};
 
 use crate::cli::exit;
 
@@ -104,12 +104,29 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
             per_step.resize(step + 1, Vec::new());
         }
         per_step[step].extend_from_slice(&m.data);
+        // The Python writer peer writes every message as JSON, the protobuf
+        // trajectory as the JSON trajectory of the same values.
+        let (data, schema_data) = if m.channel.message_encoding == trajectory_pb::ENCODING {
+            let t = trajectory_pb::decode(&m.data).map_err(anyhow::Error::msg)?;
+            let json_schema = cleartrace_schemas::schema::all()
+                .into_iter()
+                .find(|(n, _)| *n == trajectory_pb::SCHEMA_NAME)
+                .map(|(_, s)| serde_json::to_string(&s))
+                .transpose()?
+                .unwrap_or_default();
+            (serde_json::to_vec(&t)?, json_schema)
+        } else {
+            (
+                m.data.to_vec(),
+                String::from_utf8_lossy(&schema.data).into_owned(),
+            )
+        };
         serde_json::to_writer(
             &mut dump,
             &serde_json::json!({
-                "topic": m.channel.topic, "schema": schema.name, "schema_data": String::from_utf8_lossy(&schema.data),
+                "topic": m.channel.topic, "schema": schema.name, "schema_data": schema_data,
                 "log_time": m.log_time, "sequence": m.sequence,
-                "data": base64::engine::general_purpose::STANDARD.encode(&m.data),
+                "data": base64::engine::general_purpose::STANDARD.encode(&data),
             }),
         )?;
         dump.write_all(b"\n")?;
@@ -127,7 +144,9 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
         Ok(())
     })?;
 
-    // Rust full read (every message decoded into typed steps, images base64-decoded).
+    // Rust full read (every step message decoded into typed steps, images
+    // base64-decoded; the Foxglove views are not decoded, as by every read
+    // but validate's).
     let read_s = best(args.repeat, || {
         let ep = read_episode(&path)?;
         anyhow::ensure!(
@@ -141,7 +160,7 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let mb = payload as f64 / 1e6;
     let n = steps.len() as f64;
     println!(
-        "perf io: {} steps, {:.1} MB of JSON messages, file {:.1} MB (best of {})",
+        "perf io: {} steps, {:.1} MB of messages, file {:.1} MB (best of {})",
         steps.len(),
         mb,
         bytes as f64 / 1e6,
@@ -173,18 +192,30 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
 
     let py = python_peer(&args.python, &dir, args.repeat);
     match py {
-        Ok((py_write_s, py_read_s)) => {
+        Ok(p) => {
             println!(
-                "  python write    {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster",
-                n / py_write_s,
-                mb / py_write_s,
-                py_write_s / write_s
+                "  python write    {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster (python writes JSON trajectories)",
+                n / p.write_s,
+                mb / p.write_s,
+                p.write_s / write_s
             );
             println!(
-                "  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster",
-                n / py_read_s,
-                mb / py_read_s,
-                py_read_s / read_s
+                "  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster (the same file; protobuf through mcap-protobuf-support)",
+                n / p.read_s,
+                mb / p.read_s,
+                p.read_s / read_s
+            );
+            println!(
+                "  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster (the same file without the views /tf, /scene, /log, as the rust read)",
+                n / p.read_steps_s,
+                mb / p.read_steps_s,
+                p.read_steps_s / read_s
+            );
+            println!(
+                "  python read     {:>8.0} steps/s  {:>7.1} MB/s   rust is {:.1}x faster (python's own JSON file, json.loads)",
+                n / p.read_json_s,
+                mb / p.read_json_s,
+                p.read_json_s / read_s
             );
         }
         Err(e) => println!("  python peer     skipped: {e:#}"),
@@ -194,7 +225,18 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     Ok(exit::OK)
 }
 
-fn python_peer(python: &str, dir: &Path, repeat: u32) -> Result<(f64, f64)> {
+/// Timings of `bench/perf_io.py`.
+struct PythonPeer {
+    write_s: f64,
+    /// Reading the Rust-written file.
+    read_s: f64,
+    /// Reading the file Python wrote (JSON throughout).
+    read_json_s: f64,
+    /// Reading the Rust-written file without the view topics.
+    read_steps_s: f64,
+}
+
+fn python_peer(python: &str, dir: &Path, repeat: u32) -> Result<PythonPeer> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/perf_io.py");
     let out = Command::new(python)
         .arg(&script)
@@ -210,10 +252,12 @@ fn python_peer(python: &str, dir: &Path, repeat: u32) -> Result<(f64, f64)> {
         String::from_utf8_lossy(&out.stderr).trim()
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    Ok((
-        v["write_s"].as_f64().context("write_s")?,
-        v["read_s"].as_f64().context("read_s")?,
-    ))
+    Ok(PythonPeer {
+        write_s: v["write_s"].as_f64().context("write_s")?,
+        read_s: v["read_s"].as_f64().context("read_s")?,
+        read_json_s: v["read_json_s"].as_f64().context("read_json_s")?,
+        read_steps_s: v["read_steps_s"].as_f64().context("read_steps_s")?,
+    })
 }
 
 /// `inspect` reads the summary and the index only: per-file time should not grow with file size.

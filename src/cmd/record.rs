@@ -235,6 +235,13 @@ struct ManifestEpisode {
     /// Engine overhead per step (camera, PNG, prompt, parsing, recording), without physics and planner.
     #[serde(skip_serializing_if = "Option::is_none")]
     overhead_per_step_s: Option<f64>,
+    /// Of it, the observation (camera, PNG encoding) per step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    observe_per_step_s: Option<f64>,
+    /// Of it, the recorder on the loop's thread (file creation, checking and
+    /// queueing steps; the encoding runs on the writer thread) per step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    record_per_step_s: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -514,6 +521,8 @@ pub fn run(args: Args) -> Result<u8> {
                     replans: o.replans,
                     wall_time_s: o.wall_time_s,
                     overhead_per_step_s: None,
+                    observe_per_step_s: None,
+                    record_per_step_s: None,
                 }
             } else {
                 let mut cfg = EngineConfig::new(
@@ -539,6 +548,8 @@ pub fn run(args: Args) -> Result<u8> {
                     replans: r.outcome.replans,
                     wall_time_s: r.outcome.wall_time_s,
                     overhead_per_step_s: Some(r.overhead_per_step_s()),
+                    observe_per_step_s: Some(r.observe_per_step_s()),
+                    record_per_step_s: Some(r.record_per_step_s()),
                 }
             };
             if let Ok(mut d) = done.lock() {
@@ -582,14 +593,17 @@ pub fn run(args: Args) -> Result<u8> {
             );
         }
     }
-    let overheads: Vec<f64> = eps.iter().filter_map(|e| e.overhead_per_step_s).collect();
-    if !overheads.is_empty() {
-        let mut sorted = overheads.clone();
-        sorted.sort_by(f64::total_cmp);
+    let median = |f: fn(&ManifestEpisode) -> Option<f64>| {
+        let mut v: Vec<f64> = eps.iter().filter_map(f).collect();
+        v.sort_by(f64::total_cmp);
+        (!v.is_empty()).then(|| (v[v.len() / 2] * 1e3, v[v.len() - 1] * 1e3))
+    };
+    if let Some((med, max)) = median(|e| e.overhead_per_step_s) {
+        let (obs, _) = median(|e| e.observe_per_step_s).unwrap_or_default();
+        let (rec, _) = median(|e| e.record_per_step_s).unwrap_or_default();
         println!(
-            "  engine overhead per step (camera, PNG, prompt, parse, record; no physics, no planner): median {:.2} ms, max {:.2} ms",
-            sorted[sorted.len() / 2] * 1e3,
-            sorted[sorted.len() - 1] * 1e3
+            "  engine overhead per step (no physics, no planner): median {med:.2} ms, max {max:.2} ms; \
+             of it, medians: camera and PNG {obs:.2} ms, recording on the loop {rec:.3} ms"
         );
     }
     if interrupted {
