@@ -483,7 +483,10 @@ impl Recorder {
         let metadata = Metadata {
             name: topics::INDEX_METADATA.into(),
             metadata: BTreeMap::from([
-                ("format_version".to_string(), FORMAT_VERSION.to_string()),
+                (
+                    "format_version".to_string(),
+                    self.header.format_version.to_string(),
+                ),
                 ("episode_id".to_string(), self.header.episode_id.clone()),
                 ("index".to_string(), index_json),
             ]),

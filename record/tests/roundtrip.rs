@@ -157,3 +157,49 @@ fn every_truncation_keeps_the_steps_before_it_and_recovers() {
     assert!(r.lossless, "{:?}", r.losses);
     assert_eq!(read_episode(&out).unwrap().outcome, Some(outcome));
 }
+
+/// Format 1.2 writes the trajectory as protobuf; a header of an older minor
+/// (a recovered or ingested 1.1 episode) is written as that minor, with the
+/// JSON trajectory and its version in the index metadata, and both read
+/// back to the same episode.
+#[test]
+fn the_trajectory_is_protobuf_in_1_2_and_json_in_an_older_minor() {
+    let dir = tempfile::tempdir().unwrap();
+    let (header, steps, outcome) = synth::episode(&SynthSpec {
+        steps: 3,
+        ..Default::default()
+    });
+    let mut old = header.clone();
+    old.format_version = "1.1".parse().unwrap();
+    for (name, h, encoding) in [
+        ("new.mcap", &header, "protobuf"),
+        ("old.mcap", &old, "json"),
+    ] {
+        let path = dir.path().join(name);
+        let mut rec = RecordOptions::default().create(&path, h).unwrap();
+        for s in &steps {
+            rec.write_step(s).unwrap();
+        }
+        rec.finish(&outcome).unwrap();
+        let ep = read_episode(&path).unwrap();
+        assert_eq!(ep.steps, steps, "{name}");
+        let (_, schema_encoding, message_encoding) =
+            &ep.report.channels[cleartrace_schemas::topics::TRAJECTORY];
+        assert_eq!(message_encoding, encoding, "{name}");
+        let schema_want = if encoding == "json" {
+            "jsonschema"
+        } else {
+            "protobuf"
+        };
+        assert_eq!(schema_encoding, schema_want, "{name}");
+        let version = &ep
+            .report
+            .metadata
+            .iter()
+            .find(|(n, _)| n == "cleartrace.index")
+            .unwrap()
+            .1["format_version"];
+        assert_eq!(*version, h.format_version.to_string(), "{name}");
+        assert!(validate_file(&path).is_valid(), "{name}");
+    }
+}

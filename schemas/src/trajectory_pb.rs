@@ -3,8 +3,9 @@
 //! reader decodes packed arrays instead of parsing hundreds of JSON floats
 //! per sample. The file carries the message's descriptor set as its schema
 //! (schema encoding `protobuf`), so every MCAP library and Foxglove decode
-//! it; `docs/FORMAT.md` lists the fields and `schemas/proto/` holds the
-//! `.proto` text, generated from [`descriptor_set`].
+//! it. `docs/FORMAT.md` lists the fields; the descriptor and the `.proto`
+//! text in `schemas/proto/` ([`proto_text`]) both come from the one field
+//! table here.
 //!
 //! The encoding is lossless: [`decode`] of [`encode`] is the same
 //! [`Trajectory`], bit for bit.
