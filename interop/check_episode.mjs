@@ -51,7 +51,8 @@ for (const path of process.argv.slice(2)) {
         }
         const t = protobufTypes.get(schema.id).toObject(protobufTypes.get(schema.id).decode(message.data), { longs: String, defaults: true });
         const n = t.t_ns.length;
-        if (t.q_rad.length !== 19 * n || t.world_from_tcp.length !== 7 * n || t.digest.length !== n) {
+        const joints = t.q_rad_count.reduce((a, b) => a + b, 0);
+        if (t.q_rad_count.length !== n || t.q_rad.length !== joints || t.world_from_tcp.length !== 7 * n || t.digest.length !== n) {
           throw new Error(`${path}: trajectory message ${message.sequence} has inconsistent columns`);
         }
         trajectorySamples.push(n);

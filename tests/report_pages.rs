@@ -260,6 +260,9 @@ fn the_foxglove_layout_names_only_what_a_recording_holds() {
     let mut messages: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
+        if m.channel.message_encoding != "json" {
+            continue; // the protobuf trajectory of format 1.2
+        }
         messages
             .entry(m.channel.topic.clone())
             .or_default()

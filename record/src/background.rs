@@ -2,17 +2,18 @@
 //!
 //! [`BackgroundRecorder::write_step`] checks the step on the caller's thread
 //! (so a bad step is refused at once, as by [`Recorder::write_step`]) and
-//! hands it to the writer thread through a bounded queue; the loop pays for
-//! the check and a move, not for the encoding, the compression or the sync.
-//! When the queue is full the caller waits (back-pressure), so memory stays
-//! bounded whatever the disk's speed. The crash-safety guarantee is the
-//! recorder's: a step counted by [`BackgroundRecorder::steps_flushed`] is
-//! in a closed chunk (and synced, with [`Durability::Step`]).
+//! hands it to the writer thread; the loop pays for the check and a move,
+//! not for the encoding, the compression or the sync, which overlap the
+//! next step's work. A step is handed over only once every step before it
+//! is in a closed chunk (and synced, with [`Durability::Step`]), so at most
+//! one step is ever waiting to be written: memory stays bounded whatever
+//! the disk's speed, and a killed process loses at most the step being
+//! written and the one being computed. [`BackgroundRecorder::steps_flushed`]
+//! counts the steps that are on disk.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc::{sync_channel, SyncSender};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 use cleartrace_schemas::{EpisodeHeader, EpisodeOutcome, StepRecord};
@@ -23,65 +24,93 @@ use crate::write::{check_version, RecordOptions, RecordSummary, Recorder, StepRu
 #[cfg(doc)]
 use crate::durable::Durability;
 
-/// Steps the queue holds by default before `write_step` waits.
-pub const DEFAULT_QUEUE_STEPS: usize = 4;
+/// What the writer thread tells the caller.
+#[derive(Default)]
+struct State {
+    /// Steps in closed chunks.
+    flushed: u32,
+    /// The writer's first error, until the caller has been given it.
+    failure: Option<RecordError>,
+    /// The writer stopped (it failed, or the queue was closed).
+    stopped: bool,
+}
+
+#[derive(Default)]
+struct Shared {
+    state: Mutex<State>,
+    changed: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn update(&self, f: impl FnOnce(&mut State)) {
+        f(&mut self.lock());
+        self.changed.notify_all();
+    }
+}
 
 /// A [`Recorder`] that writes on its own thread. Call
-/// [`BackgroundRecorder::finish`]; dropping it unfinished writes every queued
-/// step and closes the file without an outcome, as dropping a recorder does.
+/// [`BackgroundRecorder::finish`]; dropping it unfinished writes the step
+/// handed over last and closes the file without an outcome, as dropping a
+/// recorder does.
 pub struct BackgroundRecorder {
     path: PathBuf,
     rules: StepRules,
     queue: Option<SyncSender<Box<StepRecord>>>,
     writer: Option<JoinHandle<Option<Recorder>>>,
-    flushed: Arc<AtomicU32>,
-    /// The first error of the writer thread; it stops writing after it.
-    failure: Arc<Mutex<Option<RecordError>>>,
+    shared: Arc<Shared>,
+    /// The writer's error once it was returned, so later calls say it again.
+    failed: Option<String>,
 }
 
 impl BackgroundRecorder {
-    /// Moves `recorder` onto a writer thread with a queue of `queue_steps`
-    /// steps (at least 1).
-    pub fn new(recorder: Recorder, queue_steps: usize) -> Result<BackgroundRecorder> {
+    /// Moves `recorder` onto a writer thread.
+    pub fn new(recorder: Recorder) -> Result<BackgroundRecorder> {
         let path = recorder.path().to_path_buf();
         let rules = recorder.rules();
         let written = recorder.steps_written();
-        Self::spawn(path, rules, written, queue_steps, move || Ok(recorder))
+        Self::spawn(path, rules, written, move || Ok(recorder))
     }
 
     /// Creates the file on the writer thread, as `options.create(path,
     /// header)` does, so that the loop does not wait for it either. The
     /// header's version is checked here; an error creating the file (a
-    /// missing directory, no permission) is returned by the first
+    /// missing directory, no permission) is returned by the next
     /// [`BackgroundRecorder::write_step`] or by `finish`.
     pub fn create(
         options: RecordOptions,
         path: impl AsRef<Path>,
         header: &EpisodeHeader,
-        queue_steps: usize,
     ) -> Result<BackgroundRecorder> {
         let path = path.as_ref().to_path_buf();
         check_version(&path, header)?;
         let rules = StepRules::first(&path, header);
         let (p, h) = (path.clone(), header.clone());
-        Self::spawn(path, rules, 0, queue_steps, move || options.create(&p, &h))
+        Self::spawn(path, rules, 0, move || options.create(&p, &h))
     }
 
     fn spawn(
         path: PathBuf,
         rules: StepRules,
         written: u32,
-        queue_steps: usize,
         open: impl FnOnce() -> Result<Recorder> + Send + 'static,
     ) -> Result<BackgroundRecorder> {
-        let (tx, rx) = sync_channel::<Box<StepRecord>>(queue_steps.max(1));
-        let flushed = Arc::new(AtomicU32::new(written));
-        let failure = Arc::new(Mutex::new(None));
-        let (f, e) = (flushed.clone(), failure.clone());
-        let fail = move |err| *e.lock().unwrap_or_else(|p| p.into_inner()) = Some(err);
+        let (tx, rx) = sync_channel::<Box<StepRecord>>(1);
+        let shared = Arc::new(Shared::default());
+        shared.lock().flushed = written;
+        let sh = shared.clone();
         let writer = std::thread::Builder::new()
             .name("cleartrace-recorder".into())
             .spawn(move || {
+                let fail = |err| {
+                    sh.update(|s| {
+                        s.failure = Some(err);
+                        s.stopped = true;
+                    })
+                };
                 let mut rec = match open() {
                     Ok(rec) => rec,
                     Err(err) => {
@@ -91,13 +120,14 @@ impl BackgroundRecorder {
                 };
                 for step in rx {
                     match rec.write_step(&step) {
-                        Ok(()) => f.store(rec.steps_written(), Ordering::Release),
+                        Ok(()) => sh.update(|s| s.flushed = rec.steps_written()),
                         Err(err) => {
                             fail(err);
-                            break;
+                            return Some(rec);
                         }
                     }
                 }
+                sh.update(|s| s.stopped = true);
                 Some(rec)
             })
             .map_err(|e| RecordError::Invalid {
@@ -109,8 +139,8 @@ impl BackgroundRecorder {
             rules,
             queue: Some(tx),
             writer: Some(writer),
-            flushed,
-            failure,
+            shared,
+            failed: None,
         })
     }
 
@@ -118,31 +148,51 @@ impl BackgroundRecorder {
         &self.path
     }
 
-    /// Steps written to closed chunks so far (the queue's are not).
+    /// Steps written to closed chunks so far.
     pub fn steps_flushed(&self) -> u32 {
-        self.flushed.load(Ordering::Acquire)
+        self.shared.lock().flushed
     }
 
-    fn take_failure(&self) -> Option<RecordError> {
-        self.failure
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take()
+    /// The writer's error: the first time as it was, later by its message.
+    fn failure(&mut self, state: &mut State) -> Option<RecordError> {
+        if let Some(e) = state.failure.take() {
+            self.failed = Some(e.to_string());
+            return Some(e);
+        }
+        self.failed.as_ref().map(|m| RecordError::Invalid {
+            path: self.path.clone(),
+            message: format!("the recording stopped earlier: {m}"),
+        })
     }
 
-    /// Checks `step` and queues it; waits only while the queue is full. A
-    /// step that breaks the rules is refused here; an error of the writer
-    /// thread (a full disk) is returned by the next call.
+    /// Checks `step` and hands it to the writer thread once every earlier
+    /// step is on disk (the writer is usually done long before: it only
+    /// waits when the disk is slower than the loop). A step that breaks the
+    /// rules is refused here; an error of the writer thread (a full disk,
+    /// a file that cannot be created) is returned by the next call.
     pub fn write_step(&mut self, step: StepRecord) -> Result<()> {
-        if let Some(e) = self.take_failure() {
+        let shared = self.shared.clone();
+        if let Some(e) = self.failure(&mut shared.lock()) {
             return Err(e);
         }
         let mut rules = self.rules.clone();
         rules.check(&step)?;
+        let mut state = shared.lock();
+        while state.flushed < step.step() && !state.stopped {
+            state = shared
+                .changed
+                .wait(state)
+                .unwrap_or_else(|p| p.into_inner());
+        }
+        if let Some(e) = self.failure(&mut state) {
+            return Err(e);
+        }
+        drop(state);
         let queue = self.queue.as_ref().ok_or_else(|| self.finished())?;
         if queue.send(Box::new(step)).is_err() {
             // The writer stopped: it failed, and says why.
-            return Err(self.take_failure().unwrap_or_else(|| self.finished()));
+            let mut state = shared.lock();
+            return Err(self.failure(&mut state).unwrap_or_else(|| self.finished()));
         }
         self.rules = rules;
         Ok(())
@@ -155,7 +205,7 @@ impl BackgroundRecorder {
         }
     }
 
-    /// Waits for the queue to drain and hands back the recorder.
+    /// Waits for the writer to write what it was handed and returns the recorder.
     fn drain(&mut self) -> Result<Recorder> {
         drop(self.queue.take());
         let writer = self.writer.take().ok_or_else(|| self.finished())?;
@@ -163,7 +213,9 @@ impl BackgroundRecorder {
             path: self.path.clone(),
             message: "the writer thread panicked".into(),
         })?;
-        match (self.take_failure(), rec) {
+        let shared = self.shared.clone();
+        let failure = self.failure(&mut shared.lock());
+        match (failure, rec) {
             // The recorder reports and closes what it can when dropped.
             (Some(e), _) => Err(e),
             (None, Some(rec)) => Ok(rec),
@@ -171,14 +223,14 @@ impl BackgroundRecorder {
         }
     }
 
-    /// Writes every queued step, then the outcome, and closes the file, as
-    /// [`Recorder::finish`].
+    /// Writes the step handed over last, then the outcome, and closes the
+    /// file, as [`Recorder::finish`].
     pub fn finish(mut self, outcome: &EpisodeOutcome) -> Result<RecordSummary> {
         self.drain()?.finish(outcome)
     }
 
-    /// Writes every queued step and closes the file without an outcome, as
-    /// [`Recorder::abandon`].
+    /// Writes the step handed over last and closes the file without an
+    /// outcome, as [`Recorder::abandon`].
     pub fn abandon(mut self) -> Result<RecordSummary> {
         self.drain()?.abandon()
     }
@@ -218,7 +270,7 @@ mod tests {
 
         let threaded = dir.path().join("threaded.mcap");
         let mut bg =
-            BackgroundRecorder::create(RecordOptions::default(), &threaded, &header, 2).unwrap();
+            BackgroundRecorder::create(RecordOptions::default(), &threaded, &header).unwrap();
         for s in &steps {
             bg.write_step(s.clone()).unwrap();
         }
@@ -239,7 +291,7 @@ mod tests {
         });
         let path = dir.path().join("ep.mcap");
         let rec = RecordOptions::default().create(&path, &header).unwrap();
-        let mut bg = BackgroundRecorder::new(rec, 1).unwrap();
+        let mut bg = BackgroundRecorder::new(rec).unwrap();
         bg.write_step(steps[0].clone()).unwrap();
         // Out of order: refused at once, by the same rule as the recorder's.
         let e = bg.write_step(steps[2].clone()).unwrap_err().to_string();
@@ -263,8 +315,7 @@ mod tests {
             ..Default::default()
         });
         let path = dir.path().join("no-such-dir/ep.mcap");
-        let mut bg =
-            BackgroundRecorder::create(RecordOptions::default(), &path, &header, 1).unwrap();
+        let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
         // The first step may be queued before the writer has failed; the
         // error comes by the next call at the latest, and from finish.
         let first = bg.write_step(steps[0].clone());
@@ -278,6 +329,43 @@ mod tests {
     }
 
     #[test]
+    fn after_a_writer_error_every_call_still_names_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let (header, steps, _) = synth::episode(&SynthSpec {
+            steps: 4,
+            ..Default::default()
+        });
+        let path = dir.path().join("gone/ep.mcap");
+        let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
+        let errors: Vec<String> = steps
+            .iter()
+            .filter_map(|s| bg.write_step(s.clone()).err())
+            .map(|e| e.to_string())
+            .collect();
+        // Step 0 may be handed over before the writer fails; every later
+        // call names the cause.
+        assert!(errors.len() >= 3, "{errors:?}");
+        assert!(errors.iter().all(|e| e.contains("gone")), "{errors:?}");
+    }
+
+    #[test]
+    fn a_step_is_handed_over_only_once_the_one_before_is_on_disk() {
+        let dir = tempfile::tempdir().unwrap();
+        let (header, steps, outcome) = synth::episode(&SynthSpec {
+            steps: 5,
+            ..Default::default()
+        });
+        let path = dir.path().join("ep.mcap");
+        let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
+        for (k, s) in steps.iter().enumerate() {
+            bg.write_step(s.clone()).unwrap();
+            // Every step before this one is in a closed chunk.
+            assert!(bg.steps_flushed() >= k as u32, "step {k}");
+        }
+        bg.finish(&outcome).unwrap();
+    }
+
+    #[test]
     fn dropped_unfinished_it_writes_every_queued_step() {
         let dir = tempfile::tempdir().unwrap();
         let (header, steps, _) = synth::episode(&SynthSpec {
@@ -286,7 +374,7 @@ mod tests {
         });
         let path = dir.path().join("ep.mcap");
         let rec = RecordOptions::default().create(&path, &header).unwrap();
-        let mut bg = BackgroundRecorder::new(rec, 8).unwrap();
+        let mut bg = BackgroundRecorder::new(rec).unwrap();
         for s in &steps {
             bg.write_step(s.clone()).unwrap();
         }

@@ -29,7 +29,7 @@ pub mod synth;
 mod validate;
 mod write;
 
-pub use background::{BackgroundRecorder, DEFAULT_QUEUE_STEPS};
+pub use background::BackgroundRecorder;
 pub use error::{RecordError, Result};
 pub use ingest::{image_from_bytes, ingest_jsonl, step_record, IngestOptions};
 pub use read::{

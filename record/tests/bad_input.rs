@@ -201,15 +201,17 @@ fn a_channel_without_a_schema_is_reported() {
     for m in mcap::MessageStream::new(&good).unwrap() {
         let m = m.unwrap();
         let topic = m.channel.topic.clone();
+        let encoding = m.channel.message_encoding.clone();
+        let schema_encoding = m.channel.schema.as_ref().unwrap().encoding.clone();
         let cid = *channels.entry(topic.clone()).or_insert_with(|| {
             // Schema id 0: "no schema". The step actions lose theirs.
             let sid = if topic == "/cleartrace/step/action" {
                 0
             } else {
-                w.add_schema(&schema_of(&topic), "jsonschema", b"{}")
+                w.add_schema(&schema_of(&topic), &schema_encoding, b"{}")
                     .unwrap()
             };
-            w.add_channel(sid, &topic, "json", &BTreeMap::new())
+            w.add_channel(sid, &topic, &encoding, &BTreeMap::new())
                 .unwrap()
         });
         let h = mcap::records::MessageHeader {

@@ -7,9 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use cleartrace_record::durable::Durability;
-use cleartrace_record::{
-    encode_png_rgb, BackgroundRecorder, RecordOptions, RecordSummary, DEFAULT_QUEUE_STEPS,
-};
+use cleartrace_record::{encode_png_rgb, BackgroundRecorder, RecordOptions, RecordSummary};
 use cleartrace_schemas::{
     topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode,
     Feedback, Image, ImageFormat, Lineage, Method, ObjectPose, Observation, PlannerConfig,
@@ -401,7 +399,6 @@ pub fn run_episode(
         RecordOptions::default().durability(config.durability),
         path,
         &header,
-        DEFAULT_QUEUE_STEPS,
     )?;
     let mut record_time_s = t.elapsed().as_secs_f64();
     let mut observe_time_s = 0.0;

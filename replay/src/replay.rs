@@ -259,11 +259,10 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
     report.episode_id = ep.header.episode_id.clone();
     report.steps_recorded = ep.steps.len() as u32;
     let v = ep.header.format_version;
-    if ep.header.source == cleartrace_schemas::Source::Sim && v < cleartrace_schemas::FORMAT_VERSION
-    {
+    let changed = cleartrace_schemas::SIMULATION_CHANGED;
+    if ep.header.source == cleartrace_schemas::Source::Sim && v < changed {
         report.note = Some(format!(
-            "recorded by a format {v} simulation; the skills changed with format {} (docs/FORMAT.md, Versions), so it is not expected to replay identically: re-record it to compare it with this build",
-            cleartrace_schemas::FORMAT_VERSION
+            "recorded by a format {v} simulation; the skills changed with format {changed} (docs/FORMAT.md, Versions), so it is not expected to replay identically: re-record it to compare it with this build"
         ));
     }
     if let Some(message) = not_simulable(&ep.header) {

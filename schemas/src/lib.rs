@@ -56,7 +56,7 @@ pub use step::{
     StepError, StepOutcome, StepRecord, TokenUsage, ToolCall, Trajectory, TrajectorySample,
     VlmExchange, VlmRequest,
 };
-pub use version::{FormatVersion, VersionError, FORMAT_VERSION};
+pub use version::{FormatVersion, VersionError, FORMAT_VERSION, SIMULATION_CHANGED};
 
 /// Checks that a value holds only finite numbers. JSON cannot carry NaN or
 /// infinity (serde_json writes them as `null`, which no reader accepts), so

@@ -863,6 +863,12 @@ impl StepRecord {
                 out.push(format!("action out of bounds: {e}"));
             }
         }
+        if self.trajectory.control_rate_hz.is_sign_negative() {
+            out.push(format!(
+                "trajectory.control_rate_hz is {}, it must not be negative",
+                self.trajectory.control_rate_hz
+            ));
+        }
         let mut last_t = self.observation.t_ns;
         for (i, s) in self.trajectory.samples.iter().enumerate() {
             if s.q_rad.len() != num_joints {

@@ -353,6 +353,21 @@ pub fn decode(data: &[u8]) -> Result<Trajectory, String> {
     count("pose", c.pose.len(), POSE * p, "7 per entry of pose_sample")?;
     sample_column("pose_sample", &c.pose_sample, n, false)?;
 
+    // Every contact and pose row copies its names: a hostile message of many
+    // rows naming one long name must not make that copy unbounded.
+    let name_bytes = |i: &u32| c.names.get(*i as usize).map_or(0, |n| n.len() as u64);
+    let copied: u64 = c
+        .contact_object
+        .iter()
+        .chain(&c.contact_link)
+        .chain(&c.pose_object)
+        .map(name_bytes)
+        .sum();
+    if copied > 16 * data.len() as u64 + (1 << 20) {
+        return Err(format!(
+            "its contacts and poses name {copied} bytes of names, far more than the message holds"
+        ));
+    }
     let mut samples: Vec<TrajectorySample> = (0..n)
         .map(|i| TrajectorySample {
             t_ns: c.t_ns[i],
@@ -497,6 +512,17 @@ mod tests {
         c.q_rad_count[0] = u32::MAX;
         let e = decode(&c.encode_to_vec()).unwrap_err();
         assert!(e.starts_with("q_rad has 76 values, expected"), "{e}");
+
+        // Many rows naming one long name: refused, not copied.
+        let mut c = Columns::decode(buf.as_slice()).unwrap();
+        c.names[0] = "x".repeat(1 << 16);
+        let rows = 4000;
+        c.contact_sample = vec![3; rows];
+        c.contact_object = vec![0; rows];
+        c.contact_link = vec![0; rows];
+        c.contact_force_n = vec![1.0; rows];
+        let e = decode(&c.encode_to_vec()).unwrap_err();
+        assert!(e.contains("bytes of names"), "{e}");
 
         let e = decode(b"\xff\xff\xff").unwrap_err();
         assert!(e.starts_with("not a protobuf cleartrace.Trajectory"), "{e}");

@@ -10,6 +10,11 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 /// (fields added in a newer minor are ignored); it refuses a newer major.
 pub const FORMAT_VERSION: FormatVersion = FormatVersion { major: 1, minor: 2 };
 
+/// The last format version that came with a change of the simulation (1.2
+/// changed only the trajectory's encoding): episodes simulated before it are
+/// not expected to replay identically.
+pub const SIMULATION_CHANGED: FormatVersion = FormatVersion { major: 1, minor: 1 };
+
 /// `MAJOR.MINOR`, serialised as a string such as `"1.0"`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct FormatVersion {
