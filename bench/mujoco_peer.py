@@ -55,39 +55,33 @@ ROUND = ("apple", "orange", "pear", "lemon", "peach", "plum", "ball", "soccer")
 CYLINDER = ("can", "mug", "cup", "bottle", "jar", "cleanser", "bleach", "mustard")
 
 
-def finger(name: str, x: float, y: float, direction: float, flex: float, pre, j1: int, j2: int) -> tuple[str, list]:
-    """MJCF of one finger and the joint indices it drives, in order."""
-    joints = []
+def finger(name: str, x: float, y: float, direction: float, flex: float, pre, j1: int, j2: int) -> str:
+    """MJCF of one finger: an optional sideways joint `pre` (index, axis) on a
+    knuckle, then the proximal (joint j1) and distal (joint j2) phalanges."""
     d = direction
     axis_flex = f"0 {flex:g} 0"
     lim = lambda j: f'range="{LIMITS[j][0]} {LIMITS[j][1]}"'  # noqa: E731
-    inner = ""
-    # distal
-    inner = (f'<body name="{name}_distal" pos="{d * PHALANX[0]:g} 0 0">'
-             f'<joint name="j{j2}" type="hinge" axis="{axis_flex}" {lim(j2)}/>'
-             f'<geom type="capsule" fromto="0 0 0 {d * PHALANX[1]:g} 0 0" size="{RADIUS}" mass="0.02"/></body>')
-    joints.append(j2)
-    prox = (f'<body name="{name}_proximal" pos="0 0 0">'
+    distal = (f'<body name="{name}_distal" pos="{d * PHALANX[0]:g} 0 0">'
+              f'<joint name="j{j2}" type="hinge" axis="{axis_flex}" {lim(j2)}/>'
+              f'<geom type="capsule" fromto="0 0 0 {d * PHALANX[1]:g} 0 0" size="{RADIUS}" mass="0.02"/></body>')
+    at = "0 0 0" if pre is not None else f"{x:g} {y:g} 0"
+    prox = (f'<body name="{name}_proximal" pos="{at}">'
             f'<joint name="j{j1}" type="hinge" axis="{axis_flex}" {lim(j1)}/>'
-            f'<geom type="capsule" fromto="0 0 0 {d * PHALANX[0]:g} 0 0" size="{RADIUS}" mass="0.025"/>{inner}</body>')
-    joints.insert(0, j1)
-    if pre is not None:
-        ji, axis = pre
-        body = (f'<body name="{name}_knuckle" pos="{x:g} {y:g} 0">'
-                f'<joint name="j{ji}" type="hinge" axis="{axis}" {lim(ji)}/>'
-                f'<geom type="sphere" size="{RADIUS}" mass="0.04"/>{prox}</body>')
-        joints.insert(0, ji)
-    else:
-        body = prox.replace('pos="0 0 0"', f'pos="{x:g} {y:g} 0"', 1)
-    return body, joints
+            f'<geom type="capsule" fromto="0 0 0 {d * PHALANX[0]:g} 0 0" size="{RADIUS}" mass="0.025"/>{distal}</body>')
+    if pre is None:
+        return prox
+    ji, axis = pre
+    return (f'<body name="{name}_knuckle" pos="{x:g} {y:g} 0">'
+            f'<joint name="j{ji}" type="hinge" axis="{axis}" {lim(ji)}/>'
+            f'<geom type="sphere" size="{RADIUS}" mass="0.04"/>{prox}</body>')
 
 
-def hand_xml() -> str:
+def hand_xml() -> tuple[str, str]:
     parts = []
     for name, y, pre, j1, j2 in [("index", 0.03, (3, "0 0 1"), 4, 5), ("middle", 0.01, None, 6, 7),
                                  ("ring", -0.01, None, 8, 9), ("pinky", -0.03, None, 10, 11)]:
-        parts.append(finger(name, PALM[0], y, 1.0, -1.0, pre, j1, j2)[0])
-    parts.append(finger("thumb", -PALM[0], 0.0, -1.0, 1.0, (1, "1 0 0"), 2, 0)[0])
+        parts.append(finger(name, PALM[0], y, 1.0, -1.0, pre, j1, j2))
+    parts.append(finger("thumb", -PALM[0], 0.0, -1.0, 1.0, (1, "1 0 0"), 2, 0))
     actuators = "".join(
         f'<position joint="j{j}" kp="{KP}" kv="{KV}" forcerange="-{TORQUE} {TORQUE}" forcelimited="true"/>'
         for j in range(12))

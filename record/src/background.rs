@@ -254,13 +254,17 @@ mod tests {
     use crate::synth::{self, SynthSpec};
     use crate::write::RecordOptions;
 
+    fn episode(steps: u32) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutcome) {
+        synth::episode(&SynthSpec {
+            steps,
+            ..Default::default()
+        })
+    }
+
     #[test]
     fn the_same_file_as_the_recorder_writes() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, outcome) = synth::episode(&SynthSpec {
-            steps: 6,
-            ..Default::default()
-        });
+        let (header, steps, outcome) = episode(6);
         let direct = dir.path().join("direct.mcap");
         let mut rec = RecordOptions::default().create(&direct, &header).unwrap();
         for s in &steps {
@@ -285,10 +289,7 @@ mod tests {
     #[test]
     fn a_bad_step_is_refused_on_the_callers_thread_and_loses_nothing() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, outcome) = synth::episode(&SynthSpec {
-            steps: 3,
-            ..Default::default()
-        });
+        let (header, steps, outcome) = episode(3);
         let path = dir.path().join("ep.mcap");
         let rec = RecordOptions::default().create(&path, &header).unwrap();
         let mut bg = BackgroundRecorder::new(rec).unwrap();
@@ -310,10 +311,7 @@ mod tests {
     #[test]
     fn a_file_that_cannot_be_created_is_named_by_the_next_call() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, outcome) = synth::episode(&SynthSpec {
-            steps: 2,
-            ..Default::default()
-        });
+        let (header, steps, outcome) = episode(2);
         let path = dir.path().join("no-such-dir/ep.mcap");
         let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
         // The first step may be queued before the writer has failed; the
@@ -331,10 +329,7 @@ mod tests {
     #[test]
     fn after_a_writer_error_every_call_still_names_it() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, _) = synth::episode(&SynthSpec {
-            steps: 4,
-            ..Default::default()
-        });
+        let (header, steps, _) = episode(4);
         let path = dir.path().join("gone/ep.mcap");
         let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
         let errors: Vec<String> = steps
@@ -351,10 +346,7 @@ mod tests {
     #[test]
     fn a_step_is_handed_over_only_once_the_one_before_is_on_disk() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, outcome) = synth::episode(&SynthSpec {
-            steps: 5,
-            ..Default::default()
-        });
+        let (header, steps, outcome) = episode(5);
         let path = dir.path().join("ep.mcap");
         let mut bg = BackgroundRecorder::create(RecordOptions::default(), &path, &header).unwrap();
         for (k, s) in steps.iter().enumerate() {
@@ -368,10 +360,7 @@ mod tests {
     #[test]
     fn dropped_unfinished_it_writes_every_queued_step() {
         let dir = tempfile::tempdir().unwrap();
-        let (header, steps, _) = synth::episode(&SynthSpec {
-            steps: 5,
-            ..Default::default()
-        });
+        let (header, steps, _) = episode(5);
         let path = dir.path().join("ep.mcap");
         let rec = RecordOptions::default().create(&path, &header).unwrap();
         let mut bg = BackgroundRecorder::new(rec).unwrap();

@@ -7,12 +7,21 @@ use cleartrace_schemas::EpisodeOutcome;
 fn write(dir: &std::path::Path, name: &str, spec: &SynthSpec) -> std::path::PathBuf {
     let (header, steps, outcome) = synth::episode(spec);
     let path = dir.join(name);
-    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
-    for s in &steps {
+    record(&path, &header, &steps, &outcome);
+    path
+}
+
+fn record(
+    path: &std::path::Path,
+    header: &cleartrace_schemas::EpisodeHeader,
+    steps: &[cleartrace_schemas::StepRecord],
+    outcome: &EpisodeOutcome,
+) {
+    let mut rec = RecordOptions::default().create(path, header).unwrap();
+    for s in steps {
         rec.write_step(s).unwrap();
     }
-    rec.finish(&outcome).unwrap();
-    path
+    rec.finish(outcome).unwrap();
 }
 
 #[test]
@@ -176,11 +185,7 @@ fn the_trajectory_is_protobuf_in_1_2_and_json_in_an_older_minor() {
         ("old.mcap", &old, "json"),
     ] {
         let path = dir.path().join(name);
-        let mut rec = RecordOptions::default().create(&path, h).unwrap();
-        for s in &steps {
-            rec.write_step(s).unwrap();
-        }
-        rec.finish(&outcome).unwrap();
+        record(&path, h, &steps, &outcome);
         let ep = read_episode(&path).unwrap();
         assert_eq!(ep.steps, steps, "{name}");
         let (_, schema_encoding, message_encoding) =

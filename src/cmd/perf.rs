@@ -95,6 +95,12 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let mut per_step: Vec<Vec<u8>> = Vec::new();
     let mut dump = std::io::BufWriter::new(std::fs::File::create(dir.join("messages.jsonl"))?);
     let mut payload = 0usize;
+    let trajectory_json_schema = cleartrace_schemas::schema::all()
+        .into_iter()
+        .find(|(n, _)| *n == trajectory_pb::SCHEMA_NAME)
+        .map(|(_, s)| serde_json::to_string(&s))
+        .transpose()?
+        .unwrap_or_default();
     for m in mcap::MessageStream::new(&file)? {
         let m = m?;
         let schema = m.channel.schema.as_ref().context("schemaless channel")?;
@@ -108,13 +114,7 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
         // trajectory as the JSON trajectory of the same values.
         let (data, schema_data) = if m.channel.message_encoding == trajectory_pb::ENCODING {
             let t = trajectory_pb::decode(&m.data).map_err(anyhow::Error::msg)?;
-            let json_schema = cleartrace_schemas::schema::all()
-                .into_iter()
-                .find(|(n, _)| *n == trajectory_pb::SCHEMA_NAME)
-                .map(|(_, s)| serde_json::to_string(&s))
-                .transpose()?
-                .unwrap_or_default();
-            (serde_json::to_vec(&t)?, json_schema)
+            (serde_json::to_vec(&t)?, trajectory_json_schema.clone())
         } else {
             (
                 m.data.to_vec(),
