@@ -17,6 +17,9 @@ model name picks a quirk of real servers, so that one server covers them all:
     slow           headers at once, then the body after 3 s
     echo-auth      HTTP 401 whose error message echoes the Authorization header
     garbage        HTTP 200 with a body that is not JSON
+    surrogate      HTTP 200 with JSON text holding a lone surrogate escape
+    no-choices     HTTP 200 with a JSON body without choices
+    huge           HTTP 200 with a 9 MB body (over the client's 8 MiB limit)
 
 `stream: true` is answered with server-sent events whatever the quirk.
 With --tls DIR the server speaks HTTPS with a certificate from a fresh CA
@@ -136,6 +139,22 @@ class Handler(BaseHTTPRequestHandler):
             self.send_header("Content-Length", str(len(body)))
             self.end_headers()
             self.wfile.write(body)
+            return
+        if quirk in ("surrogate", "no-choices", "huge"):
+            if quirk == "surrogate":
+                body = b'{"choices": [{"index": 0, "message": {"role": "assistant", "content": "\\ud800"}}]}'
+            elif quirk == "no-choices":
+                body = b'{"object": "error", "detail": "upstream model unloaded"}'
+            else:
+                body = b'{"choices": [{"index": 0, "message": {"role": "assistant", "content": "' + b"x" * (9 << 20) + b'"}}]}'
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            try:
+                self.wfile.write(body)
+            except OSError:
+                pass
             return
         if quirk == "think":
             content = "<think>Maybe grasp?\n```json\n{\"action\": \"grasp\", \"args\": {}}\n```\nNo: a stray { and the mug is blocked.</think>\n" + json.dumps(PUSH)

@@ -6,15 +6,7 @@ use anyhow::{bail, Context, Result};
 
 /// Expands files and directories (recursively, `*.mcap`) into a sorted list of files.
 pub fn expand_mcap_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    for p in paths {
-        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
-        if meta.is_dir() {
-            walk(p, &mut out)?;
-        } else {
-            out.push(p.clone());
-        }
-    }
+    let out = expand_mcap_paths_or_none(paths)?;
     if out.is_empty() {
         bail!(
             "no .mcap files found in {}",
@@ -24,6 +16,21 @@ pub fn expand_mcap_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
+    }
+    Ok(out)
+}
+
+/// [`expand_mcap_paths`], where directories that exist but hold no episode
+/// file (the run of a shard that got no scene) give an empty list.
+pub fn expand_mcap_paths_or_none(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
+        if meta.is_dir() {
+            walk(p, &mut out)?;
+        } else {
+            out.push(p.clone());
+        }
     }
     Ok(out)
 }

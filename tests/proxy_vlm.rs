@@ -504,3 +504,62 @@ fn an_agent_loop_is_recorded_through_both_proxies_and_reruns_offline_with_the_sa
     };
     assert_eq!(calls(&again), calls(&ep));
 }
+
+/// A cache with bad entries beside a good one: the proxy starts, counts
+/// the good one, names every bad one with its reason, and never blocks on
+/// a FIFO.
+#[cfg(unix)]
+#[test]
+fn bad_cache_entries_are_skipped_by_name_and_the_proxy_starts_with_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    std::fs::create_dir(&cache).unwrap();
+    let key = "ab".repeat(32);
+    std::fs::write(
+        cache.join(format!("{key}.json")),
+        format!(r#"{{"key": "{key}", "step": 0, "raw_reply": "{{}}"}}"#),
+    )
+    .unwrap();
+    std::fs::write(cache.join("truncated.json"), r#"{"key": "#).unwrap();
+    std::fs::create_dir(cache.join("dir.json")).unwrap();
+    std::os::unix::fs::symlink(cache.join("loop.json"), cache.join("loop.json")).unwrap();
+    assert!(Command::new("mkfifo")
+        .arg(cache.join("fifo.json"))
+        .status()
+        .unwrap()
+        .success());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+        .args(["proxy", "vlm", "--listen", "127.0.0.1:0", "--miss", "fail"])
+        .arg("--cache")
+        .arg(&cache)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut r = BufReader::new(child.stderr.take().unwrap());
+    let mut lines = Vec::new();
+    for _ in 0..5 {
+        let mut line = String::new();
+        r.read_line(&mut line).unwrap();
+        lines.push(line);
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let all = lines.concat();
+    assert!(
+        lines[0].contains("1 cached replies, 4 unreadable files skipped"),
+        "{all}"
+    );
+    for (name, why) in [
+        ("truncated.json", "not a cached reply"),
+        ("dir.json", "a directory"),
+        ("loop.json", "link"),
+        ("fifo.json", "not a regular file"),
+    ] {
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("warning: skipped") && l.contains(name) && l.contains(why)),
+            "{name}: {all}"
+        );
+    }
+}

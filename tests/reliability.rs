@@ -251,6 +251,31 @@ fn a_full_disk_is_named_with_its_path_and_leaves_no_partial_files() {
     assert_eq!(e.matches("os error").count(), 1, "{e}");
     assert!(!run.join("manifest.json.partial").exists());
     assert!(run.join("manifest.json").exists(), "the old manifest stays");
+
+    // Two jobs, both writer threads failing: every error line names its
+    // file once, however the failure reached it.
+    let run2 = dir.path().join("run2");
+    let o = with_file_size_limit(
+        bin()
+            .args([
+                "record", "--method", "full", "--limit", "3", "--jobs", "2", "--out",
+            ])
+            .arg(&run2),
+        8_000,
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    let errors: Vec<&str> = e.lines().filter(|l| l.starts_with("error:")).collect();
+    assert!(!errors.is_empty(), "{e}");
+    for line in errors {
+        let file = line
+            .split_whitespace()
+            .find(|w| w.contains(".mcap"))
+            .unwrap_or_else(|| panic!("no file named: {line}"))
+            .trim_end_matches(':');
+        assert_eq!(line.matches(file).count(), 1, "{line}");
+        assert_eq!(line.matches("os error").count(), 1, "{line}");
+    }
 }
 
 #[cfg(unix)]
@@ -396,6 +421,16 @@ fn hand_edited_scenes_are_checked_before_anything_starts() {
             "unknown field \"lighting\"",
         ),
         (
+            "a yaw of 1e300",
+            Box::new(|s| s["obstacles"][0]["pose"]["yaw_rad"] = 1e300.into()),
+            "outside [-2 pi, 2 pi]",
+        ),
+        (
+            "a yaw in degrees",
+            Box::new(|s| s["target"]["pose"]["yaw_rad"] = (-270.0).into()),
+            "outside [-2 pi, 2 pi]",
+        ),
+        (
             "duplicate name",
             Box::new(|s| s["obstacles"][0]["name"] = s["target"]["name"].clone()),
             "two objects are named \"apple\"",
@@ -415,6 +450,10 @@ fn hand_edited_scenes_are_checked_before_anything_starts() {
             .stdin(Stdio::null())
             .output()
             .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{what}");
+        assert!(stderr(&o).contains(want), "{what}: {}", stderr(&o));
+        // And so does the scene viewer.
+        let o = cleartrace(&["sim", "view", s(&f), "-o", s(&dir.path().join("v.png"))]);
         assert_eq!(o.status.code(), Some(2), "{what}");
         assert!(stderr(&o).contains(want), "{what}: {}", stderr(&o));
     }

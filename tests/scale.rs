@@ -119,8 +119,56 @@ fn a_bench_run_as_three_shards_and_appended_equals_one_run() {
     assert_eq!(std::fs::read(merged.join("dataset.json")).unwrap(), before);
 }
 
+/// What a reader that lists the directory sees (as pyarrow, DuckDB and
+/// Polars do, reading every partition on disk): the `run=` partitions of
+/// each table, and whether they are exactly the runs `dataset.json` lists.
+fn partitions_on_disk(ds: &Path) -> (Vec<String>, Vec<String>) {
+    let list = |table: &str| {
+        let mut v: Vec<String> = std::fs::read_dir(ds.join(table))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.starts_with('.'))
+            .collect();
+        v.sort();
+        v
+    };
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
+    let mut listed: Vec<String> = m["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| format!("run={}", r["name"].as_str().unwrap()))
+        .collect();
+    listed.sort();
+    assert_eq!(list("episodes"), listed, "episodes partitions on disk");
+    assert_eq!(list("steps"), listed, "steps partitions on disk");
+    (list("episodes"), listed)
+}
+
+/// Episode and step counts as pyarrow reads the directory, with no help
+/// from `dataset.json`.
+fn pyarrow_counts(ds: &Path) -> Option<(u64, u64)> {
+    if std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_some() {
+        return None;
+    }
+    let script = r#"
+import sys, pyarrow.dataset as ds
+n = [ds.dataset(sys.argv[1] + "/" + t, format="parquet", partitioning="hive").count_rows() for t in ("episodes", "steps")]
+print(n[0], n[1])
+"#;
+    let o = Command::new(python())
+        .args(["-c", script, p(ds)])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let t = String::from_utf8(o.stdout).unwrap();
+    let mut it = t.split_whitespace().map(|x| x.parse::<u64>().unwrap());
+    Some((it.next().unwrap(), it.next().unwrap()))
+}
+
 #[test]
-fn a_killed_append_leaves_the_dataset_as_it_was() {
+fn an_append_killed_or_failed_anywhere_is_all_or_nothing_for_every_reader() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("ds");
     ok(&[
@@ -133,6 +181,7 @@ fn a_killed_append_leaves_the_dataset_as_it_was() {
         p(&ds),
     ]);
     let before = std::fs::read(ds.join("dataset.json")).unwrap();
+    let before_counts = pyarrow_counts(&ds);
     let report = |name: &str| {
         let out = dir.path().join(name);
         ok(&[
@@ -147,31 +196,47 @@ fn a_killed_append_leaves_the_dataset_as_it_was() {
         std::fs::read_to_string(out.join("report.md")).unwrap()
     };
     let clean = report("r0");
-    for point in ["append-after-partitions", "append-after-manifest"] {
-        let o = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-            .args(["analyze", "export", "fixtures/episodes", "--shard", "1/2"])
+    let append = |envs: &[(&str, &str)]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_cleartrace"));
+        c.args(["analyze", "export", "fixtures/episodes", "--shard", "1/2"])
             .args(["--run-name", "second", "--append", "-o", p(&ds)])
-            .env("CLEARTRACE_TEST_KILL_AT", point)
-            .current_dir(root())
-            .output()
-            .unwrap();
-        assert_eq!(o.status.code(), Some(137), "{}", text(&o));
-        if point == "append-after-partitions" {
-            // The new partition is on disk, but not listed: not read.
-            assert_eq!(std::fs::read(ds.join("dataset.json")).unwrap(), before);
-            assert_eq!(report("r1"), clean);
+            .current_dir(root());
+        for (k, v) in envs {
+            c.env(k, v);
         }
-    }
-    // Killed after the manifest: the append has landed whole.
+        c.output().unwrap()
+    };
+    // A failure at the last moment (a full disk, say): exit 2, the error
+    // named, and nothing of the append anywhere, beside the dataset or in it.
+    let o = append(&[("CLEARTRACE_TEST_FAIL_AT", "append-before-swap")]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("injected failure"), "{}", text(&o));
+    assert_eq!(std::fs::read(ds.join("dataset.json")).unwrap(), before);
+    assert_eq!(partitions_on_disk(&ds).0, ["run=episodes"]);
+    assert_eq!(pyarrow_counts(&ds), before_counts);
+    let leftovers: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial"))
+        .collect();
+    assert!(leftovers.is_empty(), "left behind: {leftovers:?}");
+    // Killed before the exchange: every reader sees the old dataset.
+    let o = append(&[("CLEARTRACE_TEST_KILL_AT", "append-before-swap")]);
+    assert_eq!(o.status.code(), Some(137), "{}", text(&o));
+    assert_eq!(std::fs::read(ds.join("dataset.json")).unwrap(), before);
+    assert_eq!(partitions_on_disk(&ds).0, ["run=episodes"]);
+    assert_eq!(pyarrow_counts(&ds), before_counts);
+    assert_eq!(report("r1"), clean);
+    // Killed right after it: every reader sees the whole append.
+    let o = append(&[("CLEARTRACE_TEST_KILL_AT", "append-after-swap")]);
+    assert_eq!(o.status.code(), Some(137), "{}", text(&o));
+    assert_eq!(
+        partitions_on_disk(&ds).0,
+        ["run=episodes", "run=second"],
+        "the append landed whole"
+    );
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
-    let runs: Vec<&str> = m["runs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["name"].as_str().unwrap())
-        .collect();
-    assert_eq!(runs, ["episodes", "second"]);
     let total: u64 = m["runs"]
         .as_array()
         .unwrap()
@@ -179,9 +244,126 @@ fn a_killed_append_leaves_the_dataset_as_it_was() {
         .map(|r| r["episodes"].as_u64().unwrap())
         .sum();
     assert_eq!(total, 33, "the two halves hold every golden episode once");
-    // What a kill leaves beside the tables is never read, and goes with the
-    // next append.
+    if let (Some((e0, s0)), Some((e1, s1))) = (before_counts, pyarrow_counts(&ds)) {
+        assert_eq!(e1, 33);
+        let steps: u64 = m["runs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["steps"].as_u64().unwrap())
+            .sum();
+        assert_eq!(s1, steps);
+        assert!(e0 < e1 && s0 < s1);
+    }
+    // The previous dataset the kill left beside it goes with the next
+    // command on the dataset, and the runs already there are untouched.
     ok(&["analyze", "report", p(&ds), "-o", p(&dir.path().join("r2"))]);
+    let o = cleartrace(&[
+        "analyze",
+        "export",
+        "fixtures/episodes",
+        "--shard",
+        "1/2",
+        "--run-name",
+        "third",
+        "--append",
+        "-o",
+        p(&ds),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert_eq!(
+        partitions_on_disk(&ds).0,
+        ["run=episodes", "run=second", "run=third"]
+    );
+    let leftovers: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial"))
+        .collect();
+    assert!(leftovers.is_empty(), "left behind: {leftovers:?}");
+}
+
+/// One scene over four shards: three get nothing. Each shard still
+/// succeeds (as one task of an array job must), and the gathering step
+/// takes the empty ones in stride.
+#[test]
+fn empty_shards_succeed_and_are_gathered_in_stride() {
+    let dir = tempfile::tempdir().unwrap();
+    let merged = dir.path().join("merged");
+    let mut empty = 0;
+    for i in 0..4 {
+        let out = dir.path().join(format!("shard-{i}"));
+        let o = cleartrace(&[
+            "bench",
+            "--limit",
+            "1",
+            "--methods",
+            "no-vlm",
+            "--jobs",
+            "1",
+            "--shard",
+            &format!("{i}/4"),
+            "--out",
+            p(&out),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "shard {i}: {}", text(&o));
+        if text(&o).contains("0 of 1 scenes; nothing to record") {
+            empty += 1;
+            assert!(out.join("report/report.html").is_file());
+        }
+        let mut args = vec![
+            "analyze".to_string(),
+            "export".into(),
+            p(&out.join("episodes")).into(),
+            "--run-name".into(),
+            format!("shard-{i}"),
+            "-o".into(),
+            p(&merged).into(),
+        ];
+        if i > 0 {
+            args.push("--append".into());
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = cleartrace(&args);
+        assert_eq!(o.status.code(), Some(0), "append {i}: {}", text(&o));
+        // A replay suite's empty shard replays nothing, and passes.
+        let o = cleartrace(&[
+            "replay",
+            p(&out.join("episodes")),
+            "--check",
+            "--shard",
+            &format!("{i}/4"),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "replay shard {i}: {}", text(&o));
+    }
+    assert_eq!(empty, 3, "one scene, four shards");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(merged.join("dataset.json")).unwrap())
+            .unwrap();
+    assert_eq!(m["runs"].as_array().unwrap().len(), 4);
+    let total: u64 = m["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["episodes"].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 1);
+    ok(&[
+        "analyze",
+        "report",
+        p(&merged),
+        "-o",
+        p(&dir.path().join("r")),
+    ]);
+    if std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_none() {
+        let v: serde_json::Value = serde_json::from_str(&rows(&merged)).unwrap();
+        assert_eq!(v["episodes"].as_array().unwrap().len(), 1);
+    }
+    // Without --shard, no scene at all is still an error.
+    let none = dir.path().join("no-scenes");
+    std::fs::create_dir(&none).unwrap();
+    let o = cleartrace(&["record", "--scenes", p(&none)]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
 }
 
 #[test]

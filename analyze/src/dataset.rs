@@ -5,7 +5,6 @@
 //! The `run` column lives in the directory names only, as hive partitioning
 //! expects: DuckDB, pyarrow and Polars add it when they read the dataset.
 
-use std::collections::BTreeSet;
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -449,34 +448,7 @@ impl DatasetWriter {
                     message: crate::error::without_path(&e.to_string(), out),
                 }
             })?;
-        // An exchange that could not be atomic, interrupted between its two
-        // renames, left the old dataset beside the path: put it back.
-        if !out.exists() {
-            if let Ok(rd) = fs::read_dir(&parent) {
-                for e in rd.flatten() {
-                    let n = e.file_name().to_string_lossy().into_owned();
-                    if n.starts_with(&format!(".{name}.partial-"))
-                        && n.ends_with(".old")
-                        && e.path().join(MANIFEST).is_file()
-                    {
-                        fs::rename(e.path(), out).map_err(|err| AnalyzeError::io(out, err))?;
-                        break;
-                    }
-                }
-            }
-        }
-        // Left by an export that was killed (Ctrl-C, out of power), or the
-        // previous dataset left after a swap: never the dataset at `out`.
-        let prefix = format!(".{name}.partial-");
-        if let Ok(rd) = fs::read_dir(&parent) {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix)
-                    && e.file_type().is_ok_and(|t| t.is_dir())
-                {
-                    fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
-                }
-            }
-        }
+        restore_and_clean_staging(&parent, &name, out)?;
         fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
         Ok(DatasetWriter {
             out: out.to_path_buf(),
@@ -492,24 +464,15 @@ impl DatasetWriter {
     }
 
     /// Prepares to add runs to the dataset at `out` without rewriting the
-    /// runs already there. The new partitions are written beside them and
-    /// moved in, then `dataset.json` is replaced in one rename: a killed
-    /// append leaves the dataset as it was (partitions not in `dataset.json`
-    /// are not read, and the next export or append removes them). The rows
+    /// runs already there. The new dataset is built beside the old one, as a
+    /// full export builds it: a tree of hard links to the existing Parquet
+    /// files (a copy where the file system has no hard links), the new
+    /// partitions and a new `dataset.json`, put in place with the same
+    /// atomic exchange. Any reader of the directory (pyarrow, DuckDB, Polars,
+    /// this crate) sees the dataset before or after the append, never a mix,
+    /// and a failed or killed append leaves nothing behind at `out`. The rows
     /// are derived with the dataset's own taxonomy thresholds.
     pub fn append(out: &Path) -> Result<DatasetWriter> {
-        let manifest = read_manifest(out)?;
-        // One dataset, one set of rules and one table layout.
-        if manifest.taxonomy_version != crate::taxonomy::TAXONOMY_VERSION {
-            return Err(AnalyzeError::Input {
-                path: out.to_path_buf(),
-                message: format!(
-                    "the dataset was exported with taxonomy version {} and this build's is {}: export its runs anew (without --append) to add runs",
-                    manifest.taxonomy_version,
-                    crate::taxonomy::TAXONOMY_VERSION
-                ),
-            });
-        }
         let Some(name) = out.file_name().map(|n| n.to_string_lossy().into_owned()) else {
             return Err(AnalyzeError::Input {
                 path: out.to_path_buf(),
@@ -525,20 +488,46 @@ impl DatasetWriter {
                     message: crate::error::without_path(&e.to_string(), out),
                 }
             })?;
-        remove_unlisted(out, &manifest)?;
-        let staging = out.join(format!(".append-{}", std::process::id()));
-        fs::create_dir_all(&staging).map_err(|e| AnalyzeError::io(&staging, e))?;
-        Ok(DatasetWriter {
+        restore_and_clean_staging(&parent, &name, out)?;
+        let manifest = read_manifest(out)?;
+        // One dataset, one set of rules and one table layout.
+        if manifest.taxonomy_version != crate::taxonomy::TAXONOMY_VERSION {
+            return Err(AnalyzeError::Input {
+                path: out.to_path_buf(),
+                message: format!(
+                    "the dataset was exported with taxonomy version {} and this build's is {}: export its runs anew (without --append) to add runs",
+                    manifest.taxonomy_version,
+                    crate::taxonomy::TAXONOMY_VERSION
+                ),
+            });
+        }
+        let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
+        let writer = DatasetWriter {
             out: out.to_path_buf(),
             staging,
             _lock: lock,
             taxonomy: manifest.taxonomy.clone(),
-            existing: Some(manifest.runs),
+            existing: Some(manifest.runs.clone()),
             runs: Vec::new(),
             current: None,
             episodes: Vec::new(),
             steps: Vec::new(),
-        })
+        };
+        // Only the partitions the manifest lists: what an older build's
+        // killed append left inside the dataset is not carried over.
+        fs::create_dir_all(&writer.staging).map_err(|e| AnalyzeError::io(&writer.staging, e))?;
+        for table in ["episodes", "steps"] {
+            let dir = writer.staging.join(table);
+            fs::create_dir_all(&dir).map_err(|e| AnalyzeError::io(&dir, e))?;
+            for run in &manifest.runs {
+                let part = format!("run={}", run.name);
+                let from = out.join(table).join(&part);
+                if from.is_dir() {
+                    link_tree(&from, &dir.join(&part))?;
+                }
+            }
+        }
+        Ok(writer)
     }
 
     /// The thresholds the rows are derived with.
@@ -651,16 +640,16 @@ impl DatasetWriter {
     /// Closes the tables, writes `dataset.json` and moves the dataset into place.
     pub fn finish(mut self) -> Result<DatasetManifest> {
         self.end_run()?;
-        if let Some(existing) = self.existing.take() {
-            return self.finish_append(existing);
-        }
+        let appending = self.existing.is_some();
+        let mut runs = self.existing.take().unwrap_or_default();
+        runs.append(&mut self.runs);
         let manifest = DatasetManifest {
             format: "cleartrace-dataset".into(),
             version: DATASET_VERSION,
             created_by: format!("cleartrace {}", env!("CARGO_PKG_VERSION")),
             taxonomy_version: crate::taxonomy::TAXONOMY_VERSION,
             taxonomy: self.taxonomy.clone(),
-            runs: std::mem::take(&mut self.runs),
+            runs,
         };
         let path = self.staging.join(MANIFEST);
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
@@ -672,12 +661,15 @@ impl DatasetWriter {
             message: e.to_string(),
         };
         durable::sync_tree(&self.staging).map_err(record)?;
-        cleartrace_record::test_hook("export-before-swap");
+        let hook = if appending { "append" } else { "export" };
+        cleartrace_record::test_hook(&format!("{hook}-before-swap"));
+        cleartrace_record::test_fail(&format!("{hook}-before-swap"))
+            .map_err(|e| AnalyzeError::io(&self.out, e))?;
         // One atomic exchange: the path holds the old or the new dataset at
         // every moment; the old one is deleted only once the new one is there.
         let old = durable::replace_dir(&self.staging, &self.out).map_err(record)?;
         durable::sync_dir(durable::parent_dir(&self.out)).map_err(record)?;
-        cleartrace_record::test_hook("export-after-swap");
+        cleartrace_record::test_hook(&format!("{hook}-after-swap"));
         if let Some(old) = old {
             fs::remove_dir_all(&old).map_err(|e| AnalyzeError::io(&old, e))?;
         }
@@ -685,74 +677,59 @@ impl DatasetWriter {
     }
 }
 
-impl DatasetWriter {
-    fn finish_append(&mut self, existing: Vec<RunSummary>) -> Result<DatasetManifest> {
-        let mut runs = existing;
-        runs.append(&mut self.runs);
-        let manifest = DatasetManifest {
-            format: "cleartrace-dataset".into(),
-            version: DATASET_VERSION,
-            created_by: format!("cleartrace {}", env!("CARGO_PKG_VERSION")),
-            taxonomy_version: crate::taxonomy::TAXONOMY_VERSION,
-            taxonomy: self.taxonomy.clone(),
-            runs,
-        };
-        let record = |e: cleartrace_record::RecordError| AnalyzeError::Input {
-            path: self.out.clone(),
-            message: e.to_string(),
-        };
-        durable::sync_tree(&self.staging).map_err(record)?;
-        for table in ["episodes", "steps"] {
-            let from = self.staging.join(table);
-            let Ok(rd) = fs::read_dir(&from) else {
-                continue;
-            };
-            let to = self.out.join(table);
-            fs::create_dir_all(&to).map_err(|e| AnalyzeError::io(&to, e))?;
+/// Before a new export or append: puts back a dataset that an exchange
+/// without `RENAME_EXCHANGE`, interrupted between its two renames, left
+/// beside `out`, and removes the staging directories of killed exports
+/// and appends (never the dataset at `out`).
+fn restore_and_clean_staging(parent: &Path, name: &str, out: &Path) -> Result<()> {
+    let prefix = format!(".{name}.partial-");
+    if !out.exists() {
+        if let Ok(rd) = fs::read_dir(parent) {
             for e in rd.flatten() {
-                let dst = to.join(e.file_name());
-                fs::rename(e.path(), &dst).map_err(|err| AnalyzeError::io(&dst, err))?;
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix)
+                    && n.ends_with(".old")
+                    && e.path().join(MANIFEST).is_file()
+                {
+                    fs::rename(e.path(), out).map_err(|err| AnalyzeError::io(out, err))?;
+                    break;
+                }
             }
-            durable::sync_dir(&to).map_err(record)?;
-            cleartrace_record::test_hook("append-after-partitions");
         }
-        let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises") + "\n";
-        durable::write_atomic(
-            &self.out.join(MANIFEST),
-            text.as_bytes(),
-            durable::Durability::Step,
-        )
-        .map_err(record)?;
-        cleartrace_record::test_hook("append-after-manifest");
-        Ok(manifest)
     }
-}
-
-/// Removes what a killed append left: partitions of runs that
-/// `dataset.json` does not list, and append staging directories.
-fn remove_unlisted(out: &Path, manifest: &DatasetManifest) -> Result<()> {
-    let listed: BTreeSet<String> = manifest
-        .runs
-        .iter()
-        .map(|r| format!("run={}", r.name))
-        .collect();
-    for table in ["episodes", "steps"] {
-        let dir = out.join(table);
-        let Ok(rd) = fs::read_dir(&dir) else {
-            continue;
-        };
+    if let Ok(rd) = fs::read_dir(parent) {
         for e in rd.flatten() {
-            let n = e.file_name().to_string_lossy().into_owned();
-            if n.starts_with("run=") && !listed.contains(&n) {
+            if e.file_name().to_string_lossy().starts_with(&prefix)
+                && e.file_type().is_ok_and(|t| t.is_dir())
+            {
                 fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
             }
         }
     }
+    // Staging directories that appends of earlier builds made inside the dataset.
     if let Ok(rd) = fs::read_dir(out) {
         for e in rd.flatten() {
             if e.file_name().to_string_lossy().starts_with(".append-") {
                 fs::remove_dir_all(e.path()).map_err(|err| AnalyzeError::io(&e.path(), err))?;
             }
+        }
+    }
+    Ok(())
+}
+
+/// Mirrors the directory `from` at `to` with hard links to its files (their
+/// content is never written again), copying where the file system has no
+/// hard links. Symbolic links and special files are not followed.
+fn link_tree(from: &Path, to: &Path) -> Result<()> {
+    fs::create_dir_all(to).map_err(|e| AnalyzeError::io(to, e))?;
+    for e in fs::read_dir(from).map_err(|e| AnalyzeError::io(from, e))? {
+        let e = e.map_err(|err| AnalyzeError::io(from, err))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        let t = e.file_type().map_err(|err| AnalyzeError::io(&src, err))?;
+        if t.is_dir() {
+            link_tree(&src, &dst)?;
+        } else if t.is_file() && fs::hard_link(&src, &dst).is_err() {
+            fs::copy(&src, &dst).map_err(|err| AnalyzeError::io(&dst, err))?;
         }
     }
     Ok(())
@@ -831,9 +808,11 @@ fn write_runs(
             }
         }
     }
-    // Nothing readable: keep whatever dataset is at `out` (the staging
-    // directory is removed on drop).
-    if writer.runs.iter().all(|r| r.episodes == 0) {
+    // Files given but none readable: keep whatever dataset is at `out` (the
+    // staging directory is removed on drop). Runs with no files at all (the
+    // run of a shard that got no scene) are written, as empty runs.
+    let given: usize = runs.iter().map(|r| r.files.len()).sum();
+    if given > 0 && writer.runs.iter().all(|r| r.episodes == 0) {
         let skipped: Vec<String> = writer
             .runs
             .iter()

@@ -114,6 +114,7 @@ pub struct Proxy {
     shared: Arc<Shared>,
     listener: tokio::net::TcpListener,
     runtime: tokio::runtime::Runtime,
+    skipped: Vec<cleartrace_vlm::SkippedEntry>,
 }
 
 impl Proxy {
@@ -123,7 +124,9 @@ impl Proxy {
         let mut by_key = BTreeMap::new();
         let mut by_step = BTreeMap::new();
         let mut next_step = 0;
-        let mut loaded = dir.load()?;
+        // One bad file (truncated, oversized, a FIFO or a link loop) is
+        // left out by name; the proxy starts with the rest.
+        let (mut loaded, skipped) = dir.load_skipping()?;
         loaded.sort_by_key(|e| (e.recorded_unix_ns.unwrap_or(0), e.step));
         for e in loaded {
             by_step.entry(e.step).or_insert_with(|| e.key.clone());
@@ -196,6 +199,7 @@ impl Proxy {
             shared,
             listener,
             runtime,
+            skipped,
         })
     }
 
@@ -204,6 +208,11 @@ impl Proxy {
         self.listener
             .local_addr()
             .unwrap_or(self.shared.config.listen)
+    }
+
+    /// The cache's `*.json` files that were not read, with the reason.
+    pub fn skipped(&self) -> &[cleartrace_vlm::SkippedEntry] {
+        &self.skipped
     }
 
     /// Replies in the cache.

@@ -120,10 +120,14 @@ class Recorder:
         ``step`` is a step of docs/FORMAT.md, "JSON Lines ingest", with:
 
         - ``step`` (defaults to the next index), ``t_ns``, ``t_end_ns``;
+        - ``t_ns``, ``t_end_ns``, ``feedback``, ``target_lift_m`` (required);
         - ``image``: PNG or JPEG bytes, an ``(H, W, 3)`` uint8 array (encoded
-          as PNG), or ``{"format": "jpeg", "data": ..., "width": W, "height": H}``;
-          optional ``depth``: an ``(H, W)`` float32 array in metres;
-        - ``camera``, ``objects``; ``prompt`` (``template_version``,
+          as PNG; other dtypes are refused), or ``{"format": "jpeg", "data":
+          ..., "width": W, "height": H}``; left out (or None) for a robot
+          without a camera, recorded as absent; optional ``depth``: an
+          ``(H, W)`` float32 array in metres;
+        - ``camera``, ``objects`` (each recorded as absent when left out);
+          ``prompt`` (``template_version``,
           ``messages``; a message's ``content`` may be a string, and an
           ``image_url`` part with an empty ``image_sha256`` is this step's image);
         - ``vlm``: the exchange (``raw_reply``, ``request``, ``latency_s``,
@@ -142,10 +146,18 @@ class Recorder:
         index = s.setdefault("step", self.steps_written)
         kwargs: Dict[str, Any] = {}
         image = s.pop("image", None)
-        if isinstance(image, np.ndarray):
-            rgb = np.ascontiguousarray(image, dtype=np.uint8)
-            if rgb.ndim != 3 or rgb.shape[2] != 3:
-                raise ValueError(f"step {index}: image array must be (H, W, 3) uint8, got {rgb.shape}")
+        if image is None:
+            pass  # no camera frame: recorded as absent, never as a blank image
+        elif isinstance(image, np.ndarray):
+            if image.dtype != np.uint8:
+                # A silent cast would record a renderer's [0, 1] floats as black.
+                raise ValueError(
+                    f"step {index}: field `image`: the array has dtype {image.dtype}, expected uint8 "
+                    "(for floats in [0, 1]: (np.clip(a, 0, 1) * 255).round().astype(np.uint8))"
+                )
+            if image.ndim != 3 or image.shape[2] != 3:
+                raise ValueError(f"step {index}: field `image`: the array must be (H, W, 3) uint8, got shape {image.shape}")
+            rgb = np.ascontiguousarray(image)
             kwargs.update(rgb=rgb.tobytes(), rgb_width=rgb.shape[1], rgb_height=rgb.shape[0])
             s["image"] = {"format": "png"}
         elif isinstance(image, (bytes, bytearray, memoryview)):
@@ -160,16 +172,23 @@ class Recorder:
             image = dict(image)
             data = image.pop("data", None)
             if data is None:
-                raise ValueError(f"step {index}: image needs its bytes in `data`")
+                raise ValueError(f"step {index}: field `image`: the dict needs its bytes in `data`")
             kwargs["image"] = bytes(data)
             s["image"] = image
         else:
-            raise ValueError(f"step {index}: image must be PNG/JPEG bytes or an (H, W, 3) uint8 array")
+            raise ValueError(
+                f"step {index}: field `image`: {type(image).__name__} is not PNG/JPEG bytes, "
+                "an (H, W, 3) uint8 array, a dict with `data`, or None (no camera frame)"
+            )
         depth = s.pop("depth", None)
         if depth is not None:
+            if not np.issubdtype(np.asarray(depth).dtype, np.floating):
+                raise ValueError(
+                    f"step {index}: field `depth`: the array has dtype {np.asarray(depth).dtype}, expected float32 metres"
+                )
             d = np.ascontiguousarray(depth, dtype="<f4")
             if d.ndim != 2:
-                raise ValueError(f"step {index}: depth must be an (H, W) float32 array, got {d.shape}")
+                raise ValueError(f"step {index}: field `depth`: the array must be (H, W) float32, got shape {d.shape}")
             kwargs["depth"] = d.tobytes()
             s["depth"] = {"format": "32fc1", "width": d.shape[1], "height": d.shape[0]}
         traj = s.pop("trajectory", None)

@@ -499,8 +499,17 @@ impl Recorder {
     ) -> PyResult<()> {
         let path = &self.path;
         let bad = |m: String| err(format!("{}: {m}", path.display()));
-        let mut s: IngestStep =
+        // Decoded in two stages so that a refusal names the step and the
+        // field, not a position in a JSON text the user never wrote.
+        let value: Value =
             serde_json::from_str(step_json).map_err(|e| bad(format!("not a valid step: {e}")))?;
+        let index = value.get("step").and_then(Value::as_u64);
+        let mut s: IngestStep = serde_json::from_value(value).map_err(|e| {
+            let at = index.map(|i| format!("step {i}: ")).unwrap_or_default();
+            bad(format!(
+                "{at}not a valid step: {e} (docs/PYTHON.md lists the fields a step needs)"
+            ))
+        })?;
         if let Some(cols) = &columns {
             if !s.samples.is_empty() {
                 return Err(bad(format!(
@@ -518,12 +527,19 @@ impl Recorder {
         }
         let step_no = s.step;
         let at = |m: String| bad(format!("step {step_no}: {m}"));
-        let (img_fmt, w, h) = (s.image.format, s.image.width, s.image.height);
+        let described = s.image.as_ref().map(|i| (i.format, i.width, i.height));
         let depth_dims = s.depth.as_ref().map(|d| (d.width, d.height));
         let record = py.detach(|| -> Result<StepRecord, String> {
-            let image = match (image, rgb) {
-                (Some(bytes), None) => image_from_bytes(img_fmt, bytes.to_vec(), w, h, "image")?,
-                (None, Some(raw)) => {
+            let image = match (image, rgb, described) {
+                (Some(bytes), None, Some((img_fmt, w, h))) => Some(image_from_bytes(
+                    img_fmt,
+                    bytes.to_vec(),
+                    w,
+                    h,
+                    "image",
+                )?),
+                (None, None, None) => None,
+                (None, Some(raw), Some(_)) => {
                     let want = rgb_width as usize * rgb_height as usize * 3;
                     if raw.len() != want || want == 0 {
                         return Err(format!(
@@ -531,14 +547,18 @@ impl Recorder {
                             raw.len()
                         ));
                     }
-                    Image {
+                    Some(Image {
                         format: ImageFormat::Png,
                         width: rgb_width,
                         height: rgb_height,
                         data: cleartrace_record::encode_png_rgb(raw, rgb_width, rgb_height),
-                    }
+                    })
                 }
-                _ => return Err("image: give the image bytes or an RGB array".into()),
+                _ => {
+                    return Err(
+                        "image: give the image bytes with their description, an RGB array, or no image at all".into(),
+                    )
+                }
             };
             let depth = match (depth, depth_dims) {
                 (Some(d), Some((w, h))) => Some(image_from_bytes(

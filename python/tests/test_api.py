@@ -218,6 +218,60 @@ def test_bad_steps_are_refused_and_nothing_is_lost(tmp_path):
         rec.write_step(make_step(2, rng))
 
 
+def test_refusals_name_the_step_and_the_field(tmp_path):
+    rng = np.random.default_rng(12)
+    rec = ct.Recorder(tmp_path / "ep.mcap", header=header())
+    rec.write_step(make_step(0, rng))
+    missing = make_step(1, rng)
+    del missing["feedback"]
+    with pytest.raises(ct.CleartraceError) as e:
+        rec.write_step(missing)
+    msg = str(e.value)
+    assert "step 1" in msg and "feedback" in msg and "docs/PYTHON.md" in msg, msg
+    assert "line 1 column" not in msg, msg
+    # A renderer's floats in [0, 1]: refused, not recorded black.
+    grey = make_step(1, rng, image=np.full((16, 24, 3), 0.8, dtype=np.float32))
+    with pytest.raises(ValueError, match=r"step 1: field `image`: the array has dtype float32, expected uint8"):
+        rec.write_step(grey)
+    with pytest.raises(ValueError, match=r"step 1: field `image`: str is not"):
+        rec.write_step(make_step(1, rng, image="frame.png"))
+    with pytest.raises(ValueError, match=r"step 1: field `depth`: the array has dtype int64"):
+        rec.write_step({**make_step(1, rng), "depth": np.zeros((16, 24), dtype=np.int64)})
+    # Nothing of the refused steps was written; the next one goes on.
+    rec.write_step(make_step(1, rng))
+    rec.finish(success=False)
+    assert [s.index for s in ct.read_episode(tmp_path / "ep.mcap").steps] == [0, 1]
+
+
+def test_a_step_without_camera_image_or_poses_is_recorded_as_absent(tmp_path):
+    """A robot or tool that has no camera: the parts it did not see are
+    listed as absent, never filled with a blank that reads as measured."""
+    rng = np.random.default_rng(13)
+    out = tmp_path / "ep.mcap"
+    rec = ct.Recorder(out, header=header())
+    blind = make_step(0, rng)
+    for k in ("image", "camera", "objects"):
+        del blind[k]
+    blind["prompt"]["messages"] = blind["prompt"]["messages"][:1]
+    rec.write_step(blind)
+    rec.write_step({**make_step(1, rng), "image": None})
+    rec.finish(success=False)
+    report = ct.validate(out)[0]
+    assert report["valid"], report
+    ep = ct.read_episode(out)
+    assert ep.steps[0].observation["absent"] == ["object_poses", "camera", "image"]
+    assert ep.steps[0].observation["objects"] == []
+    assert ep.steps[0].image.data == b""
+    assert ep.steps[1].observation["absent"] == ["image"]
+    assert ep.steps[1].observation["camera"] == CAMERA
+    # The MCAP has no camera message for either step.
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    assert "/camera/rgb" not in topics
+
+
 def test_exception_in_with_block_leaves_a_valid_file(tmp_path):
     rng = np.random.default_rng(3)
     out = tmp_path / "ep.mcap"

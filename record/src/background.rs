@@ -156,7 +156,10 @@ impl BackgroundRecorder {
     /// The writer's error: the first time as it was, later by its message.
     fn failure(&mut self, state: &mut State) -> Option<RecordError> {
         if let Some(e) = state.failure.take() {
-            self.failed = Some(e.to_string());
+            // Kept without the path, which the later errors name themselves.
+            let text = e.to_string();
+            let prefix = format!("{}: ", self.path.display());
+            self.failed = Some(text.strip_prefix(&prefix).unwrap_or(&text).to_string());
             return Some(e);
         }
         self.failed.as_ref().map(|m| RecordError::Invalid {
@@ -240,8 +243,9 @@ impl Drop for BackgroundRecorder {
     fn drop(&mut self) {
         if self.writer.is_some() {
             // The recorder's own drop closes the file and says so.
+            // Every error of this crate names the file already.
             if let Err(e) = self.drain() {
-                eprintln!("error: {}: {e}", self.path.display());
+                eprintln!("error: {e}");
             }
         }
     }

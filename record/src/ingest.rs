@@ -5,8 +5,8 @@ use std::path::{Component, Path, PathBuf};
 use base64::Engine as _;
 use cleartrace_schemas::ingest::{IngestImage, IngestLine, IngestStep};
 use cleartrace_schemas::{
-    topics, ContentPart, Image, ImageFormat, Observation, Prompt, StepAction, StepOutcome,
-    StepRecord, Trajectory,
+    topics, AbsentPart, CameraInfo, ContentPart, Image, ImageFormat, Observation, Prompt,
+    StepAction, StepOutcome, StepRecord, Trajectory,
 };
 
 use crate::durable::{commit_file, Durability};
@@ -63,7 +63,20 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
         message,
     };
     let images_dir = match &opts.images_dir {
-        Some(d) => Some(d.canonicalize().map_err(io_err(d))?),
+        Some(d) => {
+            let bad = |message: String| RecordError::Invalid {
+                path: d.clone(),
+                message,
+            };
+            let meta = std::fs::metadata(d)
+                .map_err(|e| bad(format!("--images: {}", crate::error::describe_io(&e))))?;
+            if !meta.is_dir() {
+                return Err(bad(
+                    "--images names a file; it must be the directory the image paths are relative to".into(),
+                ));
+            }
+            Some(d.canonicalize().map_err(io_err(d))?)
+        }
         None => None,
     };
     let mut recorder: Option<Recorder> = None;
@@ -190,7 +203,10 @@ fn convert_step(
     s: IngestStep,
     images_dir: Option<&Path>,
 ) -> std::result::Result<StepRecord, String> {
-    let image = load_image(&s.image, images_dir, "image")?;
+    let image = match &s.image {
+        Some(i) => Some(load_image(i, images_dir, "image")?),
+        None => None,
+    };
     let depth = match &s.depth {
         Some(d) => Some(load_image(d, images_dir, "depth")?),
         None => None,
@@ -200,12 +216,28 @@ fn convert_step(
 
 /// Builds the step record of an ingest step whose image bytes (and depth
 /// buffer) were read already: image references, the prompt hash and the
-/// final digest are computed, as `record ingest` does.
+/// final digest are computed, as `record ingest` does. A step without an
+/// image, a camera or objects records each as absent (docs/FORMAT.md,
+/// "Absent parts"), never as a measured blank.
 pub fn step_record(
     s: IngestStep,
-    image: Image,
+    image: Option<Image>,
     depth: Option<Image>,
 ) -> std::result::Result<StepRecord, String> {
+    let mut absent = Vec::new();
+    let image = image.unwrap_or_else(|| {
+        absent.push(AbsentPart::Image);
+        Image::absent()
+    });
+    let camera = s.camera.unwrap_or_else(|| {
+        absent.push(AbsentPart::Camera);
+        CameraInfo::absent()
+    });
+    let objects = s.objects.unwrap_or_else(|| {
+        absent.push(AbsentPart::ObjectPoses);
+        Vec::new()
+    });
+    absent.sort();
     if image.format == ImageFormat::Depth32F {
         return Err(
             "image: format 32fc1 is for depth; the camera image must be png or jpeg".into(),
@@ -239,11 +271,11 @@ pub fn step_record(
         observation: Observation {
             step: s.step,
             t_ns: s.t_ns,
-            objects: s.objects,
-            camera: s.camera,
+            objects,
+            camera,
             image: image_ref,
             depth: depth.as_ref().map(|d| d.reference(topics::CAMERA_DEPTH)),
-            absent: Vec::new(),
+            absent,
         },
         image,
         depth,
@@ -286,10 +318,12 @@ fn confined(dir: &Path, rel: &str) -> std::result::Result<PathBuf, String> {
             "image path {rel:?} must be relative to --images and may not contain `..`"
         ));
     }
-    let full = dir
-        .join(p)
-        .canonicalize()
-        .map_err(|e| format!("image {rel:?}: {e}"))?;
+    let full = dir.join(p).canonicalize().map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => {
+            format!("image {rel:?} is not in --images {}", dir.display())
+        }
+        _ => format!("image {rel:?} in --images {}: {e}", dir.display()),
+    })?;
     if !full.starts_with(dir) {
         return Err(format!("image path {rel:?} leads outside --images"));
     }

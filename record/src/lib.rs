@@ -51,3 +51,16 @@ pub fn test_hook(point: &str) {
         std::process::exit(137);
     }
 }
+
+/// Test hook: when `CLEARTRACE_TEST_FAIL_AT` names `point`, returns an I/O
+/// error there (what a full disk or a failing device gives), so that tests
+/// can check that a failure at that point leaves nothing half-done.
+#[doc(hidden)]
+pub fn test_fail(point: &str) -> std::io::Result<()> {
+    if std::env::var_os("CLEARTRACE_TEST_FAIL_AT").is_some_and(|v| v == point) {
+        return Err(std::io::Error::other(format!(
+            "injected failure at {point} (CLEARTRACE_TEST_FAIL_AT)"
+        )));
+    }
+    Ok(())
+}

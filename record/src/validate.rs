@@ -210,10 +210,17 @@ fn unknown_field_warnings(ep: &crate::Episode) -> Vec<String> {
         .unknown_fields
         .iter()
         .map(|f| {
-            format!(
-                "[fields] {f} is not a field of format {}; readers ignore it",
-                cleartrace_schemas::FORMAT_VERSION
-            )
+            let declared = ep.header.format_version;
+            if declared == cleartrace_schemas::FORMAT_VERSION {
+                format!("[fields] {f} is not a field of format {declared}; readers ignore it")
+            } else {
+                // The file declares an older version: its fields are a
+                // subset of this build's, so the field is in neither.
+                format!(
+                    "[fields] {f} is not a field of format {declared}, which the file declares (nor of any later version up to {}); readers ignore it",
+                    cleartrace_schemas::FORMAT_VERSION
+                )
+            }
         })
         .collect();
     if ep.report.unknown_fields.len() >= crate::read::MAX_UNKNOWN_FIELDS {

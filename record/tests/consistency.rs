@@ -237,6 +237,24 @@ fn unknown_fields_are_warnings_that_name_the_topic_and_path() {
         w.contains("[fields] /cleartrace/step/action: confidence is not a field"),
         "{w}"
     );
+    assert!(
+        w.contains(&format!(
+            "is not a field of format {};",
+            cleartrace_schemas::FORMAT_VERSION
+        )),
+        "{w}"
+    );
+
+    // A file of an older version is told about its own version.
+    let old = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fixtures/compat-1.0/success.mcap");
+    let dst = dir.path().join("extra-1.0.mcap");
+    rewrite(&old, &dst, &mut edit).unwrap();
+    let w = validate_file(&dst).warnings.join("\n");
+    assert!(
+        w.contains("confidence is not a field of format 1.0, which the file declares"),
+        "{w}"
+    );
 }
 
 #[test]

@@ -146,3 +146,67 @@ fn an_overlong_line_is_refused_without_reading_it_all() {
         .to_string();
     assert!(e.contains("line 1: line is longer than 1024 bytes"), "{e}");
 }
+
+/// `--images` that is a file, missing, or empty: the message names
+/// `--images`, not only the log and the image.
+#[test]
+fn a_wrong_images_directory_is_named_as_such() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = fixture_dir().join("episode.jsonl");
+    let run = |images: &Path| {
+        ingest_jsonl(&log, dir.path().join("o.mcap"), &opts(images))
+            .unwrap_err()
+            .to_string()
+    };
+    let e = run(&log);
+    assert!(e.contains("--images names a file"), "{e}");
+    let e = run(&dir.path().join("no-such-dir"));
+    assert!(e.contains("--images") && e.contains("no-such-dir"), "{e}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let e = run(&empty);
+    assert!(
+        e.contains("\"step-000.png\" is not in --images") && e.contains("empty"),
+        "{e}"
+    );
+    assert!(!dir.path().join("o.mcap").exists());
+}
+
+/// A robot without a camera: steps without `image`, `camera` and
+/// `objects` ingest, with those parts listed as absent.
+#[test]
+fn a_step_without_image_camera_or_objects_is_recorded_as_absent() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(fixture_dir().join("episode.jsonl")).unwrap();
+    let lines: Vec<String> = text
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            if v["type"] == "step" {
+                let o = v.as_object_mut().unwrap();
+                o.remove("image");
+                o.remove("camera");
+                o.remove("objects");
+                // The prompt no longer refers to an image of the step.
+                for m in o["prompt"]["messages"].as_array_mut().unwrap() {
+                    if let Some(parts) = m["content"].as_array_mut() {
+                        parts.retain(|p| p["type"] != "image_url");
+                    }
+                }
+            }
+            v.to_string()
+        })
+        .collect();
+    let input = dir.path().join("blind.jsonl");
+    std::fs::write(&input, lines.join("\n")).unwrap();
+    let out = dir.path().join("blind.mcap");
+    ingest_jsonl(&input, &out, &IngestOptions::default()).unwrap();
+    let v = validate_file(&out);
+    assert!(v.is_valid(), "{:?}", v.problems);
+    let ep = read_episode(&out).unwrap();
+    use cleartrace_schemas::AbsentPart::*;
+    for s in &ep.steps {
+        assert_eq!(s.observation.absent, [ObjectPoses, Camera, Image]);
+        assert!(s.image.data.is_empty() && s.observation.objects.is_empty());
+    }
+}

@@ -278,6 +278,31 @@ pub fn replay_file(path: &Path, opts: &ReplayOptions) -> ReplayReport {
         };
         return report;
     }
+    // A message that does not decode leaves its step out of the episode:
+    // comparing would only report a missing step, not why it is missing.
+    // (A message that decodes but disagrees is compared, field by field.)
+    if let Some((step, missing)) = ep.report.incomplete_steps.first() {
+        let problems = &ep.report.problems;
+        let first = problems
+            .iter()
+            .find(|p| missing.iter().any(|t| p.contains(t)))
+            .or(problems.first())
+            .cloned()
+            .unwrap_or_else(|| format!("step {step} lacks {}", missing.join(", ")));
+        let more = problems.len().saturating_sub(1);
+        report.verdict = Verdict::Error {
+            message: format!(
+                "{}: {first}{}; the recording cannot be replayed as it is (`cleartrace validate` lists every problem, `cleartrace recover` keeps the steps that decode)",
+                path.display(),
+                if more > 0 {
+                    format!(" (and {more} more problem{})", if more == 1 { "" } else { "s" })
+                } else {
+                    String::new()
+                }
+            ),
+        };
+        return report;
+    }
     let mut config = config_of(&ep);
     config.lineage = Some(Lineage {
         source_episode_id: ep.header.episode_id.clone(),

@@ -160,6 +160,44 @@ fn a_damaged_or_missing_recording_is_an_error_verdict() {
     assert!(matches!(r.verdict, Verdict::Error { .. }));
 }
 
+/// A step message that does not decode is named, as `validate` names it,
+/// not reported as a step count that differs.
+#[test]
+fn a_message_that_does_not_decode_is_named_not_counted() {
+    struct BreakTrajectory;
+    impl cleartrace_record::rewrite::Editor for BreakTrajectory {
+        fn message(&mut self, topic: &str, seq: u32, data: Vec<u8>) -> Option<Vec<u8>> {
+            Some(
+                if topic == cleartrace_schemas::topics::TRAJECTORY && seq == 0 {
+                    br#"{"samples": "not a list"}"#.to_vec()
+                } else {
+                    data
+                },
+            )
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let broken = dir.path().join("broken.mcap");
+    cleartrace_record::rewrite::rewrite(&fixture("00-"), &broken, &mut BreakTrajectory).unwrap();
+    let problems = cleartrace_record::validate_file(&broken).problems;
+    assert!(!problems.is_empty());
+    let r = replay_file(&broken, &ReplayOptions::default());
+    assert_eq!(r.verdict.exit_code(), 2, "{:?}", r.verdict);
+    let Verdict::Error { message } = &r.verdict else {
+        panic!("{:?}", r.verdict)
+    };
+    let decode = problems
+        .iter()
+        .find(|p| p.contains(cleartrace_schemas::topics::TRAJECTORY))
+        .unwrap_or_else(|| panic!("{problems:?}"));
+    assert!(
+        message.contains(decode.as_str()),
+        "{message} / {problems:?}"
+    );
+    assert!(message.contains("broken.mcap"), "{message}");
+    assert!(!message.contains("steps, recorded"), "{message}");
+}
+
 #[test]
 fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
     use cleartrace_replay::replay::{what_if, WhatIf};

@@ -47,11 +47,19 @@ pub struct IngestStep {
     pub step: u32,
     pub t_ns: u64,
     pub t_end_ns: u64,
-    pub image: IngestImage,
+    /// The camera frame; left out by a robot or tool that has none, and
+    /// then recorded as absent (`observation.absent` lists `image`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<IngestImage>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth: Option<IngestImage>,
-    pub camera: CameraInfo,
-    pub objects: Vec<DetectedObject>,
+    /// The camera's intrinsics and pose; left out, recorded as absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraInfo>,
+    /// The detected objects; left out when no poses were observed, recorded
+    /// as absent (an empty list says that none were detected).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub objects: Option<Vec<DetectedObject>>,
     pub prompt: IngestPrompt,
     /// The planner exchange; its `step` must equal the line's.
     pub vlm: VlmExchange,

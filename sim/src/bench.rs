@@ -347,8 +347,12 @@ fn check_fields(v: &serde_json::Value) -> Result<(), String> {
     Ok(())
 }
 
+/// The largest yaw a scene may give, in either direction: one full turn.
+pub const YAW_MAX_RAD: f64 = 2.0 * core::f64::consts::PI;
+
 /// Checks what the types cannot: ids that name files, unique names, poses
-/// that are finite and on the table, unit quaternions.
+/// that are finite and on the table with a yaw within one turn, unit
+/// quaternions.
 pub fn check_scene(scene: &SceneConfig) -> Result<(), String> {
     cleartrace_schemas::check_file_name(&scene.scene_id)
         .map_err(|why| format!("scene_id {why}"))?;
@@ -373,6 +377,14 @@ pub fn check_scene(scene: &SceneConfig) -> Result<(), String> {
             return Err(format!(
                 "object {:?} has a pose off the table: {:?}",
                 o.name, o.pose
+            ));
+        }
+        // A yaw of 1e300 is finite, but its sine is noise: one turn either
+        // way covers every convention ([-pi, pi) and [0, 2 pi)).
+        if o.pose.yaw_rad.abs() > YAW_MAX_RAD {
+            return Err(format!(
+                "object {:?} has yaw_rad {}, outside [-2 pi, 2 pi] (radians, not degrees)",
+                o.name, o.pose.yaw_rad
             ));
         }
         if let Some(p) = &o.settled {
@@ -416,9 +428,24 @@ pub fn read_scene(path: &std::path::Path) -> Result<SceneConfig> {
         path: path.to_path_buf(),
         message: m,
     };
+    // Checked before opening: opening a FIFO blocks until a writer comes,
+    // and a device may never end.
+    let kind = |m: &std::fs::Metadata| {
+        if m.is_dir() {
+            Some("is a directory, expected a scene file")
+        } else if !m.is_file() {
+            Some("is not a regular file (a FIFO, socket or device), expected a scene file")
+        } else {
+            None
+        }
+    };
+    let meta = std::fs::metadata(path).map_err(|e| err(e.to_string()))?;
+    if let Some(m) = kind(&meta) {
+        return Err(err(m.into()));
+    }
     let f = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
-    if f.metadata().is_ok_and(|m| m.is_dir()) {
-        return Err(err("is a directory, expected a scene file".into()));
+    if let Some(m) = f.metadata().ok().as_ref().and_then(kind) {
+        return Err(err(m.into()));
     }
     let mut text = String::new();
     f.take(SCENE_MAX_BYTES + 1)

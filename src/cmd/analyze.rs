@@ -145,10 +145,16 @@ pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
     for p in paths {
         let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
         let (root, files) = if meta.is_dir() {
-            (
-                p.clone(),
-                crate::files::expand_mcap_paths(std::slice::from_ref(p))?,
-            )
+            let files = crate::files::expand_mcap_paths_or_none(std::slice::from_ref(p))?;
+            // The run of a shard that got nothing to do: an empty run, so
+            // that the gathering step of an array job takes it in stride.
+            if files.is_empty() {
+                eprintln!(
+                    "warning: {} holds no episode files; it is exported as an empty run",
+                    p.display()
+                );
+            }
+            (p.clone(), files)
         } else {
             (
                 p.parent().map(Path::to_path_buf).unwrap_or_default(),

@@ -97,16 +97,16 @@ pub fn run(out: &Path) -> Result<u8> {
             step: s.step(),
             t_ns: s.observation.t_ns,
             t_end_ns: s.outcome.t_end_ns,
-            image: IngestImage {
+            image: Some(IngestImage {
                 format: ImageFormat::Png,
                 path: Some(name),
                 base64: None,
                 width: None,
                 height: None,
-            },
+            }),
             depth: None,
-            camera: s.observation.camera,
-            objects: s.observation.objects,
+            camera: Some(s.observation.camera),
+            objects: Some(s.observation.objects),
             prompt: IngestPrompt {
                 template_version: s.prompt.template_version,
                 messages: s.prompt.messages,

@@ -75,8 +75,15 @@ pub fn vlm(a: VlmArgs) -> Result<u8> {
         retries: a.retries,
         record_dir: a.record_dir,
     })?;
+    let skipped = match proxy.skipped().len() {
+        0 => String::new(),
+        n => format!(
+            ", {n} unreadable file{} skipped",
+            if n == 1 { "" } else { "s" }
+        ),
+    };
     eprintln!(
-        "cleartrace proxy vlm: listening on http://{}/v1 ({} cached replies in {}, --miss {}{})",
+        "cleartrace proxy vlm: listening on http://{}/v1 ({} cached replies{skipped} in {}, --miss {}{})",
         proxy.local_addr(),
         proxy.cached(),
         a.cache.display(),
@@ -86,6 +93,13 @@ pub fn vlm(a: VlmArgs) -> Result<u8> {
             .map(|u| format!(", upstream {u}"))
             .unwrap_or_default()
     );
+    for s in proxy.skipped() {
+        eprintln!(
+            "cleartrace proxy vlm: warning: skipped {}: {}",
+            s.path.display(),
+            s.reason
+        );
+    }
     proxy.serve()?;
     eprintln!("cleartrace proxy vlm: stopped");
     Ok(exit::OK)

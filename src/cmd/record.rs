@@ -436,10 +436,13 @@ pub fn run(args: Args) -> Result<u8> {
     if let Some(shard) = args.shard {
         let all = scenes.len();
         scenes.retain(|s| shard.contains(&s.scene_id));
+        // One of many shards of an array job may get nothing: that is not
+        // a failure of the job, and the run it leaves is empty but valid.
         if scenes.is_empty() {
-            bail!("shard {shard} holds none of the {all} scenes; use fewer shards");
+            eprintln!("shard {shard}: 0 of {all} scenes; nothing to record, the run will be empty");
+        } else {
+            eprintln!("shard {shard}: {} of {all} scenes", scenes.len());
         }
-        eprintln!("shard {shard}: {} of {all} scenes", scenes.len());
     }
     let durability: Durability = args.durability.into();
     let method: Method = args.method.into();
@@ -571,14 +574,17 @@ pub fn run(args: Args) -> Result<u8> {
     let interrupted = INTERRUPTED.load(Ordering::SeqCst);
     manifest_of(&eps, interrupted)?;
     let ok = eps.iter().filter(|e| e.success).count();
+    let rate = match eps.len() {
+        0 => "no rate".to_string(),
+        n => format!("{:.2}", ok as f64 / n as f64),
+    };
     println!(
-        "{}: {} episodes ({} recorded, {} already there), {} succeeded ({:.2}); manifest {}",
+        "{}: {} episodes ({} recorded, {} already there), {} succeeded ({rate}); manifest {}",
         run_dir.display(),
         eps.len(),
         recorded,
         skipped,
         ok,
-        ok as f64 / eps.len().max(1) as f64,
         run_dir.join("manifest.json").display()
     );
     for level in 1..=3u8 {

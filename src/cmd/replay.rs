@@ -331,10 +331,23 @@ pub fn shard_key(f: &std::path::Path) -> String {
 }
 
 pub fn run(args: Args) -> Result<u8> {
-    let mut files = expand_mcap_paths(&args.paths)?;
+    // A shard may get nothing to do (the run of an empty shard holds no
+    // file): that is not a failure of the job.
+    let mut files = if args.shard.is_some() {
+        crate::files::expand_mcap_paths_or_none(&args.paths)?
+    } else {
+        expand_mcap_paths(&args.paths)?
+    };
     if let Some(shard) = args.shard {
         let all = files.len();
         files.retain(|f| shard.contains(&shard_key(f)));
+        if files.is_empty() {
+            eprintln!("shard {shard}: 0 of {all} files; nothing to replay");
+            if args.json {
+                println!("[]");
+            }
+            return Ok(crate::cli::exit::OK);
+        }
         eprintln!("shard {shard}: {} of {all} files", files.len());
     }
     if let Some(spec) = &args.branch {

@@ -180,28 +180,31 @@ pub struct ResetArgs {
 }
 
 /// A `reset` file, which an agent chooses: a relative path that stays in
-/// the `--scenes` directory (through links too).
+/// the `--scenes` directory (through links too), naming a regular file.
+///
+/// Every refusal reads the same, whether the path is malformed, names
+/// nothing, or leads (through a link) to something outside that exists: an
+/// agent learns nothing about the file system beyond the scenes directory.
 fn scene_in(dir: &Path, file: &str) -> Result<PathBuf, String> {
+    let refused = || {
+        format!(
+            "file {file:?} is not a scene file in the scenes directory {} (a relative path to a regular file inside it)",
+            dir.display()
+        )
+    };
     let rel = Path::new(file);
     let plain = rel
         .components()
         .all(|c| matches!(c, std::path::Component::Normal(_)));
     if !plain || file.is_empty() {
-        return Err(format!(
-            "file {file:?} must be a relative path inside the scenes directory {}",
-            dir.display()
-        ));
+        return Err(refused());
     }
-    let path = dir.join(rel);
-    let inside = match (path.canonicalize(), dir.canonicalize()) {
-        (Ok(p), Ok(d)) => p.starts_with(d),
-        _ => return Err(format!("{}: no such scene file", path.display())),
+    let (Ok(path), Ok(dir)) = (dir.join(rel).canonicalize(), dir.canonicalize()) else {
+        return Err(refused());
     };
-    if !inside {
-        return Err(format!(
-            "file {file:?} leads outside the scenes directory {}",
-            dir.display()
-        ));
+    // A FIFO or a device would block the server in `open`, or never end.
+    if !path.starts_with(&dir) || !std::fs::metadata(&path).is_ok_and(|m| m.is_file()) {
+        return Err(refused());
     }
     Ok(path)
 }
@@ -394,11 +397,23 @@ impl SkillServer {
                     "invalid args: target {t:?} is not an object name"
                 ))]))
             }
-            (None, Some(t)) => st.scenes.join(format!(
-                "{t}-l{}-{:02}.json",
-                a.level.unwrap_or(1),
-                a.index.unwrap_or(0)
-            )),
+            (None, Some(t)) => {
+                let file = format!(
+                    "{t}-l{}-{:02}.json",
+                    a.level.unwrap_or(1),
+                    a.index.unwrap_or(0)
+                );
+                match scene_in(&st.scenes, &file) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        return Ok(CallToolResult::error(vec![text(format!(
+                        "invalid args: no bundled scene for target {t:?}, level {}, index {}: {e}",
+                        a.level.unwrap_or(1),
+                        a.index.unwrap_or(0)
+                    ))]))
+                    }
+                }
+            }
             (None, None) => {
                 return Ok(CallToolResult::error(vec![text(
                     "invalid args: give target (with level and index) or file",
@@ -488,5 +503,29 @@ mod tests {
         ] {
             assert!(scene_in(dir, bad).is_err(), "{bad:?} accepted");
         }
+    }
+
+    /// Through a link inside the scenes directory, a file outside that
+    /// exists and one that does not get the same refusal; a FIFO is refused
+    /// without being opened (opening it would block).
+    #[cfg(unix)]
+    #[test]
+    fn refusals_say_nothing_of_what_exists_outside_and_never_block() {
+        let outside = tempfile::tempdir().unwrap();
+        std::fs::write(outside.path().join("secret"), "x").unwrap();
+        let scenes = tempfile::tempdir().unwrap();
+        std::os::unix::fs::symlink(outside.path(), scenes.path().join("rootlink")).unwrap();
+        let msg = |f: &str| scene_in(scenes.path(), f).unwrap_err().replace(f, "FILE");
+        let exists = msg("rootlink/secret");
+        assert_eq!(exists, msg("rootlink/no-such-file"));
+        assert_eq!(exists, msg("no-such-file"));
+        assert_eq!(exists, msg("../x"));
+        std::fs::create_dir(scenes.path().join("sub")).unwrap();
+        assert_eq!(exists, msg("sub"));
+        let fifo = scenes.path().join("pipe.json");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        assert_eq!(exists, msg("pipe.json"));
     }
 }

@@ -89,16 +89,42 @@ impl CacheDir {
         &self.dir
     }
 
-    /// Every entry, in file-name order. A file that is not a cached reply is
-    /// an error naming it.
+    /// Every entry, in file-name order. A `*.json` name that is not a
+    /// cached reply (a bad or oversized file, a directory, a FIFO, a
+    /// device, a dangling link or a link loop) is an error naming it.
     pub fn load(&self) -> Result<Vec<CachedReply>, Error> {
+        let (entries, skipped) = self.load_skipping()?;
+        match skipped.into_iter().next() {
+            Some(s) => Err(Error::Cache {
+                path: s.path,
+                message: s.reason,
+            }),
+            None => Ok(entries),
+        }
+    }
+
+    /// Every entry that reads, in file-name order, and every `*.json` name
+    /// that does not, with the reason: for a server that should start with
+    /// what it has and say what it left out. Special files are never
+    /// opened, so a FIFO cannot block the caller.
+    pub fn load_skipping(&self) -> Result<(Vec<CachedReply>, Vec<SkippedEntry>), Error> {
         let mut paths: Vec<PathBuf> = std::fs::read_dir(&self.dir)
             .map_err(|e| Error::io(&self.dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json") && p.is_file())
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
             .collect();
         paths.sort();
-        paths.iter().map(|p| read_entry(p)).collect()
+        let (mut entries, mut skipped) = (Vec::new(), Vec::new());
+        for p in paths {
+            match read_entry(&p) {
+                Ok(e) => entries.push(e),
+                Err(e) => skipped.push(SkippedEntry {
+                    reason: e.reason(),
+                    path: p,
+                }),
+            }
+        }
+        Ok((entries, skipped))
     }
 
     /// Stores an entry (atomically: a reader never sees half a file) and
@@ -137,24 +163,60 @@ impl CacheDir {
             return None;
         }
         let p = self.dir.join("images").join(sha256);
-        let len = std::fs::metadata(&p).ok()?.len();
-        if len > MAX_IMAGE_BYTES {
-            return None;
-        }
-        std::fs::read(p).ok()
+        read_regular(&p, MAX_IMAGE_BYTES, "an image").ok()
     }
+}
+
+/// A cache file that was not read, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SkippedEntry {
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+/// Opens `p` for reading only if it is a regular file of at most `limit`
+/// bytes (links followed). Checked before opening: opening a FIFO blocks
+/// until a writer comes, and a device may never end.
+fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, Error> {
+    use std::io::Read as _;
+    let bad = |message: String| Error::Cache {
+        path: p.to_path_buf(),
+        message,
+    };
+    let meta = match std::fs::metadata(p) {
+        Ok(m) => m,
+        Err(e) if std::fs::symlink_metadata(p).is_ok() => {
+            return Err(bad(format!("a link that does not lead to a file ({e})")))
+        }
+        Err(e) => return Err(Error::io(p, e)),
+    };
+    if meta.is_dir() {
+        return Err(bad(format!("a directory, not {what}")));
+    }
+    if !meta.is_file() {
+        return Err(bad(format!(
+            "not a regular file (a FIFO, socket or device), not {what}"
+        )));
+    }
+    if meta.len() > limit {
+        return Err(bad(format!(
+            "{} bytes, over the limit of {limit} for {what}",
+            meta.len()
+        )));
+    }
+    let mut data = Vec::new();
+    std::fs::File::open(p)
+        .and_then(|f| f.take(limit + 1).read_to_end(&mut data))
+        .map_err(|e| Error::io(p, e))?;
+    if data.len() as u64 > limit {
+        return Err(bad(format!("over the limit of {limit} bytes for {what}")));
+    }
+    Ok(data)
 }
 
 /// Reads one `<key>.json` file, size-checked.
 pub fn read_entry(p: &Path) -> Result<CachedReply, Error> {
-    let len = std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len();
-    if len > MAX_ENTRY_BYTES {
-        return Err(Error::Cache {
-            path: p.to_path_buf(),
-            message: format!("{len} bytes, over the limit of {MAX_ENTRY_BYTES} for a cached reply"),
-        });
-    }
-    let text = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+    let text = read_regular(p, MAX_ENTRY_BYTES, "a cached reply")?;
     serde_json::from_slice(&text).map_err(|e| Error::Cache {
         path: p.to_path_buf(),
         message: format!("not a cached reply: {e}"),
@@ -236,6 +298,70 @@ mod tests {
         std::fs::write(&f, "").unwrap();
         let e = CacheDir::open(&f).unwrap_err();
         assert!(e.to_string().contains("is not a directory"), "{e}");
+    }
+
+    /// Every kind of bad `*.json` name is skipped with its reason, none
+    /// blocks, and the good entries are all read.
+    #[cfg(unix)]
+    #[test]
+    fn bad_entries_are_skipped_by_name_and_special_files_never_opened() {
+        let d = tempfile::tempdir().unwrap();
+        let c = CacheDir::open(d.path()).unwrap();
+        let good = CachedReply::new("ab".repeat(32), 0, Some("{}".into()));
+        c.store(&good, &[]).unwrap();
+        let p = |n: &str| d.path().join(n);
+        std::os::unix::fs::symlink(p("loop.json"), p("loop.json")).unwrap();
+        std::os::unix::fs::symlink(p("gone"), p("dangling.json")).unwrap();
+        std::fs::create_dir(p("dir.json")).unwrap();
+        let made = std::process::Command::new("mkfifo")
+            .arg(p("fifo.json"))
+            .status()
+            .unwrap();
+        assert!(made.success());
+        std::fs::write(p("truncated.json"), r#"{"key": "ab"#).unwrap();
+        std::fs::File::create(p("huge.json"))
+            .unwrap()
+            .set_len(MAX_ENTRY_BYTES + 1)
+            .unwrap();
+        let (entries, skipped) = c.load_skipping().unwrap();
+        assert_eq!(entries, vec![good]);
+        let reasons: BTreeMap<String, String> = skipped
+            .iter()
+            .map(|s| {
+                let name = s.path.file_name().unwrap().to_string_lossy().into_owned();
+                (name, s.reason.clone())
+            })
+            .collect();
+        let names: Vec<&str> = reasons.keys().map(String::as_str).collect();
+        assert_eq!(
+            names,
+            [
+                "dangling.json",
+                "dir.json",
+                "fifo.json",
+                "huge.json",
+                "loop.json",
+                "truncated.json"
+            ]
+        );
+        assert!(
+            reasons["fifo.json"].contains("not a regular file"),
+            "{reasons:?}"
+        );
+        assert!(reasons["dir.json"].contains("a directory"), "{reasons:?}");
+        assert!(
+            reasons["huge.json"].contains("over the limit"),
+            "{reasons:?}"
+        );
+        assert!(
+            reasons["truncated.json"].contains("not a cached reply"),
+            "{reasons:?}"
+        );
+        assert!(reasons["loop.json"].contains("link"), "{reasons:?}");
+        assert!(reasons["dangling.json"].contains("link"), "{reasons:?}");
+        // The strict load names the first.
+        let e = c.load().unwrap_err().to_string();
+        assert!(e.contains("dangling.json"), "{e}");
     }
 
     #[test]

@@ -182,7 +182,12 @@ impl ChatClient {
                 .send()
                 .map_err(|e| describe(e, &url, self.config.timeout))?;
             let status = resp.status().as_u16();
-            let body = read_body(resp)?;
+            let body = read_body(resp).map_err(|e| match e {
+                BodyError::TooLarge => {
+                    format!("{url}: the response is larger than the {MAX_BODY_BYTES} byte limit")
+                }
+                BodyError::Io(e) => format!("reading the response of {url}: {e}"),
+            })?;
             if status != 200 {
                 return Err(format!("HTTP {status}: {}", snippet(&body)));
             }
@@ -294,7 +299,15 @@ impl ChatClient {
         if status == 200 && is_sse {
             return match read_sse(resp, out) {
                 Ok(()) => Attempt::Done,
-                Err(e) => {
+                Err(BodyError::TooLarge) => {
+                    out.content = None;
+                    out.transport_error = Some(format!(
+                        "the event stream of {} is larger than the {MAX_BODY_BYTES} byte limit; not retried",
+                        self.url
+                    ));
+                    Attempt::Done
+                }
+                Err(BodyError::Io(e)) => {
                     out.content = None;
                     out.transport_error = Some(e);
                     Attempt::Retry(None)
@@ -303,28 +316,52 @@ impl ChatClient {
         }
         let body = match read_body(resp) {
             Ok(b) => b,
-            Err(e) => {
+            Err(BodyError::TooLarge) => {
+                // The same request gets the same reply: asking again only
+                // costs the same download again.
+                out.content = None;
+                out.transport_error = Some(format!(
+                    "the response of {} (HTTP {status}) is larger than the {MAX_BODY_BYTES} byte limit; not retried",
+                    self.url
+                ));
+                return Attempt::Done;
+            }
+            Err(BodyError::Io(e)) => {
                 out.content = None;
                 out.transport_error = Some(format!("reading the response of {}: {e}", self.url));
                 return Attempt::Retry(None);
             }
         };
-        let v: Option<Value> = serde_json::from_slice(&body).ok();
+        let parsed: Result<Value, _> = serde_json::from_slice(&body);
         if status == 200 {
-            match v.as_ref().and_then(|v| v.get("choices")?.get(0)) {
+            let v = match parsed {
+                Ok(v) => v,
+                Err(e) => {
+                    out.content = None;
+                    out.transport_error = Some(format!(
+                        "HTTP 200 with a body that is not valid JSON ({e}): {}",
+                        snippet(&body)
+                    ));
+                    return Attempt::Done;
+                }
+            };
+            match v.get("choices").and_then(|c| c.get(0)) {
                 Some(choice) => {
                     read_choice(choice, out);
-                    out.usage = v.as_ref().and_then(|v| usage(&v["usage"]));
+                    out.usage = usage(&v["usage"]);
                     out.transport_error = None;
                 }
                 None => {
                     out.content = None;
-                    out.transport_error =
-                        Some(format!("HTTP 200 without choices[0]: {}", snippet(&body)));
+                    out.transport_error = Some(format!(
+                        "HTTP 200 with a JSON body that has no choices[0]: {}",
+                        snippet(&body)
+                    ));
                 }
             }
             return Attempt::Done;
         }
+        let v = parsed.ok();
         out.content = None;
         let message = v
             .as_ref()
@@ -352,15 +389,19 @@ fn retry_after(h: &reqwest::header::HeaderMap) -> Option<Duration> {
     (s.is_finite() && s >= 0.0).then(|| Duration::from_secs_f64(s))
 }
 
-fn read_body(resp: reqwest::blocking::Response) -> Result<Vec<u8>, String> {
+enum BodyError {
+    /// Over [`MAX_BODY_BYTES`]: a property of the reply, not of the network.
+    TooLarge,
+    Io(String),
+}
+
+fn read_body(resp: reqwest::blocking::Response) -> Result<Vec<u8>, BodyError> {
     let mut body = Vec::new();
     resp.take(MAX_BODY_BYTES + 1)
         .read_to_end(&mut body)
-        .map_err(|e| io_chain(&e))?;
+        .map_err(|e| BodyError::Io(io_chain(&e)))?;
     if body.len() as u64 > MAX_BODY_BYTES {
-        return Err(format!(
-            "the response is larger than {MAX_BODY_BYTES} bytes"
-        ));
+        return Err(BodyError::TooLarge);
     }
     Ok(body)
 }
@@ -448,7 +489,18 @@ fn read_choice(choice: &Value, out: &mut Completion) {
 }
 
 /// Reads a server-sent event stream of `chat.completion.chunk`s into one reply.
-fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(), String> {
+fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(), BodyError> {
+    read_sse_inner(resp, out).map_err(|e| match e {
+        None => BodyError::TooLarge,
+        Some(e) => BodyError::Io(e),
+    })
+}
+
+/// [`read_sse`], with `None` for a stream over the size limit.
+fn read_sse_inner(
+    resp: reqwest::blocking::Response,
+    out: &mut Completion,
+) -> Result<(), Option<String>> {
     let mut r = BufReader::new(resp.take(MAX_BODY_BYTES + 1));
     let mut content = String::new();
     let mut reasoning = String::new();
@@ -461,15 +513,13 @@ fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(
         line.clear();
         let n = r
             .read_line(&mut line)
-            .map_err(|e| format!("reading the event stream: {}", io_chain(&e)))?;
+            .map_err(|e| Some(format!("reading the event stream: {}", io_chain(&e))))?;
         if n == 0 {
             break;
         }
         total += n as u64;
         if total > MAX_BODY_BYTES {
-            return Err(format!(
-                "the event stream is larger than {MAX_BODY_BYTES} bytes"
-            ));
+            return Err(None);
         }
         let Some(data) = line.trim_end().strip_prefix("data:") else {
             continue;
@@ -480,13 +530,13 @@ fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(
             break;
         }
         let Ok(chunk) = serde_json::from_str::<Value>(data) else {
-            return Err(format!(
+            return Err(Some(format!(
                 "an event that is not JSON: {}",
                 snippet(data.as_bytes())
-            ));
+            )));
         };
         if let Some(msg) = chunk["error"]["message"].as_str() {
-            return Err(format!("error in the event stream: {msg}"));
+            return Err(Some(format!("error in the event stream: {msg}")));
         }
         if let Some(u) = usage(&chunk["usage"]) {
             out.usage = Some(u);
@@ -521,10 +571,10 @@ fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(
         }
     }
     if !seen_choice {
-        return Err("the event stream ended without a choice".into());
+        return Err(Some("the event stream ended without a choice".into()));
     }
     if !done && out.finish_reason.is_none() {
-        return Err("the event stream ended before its last event".into());
+        return Err(Some("the event stream ended before its last event".into()));
     }
     out.content = Some(content);
     out.reasoning = (!reasoning.is_empty()).then_some(reasoning);

@@ -17,6 +17,16 @@ pub enum Error {
 }
 
 impl Error {
+    /// The message without the path it is about, for a list that names
+    /// the path itself.
+    pub fn reason(&self) -> String {
+        match self {
+            Error::Config(m) => m.clone(),
+            Error::Cache { message, .. } => message.clone(),
+            Error::Io { source, .. } => source.to_string(),
+        }
+    }
+
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Error {
         Error::Io {
             path: path.to_path_buf(),

@@ -20,7 +20,9 @@ mod error;
 mod key;
 mod redact;
 
-pub use cache::{by_key, read_entry, CacheDir, CachedReply, MAX_ENTRY_BYTES, MAX_IMAGE_BYTES};
+pub use cache::{
+    by_key, read_entry, CacheDir, CachedReply, SkippedEntry, MAX_ENTRY_BYTES, MAX_IMAGE_BYTES,
+};
 pub use client::{
     completions_url, ChatClient, ClientConfig, Completion, MAX_BODY_BYTES, MAX_CA_BYTES,
 };

@@ -271,20 +271,45 @@ fn an_error_that_echoes_the_key_is_redacted() {
 }
 
 #[test]
-fn a_body_that_is_not_an_answer_is_a_transport_error() {
+fn a_body_that_is_not_an_answer_is_a_transport_error_that_says_why() {
     if skip() {
         return;
     }
     let f = fake(false);
+    for (quirk, want) in [
+        ("garbage", "HTTP 200 with a body that is not valid JSON"),
+        ("surrogate", "HTTP 200 with a body that is not valid JSON"),
+        (
+            "no-choices",
+            "HTTP 200 with a JSON body that has no choices[0]",
+        ),
+        ("no-choices", "upstream model unloaded"),
+    ] {
+        let c = ask(&f, quirk, false);
+        assert!(c.content.is_none(), "{quirk}");
+        let e = c.transport_error.unwrap();
+        assert!(e.contains(want), "{quirk}: {e}");
+        assert_eq!(
+            c.attempts, 1,
+            "{quirk}: the same request gets the same reply"
+        );
+    }
     let c = ask(&f, "garbage", false);
-    assert!(c.content.is_none());
-    assert!(
-        c.transport_error
-            .as_deref()
-            .unwrap()
-            .contains("HTTP 200 without choices[0]: <html>"),
-        "{c:?}"
-    );
+    assert!(c.transport_error.unwrap().contains("<html>"));
+}
+
+#[test]
+fn a_reply_over_the_size_limit_is_not_asked_again() {
+    if skip() {
+        return;
+    }
+    let f = fake(false);
+    let c = ask(&f, "huge", false);
+    let e = c.transport_error.unwrap();
+    assert!(e.contains("larger than the 8388608 byte limit"), "{e}");
+    assert!(e.contains("not retried"), "{e}");
+    assert_eq!(c.attempts, 1);
+    assert_eq!(f.requests().len(), 1, "one request reached the server");
 }
 
 #[test]
