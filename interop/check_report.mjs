@@ -1,7 +1,9 @@
 // Opens cleartrace HTML pages in headless Chromium (puppeteer-core driving
 // the system browser) and reports, as one JSON object, per page: console
 // errors, page errors, failed requests, how many images there are and how
-// many decoded (natural width > 0). Saves a full-page screenshot of each.
+// many decoded (natural width > 0), and at each of two window widths (800
+// and 1400 px) the page's scroll width (wider than the window: the page
+// scrolls sideways). Saves a full-page screenshot of each page at each width.
 //
 // usage: node check_report.mjs CHROMIUM SCREENSHOT_DIR PAGE.html...
 
@@ -38,6 +40,17 @@ try {
     seen.links = await page.evaluate(() => document.links.length);
     seen.screenshot = path.join(shots, `page-${i}.png`);
     await page.screenshot({ path: seen.screenshot, fullPage: true });
+    seen.widths = [];
+    for (const width of [800, 1400]) {
+      await page.setViewport({ width, height: 900 });
+      const w = await page.evaluate(() => ({
+        scroll_width: document.documentElement.scrollWidth,
+        client_width: document.documentElement.clientWidth,
+      }));
+      const shot = path.join(shots, `page-${i}-${width}.png`);
+      await page.screenshot({ path: shot, fullPage: true });
+      seen.widths.push({ width, ...w, screenshot: shot });
+    }
     results.push(seen);
     await page.close();
   }

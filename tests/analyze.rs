@@ -142,6 +142,18 @@ fn report_tables_match_the_snapshot() {
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    // The provenance names the temporary paths, the date and the build.
+    let md: String = md
+        .lines()
+        .map(|l| {
+            for key in ["command line", "date", "revision"] {
+                if l.starts_with(&format!("| {key} |")) {
+                    return format!("| {key} | [redacted] |\n");
+                }
+            }
+            format!("{l}\n")
+        })
+        .collect();
     let snapshot = root().join("tests/snapshots/golden-report.md");
     if std::env::var_os("CLEARTRACE_BLESS").is_some() {
         std::fs::create_dir_all(snapshot.parent().unwrap()).unwrap();

@@ -124,10 +124,12 @@ fn format_1_0_files_get_the_taxonomy_of_this_build() {
             && s.contacted_obstacles.is_empty()));
         (row.root_cause, row.root_cause_detail, row.hold_time_s)
     };
-    // The grasp held the mug 2 s at 15 cm or more while an obstacle left.
+    // The grasp held the mug 2 s at 15 cm or more and an obstacle left, but
+    // a 1.0 file has no poses to say which came first: no detail is made up.
     let (rc, detail, hold) = cause("00-mug-l3-00-no-replan.mcap");
     assert_eq!(rc.as_deref(), Some("obstacle_knocked_out"));
-    assert_eq!(detail.as_deref(), Some("target_secured"), "hold {hold:?}");
+    assert!(hold.is_some_and(|h| h >= 1.99), "hold {hold:?}");
+    assert_eq!(detail, None);
     let (rc, _, _) = cause("08-pear-l1-00-full.mcap");
     assert_eq!(rc.as_deref(), Some("planner_format_failure"));
     let (rc, _, _) = cause("success.mcap");

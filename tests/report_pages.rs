@@ -40,11 +40,51 @@ fn texts_of(svg: &str, class: &str) -> Vec<String> {
         .collect()
 }
 
+/// The (position, label) of the ticks with `class="CLASS"`: the `x`
+/// attribute for `tick-x`, the `y` one for `tick-y`.
+fn ticks_at(svg: &str, class: &str) -> Vec<(f64, String)> {
+    let marker = format!("class=\"{class}\"");
+    let attr = if class == "tick-x" { " x=\"" } else { " y=\"" };
+    svg.split("<text ")
+        .filter(|t| t.starts_with(&marker))
+        .filter_map(|t| {
+            let (tag, rest) = t.split_once('>')?;
+            let pos = tag.split(attr).nth(1)?.split('"').next()?.parse().ok()?;
+            Some((pos, rest.split_once("</text>")?.0.to_string()))
+        })
+        .collect()
+}
+
+/// Every numeric axis is linear: the labels' values are an affine function
+/// of their positions (labels 0, 2, 4, 5, 7 at evenly spaced ticks fail).
+fn assert_ticks_at_their_values(svg: &str, what: &str) {
+    for class in ["tick-x", "tick-y"] {
+        let ticks: Vec<(f64, f64)> = ticks_at(svg, class)
+            .into_iter()
+            .filter_map(|(p, l)| Some((p, l.parse::<f64>().ok()?)))
+            .collect();
+        if ticks.len() < 3 {
+            continue;
+        }
+        let (p0, v0) = ticks[0];
+        let (p1, v1) = ticks[ticks.len() - 1];
+        let per = (p1 - p0) / (v1 - v0);
+        for &(p, v) in &ticks {
+            let want = p0 + (v - v0) * per;
+            assert!(
+                (p - want).abs() <= 0.6,
+                "{what}: {class} label {v} is drawn at {p:.1}, its value belongs at {want:.1}: {ticks:?}"
+            );
+        }
+    }
+}
+
 fn assert_ticks_distinct(html: &str, what: &str) {
     let mut charts = 0;
     for svg in html.split("<svg").skip(1) {
         let svg = svg.split("</svg>").next().unwrap();
         charts += 1;
+        assert_ticks_at_their_values(svg, what);
         for class in ["tick-y", "tick-x"] {
             let ticks = texts_of(svg, class);
             let distinct: BTreeSet<&String> = ticks.iter().collect();
@@ -94,7 +134,7 @@ fn the_report_links_to_episode_pages_with_filmstrips_and_examples() {
     // Examples for every root cause and step-error label in the dataset,
     // with the frames before and after; a last step's after frame is
     // re-simulated and says so.
-    for cause in ["obstacle_knocked_out", "grasp_miss", "slip_or_drop"] {
+    for cause in ["obstacle_knocked_out", "grasp_miss", "lift_failure"] {
         assert!(
             html.contains(&format!("id=\"example-{cause}\"")),
             "no examples of {cause}"
@@ -243,6 +283,23 @@ fn the_report_and_a_page_load_in_headless_chromium() {
             "an image did not decode: {s}"
         );
         assert!(Path::new(s["screenshot"].as_str().unwrap()).is_file());
+        // Nothing scrolls the page sideways: wide tables scroll in their
+        // own box, charts scale to the column.
+        let widths = s["widths"].as_array().unwrap();
+        assert_eq!(widths.len(), 2);
+        for w in widths {
+            let (scroll, client) = (
+                w["scroll_width"].as_u64().unwrap(),
+                w["client_width"].as_u64().unwrap(),
+            );
+            assert!(
+                scroll <= client,
+                "{} scrolls sideways at {} px: scroll width {scroll} > {client}",
+                s["page"],
+                w["width"]
+            );
+            assert!(Path::new(w["screenshot"].as_str().unwrap()).is_file());
+        }
     }
     assert!(seen[0]["images"].as_u64().unwrap() >= 10, "{}", seen[0]);
     assert_eq!(seen[1]["images"], 1);

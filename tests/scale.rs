@@ -193,7 +193,12 @@ fn an_append_killed_or_failed_anywhere_is_all_or_nothing_for_every_reader() {
             "--episodes",
             "examples",
         ]);
-        std::fs::read_to_string(out.join("report.md")).unwrap()
+        // The provenance block names the output and the time: not the data.
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        md.lines()
+            .filter(|l| !l.starts_with("| command line |") && !l.starts_with("| date |"))
+            .collect::<Vec<_>>()
+            .join("\n")
     };
     let clean = report("r0");
     let append = |envs: &[(&str, &str)]| {

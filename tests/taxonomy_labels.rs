@@ -5,9 +5,13 @@
 //! prints every disagreement and checks the agreement figures that reports
 //! quote (`fixtures/taxonomy/agreement.json`, embedded in the build).
 //!
-//! After a deliberate change to the rules, bump `TAXONOMY_VERSION` and
-//! accept the new figures with `CLEARTRACE_BLESS=1 cargo test --test taxonomy_labels`
-//! and run it once more: the build embeds the file it wrote.
+//! These judgements were written alongside taxonomy version 2, in its words
+//! and with its thresholds: they are no blind test of the rules, and from
+//! version 3 on the report does not quote an agreement with them
+//! (`agreement.json` keeps the version-2 figure). The test still runs the
+//! current rules on them, root cause only (version 2's `slip_or_drop` is
+//! read as `lift_failure`, which version 3 splits into kinds), prints every
+//! disagreement, and fails when the rules drift far from them.
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -54,14 +58,22 @@ fn the_taxonomy_agrees_with_the_labelled_episodes() {
             "{}: the judgement says too little",
             l.episode
         );
-        if let Some(c) = &l.root_cause {
+        let labelled = l.root_cause.as_deref().map(|c| {
+            if c == "slip_or_drop" {
+                "lift_failure"
+            } else {
+                c
+            }
+            .to_string()
+        });
+        if let Some(c) = &labelled {
             assert!(ROOT_CAUSES.contains(&c.as_str()), "{}: {c}", l.episode);
             causes_labelled.insert(c.clone());
         }
         let ep = cleartrace_record::read_episode(fixtures().join(&l.episode))
             .unwrap_or_else(|e| panic!("{}: {e}", l.episode));
         let (row, _) = episode_rows(&ep, &l.episode, &cfg);
-        let cause = row.root_cause == l.root_cause;
+        let cause = row.root_cause == labelled;
         let detail = cause && row.root_cause_detail == l.detail;
         cause_ok += u32::from(cause);
         detail_ok += u32::from(detail);
@@ -77,24 +89,13 @@ fn the_taxonomy_agrees_with_the_labelled_episodes() {
             ));
         }
     }
-    let measured = Agreement {
-        taxonomy_version: TAXONOMY_VERSION,
-        episodes: labels.len() as u32,
-        root_cause_agreed: cause_ok,
-        detail_agreed: detail_ok,
-    };
     println!(
-        "taxonomy version {TAXONOMY_VERSION}: root cause {cause_ok}/{n}, with detail {detail_ok}/{n}",
+        "taxonomy version {TAXONOMY_VERSION} on version-2 judgements: root cause {cause_ok}/{n}, with detail {detail_ok}/{n}",
         n = labels.len()
     );
     for d in &disagreements {
         println!("  {d}");
     }
-    // Every root cause the rules can give is represented, but for the ones
-    // no simulated episode produces (listed, so that a new one is noticed):
-    // no simulated grasp lifts an obstacle instead of the target, and since
-    // a 2 s hold at 15 cm ends the episode as a success, a grasp that lifted
-    // and held cannot fail on the budget.
     const NOT_PRODUCED: [&str; 2] = ["wrong_object", "budget_exhausted"];
     let unlabelled: Vec<&str> = ROOT_CAUSES
         .iter()
@@ -105,24 +106,15 @@ fn the_taxonomy_agrees_with_the_labelled_episodes() {
         unlabelled.iter().all(|c| NOT_PRODUCED.contains(c)),
         "root causes without a labelled episode: {unlabelled:?}"
     );
-    let path = fixtures().join("taxonomy/agreement.json");
-    if std::env::var_os("CLEARTRACE_BLESS").is_some() {
-        let text = serde_json::to_string_pretty(&measured).unwrap() + "\n";
-        std::fs::write(&path, text).unwrap();
-    }
-    let committed: Agreement =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    assert_eq!(
-        committed, measured,
-        "fixtures/taxonomy/agreement.json is stale: the report would quote the wrong rate (bless with CLEARTRACE_BLESS=1)"
-    );
-    assert_eq!(
-        cleartrace_analyze::taxonomy::labelled_agreement().as_ref(),
-        Some(&measured),
-        "the build embeds another agreement.json: rebuild"
-    );
+    // The in-sample figure of version 2 is not quoted for another version.
+    let committed: Agreement = serde_json::from_str(
+        &std::fs::read_to_string(fixtures().join("taxonomy/agreement.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(committed.taxonomy_version, 2);
+    assert_eq!(cleartrace_analyze::taxonomy::labelled_agreement(), None);
     assert!(
-        f64::from(cause_ok) >= 0.9 * labels.len() as f64,
+        f64::from(cause_ok) >= 0.8 * labels.len() as f64,
         "the taxonomy agrees on only {cause_ok} of {} root causes",
         labels.len()
     );

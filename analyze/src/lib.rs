@@ -17,6 +17,7 @@
 //! # Ok(()) }
 //! ```
 
+mod causal;
 pub mod counterfactual;
 pub mod dataset;
 pub mod diff;

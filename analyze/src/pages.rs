@@ -229,7 +229,9 @@ fn cell_anchor(r: &EpisodeRef) -> String {
 
 /// Up to `per_group` episodes for every root cause (the first failed step,
 /// or the last step when none failed before it) and every step-error label
-/// (the labelled step), in an order fixed by the seed.
+/// (the labelled step), in an order fixed by the seed. Within a group the
+/// examples are taken in turn from each (method, level) stratum, and no
+/// episode is an example twice in the report.
 fn choose_examples(
     refs: &[EpisodeRef],
     labels: &BTreeMap<(String, String), BTreeMap<i32, Vec<String>>>,
@@ -238,14 +240,36 @@ fn choose_examples(
     let order = |i: usize| {
         sha256_hex(format!("{}/{}/{}", opts.seed, refs[i].run, refs[i].episode_id).as_bytes())
     };
-    let pick = |mut candidates: Vec<(usize, i32)>| -> Vec<Example> {
+    let mut used: BTreeSet<usize> = BTreeSet::new();
+    let mut pick = |mut candidates: Vec<(usize, i32)>| -> Vec<Example> {
         candidates.sort_by_cached_key(|&(i, step)| (order(i), step));
         candidates.dedup_by_key(|c| c.0);
-        candidates
-            .into_iter()
-            .take(opts.per_group)
-            .map(|(episode, step)| Example { episode, step })
-            .collect()
+        candidates.retain(|c| !used.contains(&c.0));
+        // Strata in a fixed order; one from each in turn.
+        let mut strata: BTreeMap<
+            (String, i32, Option<String>),
+            std::collections::VecDeque<(usize, i32)>,
+        > = BTreeMap::new();
+        for c in candidates {
+            let r = &refs[c.0];
+            strata
+                .entry((r.method.clone(), r.level, r.root_cause_detail.clone()))
+                .or_default()
+                .push_back(c);
+        }
+        let mut out = Vec::new();
+        while out.len() < opts.per_group && strata.values().any(|q| !q.is_empty()) {
+            for q in strata.values_mut() {
+                if out.len() >= opts.per_group {
+                    break;
+                }
+                if let Some((episode, step)) = q.pop_front() {
+                    out.push(Example { episode, step });
+                }
+            }
+        }
+        used.extend(out.iter().map(|e| e.episode));
+        out
     };
     let mut by_cause: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
     for (i, r) in refs.iter().enumerate().filter(|(_, r)| !r.success) {
@@ -296,6 +320,7 @@ fn choose_examples(
         name,
         examples: pick(c),
     }));
+    groups.retain(|g| !g.examples.is_empty());
     groups
 }
 
@@ -325,14 +350,20 @@ fn frame(image: Option<&Image>, alt: &str, missing: &str) -> String {
     }
 }
 
+/// A recorded text as shown: a length that rounded to zero is written
+/// "0 mm", not "-0 mm" (the recording keeps its text).
+fn shown(text: String) -> String {
+    text.replace("(-0 mm", "(0 mm").replace(" -0 mm", " 0 mm")
+}
+
 fn action_text(s: &StepRecord) -> String {
     let a = &s.action;
     let what = a.display();
-    if a.reason.is_empty() {
+    shown(if a.reason.is_empty() {
         what
     } else {
         format!("{what} | {}", a.reason)
-    }
+    })
 }
 
 fn feedback_text(s: &StepRecord) -> String {
@@ -347,8 +378,16 @@ fn feedback_text(s: &StepRecord) -> String {
     if f.message.is_empty() {
         head
     } else {
-        format!("{head}: {}", f.message)
+        shown(format!("{head}: {}", f.message))
     }
+}
+
+/// What the recording says left the workspace in a step (the outcome's
+/// `knocked_out`, checked by the simulation against the workspace bound),
+/// beside the skill's own message, which may say otherwise.
+fn left_text(s: &StepRecord) -> Option<String> {
+    (!s.outcome.knocked_out.is_empty())
+        .then(|| format!("left the workspace: {}", s.outcome.knocked_out.join(", ")))
 }
 
 fn outcome_text(r: &EpisodeRef) -> String {
@@ -456,6 +495,13 @@ fn episode_page(
             if s.outcome.feedback.success { "ok" } else { "fail" },
             escape(&feedback_text(s))
         );
+        if let Some(left) = left_text(s) {
+            let _ = write!(
+                out,
+                "<br><span class=\"fail left\">{}</span>",
+                escape(&left)
+            );
+        }
         for l in labels.get(&k).into_iter().flatten() {
             let _ = write!(out, " <span class=\"label\">{}</span>", escape(l));
         }
@@ -465,19 +511,49 @@ fn episode_page(
     out
 }
 
-/// Target height, finger contacts and obstacle displacement over the
-/// episode, from the control-rate samples and the step observations.
+fn named<'a>(it: impl Iterator<Item = (&'a str, [f64; 3])>) -> Vec<(&'a str, [f64; 3])> {
+    it.collect()
+}
+
+/// An obstacle this far below where it started (m) has left the table: its
+/// displacement is no distance on the table any more, and is drawn capped.
+pub const OFF_TABLE_DROP_M: f64 = 0.05;
+/// The cap of a displacement drawn for an object off the table (m).
+const OFF_TABLE_CAP_M: f64 = 1.0;
+
+/// Target height, finger contacts and obstacle displacement over the whole
+/// episode (through the end of its last step), from the control-rate
+/// samples and the 10 Hz obstacle poses, with a mark at each step's start
+/// (its action) and where an object left the table.
 fn trajectory_plots(ep: &Episode) -> Vec<String> {
     let base = ep
         .steps
         .first()
         .and_then(|s| s.trajectory.samples.first())
         .map(|s| s.world_from_target.translation_m[2]);
+    let secs = |t: u64| t as f64 * 1e-9;
+    let end_s = ep
+        .steps
+        .iter()
+        .map(|s| secs(s.outcome.t_end_ns))
+        .fold(0.0f64, f64::max);
+    let mut marks: Vec<(f64, String)> = ep
+        .steps
+        .iter()
+        .map(|s| {
+            let name = s
+                .action
+                .kind()
+                .map(|k| k.as_str().to_string())
+                .unwrap_or_else(|| "rejected".into());
+            (secs(s.observation.t_ns), format!("{} {name}", s.step()))
+        })
+        .collect();
     let mut height = Vec::new();
     let mut contacts = Vec::new();
     for s in &ep.steps {
         for x in &s.trajectory.samples {
-            let t = x.t_ns as f64 * 1e-9;
+            let t = secs(x.t_ns);
             height.push((
                 t,
                 x.world_from_target.translation_m[2] - base.unwrap_or(0.0),
@@ -497,42 +573,90 @@ fn trajectory_plots(ep: &Episode) -> Vec<String> {
                 .collect()
         })
         .unwrap_or_default();
-    let displacement: Vec<(f64, f64)> = ep
-        .steps
-        .iter()
-        .map(|s| {
-            let d = s
-                .observation
-                .objects
-                .iter()
-                .filter_map(|o| {
-                    let a = first.get(o.name.as_str())?;
-                    let b = o.world_from_object.translation_m;
-                    Some(((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt())
-                })
-                .fold(0.0f64, f64::max);
-            (s.observation.t_ns as f64 * 1e-9, d)
-        })
-        .collect();
+    // Every recorded obstacle pose in time order: the observation of each
+    // step, its 10 Hz poses, and the poses after it.
+    let mut poses: Vec<(f64, Vec<(&str, [f64; 3])>)> = Vec::new();
+    for s in &ep.steps {
+        poses.push((
+            secs(s.observation.t_ns),
+            named(
+                s.observation
+                    .objects
+                    .iter()
+                    .map(|o| (o.name.as_str(), o.world_from_object.translation_m)),
+            ),
+        ));
+        for x in s
+            .trajectory
+            .samples
+            .iter()
+            .filter(|x| !x.obstacle_poses.is_empty())
+        {
+            poses.push((
+                secs(x.t_ns),
+                named(
+                    x.obstacle_poses
+                        .iter()
+                        .map(|o| (o.name.as_str(), o.world_from_object.translation_m)),
+                ),
+            ));
+        }
+        if !s.outcome.objects_after.is_empty() {
+            poses.push((
+                secs(s.outcome.t_end_ns),
+                named(
+                    s.outcome
+                        .objects_after
+                        .iter()
+                        .map(|o| (o.name.as_str(), o.world_from_object.translation_m)),
+                ),
+            ));
+        }
+    }
+    let mut off_table: BTreeSet<&str> = BTreeSet::new();
+    let mut displacement: Vec<(f64, f64)> = Vec::new();
+    for (t, objs) in &poses {
+        let mut d = 0.0f64;
+        for (name, b) in objs {
+            let Some(a) = first.get(name) else { continue };
+            if b[2] < a[2] - OFF_TABLE_DROP_M {
+                if off_table.insert(name) {
+                    marks.push((*t, format!("{name} off the table")));
+                }
+                d = d.max(OFF_TABLE_CAP_M);
+                continue;
+            }
+            d = d.max(((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt());
+        }
+        displacement.push((*t, d));
+    }
     let mut out = Vec::new();
     if !height.is_empty() {
         out.push(svg::line_plot(
             "Target height above its start (m)",
             "m",
             &height,
+            end_s,
+            &marks,
         ));
         out.push(svg::line_plot(
             "Finger contacts with the target",
             "contacts",
             &contacts,
+            end_s,
+            &marks,
         ));
     }
     if displacement.len() > 1 {
-        out.push(svg::line_plot(
-            "Largest obstacle displacement at each step's start (m)",
-            "m",
-            &displacement,
-        ));
+        let title = if off_table.is_empty() {
+            "Largest obstacle displacement on the table (m)".to_string()
+        } else {
+            format!(
+                "Largest obstacle displacement on the table (m; off the table, drawn at {OFF_TABLE_CAP_M} m: {})",
+                off_table.iter().copied().collect::<Vec<_>>().join(", ")
+            )
+        };
+        out.push(svg::line_plot(&title, "m", &displacement, end_s, &marks));
     }
     out
 }
@@ -607,7 +731,7 @@ fn examples_section(
     rendered: &BTreeMap<(usize, i32), std::result::Result<Image, String>>,
 ) -> String {
     let mut out = String::from(
-        "<section id=\"examples\">\n<h2>Failure examples</h2>\n<p class=\"note\">For every root cause and every step-error label, example episodes (chosen in a seeded order, the same for the same dataset): the camera frame at the step that shows the failure and the frame after it. Each links to the episode's page.</p>\n",
+        "<section id=\"examples\">\n<h2>Failure examples</h2>\n<p class=\"note\">For every root cause and every step-error label, example episodes (chosen in a seeded order, the same for the same dataset, taken in turn from each method, level and detail, and no episode twice): the camera frame at the step that shows the failure and the frame after it. Each links to the episode's page.</p>\n",
     );
     if groups.is_empty() {
         out.push_str("<p>No failed episode and no step error in this dataset.</p>\n");
@@ -634,11 +758,12 @@ fn examples_section(
                 .unwrap_or_else(|| escape(&r.episode_id));
             let _ = write!(
                 out,
-                "<div class=\"example\"><p>{link}: {} · level {} · {}, step {}</p>",
+                "<div class=\"example\"><p>{link}: {} · level {} · {}, step {} · {}</p>",
                 escape(&r.target),
                 r.level,
                 escape(&r.method),
-                e.step
+                e.step,
+                escape(&outcome_text(r))
             );
             match read.get(&e.episode) {
                 Some(Ok(ep)) => {
@@ -673,7 +798,10 @@ fn examples_section(
                         frame(at.map(|s| &s.image), "before", "no frame recorded"),
                         e.step,
                         escape(&at.map(action_text).unwrap_or_default()),
-                        escape(&at.map(|s| format!("after: {}", feedback_text(s))).unwrap_or_default()),
+                        escape(&at.map(|s| match left_text(s) {
+                            Some(left) => format!("after: {}; {left}", feedback_text(s)),
+                            None => format!("after: {}", feedback_text(s)),
+                        }).unwrap_or_default()),
                         escape(&note)
                     );
                 }

@@ -160,6 +160,127 @@ impl Dataset {
         Ok(ints(&df, "n")?.first().copied().unwrap_or(0) as u64)
     }
 
+    /// Every counted episode with its first action, and every timed knock-out
+    /// step. A dataset exported before taxonomy version 3 has no
+    /// `planner_finding` or `knockout_` columns: it gets no diagnosis.
+    pub fn diagnosis(&self) -> Result<(Vec<DiagEpisode>, Vec<DiagKnockout>)> {
+        if self.manifest.taxonomy_version < 3 {
+            return Ok((Vec::new(), Vec::new()));
+        }
+        let key = ["run", "episode_id"];
+        let df = self.collect(
+            self.episodes()?
+                .filter(counted())
+                .select([
+                    col("run"),
+                    col("episode_id"),
+                    col("method"),
+                    col("planner"),
+                    col("level").cast(DataType::Int64),
+                    col("target"),
+                    col("success"),
+                    col("root_cause"),
+                    col("root_cause_detail"),
+                    col("planner_finding"),
+                    col("steps").cast(DataType::Int64),
+                    col("clearing_actions").cast(DataType::Int64),
+                ])
+                .sort(key, SortMultipleOptions::default()),
+        )?;
+        let first = self.collect(
+            self.steps()?
+                .sort(
+                    ["run", "episode_id", "step"],
+                    SortMultipleOptions::default(),
+                )
+                .group_by([col("run"), col("episode_id")])
+                .agg([col("action").first().alias("first_action")]),
+        )?;
+        let mut firsts = std::collections::BTreeMap::new();
+        {
+            let (r, e, a) = (
+                strs(&first, "run")?,
+                strs(&first, "episode_id")?,
+                opt_strs(&first, "first_action")?,
+            );
+            for i in 0..first.height() {
+                firsts.insert((r[i].clone(), e[i].clone()), a[i].clone());
+            }
+        }
+        let (r, e, m, l, t) = (
+            strs(&df, "run")?,
+            strs(&df, "episode_id")?,
+            strs(&df, "method")?,
+            ints(&df, "level")?,
+            strs(&df, "target")?,
+        );
+        let (ok, rc, rd, pf) = (
+            bools(&df, "success")?,
+            opt_strs(&df, "root_cause")?,
+            opt_strs(&df, "root_cause_detail")?,
+            opt_strs(&df, "planner_finding")?,
+        );
+        let (st, cl) = (ints(&df, "steps")?, ints(&df, "clearing_actions")?);
+        let pl = strs(&df, "planner")?;
+        let episodes: Vec<DiagEpisode> = (0..df.height())
+            .map(|i| DiagEpisode {
+                run: r[i].clone(),
+                episode_id: e[i].clone(),
+                method: m[i].clone(),
+                planner: pl[i].clone(),
+                level: l[i] as i32,
+                target: t[i].clone(),
+                success: ok[i],
+                root_cause: rc[i].clone(),
+                root_cause_detail: rd[i].clone(),
+                planner_finding: pf[i].clone(),
+                steps: st[i] as i32,
+                clearing_actions: cl[i] as i32,
+                first_action: firsts.get(&(r[i].clone(), e[i].clone())).cloned().flatten(),
+            })
+            .collect();
+        let ko = self.collect(
+            self.steps()?
+                .filter(col("knockout_object").is_not_null())
+                .select([
+                    col("run"),
+                    col("episode_id"),
+                    col("method"),
+                    col("level").cast(DataType::Int64),
+                    col("knockout_object"),
+                    col("knockout_phase"),
+                    col("knockout_mover"),
+                    col("knockout_target_state"),
+                ])
+                .sort(["run", "episode_id"], SortMultipleOptions::default()),
+        )?;
+        let (r, e, m, l) = (
+            strs(&ko, "run")?,
+            strs(&ko, "episode_id")?,
+            strs(&ko, "method")?,
+            ints(&ko, "level")?,
+        );
+        let (o, ph, mv, ts) = (
+            strs(&ko, "knockout_object")?,
+            strs(&ko, "knockout_phase")?,
+            strs(&ko, "knockout_mover")?,
+            strs(&ko, "knockout_target_state")?,
+        );
+        let knockouts = (0..ko.height())
+            .map(|i| DiagKnockout {
+                run: r[i].clone(),
+                episode_id: e[i].clone(),
+                method: m[i].clone(),
+                level: l[i] as i32,
+                object: o[i].clone(),
+                phase: ph[i].clone(),
+                mover: mv[i].clone(),
+                target_state: ts[i].clone(),
+            })
+            .collect();
+        Ok((episodes, knockouts))
+    }
+
     /// Failed episodes by (method, level, root cause).
     pub fn root_causes(&self) -> Result<Vec<(String, i32, String, u64)>> {
         let df = self.collect(
@@ -517,6 +638,38 @@ pub struct Outcome {
     pub run: String,
     pub episode_id: String,
     pub success: bool,
+}
+
+/// One counted episode, for the report's diagnosis tables.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiagEpisode {
+    pub run: String,
+    pub episode_id: String,
+    pub method: String,
+    pub planner: String,
+    pub level: i32,
+    pub target: String,
+    pub success: bool,
+    pub root_cause: Option<String>,
+    pub root_cause_detail: Option<String>,
+    pub planner_finding: Option<String>,
+    pub steps: i32,
+    pub clearing_actions: i32,
+    /// The action of the first step (null: rejected).
+    pub first_action: Option<String>,
+}
+
+/// One step in which an object left the workspace (taxonomy version 3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiagKnockout {
+    pub run: String,
+    pub episode_id: String,
+    pub method: String,
+    pub level: i32,
+    pub object: String,
+    pub phase: String,
+    pub mover: String,
+    pub target_state: String,
 }
 
 /// What an episode page and the report's examples need of one episode.

@@ -25,7 +25,17 @@ fn level_name(l: Option<i32>) -> String {
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
-    v.map_or("-".to_string(), |v| format!("{v:.digits$}"))
+    v.map_or("-".to_string(), |v| {
+        no_negative_zero(format!("{v:.digits$}"))
+    })
+}
+
+/// A value that rounds to zero is written without a sign ("-0.00" is 0).
+pub(crate) fn no_negative_zero(s: String) -> String {
+    match s.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => s,
+    }
 }
 
 fn p_value(p: f64) -> String {
@@ -162,7 +172,9 @@ impl Report {
             note: "Exact McNemar test on the discordant pairs when both methods ran the same scenes (episodes paired on \
                    target, level and scene; when at least half of the smaller side pairs up, the rates shown are those of \
                    the pairs and the rest is counted as left out), Fisher's exact test on all episodes otherwise. \
-                   p-values Holm-corrected across every row of this table."
+                   p-values Holm-corrected in two families: the rows of all levels together, and the per-level rows. \
+                   An exact McNemar test cannot reach p < 0.05 with fewer than 6 discordant pairs (5 all one way give p = 0.0625): \
+                   where only baseline plus only candidate is below 6, the methods cannot be told apart on these scenes, whatever the rates say."
                 .into(),
             header,
             rows,
@@ -246,12 +258,18 @@ impl Report {
                 Rate::new(u64::from(a.root_cause_agreed), u64::from(a.episodes)).cell(),
                 Rate::new(u64::from(a.detail_agreed), u64::from(a.episodes)).cell(),
             ),
-            None => format!(
-                "The agreement of these rules with the labelled episodes is not known: the dataset was exported with taxonomy version {}{} (measured: version {} with the default thresholds).",
-                self.taxonomy_version,
-                if self.taxonomy == crate::taxonomy::TaxonomyConfig::default() { "" } else { " and thresholds of its own" },
-                crate::taxonomy::TAXONOMY_VERSION,
-            ),
+            None => {
+                let measured = crate::taxonomy::measured_agreement_version();
+                format!(
+                    "The agreement of these rules (taxonomy version {}{}) with judgements written blind has not been measured: {}.",
+                    self.taxonomy_version,
+                    if self.taxonomy == crate::taxonomy::TaxonomyConfig::default() { "" } else { ", with thresholds of its own" },
+                    match measured {
+                        Some(v) => format!("the only measured figure is for version {v}, against judgements written alongside those rules (in-sample), and is not quoted"),
+                        None => "no agreement figure is committed".to_string(),
+                    }
+                )
+            }
         }
     }
 
@@ -296,8 +314,8 @@ impl Report {
         let header = [
             "method",
             "label",
-            "per 100 VLM calls",
-            "per VLM call",
+            "per 100 planner calls",
+            "per planner call",
             "per planning step",
         ]
         .map(String::from)
@@ -318,7 +336,7 @@ impl Report {
         Table {
             name: "step_errors",
             title: "Step errors".into(),
-            note: "Multi-label: a step can carry several labels. Per VLM call counts labelled steps that called the planner.".into(),
+            note: "Multi-label: a step can carry several labels. Per planner call counts labelled steps that called the planner (a VLM, or a heuristic that is no model).".into(),
             header,
             rows,
         }
@@ -369,19 +387,25 @@ impl Report {
     }
 
     pub fn costs_view(&self) -> Table {
+        // One unit for the whole table, the one the latency chart uses.
+        let longest = self
+            .costs
+            .iter()
+            .filter_map(|c| c.latency_max_s)
+            .fold(0.0f64, f64::max);
+        let (unit, scale) = svg::time_unit(longest);
         let header = [
-            "method",
-            "planning steps",
-            "VLM calls",
-            "latency median (ms)",
-            "latency p95 (ms)",
-            "latency max (ms)",
-            "latency total (s)",
-            "tokens",
-            "tokens per call",
-            "cache hits",
+            "method".to_string(),
+            "planning steps".into(),
+            "planner calls".into(),
+            format!("latency median ({unit})"),
+            format!("latency p95 ({unit})"),
+            format!("latency max ({unit})"),
+            "latency total (s)".into(),
+            "tokens".into(),
+            "tokens per call".into(),
+            "cache hits".into(),
         ]
-        .map(String::from)
         .to_vec();
         let rows = self
             .costs
@@ -391,9 +415,9 @@ impl Report {
                     c.method.clone(),
                     c.steps.to_string(),
                     c.vlm_calls.to_string(),
-                    opt(c.latency_median_s.map(|v| v * 1e3), 3),
-                    opt(c.latency_p95_s.map(|v| v * 1e3), 3),
-                    opt(c.latency_max_s.map(|v| v * 1e3), 3),
+                    opt(c.latency_median_s.map(|v| v * scale), 3),
+                    opt(c.latency_p95_s.map(|v| v * scale), 3),
+                    opt(c.latency_max_s.map(|v| v * scale), 3),
                     format!("{:.2}", c.latency_total_s),
                     c.tokens.to_string(),
                     opt(c.tokens_per_call, 1),
@@ -404,9 +428,263 @@ impl Report {
         Table {
             name: "costs",
             title: "Planner latency and tokens".into(),
-            note: "Over the steps that called the planner. Tokens come from the usage the endpoint reported (none for the heuristic).".into(),
+            note: format!(
+                "Over the steps that called the planner ({}). Tokens come from the usage the endpoint reported (none for a planner that is no model).",
+                self.planner_sentence()
+            ),
             header,
             rows,
+        }
+    }
+
+    /// Planner behaviour by method and level: what the planner did first,
+    /// whether it cleared, and the planner findings of the failures.
+    pub fn planner_view(&self) -> Table {
+        let header = [
+            "method",
+            "level",
+            "episodes",
+            "first action",
+            "cleared (pushed or pulled)",
+            "clearing refused (failed)",
+            "repeated a failed action (failed)",
+            "steps used, median",
+            "succeeded",
+        ]
+        .map(String::from)
+        .to_vec();
+        let mut groups: std::collections::BTreeMap<(usize, i32), Vec<&crate::query::DiagEpisode>> =
+            Default::default();
+        for e in &self.diag_episodes {
+            let m = self
+                .methods
+                .iter()
+                .position(|m| *m == e.method)
+                .unwrap_or(usize::MAX);
+            groups.entry((m, e.level)).or_default().push(e);
+        }
+        let rows = groups
+            .into_iter()
+            .map(|((_, level), eps)| {
+                let n = eps.len();
+                let mut first: std::collections::BTreeMap<String, usize> = Default::default();
+                for e in &eps {
+                    *first
+                        .entry(e.first_action.clone().unwrap_or_else(|| "rejected".into()))
+                        .or_default() += 1;
+                }
+                let mut first: Vec<(String, usize)> = first.into_iter().collect();
+                first.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+                let count = |f: &dyn Fn(&crate::query::DiagEpisode) -> bool| {
+                    eps.iter().filter(|e| f(e)).count()
+                };
+                let mut steps: Vec<i32> = eps.iter().map(|e| e.steps).collect();
+                steps.sort();
+                let frac = |k: usize| format!("{k}/{n}");
+                vec![
+                    eps[0].method.clone(),
+                    level.to_string(),
+                    n.to_string(),
+                    first
+                        .iter()
+                        .map(|(a, k)| format!("{a} {k}"))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    frac(count(&|e| e.clearing_actions > 0)),
+                    frac(count(&|e| {
+                        e.planner_finding.as_deref() == Some("clearing_refused")
+                    })),
+                    frac(count(&|e| {
+                        e.planner_finding.as_deref() == Some("repeated_failure")
+                    })),
+                    steps
+                        .get(steps.len() / 2)
+                        .map_or("-".into(), |s| s.to_string()),
+                    frac(count(&|e| e.success)),
+                ]
+            })
+            .collect();
+        Table {
+            name: "planner",
+            title: "What the planner did, by level".into(),
+            note: format!(
+                "The first action of every counted episode; episodes in which the planner pushed or pulled at least once; failed episodes in which it grasped with an obstacle within {:.0} mm of the target and never pushed or pulled (clearing refused: a planner finding, not a skill failure), or repeated a failed action with the same arguments. {}.",
+                self.taxonomy.crowded_clearance_m * 1e3,
+                self.planner_sentence()
+            ),
+            header,
+            rows,
+        }
+    }
+
+    /// Knock-outs by object, with the part of the skill running when the
+    /// object started to move, what moved it and the target's state then.
+    pub fn knockouts_view(&self) -> Table {
+        let mut header = vec![
+            "object".to_string(),
+            "phase".into(),
+            "moved by".into(),
+            "target then".into(),
+        ];
+        header.extend(self.methods.iter().cloned());
+        header.push("all".into());
+        let mut counts: std::collections::BTreeMap<(String, String, String, String), Vec<u64>> =
+            Default::default();
+        for k in &self.diag_knockouts {
+            let m = self.methods.iter().position(|m| *m == k.method);
+            let row = counts
+                .entry((
+                    k.object.clone(),
+                    k.phase.clone(),
+                    k.mover.clone(),
+                    k.target_state.clone(),
+                ))
+                .or_insert_with(|| vec![0; self.methods.len() + 1]);
+            if let Some(m) = m {
+                row[m] += 1;
+            }
+            row[self.methods.len()] += 1;
+        }
+        let mut rows: Vec<((String, String, String, String), Vec<u64>)> =
+            counts.into_iter().collect();
+        rows.sort_by(|a, b| b.1.last().cmp(&a.1.last()).then(a.0.cmp(&b.0)));
+        let rows = rows
+            .into_iter()
+            .map(|((o, p, mv, t), c)| {
+                let mut r = vec![o, p, mv, t];
+                r.extend(c.iter().map(|v| v.to_string()));
+                r
+            })
+            .collect();
+        Table {
+            name: "knockouts",
+            title: "Knock-outs: which object, when it started to move, what moved it".into(),
+            note: "Every step in which an object left the workspace (the object that started moving first), counted per method. \
+                   Phase: the part of the skill running at the last recorded pose at which the object was still where the step found it \
+                   (descent_and_closing, lift, carry_and_hold of a grasp; clearing_stroke; between_skills: already moving when the step began). \
+                   Moved by: a hand link in contact with it just before (hand), a moving neighbour beside it (object), or neither recorded (unknown). \
+                   Target then: untouched, touched, lifted (above lift_min_m), at_height (success height), held (the 2 s hold complete). docs/TAXONOMY.md."
+                .into(),
+            header,
+            rows,
+        }
+    }
+
+    /// Root causes (with details) by method, level and target.
+    pub fn causes_by_target_view(&self) -> Table {
+        let mut causes: Vec<String> = Vec::new();
+        for e in self.diag_episodes.iter().filter(|e| !e.success) {
+            let c = match (&e.root_cause, &e.root_cause_detail) {
+                (Some(c), Some(d)) => format!("{c}/{d}"),
+                (Some(c), None) => c.clone(),
+                _ => "unclassified".into(),
+            };
+            if !causes.contains(&c) {
+                causes.push(c);
+            }
+        }
+        causes.sort_by_key(|c| {
+            let root = c.split('/').next().unwrap_or("");
+            (
+                crate::taxonomy::ROOT_CAUSES
+                    .iter()
+                    .position(|k| *k == root)
+                    .unwrap_or(usize::MAX),
+                c.clone(),
+            )
+        });
+        let mut header = vec![
+            "method".to_string(),
+            "level".into(),
+            "target".into(),
+            "failed/episodes".into(),
+        ];
+        header.extend(causes.iter().cloned());
+        let mut cells: std::collections::BTreeMap<(usize, i32, String), (u64, u64, Vec<u64>)> =
+            Default::default();
+        for e in &self.diag_episodes {
+            let m = self
+                .methods
+                .iter()
+                .position(|m| *m == e.method)
+                .unwrap_or(usize::MAX);
+            let cell = cells
+                .entry((m, e.level, e.target.clone()))
+                .or_insert_with(|| (0, 0, vec![0; causes.len()]));
+            cell.1 += 1;
+            if e.success {
+                continue;
+            }
+            cell.0 += 1;
+            let c = match (&e.root_cause, &e.root_cause_detail) {
+                (Some(c), Some(d)) => format!("{c}/{d}"),
+                (Some(c), None) => c.clone(),
+                _ => "unclassified".into(),
+            };
+            if let Some(i) = causes.iter().position(|x| *x == c) {
+                cell.2[i] += 1;
+            }
+        }
+        let rows = cells
+            .into_iter()
+            .map(|((m, level, target), (failed, n, c))| {
+                let mut r = vec![
+                    self.methods.get(m).cloned().unwrap_or_default(),
+                    level.to_string(),
+                    target,
+                    format!("{failed}/{n}"),
+                ];
+                r.extend(c.iter().map(|v| {
+                    if *v == 0 {
+                        String::new()
+                    } else {
+                        v.to_string()
+                    }
+                }));
+                r
+            })
+            .collect();
+        Table {
+            name: "causes_by_target",
+            title: "Root causes by target and level".into(),
+            note: "Failed episodes of each method, level and target by root cause and detail (docs/TAXONOMY.md); blank: none.".into(),
+            header,
+            rows,
+        }
+    }
+
+    /// The report's provenance as a table (empty when nothing was recorded).
+    pub fn provenance_view(&self) -> Table {
+        Table {
+            name: "provenance",
+            title: "Provenance".into(),
+            note: "What made this report: enough to make it again.".into(),
+            header: vec!["item".into(), "value".into()],
+            rows: self
+                .provenance
+                .iter()
+                .map(|(k, v)| vec![k.clone(), v.clone()])
+                .collect(),
+        }
+    }
+
+    /// What the planner of the dataset is, in words.
+    pub fn planner_sentence(&self) -> String {
+        let names: Vec<String> = self
+            .planners
+            .iter()
+            .map(|p| match p.as_str() {
+                "heuristic" => "heuristic: a rule-based planner, no VLM".to_string(),
+                "lookahead" => {
+                    "lookahead: a planner that simulates its candidates, no VLM".to_string()
+                }
+                other => other.to_string(),
+            })
+            .collect();
+        if names.is_empty() {
+            "planner not recorded".into()
+        } else {
+            format!("planner: {}", names.join("; "))
         }
     }
 
@@ -439,6 +717,9 @@ impl Report {
             self.objects_view(),
             self.root_causes_view(),
             self.root_cause_details_view(),
+            self.causes_by_target_view(),
+            self.knockouts_view(),
+            self.planner_view(),
             self.step_errors_view(),
             self.cumulative_view(),
             self.recovery_view(),
@@ -448,6 +729,14 @@ impl Report {
         if let Some(c) = &self.counterfactual {
             v.push(c.decisive_view());
             v.push(c.by_cause_view());
+        }
+        // Tables with nothing to show are left out (a dataset of an older
+        // taxonomy has no diagnosis; a library call records no provenance).
+        v.retain(|t| {
+            !t.rows.is_empty() || !matches!(t.name, "causes_by_target" | "knockouts" | "planner")
+        });
+        if !self.provenance.is_empty() {
+            v.insert(0, self.provenance_view());
         }
         v
     }
@@ -802,7 +1091,8 @@ fn html_table(t: &Table) -> String {
 
 /// A table whose cell (row, column) links to `href(row, column)` when given.
 fn html_table_linked(t: &Table, href: &dyn Fn(usize, usize) -> Option<String>) -> String {
-    let mut out = String::from("<table>\n<thead><tr>");
+    // A wide table scrolls in its own box; the page never scrolls sideways.
+    let mut out = String::from("<div class=\"scroll\"><table>\n<thead><tr>");
     for h in &t.header {
         let _ = write!(out, "<th>{}</th>", escape(h));
     }
@@ -820,7 +1110,7 @@ fn html_table_linked(t: &Table, href: &dyn Fn(usize, usize) -> Option<String>) -
         }
         out.push_str("</tr>\n");
     }
-    out.push_str("</tbody>\n</table>\n");
+    out.push_str("</tbody>\n</table></div>\n");
     out
 }
 
@@ -845,8 +1135,10 @@ th,td{border:1px solid #ccc;padding:3px 6px;text-align:right;white-space:nowrap}
 thead th{background:#f3f3f3}
 tbody th{text-align:left;font-weight:normal}
 .note{color:#555;font-size:14px}
-section{margin-bottom:2.5em;overflow-x:auto}
-svg{display:block;margin:0.5em 0}
+section{margin-bottom:2.5em}
+.scroll{overflow-x:auto;max-width:100%}
+svg{display:block;margin:0.5em 0;max-width:100%;height:auto}
+p,li{overflow-wrap:anywhere}
 svg text{font-family:system-ui,sans-serif}
 .pair{display:flex;gap:8px;align-items:flex-start}
 figure{margin:0;width:260px;font-size:12px}

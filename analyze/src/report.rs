@@ -168,6 +168,16 @@ pub struct Report {
     /// Decisive steps of the failures, when `analyze counterfactual` ran.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub counterfactual: Option<crate::counterfactual::Counterfactual>,
+    /// The planners of the episodes (`heuristic`, `vlm`, ...), sorted.
+    pub planners: Vec<String>,
+    /// What made the report: version, revision, command line, date (set by
+    /// the command line; empty for a report built as a library call).
+    pub provenance: Vec<(String, String)>,
+    /// The episodes and knock-outs the diagnosis tables are counted from.
+    #[serde(skip)]
+    pub diag_episodes: Vec<crate::query::DiagEpisode>,
+    #[serde(skip)]
+    pub diag_knockouts: Vec<crate::query::DiagKnockout>,
 }
 
 /// Methods in the paper's order, then any others alphabetically.
@@ -305,12 +315,18 @@ impl Report {
                 }
             }
         }
-        adjust_family(
-            &mut comparisons
-                .iter_mut()
-                .map(|c| &mut c.comparison)
-                .collect::<Vec<_>>(),
-        );
+        // Two families: the pooled comparisons, and the per-level ones (a
+        // pooled row restates its levels, so one family would count the
+        // same evidence twice).
+        for pooled in [true, false] {
+            adjust_family(
+                &mut comparisons
+                    .iter_mut()
+                    .filter(|c| c.level.is_none() == pooled)
+                    .map(|c| &mut c.comparison)
+                    .collect::<Vec<_>>(),
+            );
+        }
 
         let grasps = ds.grasps()?;
         let mut objects = Vec::new();
@@ -472,6 +488,13 @@ impl Report {
             })
             .collect();
 
+        let (diag_episodes, diag_knockouts) = ds.diagnosis()?;
+        let planners: Vec<String> = diag_episodes
+            .iter()
+            .map(|e| e.planner.clone())
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
         Ok(Report {
             summary,
             taxonomy: m.taxonomy.clone(),
@@ -496,6 +519,10 @@ impl Report {
             recovery,
             costs,
             counterfactual: None,
+            planners,
+            provenance: Vec::new(),
+            diag_episodes,
+            diag_knockouts,
         })
     }
 

@@ -9,7 +9,8 @@ use cleartrace_schemas::{
 };
 use serde::Serialize;
 
-use crate::taxonomy::{root_cause, step_labels, TaxonomyConfig};
+use crate::causal::{knockout_cause, lift_kind};
+use crate::taxonomy::{planner_finding, root_cause, step_labels, TaxonomyConfig};
 
 /// One row of the `episodes` table. The `run` column is the hive partition.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -32,6 +33,8 @@ pub struct EpisodeRow {
     pub termination: Option<String>,
     pub root_cause: Option<String>,
     pub root_cause_detail: Option<String>,
+    /// `clearing_refused` or `repeated_failure` (docs/TAXONOMY.md); null otherwise.
+    pub planner_finding: Option<String>,
     pub steps: i32,
     pub replans: i32,
     pub clearing_actions: i32,
@@ -97,11 +100,28 @@ pub struct StepRow {
     pub obstacle_contact_ticks: Option<i32>,
     /// The obstacles a robot link touched, sorted (format 1.1).
     pub contacted_obstacles: Vec<String>,
-    /// When a knock-out of this step happened: `during_approach` (a grasp,
-    /// before the target left the table), `during_lift` (a grasp, after),
-    /// `during_clearing` (a push or pull) or `during_other`; null without a
-    /// knock-out or without its time (1.0 files).
+    /// The knocked-out object of this step that started moving first; null
+    /// without a knock-out or without the poses to time it (1.0 files), as
+    /// are the other `knockout_` columns.
+    pub knockout_object: Option<String>,
+    /// Episode time (s) of the last pose at which it was still where the step found it.
+    pub knockout_onset_s: Option<f64>,
+    /// The part of the skill running then: `descent_and_closing`, `lift`,
+    /// `carry_and_hold` (a grasp), `clearing_stroke` (a push or pull),
+    /// `between_skills` (already moving when the step began), `other_skill`.
     pub knockout_phase: Option<String>,
+    /// What moved it: `hand`, `object` or `unknown`.
+    pub knockout_mover: Option<String>,
+    /// The hand link or the other object that moved it.
+    pub knockout_mover_name: Option<String>,
+    /// The largest force of that hand link on it just before it moved (N).
+    pub knockout_force_n: Option<f64>,
+    /// The target then: `untouched`, `touched`, `lifted`, `at_height`, `held`.
+    pub knockout_target_state: Option<String>,
+    /// A grasp that touched the target: `never_gripped`, `carried_too_low`,
+    /// `slipped_in_hand` or `dropped` (null for other steps, steps without
+    /// samples, and grasps that held; see docs/TAXONOMY.md).
+    pub lift_kind: Option<String>,
     pub vlm_called: bool,
     /// Null when no VLM exchange is recorded with the step.
     pub latency_s: Option<f64>,
@@ -223,8 +243,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
                         .iter()
                         .any(|t| !t.obstacle_contacts.is_empty())
                 })),
-        lift_min_m: cfg.lift_min_m,
-        touch_move_m: cfg.obstacle_touch_move_m,
+        cfg,
     };
     let mut steps: Vec<StepRow> = Vec::with_capacity(ep.steps.len());
     for (i, s) in ep.steps.iter().enumerate() {
@@ -269,6 +288,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         termination: outcome.map(|o| serde_name(&o.termination)),
         root_cause: None,
         root_cause_detail: None,
+        planner_finding: None,
         steps: steps.len() as i32,
         replans: outcome.map_or(0, |o| o.replans as i32),
         clearing_actions: steps.iter().filter(|s| s.valid && s.is_clearing()).count() as i32,
@@ -304,6 +324,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         row.root_cause = Some(d.root_cause.to_string());
         row.root_cause_detail = d.detail.map(str::to_string);
     }
+    row.planner_finding = planner_finding(&row, &steps, cfg).map(str::to_string);
     (row, steps)
 }
 
@@ -317,57 +338,6 @@ fn lift_of(s: &StepRecord, target_z0: Option<f64>) -> Vec<f64> {
         .iter()
         .map(|t| t.world_from_target.translation_m[2] - z0)
         .collect()
-}
-
-/// When the step's knock-out began: the first sample at which a knocked-out
-/// obstacle had moved more than `move_m` from where the step found it (the
-/// 10 Hz obstacle poses of format 1.1), else the time it left the
-/// workspace; compared with the first sample at which the target had risen
-/// `lift_min_m`. Null without a recorded knock-out time (1.0 files).
-fn knockout_phase(
-    s: &StepRecord,
-    target_z0: Option<f64>,
-    lift_min_m: f64,
-    move_m: f64,
-) -> Option<String> {
-    let t_out = s.outcome.knocked_out_t_ns.iter().copied().min()?;
-    let start = |name: &str| {
-        s.observation
-            .objects
-            .iter()
-            .find(|o| o.name == name)
-            .map(|o| o.world_from_object.translation_m)
-    };
-    let t_moving = s
-        .trajectory
-        .samples
-        .iter()
-        .find(|t| {
-            t.obstacle_poses.iter().any(|o| {
-                s.outcome.knocked_out.contains(&o.name)
-                    && start(&o.name)
-                        .is_some_and(|p| dist(p, o.world_from_object.translation_m) > move_m)
-            })
-        })
-        .map(|t| t.t_ns);
-    let t_ko = t_moving.unwrap_or(t_out).min(t_out);
-    let phase = match s.action.kind().map(|k| k.as_str()) {
-        Some("grasp") => {
-            let z0 = target_z0?;
-            let lifted =
-                s.trajectory.samples.iter().any(|t| {
-                    t.t_ns <= t_ko && t.world_from_target.translation_m[2] - z0 >= lift_min_m
-                });
-            if lifted {
-                "during_lift"
-            } else {
-                "during_approach"
-            }
-        }
-        Some("push" | "pull") => "during_clearing",
-        _ => "during_other",
-    };
-    Some(phase.to_string())
 }
 
 /// The longest hold of one step: consecutive samples with the target at
@@ -393,9 +363,7 @@ struct StepContext<'a> {
     target_z0: Option<f64>,
     /// The file is format 1.1 or later: samples carry obstacle contacts.
     has_contacts: bool,
-    lift_min_m: f64,
-    /// An obstacle displaced more than this was set moving (`obstacle_touch_move_m`).
-    touch_move_m: f64,
+    cfg: &'a TaxonomyConfig,
 }
 
 fn step_row(s: &StepRecord, next: Option<&StepRecord>, cx: &StepContext) -> StepRow {
@@ -407,9 +375,9 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, cx: &StepContext) -> Step
         scene,
         target_z0,
         has_contacts,
-        lift_min_m,
-        touch_move_m,
+        cfg,
     } = *cx;
+    let ko = knockout_cause(s, target_z0, cfg);
     let before = &s.observation.objects;
     // The poses after the step: recorded with its outcome (format 1.1),
     // else the next step's observation (the last step of a 1.0 file has none).
@@ -541,7 +509,18 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, cx: &StepContext) -> Step
             names.dedup();
             names
         },
-        knockout_phase: knockout_phase(s, target_z0, lift_min_m, touch_move_m),
+        knockout_object: ko.as_ref().map(|k| k.object.clone()),
+        knockout_onset_s: ko.as_ref().map(|k| k.onset_s),
+        knockout_phase: ko.as_ref().map(|k| k.phase.to_string()),
+        knockout_mover: ko.as_ref().map(|k| k.mover.to_string()),
+        knockout_mover_name: ko.as_ref().and_then(|k| k.mover_name.clone()),
+        knockout_force_n: ko.as_ref().and_then(|k| k.force_n),
+        knockout_target_state: ko.as_ref().map(|k| k.target_state.to_string()),
+        lift_kind: (s.action.kind().map(|k| k.as_str()) == Some("grasp")
+            && !s.outcome.feedback.success)
+            .then(|| lift_kind(s, target_z0, cfg))
+            .flatten()
+            .map(str::to_string),
         vlm_called: s.vlm.source != ResponseSource::None && !absent(AbsentPart::Vlm),
         latency_s: (!absent(AbsentPart::Vlm)).then_some(s.vlm.latency_s),
         prompt_tokens: usage.map(|u| i64::from(u.prompt_tokens)),

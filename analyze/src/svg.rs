@@ -54,12 +54,24 @@ fn open(out: &mut String, f: &Frame, title: &str) {
 }
 
 /// The labels of `ticks + 1` evenly spaced ticks from 0 to `max`, with the
-/// fewest decimals that tell every tick apart.
+/// fewest decimals that tell every tick apart and that write each tick's
+/// value exactly (a label never names another value than its position).
 pub fn tick_labels(max: f64, ticks: u32) -> Vec<String> {
     let values: Vec<f64> = (0..=ticks)
         .map(|i| max * f64::from(i) / f64::from(ticks.max(1)))
         .collect();
-    (0..=6)
+    labels_of(&values)
+}
+
+/// Labels for tick values: the fewest decimals that write each value to
+/// within a millionth of the largest, so that every label is the value at
+/// its position.
+pub fn labels_of(values: &[f64]) -> Vec<String> {
+    let scale = values
+        .iter()
+        .fold(0.0f64, |m, v| m.max(v.abs()))
+        .max(f64::MIN_POSITIVE);
+    (0..=9)
         .map(|decimals| {
             values
                 .iter()
@@ -69,8 +81,27 @@ pub fn tick_labels(max: f64, ticks: u32) -> Vec<String> {
         .find(|labels| {
             let distinct: BTreeSet<&String> = labels.iter().collect();
             distinct.len() == labels.len()
+                && labels.iter().zip(values).all(|(l, v)| {
+                    l.parse::<f64>()
+                        .is_ok_and(|x| (x - v).abs() <= 1e-6 * scale)
+                })
         })
         .unwrap_or_else(|| values.iter().map(|v| format!("{v:e}")).collect())
+}
+
+/// Round tick values 0, step, 2 step, ... up to the first at or beyond
+/// `max`, the step 1, 2, 2.5 or 5 times a power of ten, at most `ticks`
+/// intervals.
+pub fn nice_ticks(max: f64, ticks: u32) -> Vec<f64> {
+    let raw = (max / f64::from(ticks.max(1))).max(1e-12);
+    let p = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|k| k * p)
+        .find(|&v| v >= raw * (1.0 - 1e-9))
+        .unwrap_or(10.0 * p);
+    let n = ((max / step) * (1.0 - 1e-12)).ceil().max(1.0) as u32;
+    (0..=n).map(|i| step * f64::from(i)).collect()
 }
 
 fn y_axis(out: &mut String, f: &Frame, max: f64, label: &str) {
@@ -108,9 +139,12 @@ fn legend_item(out: &mut String, x: f64, y: f64, i: usize, name: &str) {
     );
 }
 
-fn legend(out: &mut String, f: &Frame, names: &[String]) {
+/// The legend of the series in `shown` (indices into `names`, which keep
+/// their colours): a series without a mark in the chart has no entry.
+fn legend(out: &mut String, f: &Frame, names: &[String], shown: &[usize]) {
     let mut x = f.left;
-    for (i, n) in names.iter().enumerate() {
+    for &i in shown {
+        let n = &names[i];
         legend_item(out, x, f.height - 10.0, i, n);
         x += 24.0 + 6.5 * n.len() as f64;
     }
@@ -191,7 +225,10 @@ fn grouped_bars(
             let _ = write!(out, "<text x=\"{x:.1}\" y=\"{y:.1}\" font-size=\"11\" text-anchor=\"middle\">{g}</text>", g = escape(g));
         }
     }
-    legend(&mut out, &f, series);
+    let shown: Vec<usize> = (0..series.len())
+        .filter(|&si| (0..groups.len()).any(|gi| value(gi, si).is_some()))
+        .collect();
+    legend(&mut out, &f, series, &shown);
     out.push_str("</svg>");
     out
 }
@@ -305,7 +342,9 @@ fn curves(
     };
     let all: Vec<Vec<(i32, f64)>> = (0..series.len()).map(&points).collect();
     let max_x = all.iter().flatten().map(|p| p.0).max().unwrap_or(1).max(1);
-    let x = |s: i32| f.left + f.plot_w() * f64::from(s) / f64::from(max_x);
+    // One step of room after the last, so that a rise at the last step is
+    // drawn inside the frame, not on its border.
+    let x = |s: i32| f.left + f.plot_w() * f64::from(s) / f64::from(max_x + 1);
     let mut out = String::new();
     open(&mut out, &f, title);
     y_axis(&mut out, &f, 1.0, y_label);
@@ -338,21 +377,29 @@ fn curves(
             );
             last = v;
         }
-        let _ = write!(d, " L{:.1},{:.1}", x(max_x), f.y(last, 1.0));
+        let _ = write!(d, " L{:.1},{:.1}", x(max_x + 1), f.y(last, 1.0));
         let _ = write!(
             out,
             "<path d=\"{d}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>",
             c = colour(si)
         );
     }
-    legend(&mut out, &f, series);
+    let shown: Vec<usize> = (0..series.len()).filter(|&i| !all[i].is_empty()).collect();
+    legend(&mut out, &f, series, &shown);
     out.push_str("</svg>");
     out
 }
 
 /// A line over episode time (s): the plots of an episode page. Values below
-/// zero are drawn at zero.
-pub fn line_plot(title: &str, y_label: &str, points: &[(f64, f64)]) -> String {
+/// zero are drawn at zero. `marks` are vertical lines with a short label
+/// (step boundaries with their actions, a knock-out).
+pub fn line_plot(
+    title: &str,
+    y_label: &str,
+    points: &[(f64, f64)],
+    end_s: f64,
+    marks: &[(f64, String)],
+) -> String {
     let f = Frame {
         width: 560.0,
         height: 200.0,
@@ -361,17 +408,28 @@ pub fn line_plot(title: &str, y_label: &str, points: &[(f64, f64)]) -> String {
         top: 28.0,
         bottom: 40.0,
     };
-    let max_x = points.iter().map(|p| p.0).fold(0.0f64, f64::max).max(1e-9);
+    let last = points.iter().map(|p| p.0).fold(end_s, f64::max).max(1e-9);
+    let xt = nice_ticks(last, 4);
+    let max_x = xt.last().copied().unwrap_or(last);
     let max_y = nice_max(points.iter().map(|p| p.1).fold(0.0f64, f64::max));
     let x = |t: f64| f.left + f.plot_w() * (t / max_x).clamp(0.0, 1.0);
     let mut out = String::new();
-    open(&mut out, &f, title);
+    let _ = write!(
+        out,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" viewBox=\"0 0 {w} {h}\" width=\"{w}\" height=\"{h}\" style=\"max-width:100%;height:auto\" role=\"img\" aria-label=\"{t}\">\
+         <rect width=\"{w}\" height=\"{h}\" fill=\"#fff\"/>\
+         <text x=\"{x}\" y=\"16\" font-size=\"13\" font-weight=\"bold\">{t}</text>",
+        w = f.width,
+        h = f.height,
+        x = f.left,
+        t = escape(title)
+    );
     y_axis(&mut out, &f, max_y, y_label);
-    for (i, text) in tick_labels(max_x, 4).iter().enumerate() {
+    for (v, text) in xt.iter().zip(labels_of(&xt)) {
         let _ = write!(
             out,
-            "<text class=\"tick-x\" x=\"{:.1}\" y=\"{:.1}\" font-size=\"10\" text-anchor=\"middle\">{text}</text>",
-            x(max_x * i as f64 / 4.0),
+            "<text class=\"tick-x\" data-value=\"{v}\" x=\"{:.1}\" y=\"{:.1}\" font-size=\"10\" text-anchor=\"middle\">{text}</text>",
+            x(*v),
             f.top + f.plot_h() + 14.0
         );
     }
@@ -381,6 +439,18 @@ pub fn line_plot(title: &str, y_label: &str, points: &[(f64, f64)]) -> String {
         f.left + f.plot_w() / 2.0,
         f.top + f.plot_h() + 30.0
     );
+    for (t, label) in marks {
+        let _ = write!(
+            out,
+            "<line class=\"mark\" x1=\"{x:.1}\" x2=\"{x:.1}\" y1=\"{t0:.1}\" y2=\"{t1:.1}\" stroke=\"#999\" stroke-dasharray=\"3,3\"/><text x=\"{tx:.1}\" y=\"{ty:.1}\" font-size=\"9\" fill=\"#555\">{l}</text>",
+            x = x(*t),
+            t0 = f.top,
+            t1 = f.top + f.plot_h(),
+            tx = x(*t) + 2.0,
+            ty = f.top + 9.0,
+            l = escape(label)
+        );
+    }
     let mut d = String::new();
     for (i, &(t, v)) in points.iter().enumerate() {
         let _ = write!(
@@ -504,7 +574,7 @@ pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
         out.push((
             "step_errors",
             grouped_bars(
-                "Step errors per 100 VLM calls",
+                "Step errors per 100 planner calls",
                 "per 100 calls",
                 &labels,
                 &r.methods,
@@ -587,6 +657,34 @@ mod tests {
             ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]
         );
         assert_eq!(tick_labels(50.0, 5), ["0", "10", "20", "30", "40", "50"]);
+    }
+
+    #[test]
+    fn tick_labels_name_the_values_at_their_positions() {
+        // 7 s in four intervals: the labels were 0, 2, 4, 5, 7 at 0, 1.75, ...
+        assert_eq!(
+            tick_labels(7.0, 4),
+            ["0.00", "1.75", "3.50", "5.25", "7.00"]
+        );
+        assert_eq!(nice_ticks(7.0, 4), [0.0, 2.0, 4.0, 6.0, 8.0]);
+        assert_eq!(labels_of(&nice_ticks(7.0, 4)), ["0", "2", "4", "6", "8"]);
+        assert_eq!(
+            labels_of(&nice_ticks(0.9, 4)),
+            ["0.00", "0.25", "0.50", "0.75", "1.00"]
+        );
+        for max in [0.3, 1.0, 7.0, 12.5, 33.0, 140.0] {
+            let ticks = nice_ticks(max, 4);
+            assert!(
+                *ticks.last().unwrap() >= max && ticks.len() <= 6,
+                "{max}: {ticks:?}"
+            );
+            for (v, l) in ticks.iter().zip(labels_of(&ticks)) {
+                assert!(
+                    (l.parse::<f64>().unwrap() - v).abs() < 1e-9,
+                    "{max}: {l} at {v}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -36,6 +36,15 @@ pub struct TaxonomyConfig {
     pub obstacle_touch_move_m: f64,
     /// An obstacle raised more than this during a grasp was lifted instead of the target.
     pub wrong_object_lift_m: f64,
+    /// A hold counts as complete when it is at most this much shorter than `hold_s`.
+    pub hold_tolerance_s: f64,
+    /// A target in the fingers above `lift_min_m` for less than this was never gripped.
+    pub grip_min_s: f64,
+    /// A target in the hand that sank more than this below its peak slipped.
+    pub slip_min_m: f64,
+    /// A grasp with an obstacle closer than this to the target, in an episode
+    /// without a push or pull, is a planner that did not clear.
+    pub crowded_clearance_m: f64,
 }
 
 impl Default for TaxonomyConfig {
@@ -51,6 +60,10 @@ impl Default for TaxonomyConfig {
             lift_min_m: 0.02,
             obstacle_touch_move_m: 0.01,
             wrong_object_lift_m: 0.05,
+            hold_tolerance_s: 0.005,
+            grip_min_s: 0.5,
+            slip_min_m: 0.02,
+            crowded_clearance_m: 0.05,
         }
     }
 }
@@ -99,6 +112,10 @@ impl TaxonomyConfig {
             ("lift_min_m", self.lift_min_m),
             ("obstacle_touch_move_m", self.obstacle_touch_move_m),
             ("wrong_object_lift_m", self.wrong_object_lift_m),
+            ("hold_tolerance_s", self.hold_tolerance_s),
+            ("grip_min_s", self.grip_min_s),
+            ("slip_min_m", self.slip_min_m),
+            ("crowded_clearance_m", self.crowded_clearance_m),
         ];
         for (name, v) in metres {
             if !(v.is_finite() && v >= 0.0) {
@@ -126,7 +143,7 @@ impl TaxonomyConfig {
 
 /// Version of the rules. It changes whenever a rule does, so that an
 /// agreement rate is quoted only for the rules it was measured on.
-pub const TAXONOMY_VERSION: u32 = 2;
+pub const TAXONOMY_VERSION: u32 = 3;
 
 /// How often the taxonomy agrees with the hand-labelled episodes of
 /// `fixtures/taxonomy/` (measured by the `taxonomy_labels` test, which
@@ -149,6 +166,13 @@ pub fn labelled_agreement() -> Option<Agreement> {
     (a.taxonomy_version == TAXONOMY_VERSION).then_some(a)
 }
 
+/// The taxonomy version the committed agreement figure was measured for.
+pub fn measured_agreement_version() -> Option<u32> {
+    serde_json::from_str::<Agreement>(include_str!("../../fixtures/taxonomy/agreement.json"))
+        .ok()
+        .map(|a| a.taxonomy_version)
+}
+
 /// Largest taxonomy config file read, in bytes.
 pub const TAXONOMY_CONFIG_MAX_BYTES: u64 = 1 << 20;
 
@@ -163,16 +187,13 @@ fn json_kind(v: &serde_json::Value) -> &'static str {
     }
 }
 
-/// The details of `obstacle_knocked_out` besides `target_secured`: when the knock-out happened.
-pub const KNOCKOUT_PHASES: [&str; 4] = [
-    "during_approach",
-    "during_lift",
-    "during_clearing",
-    "during_other",
-];
+pub use crate::causal::{KNOCKOUT_PHASES, LIFT_KINDS, TARGET_STATES};
+
+/// Findings about the planner, beside the root cause (`planner_finding`).
+pub const PLANNER_FINDINGS: [&str; 2] = ["clearing_refused", "repeated_failure"];
 
 /// Root causes in rule order.
-pub const ROOT_CAUSES: [&str; 11] = [
+pub const ROOT_CAUSES: [&str; 10] = [
     "infrastructure_error",
     "target_knocked_out",
     "obstacle_knocked_out",
@@ -180,7 +201,6 @@ pub const ROOT_CAUSES: [&str; 11] = [
     "no_grasp_attempt",
     "grasp_miss",
     "lift_failure",
-    "slip_or_drop",
     "hold_failure",
     "wrong_object",
     "budget_exhausted",
@@ -242,6 +262,10 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
             _ => add(code),
         }
     }
+    // An object left the workspace in this step, whatever the skill reported.
+    if !step.knocked_out.is_empty() {
+        add("knocked_out");
+    }
     if step.is_clearing() && step.valid {
         let moved_little = step
             .obstacle_displacement_m
@@ -283,8 +307,10 @@ pub fn step_labels(step: &StepRow, prev: Option<&StepRow>, cfg: &TaxonomyConfig)
 pub struct Diagnosis {
     pub root_cause: &'static str,
     /// `oscillation` for `no_grasp_attempt`, `hand_touched_obstacle` for
-    /// `grasp_miss`, `target_secured` or a knock-out phase (`during_lift`,
-    /// ...) for `obstacle_knocked_out`, `after_drop` for `target_knocked_out`.
+    /// `grasp_miss`, `target_secured` or a knock-out phase
+    /// (`descent_and_closing`, ...) for `obstacle_knocked_out`, `after_drop`
+    /// for `target_knocked_out`, a lift kind (`never_gripped`, ...) for
+    /// `lift_failure` and `hold_failure`.
     pub detail: Option<&'static str>,
 }
 
@@ -313,11 +339,7 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
             .iter()
             .any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target))
     };
-    // What the grasp achieved beside the knock-out: by the paper's rule the
-    // trial fails, but "the target was held, the ball rolled away" points at
-    // another fix than "the target rolled away".
     let max_lift_m = ep.max_lift_m.unwrap_or(0.0);
-    let secured = max_lift_m >= cfg.success_height_m && ep.hold_time_s.unwrap_or(0.0) >= cfg.hold_s;
     if knocked(true) || termination == Some("target_knocked_out") {
         // Lifted, dropped and rolled out: the target rose in the step that
         // lost it (a target pushed out by a later failed grasp was not
@@ -332,16 +354,21 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         );
     }
     if knocked(false) || termination == Some("obstacle_knocked_out") {
-        if secured {
-            return d("obstacle_knocked_out", Some("target_secured"));
-        }
-        // When it happened, where the recording says (format 1.1).
-        let phase = steps
+        // The first knock-out of an obstacle, by when it started moving
+        // (format 1.1): what the grasp had achieved at that moment decides
+        // `target_secured`; otherwise the part of the skill that was running.
+        // Without the poses to time it (format 1.0) nothing is made up.
+        let ko = steps
             .iter()
-            .find(|s| s.knocked_out.iter().any(|n| *n != ep.target))
-            .and_then(|s| s.knockout_phase.as_deref())
-            .and_then(|p| KNOCKOUT_PHASES.iter().find(|k| **k == p).copied());
-        return d("obstacle_knocked_out", phase);
+            .find(|s| s.knocked_out.iter().any(|n| *n != ep.target));
+        let detail = ko.and_then(|s| {
+            if s.knockout_target_state.as_deref() == Some("held") {
+                return Some("target_secured");
+            }
+            let p = s.knockout_phase.as_deref()?;
+            KNOCKOUT_PHASES.iter().find(|k| **k == p).copied()
+        });
+        return d("obstacle_knocked_out", detail);
     }
     // 4. Planner format failure.
     let mut run = 0u32;
@@ -401,14 +428,23 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
             grasp_peak.or(ep.max_lift_m).unwrap_or(0.0),
             ep.hold_time_s.unwrap_or(0.0),
         );
-        if max_lift_m < cfg.lift_min_m {
-            return d("lift_failure", None);
-        }
+        // The kind, from the grasp that got the target highest.
+        let kind = grasps
+            .iter()
+            .filter(|s| s.lift_kind.is_some())
+            .max_by(|a, b| {
+                let peak = |s: &StepRow| s.max_target_lift_m.unwrap_or(0.0);
+                peak(a).total_cmp(&peak(b)).then(b.step.cmp(&a.step))
+            })
+            .and_then(|s| s.lift_kind.as_deref())
+            .and_then(|k| LIFT_KINDS.iter().find(|l| **l == k).copied());
         if max_lift_m < cfg.success_height_m {
-            return d("slip_or_drop", None);
+            // Below `lift_min_m` without samples to say more: never gripped.
+            let kind = kind.or((max_lift_m < cfg.lift_min_m).then_some("never_gripped"));
+            return d("lift_failure", kind);
         }
-        if hold_time_s < cfg.hold_s {
-            return d("hold_failure", None);
+        if !crate::causal::hold_complete(hold_time_s, cfg) {
+            return d("hold_failure", kind.filter(|k| *k != "carried_too_low"));
         }
     }
     // 10. Something other than the target went up.
@@ -417,6 +453,34 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
     }
     // 11. Everything else: the budget ran out.
     d("budget_exhausted", None)
+}
+
+/// What the planner did, beside the skills' results: `clearing_refused`
+/// when it grasped with an obstacle closer than `crowded_clearance_m` to the
+/// target and never pushed or pulled; `repeated_failure` when it repeated a
+/// failed action with the same arguments. Only for failed episodes.
+pub fn planner_finding(
+    ep: &EpisodeRow,
+    steps: &[StepRow],
+    cfg: &TaxonomyConfig,
+) -> Option<&'static str> {
+    if ep.success || ep.root_cause.as_deref() == Some("infrastructure_error") {
+        return None;
+    }
+    let cleared = steps.iter().any(|s| s.valid && s.is_clearing());
+    let crowded_grasp = steps.iter().any(|s| {
+        s.valid
+            && s.is_grasp()
+            && s.clearance_before_m
+                .is_some_and(|c| c < cfg.crowded_clearance_m)
+    });
+    if !cleared && crowded_grasp {
+        return Some("clearing_refused");
+    }
+    steps
+        .iter()
+        .any(|s| s.labels.iter().any(|l| l == "repeat_after_failure"))
+        .then_some("repeated_failure")
 }
 
 /// Repeated identical actions, or clearing that keeps moving nothing.
@@ -475,7 +539,14 @@ mod tests {
             max_target_lift_m: Some(0.0),
             obstacle_contact_ticks: Some(0),
             contacted_obstacles: Vec::new(),
+            knockout_object: None,
+            knockout_onset_s: None,
             knockout_phase: None,
+            knockout_mover: None,
+            knockout_mover_name: None,
+            knockout_force_n: None,
+            knockout_target_state: None,
+            lift_kind: None,
             vlm_called: true,
             latency_s: Some(0.1),
             prompt_tokens: None,
@@ -504,6 +575,7 @@ mod tests {
             termination: Some("step_budget".into()),
             root_cause: None,
             root_cause_detail: None,
+            planner_finding: None,
             steps: 0,
             replans: 0,
             clearing_actions: 0,
@@ -594,27 +666,33 @@ mod tests {
     }
 
     #[test]
-    fn a_knock_out_says_what_the_grasp_achieved() {
+    fn a_knock_out_says_what_the_grasp_had_achieved_when_the_obstacle_began_to_move() {
         let mut ep = failed_episode();
         ep.max_lift_m = Some(0.17);
         ep.hold_time_s = Some(2.0);
         let mut s = grasp(0, 4);
         s.knocked_out = vec!["apple".into()];
+        // Held 2 s over the whole episode, but the apple started rolling
+        // during the descent: the descent is the fault, not the knock-out.
+        s.knockout_phase = Some("descent_and_closing".into());
+        s.knockout_target_state = Some("untouched".into());
+        assert_eq!(
+            cause(&ep, vec![s.clone()]),
+            Some(("obstacle_knocked_out", Some("descent_and_closing")))
+        );
+        // The hold was complete before the apple began to move.
+        s.knockout_phase = Some("carry_and_hold".into());
+        s.knockout_target_state = Some("held".into());
         assert_eq!(
             cause(&ep, vec![s.clone()]),
             Some(("obstacle_knocked_out", Some("target_secured")))
         );
-        // Held too briefly: a knock-out, nothing more to say.
-        ep.hold_time_s = Some(0.5);
+        // Without the poses to time it (format 1.0), no detail is made up.
+        s.knockout_phase = None;
+        s.knockout_target_state = None;
         assert_eq!(
             cause(&ep, vec![s.clone()]),
             Some(("obstacle_knocked_out", None))
-        );
-        // When the recording says when it happened (format 1.1), that is the detail.
-        s.knockout_phase = Some("during_lift".into());
-        assert_eq!(
-            cause(&ep, vec![s.clone()]),
-            Some(("obstacle_knocked_out", Some("during_lift")))
         );
         // The target itself lifted and then lost.
         s.knocked_out = vec!["mug".into()];
@@ -622,6 +700,62 @@ mod tests {
             cause(&ep, vec![s]),
             Some(("target_knocked_out", Some("after_drop")))
         );
+    }
+
+    #[test]
+    fn every_step_where_an_object_left_is_labelled_knocked_out() {
+        let mut s = grasp(0, 3);
+        s.knocked_out = vec!["apple".into()];
+        // The skill reported something else (or success).
+        s.feedback_code = Some("hold_failed".into());
+        assert!(labels_of(s, None).contains(&"knocked_out".to_string()));
+    }
+
+    #[test]
+    fn a_hold_on_the_threshold_does_not_flip_on_rounding() {
+        let cfg = TaxonomyConfig::default();
+        // 120 samples at a recorded 59.99999687 Hz, and at exactly 60 Hz.
+        assert!(crate::causal::hold_complete(120.0 / 59.99999687, &cfg));
+        assert!(crate::causal::hold_complete(120.0 / 60.000001, &cfg));
+        // One 60 Hz tick short is short.
+        assert!(!crate::causal::hold_complete(119.0 / 60.0, &cfg));
+        let mut ep = failed_episode();
+        ep.max_lift_m = Some(0.17);
+        ep.hold_time_s = Some(120.0 / 60.000001);
+        assert_eq!(
+            cause(&ep, vec![grasp(0, 4)]),
+            Some(("budget_exhausted", None))
+        );
+        ep.hold_time_s = Some(119.0 / 60.0);
+        assert_eq!(
+            cause(&ep, vec![grasp(0, 4)]).map(|c| c.0),
+            Some("hold_failure")
+        );
+    }
+
+    #[test]
+    fn the_planner_that_did_not_clear_is_a_planner_finding() {
+        let ep = failed_episode();
+        let mut g = grasp(0, 0);
+        g.clearance_before_m = Some(0.01);
+        let steps = labelled(vec![g.clone()]);
+        let cfg = TaxonomyConfig::default();
+        assert_eq!(planner_finding(&ep, &steps, &cfg), Some("clearing_refused"));
+        // It pushed first: no refusal.
+        let steps = labelled(vec![step(0, Some("push")), {
+            let mut g = g.clone();
+            g.step = 1;
+            g
+        }]);
+        assert_eq!(planner_finding(&ep, &steps, &cfg), None);
+        // Room enough: no refusal either.
+        g.clearance_before_m = Some(0.2);
+        assert_eq!(planner_finding(&ep, &labelled(vec![g]), &cfg), None);
+        // Repeating a failed push.
+        let mut p = step(0, Some("push"));
+        p.success = false;
+        let steps = labelled(vec![p.clone(), step(1, Some("push"))]);
+        assert_eq!(planner_finding(&ep, &steps, &cfg), Some("repeated_failure"));
     }
 
     #[test]
@@ -711,7 +845,7 @@ mod tests {
         g.max_target_lift_m = Some(0.08);
         let mut home = step(1, Some("initarm"));
         home.max_target_lift_m = Some(0.2);
-        assert_eq!(cause(&ep, vec![g, home]), Some(("slip_or_drop", None)));
+        assert_eq!(cause(&ep, vec![g, home]).map(|c| c.0), Some("lift_failure"));
     }
 
     #[test]
@@ -726,17 +860,27 @@ mod tests {
     }
 
     #[test]
-    fn rule_lift_failure() {
+    fn rule_lift_failure_and_its_kinds() {
         let mut ep = failed_episode();
         ep.max_lift_m = Some(0.01);
-        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("lift_failure", None)));
-    }
-
-    #[test]
-    fn rule_slip_or_drop() {
-        let mut ep = failed_episode();
+        // No samples to say more: below `lift_min_m`, never gripped.
+        assert_eq!(
+            cause(&ep, vec![grasp(0, 4)]),
+            Some(("lift_failure", Some("never_gripped")))
+        );
         ep.max_lift_m = Some(0.08);
-        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("slip_or_drop", None)));
+        assert_eq!(cause(&ep, vec![grasp(0, 4)]), Some(("lift_failure", None)));
+        // The kind of the grasp that got the target highest.
+        let mut low = grasp(0, 4);
+        low.max_target_lift_m = Some(0.03);
+        low.lift_kind = Some("never_gripped".into());
+        let mut late = grasp(1, 4);
+        late.max_target_lift_m = Some(0.13);
+        late.lift_kind = Some("carried_too_low".into());
+        assert_eq!(
+            cause(&ep, vec![low, late]),
+            Some(("lift_failure", Some("carried_too_low")))
+        );
     }
 
     #[test]

@@ -301,6 +301,7 @@ pub fn write_report(
     let ds = Dataset::open(dataset)?;
     let mut report = Report::build(&ds)?;
     report.counterfactual = counterfactual;
+    report.provenance = provenance(&ds, &report)?;
     let pages = PagesOptions {
         selection: selection
             .unwrap_or_else(|| Selection::default_for(report.summary.episodes as usize)),
@@ -319,6 +320,81 @@ pub fn write_report(
         .cloned()
         .unwrap_or_else(|| out.join("report.html"));
     Ok((report, html))
+}
+
+/// Version, revision, command line, data and date of a report.
+fn provenance(ds: &Dataset, report: &Report) -> Result<Vec<(String, String)>> {
+    let outcomes = ds.outcomes()?;
+    let scenes: std::collections::BTreeSet<&str> =
+        outcomes.iter().map(|o| o.scene.as_str()).collect();
+    let levels: Vec<String> = report.levels.iter().map(|l| l.to_string()).collect();
+    let command: Vec<String> = std::env::args()
+        .map(|a| {
+            if a.contains(char::is_whitespace) {
+                format!("'{a}'")
+            } else {
+                a
+            }
+        })
+        .collect();
+    Ok(vec![
+        ("cleartrace version".into(), env!("CARGO_PKG_VERSION").into()),
+        (
+            "revision".into(),
+            option_env!("CLEARTRACE_GIT_REV")
+                .unwrap_or("not recorded in this build (set CLEARTRACE_GIT_REV when building)")
+                .into(),
+        ),
+        ("command line".into(), command.join(" ")),
+        (
+            "runs".into(),
+            ds.manifest
+                .runs
+                .iter()
+                .map(|r| r.name.clone())
+                .collect::<Vec<_>>()
+                .join(", "),
+        ),
+        (
+            "scenes".into(),
+            format!(
+                "{} scenes, levels {}, targets {}; each scene's seed is in its recordings' header (scene.seed)",
+                scenes.len(),
+                levels.join(", "),
+                report.targets.join(", ")
+            ),
+        ),
+        ("methods".into(), report.methods.join(", ")),
+        ("planner".into(), report.planner_sentence()),
+        (
+            "taxonomy".into(),
+            format!("version {} (thresholds in the last table)", report.taxonomy_version),
+        ),
+        ("date".into(), utc_now()),
+    ])
+}
+
+/// The current time as `YYYY-MM-DD HH:MM UTC`.
+fn utc_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Days since 1970-01-01 to a civil date (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02} {:02}:{:02} UTC",
+        rem / 3600,
+        rem % 3600 / 60
+    )
 }
 
 pub fn report(args: ReportArgs) -> Result<u8> {

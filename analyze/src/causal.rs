@@ -1,0 +1,334 @@
+//! Causes before effects (taxonomy version 3): for a knocked-out object,
+//! when it started moving, what moved it, which part of which skill was
+//! running and what state the target was in at that moment; for a grasp
+//! that touched the target and failed, what kind of lift failure it was.
+//! Everything is read from one step's recording (the observation at its
+//! start, the control-rate samples, the 10 Hz obstacle poses and the
+//! hand-obstacle contacts of format 1.1). `docs/TAXONOMY.md` states each
+//! definition and the reason for each threshold.
+
+use cleartrace_schemas::{DetectedObject, ObjectRole, StepRecord, TrajectorySample};
+
+use crate::taxonomy::TaxonomyConfig;
+
+/// Parts of a grasp, and the other moments at which a knock-out can start.
+pub const KNOCKOUT_PHASES: [&str; 6] = [
+    "descent_and_closing",
+    "lift",
+    "carry_and_hold",
+    "clearing_stroke",
+    "between_skills",
+    "other_skill",
+];
+
+/// The target's state when a knocked-out object started moving.
+pub const TARGET_STATES: [&str; 5] = ["untouched", "touched", "lifted", "at_height", "held"];
+
+/// Kinds of a grasp that touched the target and did not hold it.
+pub const LIFT_KINDS: [&str; 4] = [
+    "never_gripped",
+    "carried_too_low",
+    "slipped_in_hand",
+    "dropped",
+];
+
+/// What set a knocked-out object moving, and when.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KnockoutCause {
+    pub object: String,
+    /// Episode time (s) of the last pose at which the object was still where
+    /// the step found it: the earliest moment its motion can have begun.
+    pub onset_s: f64,
+    pub phase: &'static str,
+    /// `hand`, `object` or `unknown`.
+    pub mover: &'static str,
+    /// The hand link (`palm`, `index_distal`, ...) or the other object.
+    pub mover_name: Option<String>,
+    /// The largest contact force of that link on the object in the window (N).
+    pub force_n: Option<f64>,
+    pub target_state: &'static str,
+}
+
+/// How far back before the first moved pose a contact still counts as the
+/// push that started the motion (s): the 10 Hz poses place the start within
+/// 0.1 s, and a hand pressing slowly needs a little longer to move an object 1 cm.
+const CONTACT_WINDOW_S: f64 = 0.25;
+/// Two objects closer than the sum of their footprint radii plus this (m)
+/// can have touched.
+const TOUCH_GAP_M: f64 = 0.02;
+/// The TCP counts as at its lowest or its highest within this height (m):
+/// larger than the controller's tracking jitter, far smaller than the 20 cm lift.
+const TCP_PLATEAU_M: f64 = 0.005;
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+fn footprint_m(o: &DetectedObject) -> f64 {
+    o.size_m.map_or(0.0, |s| s[0].max(s[1]) / 2.0)
+}
+
+fn secs(t_ns: u64) -> f64 {
+    t_ns as f64 * 1e-9
+}
+
+/// A hold of `held_s` is complete when it is at least `hold_s` less the
+/// tolerance: the sample count over a recorded rate such as 59.99999687 Hz
+/// must not decide the label.
+pub fn hold_complete(held_s: f64, cfg: &TaxonomyConfig) -> bool {
+    held_s >= cfg.hold_s - cfg.hold_tolerance_s
+}
+
+/// The longest run of consecutive samples at or above `height_m`, in seconds.
+fn longest_hold_s(samples: &[&TrajectorySample], z0: f64, height_m: f64, rate_hz: f64) -> f64 {
+    let (mut run, mut best) = (0u32, 0u32);
+    for s in samples {
+        if s.world_from_target.translation_m[2] - z0 >= height_m {
+            run += 1;
+            best = best.max(run);
+        } else {
+            run = 0;
+        }
+    }
+    f64::from(best) / rate_hz
+}
+
+/// Where a grasp's lift begins and ends, as sample indices: the last sample
+/// of the closing plateau (the TCP at its lowest) and the first sample at the
+/// top of the lift. `None` without samples.
+fn grasp_marks(samples: &[TrajectorySample]) -> Option<(usize, usize)> {
+    let z = |i: usize| samples[i].world_from_tcp.translation_m[2];
+    let (i_min, z_min) = (0..samples.len())
+        .map(|i| (i, z(i)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    // The end of the closing plateau: the last low sample before the rise.
+    let mut low_end = i_min;
+    while low_end + 1 < samples.len() && z(low_end + 1) <= z_min + TCP_PLATEAU_M {
+        low_end += 1;
+    }
+    let z_max = (low_end..samples.len()).map(z).fold(f64::MIN, f64::max);
+    let top = (low_end..samples.len())
+        .find(|&i| z(i) >= z_max - TCP_PLATEAU_M)
+        .unwrap_or(samples.len() - 1);
+    Some((low_end, top))
+}
+
+/// The cause of the earliest-starting knock-out of a step; `None` without a
+/// knock-out, or without the poses to time it (format 1.0).
+pub fn knockout_cause(
+    s: &StepRecord,
+    target_z0: Option<f64>,
+    cfg: &TaxonomyConfig,
+) -> Option<KnockoutCause> {
+    s.outcome
+        .knocked_out
+        .iter()
+        .filter_map(|name| one_knockout(s, name, target_z0, cfg))
+        .min_by(|a, b| {
+            a.onset_s
+                .total_cmp(&b.onset_s)
+                .then_with(|| a.object.cmp(&b.object))
+        })
+}
+
+/// The positions of one object over the step: the control-rate target pose
+/// for the target, the 10 Hz poses for an obstacle.
+fn track(s: &StepRecord, name: &str, is_target: bool) -> Vec<(u64, [f64; 3])> {
+    s.trajectory
+        .samples
+        .iter()
+        .filter_map(|t| {
+            if is_target {
+                Some((t.t_ns, t.world_from_target.translation_m))
+            } else {
+                t.obstacle_poses
+                    .iter()
+                    .find(|o| o.name == name)
+                    .map(|o| (t.t_ns, o.world_from_object.translation_m))
+            }
+        })
+        .collect()
+}
+
+/// The first sample of `track` farther than `move_m` from `start`, and the
+/// time of the one before it (or of the step's start).
+fn motion_start(
+    track: &[(u64, [f64; 3])],
+    start: [f64; 3],
+    t0: u64,
+    move_m: f64,
+) -> Option<(usize, u64)> {
+    let i = track.iter().position(|(_, p)| dist(*p, start) > move_m)?;
+    let still = if i == 0 { t0 } else { track[i - 1].0 };
+    Some((i, still))
+}
+
+fn one_knockout(
+    s: &StepRecord,
+    name: &str,
+    target_z0: Option<f64>,
+    cfg: &TaxonomyConfig,
+) -> Option<KnockoutCause> {
+    let objects = &s.observation.objects;
+    let obj = objects.iter().find(|o| o.name == name)?;
+    let is_target = obj.role == ObjectRole::Target;
+    let start = obj.world_from_object.translation_m;
+    let poses = track(s, name, is_target);
+    if poses.is_empty() {
+        return None;
+    }
+    let t0 = s.observation.t_ns;
+    let move_m = cfg.obstacle_touch_move_m;
+    // Crossed the bound without moving 1 cm on a recorded pose (it left
+    // between two poses): it started at the last pose.
+    let (first, still_ns) = motion_start(&poses, start, t0, move_m)
+        .unwrap_or((poses.len() - 1, poses[poses.len() - 1].0));
+    let moved_ns = poses[first].0;
+    let samples = &s.trajectory.samples;
+    let action = s.action.kind().map(|k| k.as_str());
+    // Already moving when the skill began: its first recorded pose is moved.
+    let phase = if first == 0 && poses.len() > 1 {
+        "between_skills"
+    } else {
+        match action {
+            Some("grasp") => match grasp_marks(samples) {
+                Some((low_end, top)) => {
+                    let i = samples
+                        .iter()
+                        .rposition(|t| t.t_ns <= still_ns)
+                        .unwrap_or(0);
+                    if i <= low_end {
+                        "descent_and_closing"
+                    } else if i < top {
+                        "lift"
+                    } else {
+                        "carry_and_hold"
+                    }
+                }
+                None => "descent_and_closing",
+            },
+            Some("push" | "pull") => "clearing_stroke",
+            _ => "other_skill",
+        }
+    };
+    // What moved it: a hand link touching it just before, else a moving
+    // neighbour touching it, else unknown.
+    let from_ns = still_ns.saturating_sub((CONTACT_WINDOW_S * 1e9) as u64);
+    let window = || {
+        samples
+            .iter()
+            .filter(move |t| t.t_ns >= from_ns && t.t_ns <= moved_ns)
+    };
+    let (mut mover, mut mover_name, mut force_n) = ("unknown", None, None);
+    if is_target {
+        if window().any(|t| t.finger_contacts > 0) {
+            (mover, mover_name) = ("hand", Some("fingers".to_string()));
+        }
+    } else {
+        let best = window()
+            .flat_map(|t| t.obstacle_contacts.iter().filter(|c| c.object == name))
+            .max_by(|a, b| {
+                a.force_n
+                    .total_cmp(&b.force_n)
+                    .then_with(|| b.link.cmp(&a.link))
+            });
+        if let Some(c) = best {
+            (mover, mover_name, force_n) = ("hand", Some(c.link.clone()), Some(c.force_n));
+        }
+    }
+    if mover == "unknown" {
+        let here = poses[first].1;
+        let r = footprint_m(obj);
+        let neighbour = objects
+            .iter()
+            .filter(|o| o.name != name)
+            .filter_map(|o| {
+                let other = track(s, &o.name, o.role == ObjectRole::Target);
+                let (j, _) = motion_start(&other, o.world_from_object.translation_m, t0, move_m)?;
+                // It moved first and was beside this object when this one moved.
+                let near = other
+                    .iter()
+                    .rfind(|(t, _)| *t <= moved_ns)
+                    .is_some_and(|(_, p)| {
+                        let planar = ((p[0] - here[0]).powi(2) + (p[1] - here[1]).powi(2)).sqrt();
+                        planar <= r + footprint_m(o) + TOUCH_GAP_M
+                    });
+                (other[j].0 < moved_ns && near).then_some((other[j].0, o.name.clone()))
+            })
+            .min();
+        if let Some((_, n)) = neighbour {
+            (mover, mover_name) = ("object", Some(n));
+        }
+    }
+    // The target's state at the last still pose.
+    let rate = s.trajectory.control_rate_hz;
+    let before: Vec<&TrajectorySample> = samples.iter().filter(|t| t.t_ns <= still_ns).collect();
+    let target_state = match target_z0 {
+        Some(z0) if rate.is_finite() && rate > 0.0 => {
+            let lift = before
+                .last()
+                .map_or(0.0, |t| t.world_from_target.translation_m[2] - z0);
+            let held = longest_hold_s(&before, z0, cfg.success_height_m, rate);
+            if hold_complete(held, cfg) {
+                "held"
+            } else if lift >= cfg.success_height_m {
+                "at_height"
+            } else if lift >= cfg.lift_min_m {
+                "lifted"
+            } else if before.iter().any(|t| t.finger_contacts > 0) {
+                "touched"
+            } else {
+                "untouched"
+            }
+        }
+        _ => "untouched",
+    };
+    Some(KnockoutCause {
+        object: name.to_string(),
+        onset_s: secs(still_ns),
+        phase,
+        mover,
+        mover_name,
+        force_n,
+        target_state,
+    })
+}
+
+/// The kind of a grasp that touched the target, from its samples; `None`
+/// for a grasp without samples or without a finger on the target.
+pub fn lift_kind(
+    s: &StepRecord,
+    target_z0: Option<f64>,
+    cfg: &TaxonomyConfig,
+) -> Option<&'static str> {
+    let z0 = target_z0?;
+    let samples = &s.trajectory.samples;
+    let rate = s.trajectory.control_rate_hz;
+    if !(rate.is_finite() && rate > 0.0) || !samples.iter().any(|t| t.finger_contacts > 0) {
+        return None;
+    }
+    let lift = |t: &TrajectorySample| t.world_from_target.translation_m[2] - z0;
+    let gripped = samples
+        .iter()
+        .filter(|t| t.finger_contacts > 0 && lift(t) >= cfg.lift_min_m)
+        .count();
+    if (gripped as f64) / rate < cfg.grip_min_s {
+        return Some("never_gripped");
+    }
+    let (_, top) = grasp_marks(samples)?;
+    let peak = samples.iter().map(lift).fold(f64::MIN, f64::max);
+    let reached = peak >= cfg.success_height_m;
+    // A lift that never reached the height is judged at the top of the
+    // lift (before the skill opens the hand); one that reached it, at the
+    // end of the hold.
+    let at = if reached { samples.len() - 1 } else { top };
+    let peak_before = samples[..=at].iter().map(lift).fold(f64::MIN, f64::max);
+    let in_hand = samples[at].finger_contacts > 0 && lift(&samples[at]) >= cfg.lift_min_m;
+    Some(if !in_hand {
+        "dropped"
+    } else if reached || peak_before - lift(&samples[at]) > cfg.slip_min_m {
+        "slipped_in_hand"
+    } else {
+        "carried_too_low"
+    })
+}
