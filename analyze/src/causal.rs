@@ -304,7 +304,7 @@ pub fn lift_kind(
     let z0 = target_z0?;
     let samples = &s.trajectory.samples;
     let rate = s.trajectory.control_rate_hz;
-    if !(rate.is_finite() && rate > 0.0) || !samples.iter().any(|t| t.finger_contacts > 0) {
+    if !(rate.is_finite() && rate > 0.0 && samples.iter().any(|t| t.finger_contacts > 0)) {
         return None;
     }
     let lift = |t: &TrajectorySample| t.world_from_target.translation_m[2] - z0;
@@ -323,10 +323,13 @@ pub fn lift_kind(
     // end of the hold.
     let at = if reached { samples.len() - 1 } else { top };
     let peak_before = samples[..=at].iter().map(lift).fold(f64::MIN, f64::max);
-    let in_hand = samples[at].finger_contacts > 0 && lift(&samples[at]) >= cfg.lift_min_m;
-    Some(if !in_hand {
+    // In the hand: still above `lift_min_m`, whatever the finger-contact
+    // count of that one sample says (it flickers on a target resting in the
+    // palm at 0.5 N).
+    let end = lift(&samples[at]);
+    Some(if end < cfg.lift_min_m {
         "dropped"
-    } else if reached || peak_before - lift(&samples[at]) > cfg.slip_min_m {
+    } else if peak_before - end > cfg.slip_min_m {
         "slipped_in_hand"
     } else {
         "carried_too_low"

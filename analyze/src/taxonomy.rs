@@ -444,7 +444,7 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
             return d("lift_failure", kind);
         }
         if !crate::causal::hold_complete(hold_time_s, cfg) {
-            return d("hold_failure", kind.filter(|k| *k != "carried_too_low"));
+            return d("hold_failure", kind);
         }
     }
     // 10. Something other than the target went up.
