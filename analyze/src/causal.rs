@@ -335,3 +335,138 @@ pub fn lift_kind(
         "carried_too_low"
     })
 }
+
+#[cfg(test)]
+mod tests {
+    //! The causal quantities on a hand-built grasp: the TCP comes down,
+    //! closes, lifts and holds; an obstacle is pushed by the palm at a
+    //! chosen moment.
+    use cleartrace_record::synth::{self, SynthSpec};
+    use cleartrace_schemas::{Action, LinkContact, ObjectPose, StepAction};
+
+    use super::*;
+
+    const RATE_HZ: f64 = 60.0;
+
+    /// A grasp step of 600 samples (10 s): descent 0..100, closing plateau
+    /// 100..200, lift 200..320 (20 cm), hold after; the target rides the
+    /// hand from `grip_at` at `lift_of(i)`; the obstacle moves from
+    /// `push_at` on, with the palm on it at that sample.
+    fn grasp_step(push_at: usize, lift_of: impl Fn(usize, f64) -> f64) -> (StepRecord, f64) {
+        let spec = SynthSpec {
+            episode_id: "causal".into(),
+            steps: 1,
+            objects: 2,
+            success: false,
+            ..Default::default()
+        };
+        let (_, mut steps, _) = synth::episode(&spec);
+        let mut s = steps.remove(0);
+        s.action = StepAction::valid(0, Action::Grasp {}, "test");
+        let target = s.observation.objects[0].world_from_object.translation_m;
+        let obstacle = s.observation.objects[1].clone();
+        let template = s.trajectory.samples[0].clone();
+        s.trajectory.control_rate_hz = RATE_HZ;
+        s.trajectory.samples = (0..600)
+            .map(|i| {
+                let mut t = template.clone();
+                t.t_ns = (i as f64 / RATE_HZ * 1e9) as u64;
+                let tcp_z = match i {
+                    0..100 => 0.3 - 0.25 * i as f64 / 100.0,
+                    100..200 => 0.05,
+                    200..320 => 0.05 + 0.2 * (i - 200) as f64 / 120.0,
+                    _ => 0.25,
+                };
+                t.world_from_tcp.translation_m = [target[0], target[1], tcp_z];
+                let z = lift_of(i, tcp_z);
+                t.world_from_target.translation_m = [target[0], target[1], target[2] + z];
+                t.finger_contacts = if (100..).contains(&i) { 3 } else { 0 };
+                t.obstacle_contacts = if i == push_at {
+                    vec![LinkContact {
+                        object: obstacle.name.clone(),
+                        link: "palm".into(),
+                        force_n: 12.5,
+                    }]
+                } else {
+                    Vec::new()
+                };
+                // 10 Hz poses: every sixth sample.
+                t.obstacle_poses = if i % 6 == 0 {
+                    let mut p = obstacle.world_from_object;
+                    if i > push_at {
+                        p.translation_m[0] += 0.01 * (i - push_at) as f64;
+                    }
+                    vec![ObjectPose {
+                        name: obstacle.name.clone(),
+                        world_from_object: p,
+                    }]
+                } else {
+                    Vec::new()
+                };
+                t
+            })
+            .collect();
+        s.outcome.knocked_out = vec![obstacle.name.clone()];
+        s.outcome.knocked_out_t_ns = vec![s.trajectory.samples[599].t_ns];
+        s.outcome.feedback.success = false;
+        (s, target[2])
+    }
+
+    /// The target rides the hand from the lift on.
+    fn rides(i: usize, tcp_z: f64) -> f64 {
+        if i >= 200 {
+            tcp_z - 0.05
+        } else {
+            0.0
+        }
+    }
+
+    #[test]
+    fn a_knock_out_during_the_closing_is_no_secured_target() {
+        let cfg = TaxonomyConfig::default();
+        let (s, z0) = grasp_step(150, rides);
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!(k.phase, "descent_and_closing");
+        assert_eq!((k.mover, k.mover_name.as_deref()), ("hand", Some("palm")));
+        assert_eq!(k.force_n, Some(12.5));
+        assert_eq!(k.target_state, "touched");
+        // The onset is the last still pose, at or before the push.
+        assert!(k.onset_s <= 150.0 / RATE_HZ + 1e-9, "{}", k.onset_s);
+    }
+
+    #[test]
+    fn the_phase_and_target_state_follow_the_onset() {
+        let cfg = TaxonomyConfig::default();
+        let (s, z0) = grasp_step(260, rides);
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!((k.phase, k.target_state), ("lift", "lifted"));
+        // Pushed after the target had been at 20 cm for 2 s and more.
+        let (s, z0) = grasp_step(560, rides);
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!((k.phase, k.target_state), ("carry_and_hold", "held"));
+    }
+
+    #[test]
+    fn lift_kinds_say_what_happened() {
+        let cfg = TaxonomyConfig::default();
+        // Jostled 3 cm for 0.2 s: never gripped.
+        let (s, z0) = grasp_step(599, |i, _| if (200..212).contains(&i) { 0.03 } else { 0.0 });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("never_gripped"));
+        // Caught late and carried at 12 cm.
+        let (s, z0) = grasp_step(599, |i, z| if i >= 200 { (z - 0.13).max(0.0) } else { 0.0 });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("carried_too_low"));
+        // Up to 16 cm, then back on the table.
+        let (s, z0) = grasp_step(599, |i, z| match i {
+            200..300 => z - 0.05,
+            _ => 0.0,
+        });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("dropped"));
+        // Up to 16 cm, then sank to 6 cm in the hand.
+        let (s, z0) = grasp_step(599, |i, z| match i {
+            200..300 => z - 0.05,
+            300.. => 0.06,
+            _ => 0.0,
+        });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("slipped_in_hand"));
+    }
+}
