@@ -456,11 +456,7 @@ impl Report {
         let mut groups: std::collections::BTreeMap<(usize, i32), Vec<&crate::query::DiagEpisode>> =
             Default::default();
         for e in &self.diag_episodes {
-            let m = self
-                .methods
-                .iter()
-                .position(|m| *m == e.method)
-                .unwrap_or(usize::MAX);
+            let m = method_rank(&self.methods, &e.method);
             groups.entry((m, e.level)).or_default().push(e);
         }
         let rows = groups
@@ -603,11 +599,7 @@ impl Report {
         let mut cells: std::collections::BTreeMap<(usize, i32, String), (u64, u64, Vec<u64>)> =
             Default::default();
         for e in &self.diag_episodes {
-            let m = self
-                .methods
-                .iter()
-                .position(|m| *m == e.method)
-                .unwrap_or(usize::MAX);
+            let m = method_rank(&self.methods, &e.method);
             let cell = cells
                 .entry((m, e.level, e.target.clone()))
                 .or_insert_with(|| (0, 0, vec![0; causes.len()]));
@@ -1147,3 +1139,11 @@ figure img,.noframe{width:256px;height:auto;image-rendering:pixelated;border:1px
 .example{margin:0.5em 0 1em}
 .fail{color:#b00}
 ";
+
+/// Where a method stands in the report's method order (unknown ones last).
+fn method_rank(methods: &[String], method: &str) -> usize {
+    methods
+        .iter()
+        .position(|m| m == method)
+        .unwrap_or(usize::MAX)
+}
