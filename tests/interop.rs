@@ -141,7 +141,7 @@ fn an_episode_written_by_python_from_the_docs_is_accepted() {
     let ep = cleartrace_record::read_episode(&file).unwrap();
     assert_eq!(ep.steps.len(), 4);
     assert_eq!(ep.header.source, cleartrace_schemas::Source::External);
-    assert!(ep.outcome.unwrap().success);
+    assert_eq!(ep.outcome.unwrap().success, Some(true));
     let idx = cleartrace_record::read_index(&file).unwrap();
     assert!(idx.from_summary);
     // The cache key, computed in Python from the rule in docs/FORMAT.md,

@@ -166,20 +166,12 @@ fn every_tool_call_through_the_proxy_is_a_step_and_absent_parts_are_marked() {
         assert!(w[0].outcome.t_end_ns <= w[1].observation.t_ns);
     }
     assert!(s.iter().all(|x| x.outcome.t_end_ns >= x.observation.t_ns));
-    // Absent parts are listed, in the header for the episode and in every step.
+    // Absent parts are listed, in the header for the episode and in every
+    // step; without a success rule the episode's success is unknown.
     use AbsentPart::*;
     assert_eq!(
         ep.header.absent,
-        [
-            Scene,
-            ObjectPoses,
-            Camera,
-            Image,
-            Prompt,
-            Vlm,
-            Trajectory,
-            TargetLift
-        ]
+        [Scene, Camera, Prompt, Vlm, Trajectory, EpisodeSuccess]
     );
     assert!(!ep.header.is_simulable());
     for x in s {
@@ -312,7 +304,7 @@ fn write_exchange(
 }
 
 #[test]
-fn the_vlm_cache_joins_each_call_with_the_latest_exchange_that_holds_it() {
+fn the_vlm_cache_joins_a_call_only_when_one_exchange_fits() {
     if skip() {
         return;
     }
@@ -327,7 +319,7 @@ fn the_vlm_cache_joins_each_call_with_the_latest_exchange_that_holds_it() {
     let (old_png, new_png) = (png(10), png(200));
     let push = r#"{"action": "push", "args": {"side": "left", "dist_m": 0.05}, "reason": "clear the left"}"#;
     let k = |c: char| c.to_string().repeat(64);
-    // Two exchanges hold the push: the later one (before the call) wins.
+    // Two exchanges hold the push, and nothing tells which one asked for it.
     write_exchange(
         &cache,
         &k('a'),
@@ -377,39 +369,43 @@ fn the_vlm_cache_joins_each_call_with_the_latest_exchange_that_holds_it() {
     use AbsentPart::*;
     assert_eq!(
         ep.header.absent,
-        [Scene, ObjectPoses, Camera, Trajectory, TargetLift]
+        [Scene, Camera, Trajectory, EpisodeSuccess]
     );
 
-    // push: the newer exchange, with its prompt, image and reply.
+    // push: two exchanges hold it and nothing ties either to this session
+    // (no header, no tool result of it in the requests): ambiguous, none
+    // is taken, and both are named.
     let p = &s[1];
-    assert_eq!(p.vlm.cache_key, k('b'));
-    assert_eq!(p.vlm.source, ResponseSource::External);
+    assert_eq!(p.vlm.source, ResponseSource::Mcp);
+    assert!(p.observation.is_absent(Image) && p.observation.is_absent(Prompt));
+    let w = p
+        .action
+        .warnings
+        .iter()
+        .find(|w| w.code == "ambiguous_vlm_join")
+        .expect("an ambiguous join");
+    assert!(
+        w.message.contains(&k('a')) && w.message.contains(&k('b')),
+        "{}",
+        w.message
+    );
+    assert_eq!(ep.report.topic_counts.get("/camera/rgb"), None);
+    // The header is written before the first join, so it does not name a
+    // model it has not seen yet; the joined step names its request's.
+    assert_eq!(ep.header.planner.request.model, None);
     assert_eq!(
-        p.vlm.request.model.as_deref(),
+        s[3].vlm.request.model.as_deref(),
         Some("Qwen/Qwen3-VL-32B-Instruct")
     );
-    assert_eq!(p.vlm.usage.unwrap().total_tokens, 940);
-    assert!(p.vlm.raw_reply.as_deref().unwrap().starts_with("```json"));
-    assert_eq!(p.image.data, new_png);
-    assert_eq!((p.image.width, p.image.height), (4, 3));
-    assert_eq!(
-        p.observation.image.sha256,
-        cleartrace_schemas::sha256_hex(&new_png)
-    );
-    assert_eq!(p.prompt.messages.len(), 2);
-    assert!(format!("{:?}", p.prompt.messages[1]).contains("newer"));
-    assert_eq!(
-        p.observation.absent,
-        [ObjectPoses, Camera, Trajectory, TargetLift]
-    );
-    assert_eq!(ep.report.topic_counts.get("/camera/rgb"), Some(&1));
 
     // pull: no exchange before the call holds it.
     assert_eq!(s[2].vlm.source, ResponseSource::Mcp);
     assert!(s[2].observation.is_absent(Vlm) && s[2].observation.is_absent(Prompt));
-    // move_to: joined, image absent.
+    // move_to: joined (the one exchange that holds it), image absent.
     assert_eq!(s[3].vlm.cache_key, k('d'));
+    assert_eq!(s[3].vlm.usage.unwrap().total_tokens, 940);
     assert!(s[3].observation.is_absent(Image) && !s[3].observation.is_absent(Prompt));
+    assert!(format!("{:?}", s[3].prompt.messages[1]).contains("mug"));
     // observe and the grasps: nothing in the cache asked for them.
     for i in [0, 4, 5, 6] {
         assert!(s[i].observation.is_absent(Vlm), "step {i}");

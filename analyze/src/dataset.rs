@@ -51,13 +51,13 @@ pub fn episodes_schema() -> SchemaRef {
         field("method", Utf8, false),
         field("planner", Utf8, false),
         field("model", Utf8, true),
-        field("target", Utf8, false),
-        field("level", Int32, false),
+        field("target", Utf8, true),
+        field("level", Int32, true),
         field("scene", Utf8, false),
         field("source", Utf8, false),
         field("lineage", Utf8, true),
         field("complete", Boolean, false),
-        field("success", Boolean, false),
+        field("success", Boolean, true),
         field("termination", Utf8, true),
         field("root_cause", Utf8, true),
         field("root_cause_detail", Utf8, true),
@@ -89,8 +89,8 @@ pub fn steps_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         field("episode_id", Utf8, false),
         field("method", Utf8, false),
-        field("target", Utf8, false),
-        field("level", Int32, false),
+        field("target", Utf8, true),
+        field("level", Int32, true),
         field("scene", Utf8, false),
         field("step", Int32, false),
         field("action", Utf8, true),
@@ -98,6 +98,7 @@ pub fn steps_schema() -> SchemaRef {
         field("valid", Boolean, false),
         field("error_code", Utf8, true),
         field("feedback_code", Utf8, true),
+        field("server_code", Utf8, true),
         field("success", Boolean, false),
         list_of_strings("labels"),
         field("target_displacement_m", Float64, true),
@@ -160,6 +161,11 @@ fn bools(v: impl Iterator<Item = bool>) -> ArrayRef {
     v.for_each(|x| b.append_value(x));
     Arc::new(b.finish())
 }
+fn opt_bools(v: impl Iterator<Item = Option<bool>>) -> ArrayRef {
+    let mut b = BooleanBuilder::new();
+    v.for_each(|x| b.append_option(x));
+    Arc::new(b.finish())
+}
 fn lists<'a>(v: impl Iterator<Item = &'a [String]>) -> ArrayRef {
     let mut b = ListBuilder::new(StringBuilder::new());
     for items in v {
@@ -183,13 +189,13 @@ fn episodes_batch(
             strs(r().map(|e| e.method.as_str())),
             strs(r().map(|e| e.planner.as_str())),
             opt_strs(r().map(|e| e.model.as_deref())),
-            strs(r().map(|e| e.target.as_str())),
-            i32s(r().map(|e| Some(e.level))),
+            opt_strs(r().map(|e| e.target.as_deref())),
+            i32s(r().map(|e| e.level)),
             strs(r().map(|e| e.scene.as_str())),
             strs(r().map(|e| e.source.as_str())),
             opt_strs(r().map(|e| e.lineage.as_deref())),
             bools(r().map(|e| e.complete)),
-            bools(r().map(|e| e.success)),
+            opt_bools(r().map(|e| e.success)),
             opt_strs(r().map(|e| e.termination.as_deref())),
             opt_strs(r().map(|e| e.root_cause.as_deref())),
             opt_strs(r().map(|e| e.root_cause_detail.as_deref())),
@@ -223,8 +229,8 @@ fn steps_batch(rows: &[StepRow]) -> std::result::Result<RecordBatch, arrow::erro
         vec![
             strs(r().map(|s| s.episode_id.as_str())),
             strs(r().map(|s| s.method.as_str())),
-            strs(r().map(|s| s.target.as_str())),
-            i32s(r().map(|s| Some(s.level))),
+            opt_strs(r().map(|s| s.target.as_deref())),
+            i32s(r().map(|s| s.level)),
             strs(r().map(|s| s.scene.as_str())),
             i32s(r().map(|s| Some(s.step))),
             opt_strs(r().map(|s| s.action.as_deref())),
@@ -232,6 +238,7 @@ fn steps_batch(rows: &[StepRow]) -> std::result::Result<RecordBatch, arrow::erro
             bools(r().map(|s| s.valid)),
             opt_strs(r().map(|s| s.error_code.as_deref())),
             opt_strs(r().map(|s| s.feedback_code.as_deref())),
+            opt_strs(r().map(|s| s.server_code.as_deref())),
             bools(r().map(|s| s.success)),
             lists(r().map(|s| s.labels.as_slice())),
             f64s(r().map(|s| s.target_displacement_m)),

@@ -120,7 +120,9 @@ pub fn write_pages(
         .collect();
     match opts.selection {
         Selection::All => chosen.extend(0..refs.len()),
-        Selection::Failed => chosen.extend((0..refs.len()).filter(|&i| !refs[i].success)),
+        Selection::Failed => {
+            chosen.extend((0..refs.len()).filter(|&i| refs[i].success == Some(false)))
+        }
         Selection::Examples => {}
     }
     let chosen: Vec<usize> = chosen.into_iter().collect();
@@ -272,7 +274,11 @@ fn choose_examples(
         out
     };
     let mut by_cause: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
-    for (i, r) in refs.iter().enumerate().filter(|(_, r)| !r.success) {
+    for (i, r) in refs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.success == Some(false))
+    {
         let cause = r
             .root_cause
             .clone()
@@ -390,9 +396,20 @@ fn left_text(s: &StepRecord) -> Option<String> {
         .then(|| format!("left the workspace: {}", s.outcome.knocked_out.join(", ")))
 }
 
+/// The CSS class of an outcome: `ok`, `fail`, or none when unknown.
+fn success_class(s: Option<bool>) -> &'static str {
+    match s {
+        Some(true) => "ok",
+        Some(false) => "fail",
+        None => "",
+    }
+}
+
 fn outcome_text(r: &EpisodeRef) -> String {
-    if r.success {
-        return "succeeded".into();
+    match r.success {
+        Some(true) => return "succeeded".into(),
+        None => return "success unknown: no rule told (proxy mcp --success-tool)".into(),
+        Some(false) => {}
     }
     let cause = r.root_cause.as_deref().unwrap_or("unclassified");
     match &r.root_cause_detail {
@@ -434,14 +451,14 @@ fn episode_page(
     let mut out = head(&format!("episode {}", r.episode_id));
     out.push_str("<p><a href=\"../../report.html\">report</a> · <a href=\"../index.html\">all episodes</a></p>\n");
     let _ = writeln!(out, "<h1>{}</h1>", escape(&r.episode_id));
-    let class = if r.success { "ok" } else { "fail" };
+    let class = success_class(r.success);
     let _ = writeln!(
         out,
-        "<table>\n<tr><th>run</th><td>{}</td></tr>\n<tr><th>method</th><td>{}</td></tr>\n<tr><th>target, level</th><td>{}, level {}</td></tr>\n<tr><th>scene</th><td>{}</td></tr>\n<tr><th>outcome</th><td class=\"{class}\">{}</td></tr>\n<tr><th>steps</th><td>{}</td></tr>\n<tr><th>recording</th><td><code>{}</code></td></tr>\n</table>",
+        "<table>\n<tr><th>run</th><td>{}</td></tr>\n<tr><th>method</th><td>{}</td></tr>\n<tr><th>target, level</th><td>{}, {}</td></tr>\n<tr><th>scene</th><td>{}</td></tr>\n<tr><th>outcome</th><td class=\"{class}\">{}</td></tr>\n<tr><th>steps</th><td>{}</td></tr>\n<tr><th>recording</th><td><code>{}</code></td></tr>\n</table>",
         escape(&r.run),
         escape(&r.method),
-        escape(&r.target),
-        r.level,
+        escape(&crate::render::target_label(&r.target)),
+        escape(&crate::render::level_label(r.level)),
         escape(&r.scene),
         escape(&outcome_text(r)),
         r.steps,
@@ -685,13 +702,16 @@ fn index_page(refs: &[EpisodeRef], hrefs: &BTreeMap<usize, String>) -> String {
             .push(i);
     }
     for ((target, level, method), eps) in &cells {
-        let ok = eps.iter().filter(|&&i| refs[i].success).count();
+        let ok = eps
+            .iter()
+            .filter(|&&i| refs[i].success == Some(true))
+            .count();
         let _ = writeln!(
             out,
-            "<h2 id=\"{}\">{} · level {} · {}: {}/{} succeeded</h2>\n<table>\n<tr><th>episode</th><th>run</th><th>outcome</th><th>steps</th></tr>",
+            "<h2 id=\"{}\">{} · {} · {}: {}/{} succeeded</h2>\n<table>\n<tr><th>episode</th><th>run</th><th>outcome</th><th>steps</th></tr>",
             cell_anchor(&refs[eps[0]]),
-            escape(target),
-            level,
+            escape(&crate::render::target_label(target)),
+            escape(&crate::render::level_label(*level)),
             escape(method),
             ok,
             eps.len()
@@ -710,7 +730,7 @@ fn index_page(refs: &[EpisodeRef], hrefs: &BTreeMap<usize, String>) -> String {
                 out,
                 "<tr><td>{name}</td><td>{}</td><td class=\"{}\">{}</td><td>{}</td></tr>",
                 escape(&r.run),
-                if r.success { "ok" } else { "fail" },
+                success_class(r.success),
                 escape(&outcome_text(r)),
                 r.steps
             );

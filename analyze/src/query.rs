@@ -31,8 +31,16 @@ fn scan(dir: &Path) -> PolarsResult<LazyFrame> {
     LazyFrame::scan_parquet(PlRefPath::new(glob.as_str()), args)
 }
 
-/// Episodes that count in success rates: all but infrastructure errors.
+/// The detail of a root cause that has none, in the detail table.
+pub const NO_DETAIL: &str = "(no detail)";
+
+/// Episodes that count in success rates: all but infrastructure errors
+/// and episodes of unknown success.
 fn counted() -> Expr {
+    not_infrastructure().and(col("success").is_not_null())
+}
+
+fn not_infrastructure() -> Expr {
     col("root_cause")
         .is_null()
         .or(col("root_cause").neq(lit("infrastructure_error")))
@@ -150,11 +158,21 @@ impl Dataset {
             .collect())
     }
 
-    /// Episodes left out of the success rates.
+    /// Episodes left out of the success rates for an infrastructure error.
     pub fn infrastructure_errors(&self) -> Result<u64> {
+        self.count(not_infrastructure().not())
+    }
+
+    /// Episodes left out of the success rates because no rule told whether
+    /// they succeeded (`success` null).
+    pub fn unknown_success(&self) -> Result<u64> {
+        self.count(col("success").is_null().and(not_infrastructure()))
+    }
+
+    fn count(&self, filter: Expr) -> Result<u64> {
         let df = self.collect(
             self.episodes()?
-                .filter(counted().not())
+                .filter(filter)
                 .select([len().cast(DataType::Int64).alias("n")]),
         )?;
         Ok(ints(&df, "n")?.first().copied().unwrap_or(0) as u64)
@@ -187,8 +205,22 @@ impl Dataset {
                 ])
                 .sort(key, SortMultipleOptions::default()),
         )?;
+        // The robot's first action: an agent's `observe` at the MCP boundary
+        // (a tool outside the skills that succeeded) is looked through.
+        let skill = cleartrace_schemas::ActionKind::ALL
+            .iter()
+            .map(|k| col("action").eq(lit(k.as_str())))
+            .reduce(|a, b| a.or(b))
+            .unwrap_or_else(|| lit(false))
+            .fill_null(lit(false));
+        let observation_only = col("action")
+            .is_not_null()
+            .and(col("valid"))
+            .and(col("success"))
+            .and(skill.not());
         let first = self.collect(
             self.steps()?
+                .filter(observation_only.not())
                 .sort(
                     ["run", "episode_id", "step"],
                     SortMultipleOptions::default(),
@@ -307,12 +339,11 @@ impl Dataset {
     /// episodes whose root cause has a detail.
     pub fn root_cause_details(&self) -> Result<Vec<(String, i32, String, String, u64)>> {
         let df = self.collect(
+            // Every classified failure: one without a detail is counted as
+            // such, so that the rows of a root cause add up to its count.
             self.episodes()?
-                .filter(
-                    col("success")
-                        .not()
-                        .and(col("root_cause_detail").is_not_null()),
-                )
+                .filter(col("success").not().and(col("root_cause").is_not_null()))
+                .with_column(col("root_cause_detail").fill_null(lit(NO_DETAIL)))
                 .group_by([
                     col("method"),
                     col("level"),
@@ -409,7 +440,7 @@ impl Dataset {
         let (l, scene, ok) = (
             ints(&df, "level")?,
             strs(&df, "scene")?,
-            bools(&df, "success")?,
+            opt_bools(&df, "success")?,
         );
         let (cause, detail) = (
             opt_strs(&df, "root_cause")?,
@@ -683,7 +714,8 @@ pub struct EpisodeRef {
     pub target: String,
     pub level: i32,
     pub scene: String,
-    pub success: bool,
+    /// Null when no rule told (recorded at the MCP boundary without one).
+    pub success: Option<bool>,
     pub root_cause: Option<String>,
     pub root_cause_detail: Option<String>,
     pub first_failure_step: Option<i32>,
@@ -751,6 +783,12 @@ fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {
 fn floats(df: &DataFrame, name: &str) -> Result<Vec<Option<f64>>> {
     let c = column(df, name, DataType::Float64)?;
     let ca = c.f64().map_err(|e| wrong_type(name, e))?;
+    Ok((0..ca.len()).map(|i| ca.get(i)).collect())
+}
+
+fn opt_bools(df: &DataFrame, name: &str) -> Result<Vec<Option<bool>>> {
+    let c = column(df, name, DataType::Boolean)?;
+    let ca = c.bool().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i)).collect())
 }
 

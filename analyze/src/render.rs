@@ -21,7 +21,35 @@ pub struct Table {
 }
 
 fn level_name(l: Option<i32>) -> String {
-    l.map_or("all".to_string(), |l| format!("L{l}"))
+    l.map_or("all".to_string(), level_label)
+}
+
+/// `L2`; a recording that does not say its level (null in the dataset,
+/// read as 0) is `level unknown`, never `L0`.
+pub(crate) fn level_label(l: i32) -> String {
+    if l > 0 {
+        format!("L{l}")
+    } else {
+        "level unknown".to_string()
+    }
+}
+
+/// A level in CSV: empty (unknown) for the 0 a null `level` is read as.
+fn csv_level(l: i32) -> String {
+    if l > 0 {
+        l.to_string()
+    } else {
+        String::new()
+    }
+}
+
+/// A target name; a recording that does not name it is `target unknown`.
+pub(crate) fn target_label(t: &str) -> String {
+    if t.is_empty() {
+        "target unknown".to_string()
+    } else {
+        t.to_string()
+    }
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -38,6 +66,38 @@ pub(crate) fn no_negative_zero(s: String) -> String {
     }
 }
 
+/// A comparison's row in plain words: whether the test can tell the methods
+/// apart at all, and what it found.
+fn comparison_reading(baseline: &str, candidate: &str, x: &crate::stats::Comparison) -> String {
+    if let (TestKind::McNemar, Some(b), Some(c)) = (x.test, x.baseline_only, x.candidate_only) {
+        if b + c < MCNEMAR_MIN_DISCORDANT {
+            return format!(
+                "cannot be told apart: {} discordant pair(s), fewer than the {MCNEMAR_MIN_DISCORDANT} an exact McNemar test needs to reach p < 0.05",
+                b + c
+            );
+        }
+    }
+    if x.p_adjusted < 0.05 {
+        let (better, worse) = match x.delta() {
+            Some(d) if d < 0.0 => (baseline, candidate),
+            _ => (candidate, baseline),
+        };
+        format!(
+            "{better} succeeds more often than {worse} (p Holm {})",
+            p_value(x.p_adjusted)
+        )
+    } else {
+        format!(
+            "no difference shown on these episodes (p Holm {})",
+            p_value(x.p_adjusted)
+        )
+    }
+}
+
+/// Fewest discordant pairs with which an exact two-sided McNemar test can
+/// reach p < 0.05 (5 all one way give p = 0.0625).
+const MCNEMAR_MIN_DISCORDANT: u64 = 6;
+
 fn p_value(p: f64) -> String {
     if p < 0.001 {
         "<0.001".to_string()
@@ -52,12 +112,12 @@ impl Report {
         let mut header = vec!["target".to_string()];
         for l in &self.levels {
             for m in &self.methods {
-                header.push(format!("L{l} {m}"));
+                header.push(format!("{} {m}", level_label(*l)));
             }
         }
         let mut rows = Vec::new();
         for t in &self.targets {
-            let mut row = vec![t.clone()];
+            let mut row = vec![target_label(t)];
             for &l in &self.levels {
                 for m in &self.methods {
                     row.push(self.cell(t, l, m).map_or("-".to_string(), Rate::cell));
@@ -93,7 +153,7 @@ impl Report {
         rate: impl Fn(Option<i32>, &str) -> Option<Rate>,
     ) -> Table {
         let mut header = vec!["method".to_string()];
-        header.extend(self.levels.iter().map(|l| format!("L{l}")));
+        header.extend(self.levels.iter().map(|l| level_label(*l)));
         header.push("all".into());
         let rows = self
             .methods
@@ -137,6 +197,7 @@ impl Report {
             "only candidate",
             "p",
             "p (Holm)",
+            "reading",
         ]
         .map(String::from)
         .to_vec();
@@ -163,6 +224,7 @@ impl Report {
                     x.candidate_only.map_or("-".into(), |v| v.to_string()),
                     p_value(x.p_value),
                     p_value(x.p_adjusted),
+                    comparison_reading(&c.baseline, &c.candidate, x),
                 ]
             })
             .collect();
@@ -228,7 +290,7 @@ impl Report {
             .map(|r| {
                 vec![
                     r.method.clone(),
-                    format!("L{}", r.level),
+                    level_label(r.level),
                     r.root_cause.clone(),
                     r.count.to_string(),
                     Rate::new(r.count, r.failures).cell(),
@@ -292,7 +354,7 @@ impl Report {
             .map(|r| {
                 vec![
                     r.method.clone(),
-                    format!("L{}", r.level),
+                    level_label(r.level),
                     r.root_cause.clone(),
                     r.detail.clone(),
                     r.count.to_string(),
@@ -304,7 +366,7 @@ impl Report {
         Table {
             name: "root_cause_details",
             title: "What the failed episodes achieved: root causes in detail".into(),
-            note: "obstacle_knocked_out / target_secured: would have succeeded but for a knock-out (the target reached the success height and was held for the hold time, and an obstacle left the workspace; the paper's rule fails the trial). target_knocked_out / after_drop: the target rose in the step that lost it: lifted, dropped, rolled out of the workspace. Other details as in docs/TAXONOMY.md.".into(),
+            note: "obstacle_knocked_out / target_secured: would have succeeded but for a knock-out (the target reached the success height and was held for the hold time, and an obstacle left the workspace; the paper's rule fails the trial). target_knocked_out / after_drop: the target rose in the step that lost it: lifted, dropped, rolled out of the workspace. (no detail): the rule has no finer split for the episode, listed so that each root cause's rows add up to its count. Other details as in docs/TAXONOMY.md.".into(),
             header,
             rows,
         }
@@ -750,6 +812,14 @@ impl Report {
                 s.excluded
             );
         }
+        if s.unknown_success > 0 {
+            let _ = write!(
+                line,
+                " {} episode(s) are of unknown success (recorded at the MCP boundary without a success rule: \
+                 `proxy mcp --success-tool TOOL` or `--success-pointer`): they are left out of every success rate, test and root cause.",
+                s.unknown_success
+            );
+        }
         if s.incomplete > 0 {
             let _ = write!(
                 line,
@@ -863,7 +933,7 @@ impl Report {
                 s,
                 "{},{},{},{}",
                 csv(&c.target),
-                c.level,
+                csv_level(c.level),
                 csv(&c.method),
                 rate(&c.rate)
             );
@@ -922,7 +992,7 @@ impl Report {
                 s,
                 "{},{},{},{},{},{}",
                 csv(&r.method),
-                r.level,
+                csv_level(r.level),
                 csv(&r.root_cause),
                 r.count,
                 r.failures,
@@ -937,7 +1007,7 @@ impl Report {
                 s,
                 "{},{},{},{},{},{},{}",
                 csv(&r.method),
-                r.level,
+                csv_level(r.level),
                 csv(&r.root_cause),
                 csv(&r.detail),
                 r.count,

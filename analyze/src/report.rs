@@ -14,6 +14,24 @@ use crate::taxonomy::ROOT_CAUSES;
 /// The planning steps at which cumulative success is tabulated.
 pub const CUMULATIVE_STEPS: [i32; 8] = [1, 2, 3, 5, 10, 15, 20, 40];
 
+/// A level in `report.json`: null for the 0 a null `level` is read as.
+fn known_level<S: serde::Serializer>(l: &i32, s: S) -> std::result::Result<S::Ok, S::Error> {
+    if *l > 0 {
+        s.serialize_i32(*l)
+    } else {
+        s.serialize_none()
+    }
+}
+
+/// A target in `report.json`: null for the empty name a null `target` is read as.
+fn known_target<S: serde::Serializer>(t: &str, s: S) -> std::result::Result<S::Ok, S::Error> {
+    if t.is_empty() {
+        s.serialize_none()
+    } else {
+        s.serialize_str(t)
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     pub runs: Vec<String>,
@@ -21,6 +39,10 @@ pub struct Summary {
     /// Episodes whose root cause is `infrastructure_error`: left out of
     /// every success rate and test.
     pub excluded: u64,
+    /// Episodes whose success nobody could tell (`success` null: recorded
+    /// at the MCP boundary without a success rule): left out of every
+    /// success rate and test, and said so.
+    pub unknown_success: u64,
     pub steps: u64,
     pub incomplete: u64,
     pub skipped: u64,
@@ -28,7 +50,11 @@ pub struct Summary {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct CellRate {
+    /// Null when the recordings do not name it (read from a null `target`).
+    #[serde(serialize_with = "known_target")]
     pub target: String,
+    /// Null when the recordings do not say (read from a null `level`).
+    #[serde(serialize_with = "known_level")]
     pub level: i32,
     pub method: String,
     #[serde(flatten)]
@@ -56,6 +82,8 @@ pub struct MethodComparison {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ObjectRate {
+    /// Null when the recordings do not name it (read from a null `target`).
+    #[serde(serialize_with = "known_target")]
     pub target: String,
     pub method: String,
     /// Grasp steps whose feedback reported success.
@@ -67,6 +95,8 @@ pub struct ObjectRate {
 #[derive(Debug, Clone, Serialize)]
 pub struct RootCauseCount {
     pub method: String,
+    /// Null when the recordings do not say (read from a null `level`).
+    #[serde(serialize_with = "known_level")]
     pub level: i32,
     pub root_cause: String,
     pub count: u64,
@@ -80,6 +110,8 @@ pub struct RootCauseCount {
 #[derive(Debug, Clone, Serialize)]
 pub struct RootCauseDetailCount {
     pub method: String,
+    /// Null when the recordings do not say (read from a null `level`).
+    #[serde(serialize_with = "known_level")]
     pub level: i32,
     pub root_cause: String,
     pub detail: String,
@@ -250,6 +282,7 @@ impl Report {
             runs: m.runs.iter().map(|r| r.name.clone()).collect(),
             episodes: m.episodes(),
             excluded: ds.infrastructure_errors()?,
+            unknown_success: ds.unknown_success()?,
             steps: m.steps(),
             incomplete: m.runs.iter().map(|r| r.incomplete).sum(),
             skipped: m.runs.iter().map(|r| r.skipped.len() as u64).sum(),

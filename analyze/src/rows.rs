@@ -21,15 +21,21 @@ pub struct EpisodeRow {
     pub method: String,
     pub planner: String,
     pub model: Option<String>,
-    pub target: String,
-    pub level: i32,
+    /// Null when the recording does not name its target (an MCP-boundary
+    /// recording without `--scene`).
+    pub target: Option<String>,
+    /// Clutter-Bench level 1-3; null when the recording does not say.
+    pub level: Option<i32>,
     pub scene: String,
     pub source: String,
     /// `mode:source_episode_id` and the changes, for replays and what-ifs.
     pub lineage: Option<String>,
     /// The file holds an outcome and no damage.
     pub complete: bool,
-    pub success: bool,
+    /// Null when no rule told whether the episode succeeded (the header's
+    /// `absent` has `episode_success`); such episodes are left out of
+    /// success rates.
+    pub success: Option<bool>,
     pub termination: Option<String>,
     pub root_cause: Option<String>,
     pub root_cause_detail: Option<String>,
@@ -62,8 +68,8 @@ pub struct EpisodeRow {
 pub struct StepRow {
     pub episode_id: String,
     pub method: String,
-    pub target: String,
-    pub level: i32,
+    pub target: Option<String>,
+    pub level: Option<i32>,
     pub scene: String,
     pub step: i32,
     /// Action name, absent when the reply was rejected.
@@ -73,8 +79,11 @@ pub struct StepRow {
     pub valid: bool,
     /// Why the reply was rejected (a parse or transport code).
     pub error_code: Option<String>,
-    /// The skill's error code in the feedback.
+    /// The skill's error code in the feedback (cleartrace's canonical name).
     pub feedback_code: Option<String>,
+    /// The error code as the skill server gave it, verbatim (MCP-boundary
+    /// recordings; `collision_with_obstacle`, a code of the server's own).
+    pub server_code: Option<String>,
     pub success: bool,
     /// Step-error labels (taxonomy).
     pub labels: Vec<String>,
@@ -142,6 +151,16 @@ impl StepRow {
         self.error_code
             .as_deref()
             .is_some_and(|c| c != "transport_error")
+    }
+    /// A call of a tool outside the skills that succeeded (an agent's
+    /// `observe` at the MCP boundary): no action of the robot.
+    pub fn is_observation_only(&self) -> bool {
+        self.valid
+            && self.success
+            && self
+                .action
+                .as_deref()
+                .is_some_and(|a| cleartrace_schemas::ActionKind::from_name(a).is_none())
     }
     pub fn is_grasp(&self) -> bool {
         self.action.as_deref() == Some("grasp")
@@ -215,8 +234,9 @@ fn median(v: &mut [f64]) -> Option<f64> {
 pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeRow, Vec<StepRow>) {
     let h = &ep.header;
     let method = h.method.as_str().to_string();
-    let target = h.scene.target.name.clone();
-    let level = i32::from(h.scene.level);
+    // What the recording does not say is unknown, not `L0` and blank.
+    let target = Some(h.scene.target.name.clone()).filter(|t| !t.is_empty());
+    let level = Some(i32::from(h.scene.level)).filter(|l| *l > 0);
     let scene = h.scene.scene_id.clone();
 
     let target_z0 = ep.steps.first().and_then(|s| {
@@ -229,7 +249,7 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
     let cx = StepContext {
         id: &h.episode_id,
         method: &method,
-        target: &target,
+        target: target.as_deref(),
         level,
         scene: &scene,
         target_z0,
@@ -251,7 +271,20 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         // are not "before" and "after".
         let next = ep.steps.get(i + 1).filter(|n| n.step() == s.step() + 1);
         let mut row = step_row(s, next, &cx);
-        let prev = steps.last().filter(|p: &&StepRow| p.step + 1 == row.step);
+        // The action before this one: at the MCP boundary an agent's
+        // `observe` calls sit between its actions and are looked through.
+        let mut expect = row.step - 1;
+        let mut prev = None;
+        for p in steps.iter().rev() {
+            if p.step != expect {
+                break;
+            }
+            if !p.is_observation_only() {
+                prev = Some(p);
+                break;
+            }
+            expect -= 1;
+        }
         row.labels = step_labels(&row, prev, cfg);
         steps.push(row);
     }
@@ -271,20 +304,40 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         .iter()
         .filter_map(|s| s.target_lift_m)
         .fold(0.0f64, f64::max);
-    let lift_measured = !h.absent.contains(&AbsentPart::TargetLift);
+    // Measured when the header does not say otherwise and, for a recording
+    // that marks it step by step (at the MCP boundary), some step measured it.
+    let lift_measured = !h.absent.contains(&AbsentPart::TargetLift)
+        && (ep.steps.is_empty()
+            || ep
+                .steps
+                .iter()
+                .any(|s| !s.observation.is_absent(AbsentPart::TargetLift)));
     let mut row = EpisodeRow {
         episode_id: h.episode_id.clone(),
         file: file.to_string(),
         method,
         planner: serde_name(&h.planner.kind),
-        model: h.planner.request.model.clone(),
+        // A recording at a boundary may learn the model only from its
+        // requests, after the header was written.
+        model: h
+            .planner
+            .request
+            .model
+            .clone()
+            .or_else(|| ep.steps.iter().find_map(|s| s.vlm.request.model.clone())),
         target,
         level,
         scene,
         source: serde_name(&h.source),
         lineage,
         complete: outcome.is_some() && !ep.is_damaged(),
-        success: outcome.is_some_and(|o| o.success),
+        // An episode without an outcome did not succeed, unless nobody
+        // could have told whether it did.
+        success: if h.absent.contains(&AbsentPart::EpisodeSuccess) {
+            None
+        } else {
+            Some(outcome.is_some_and(|o| o.succeeded()))
+        },
         termination: outcome.map(|o| serde_name(&o.termination)),
         root_cause: None,
         root_cause_detail: None,
@@ -299,7 +352,12 @@ pub fn episode_rows(ep: &Episode, file: &str, cfg: &TaxonomyConfig) -> (EpisodeR
         // By its definition, from the trajectory: the longest time at or
         // above the success height (1.0 recorders counted only the hold phase).
         // A recording without samples keeps its recorder's figure.
-        hold_time_s: lift_measured.then(|| {
+        // A recording at the MCP boundary has no samples and its recorder
+        // measures no hold: null, not its 0.
+        hold_time_s: (lift_measured
+            && !(h.source == cleartrace_schemas::Source::External
+                && h.absent.contains(&AbsentPart::Trajectory)))
+        .then(|| {
             if ep.steps.iter().all(|s| s.trajectory.samples.is_empty()) {
                 outcome.map_or(0.0, |o| o.hold_time_s)
             } else {
@@ -356,8 +414,8 @@ fn hold_of(s: &StepRecord, target_z0: Option<f64>, height_m: f64) -> f64 {
 struct StepContext<'a> {
     id: &'a str,
     method: &'a str,
-    target: &'a str,
-    level: i32,
+    target: Option<&'a str>,
+    level: Option<i32>,
     scene: &'a str,
     /// The target's height at the start of the episode.
     target_z0: Option<f64>,
@@ -447,7 +505,7 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, cx: &StepContext) -> Step
     StepRow {
         episode_id: id.to_string(),
         method: method.to_string(),
-        target: target.to_string(),
+        target: target.map(str::to_string),
         level,
         scene: scene.to_string(),
         step: s.step() as i32,
@@ -469,6 +527,7 @@ fn step_row(s: &StepRecord, next: Option<&StepRecord>, cx: &StepContext) -> Step
         } else {
             None
         },
+        server_code: fb.code.clone(),
         success: fb.success,
         labels: Vec::new(),
         target_displacement_m,
@@ -643,7 +702,7 @@ mod tests {
         let obstacle = ep.steps[0].observation.objects[2].name.clone();
         ep.steps[1].outcome.knocked_out = vec![obstacle];
         let (row, _) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
-        assert!(!row.success);
+        assert_eq!(row.success, Some(false));
         assert_eq!(row.root_cause.as_deref(), Some("obstacle_knocked_out"));
     }
 
@@ -685,8 +744,111 @@ mod tests {
         let mut ep = episode(2);
         ep.outcome = None;
         let (row, _) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
-        assert!(!row.complete && !row.success);
+        assert!(!row.complete && row.success == Some(false));
         assert_eq!(row.termination, None);
         assert_eq!(row.root_cause.as_deref(), Some("infrastructure_error"));
+    }
+
+    /// A synthetic episode as `proxy mcp` records one: external, no
+    /// trajectories, no lift measured, `observe` calls between the actions
+    /// (steps 0 and 2), and two grasps the server refused with its own code.
+    fn boundary(rule: bool, scene: bool) -> Episode {
+        use cleartrace_schemas::{McpCall, Source, Termination};
+        let mut ep = episode(4);
+        ep.header.source = Source::External;
+        ep.header.absent = vec![AbsentPart::Camera, AbsentPart::Trajectory];
+        if !rule {
+            ep.header.absent.push(AbsentPart::EpisodeSuccess);
+        }
+        if !scene {
+            ep.header.absent.push(AbsentPart::Scene);
+            ep.header.scene.target.name.clear();
+            ep.header.scene.level = 0;
+        }
+        for (k, s) in ep.steps.iter_mut().enumerate() {
+            s.trajectory.samples.clear();
+            s.observation.absent = vec![AbsentPart::Trajectory, AbsentPart::TargetLift];
+            let tool = if k % 2 == 0 { "observe" } else { "grasp" };
+            s.action = StepAction {
+                step: k as u32,
+                action: (tool == "grasp").then_some(Action::Grasp {}),
+                reason: String::new(),
+                error: None,
+                warnings: Vec::new(),
+                tool_call: Some(McpCall {
+                    name: tool.into(),
+                    arguments: serde_json::json!({}),
+                }),
+            };
+            let fb = &mut s.outcome.feedback;
+            fb.action = tool.into();
+            fb.success = tool == "observe";
+            fb.error = (tool == "grasp").then_some(ErrorCode::CollisionDetected);
+            fb.code = (tool == "grasp").then(|| "collision_with_obstacle".to_string());
+            s.outcome.knocked_out.clear();
+        }
+        let o = ep.outcome.as_mut().unwrap();
+        o.success = rule.then_some(false);
+        o.termination = Termination::Ended;
+        o.hold_time_s = 0.0;
+        ep
+    }
+
+    #[test]
+    fn a_boundary_recording_leaves_unknown_what_nobody_told_it() {
+        let ep = boundary(false, false);
+        let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert_eq!(row.success, None, "no rule: unknown, not false");
+        assert_eq!((row.target.as_deref(), row.level), (None, None));
+        assert_eq!(row.root_cause, None, "no failure to explain");
+        assert_eq!(row.planner_finding, None);
+        assert_eq!((row.max_lift_m, row.hold_time_s), (None, None));
+        assert!(steps
+            .iter()
+            .all(|s| s.target.is_none() && s.level.is_none()));
+    }
+
+    #[test]
+    fn a_boundary_failure_is_explained_by_what_the_server_said() {
+        let ep = boundary(true, true);
+        let (row, steps) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert_eq!(row.success, Some(false));
+        assert!(row.target.is_some() && row.level.is_some());
+        // Both grasps were refused with the server's collision code: the
+        // hand never got to the target, it touched an obstacle.
+        assert_eq!(row.root_cause.as_deref(), Some("grasp_miss"));
+        assert_eq!(
+            row.root_cause_detail.as_deref(),
+            Some("hand_touched_obstacle")
+        );
+        assert_eq!(
+            steps[1].server_code.as_deref(),
+            Some("collision_with_obstacle")
+        );
+        assert_eq!(
+            steps[1].feedback_code.as_deref(),
+            Some("collision_detected")
+        );
+        // The second grasp repeats the failed first one; the observe between
+        // them is no action of the robot.
+        assert!(steps[2].is_observation_only());
+        assert!(steps[3].labels.iter().any(|l| l == "repeat_after_failure"));
+        // The planner finding: it grasped in clutter without clearing, which
+        // the rules name before the repeat.
+        assert_eq!(row.planner_finding.as_deref(), Some("clearing_refused"));
+        assert_eq!(row.hold_time_s, None, "the proxy measures no hold");
+    }
+
+    #[test]
+    fn a_boundary_grasp_that_lifted_the_target_touched_it() {
+        let mut ep = boundary(true, true);
+        // The server reported a lift of 8 cm for the second grasp.
+        let s = &mut ep.steps[3];
+        s.observation.absent = vec![AbsentPart::Trajectory];
+        s.outcome.target_lift_m = 0.08;
+        s.outcome.feedback.error = Some(ErrorCode::GraspFailed);
+        s.outcome.feedback.code = Some("lift_too_low".into());
+        let (row, _) = episode_rows(&ep, "e.mcap", &TaxonomyConfig::default());
+        assert_eq!(row.root_cause.as_deref(), Some("lift_failure"), "{row:?}");
     }
 }

@@ -315,36 +315,38 @@ pub struct Diagnosis {
 }
 
 /// Classifies a failed episode: the first rule that matches wins. Successful
-/// episodes have no root cause. `steps` must be the episode's steps in order
-/// with their labels filled in.
+/// episodes, and those of unknown success, have no root cause. `steps` must
+/// be the episode's steps in order with their labels filled in.
 pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> Option<Diagnosis> {
-    if ep.success {
+    if ep.success != Some(false) {
         return None;
     }
     let d = |root_cause, detail| Some(Diagnosis { root_cause, detail });
     let termination = ep.termination.as_deref();
-
-    // 0. An external episode that ended without an observable verdict
-    // (recorded at the MCP boundary): no root cause can be derived.
-    if termination == Some("ended") {
-        return None;
-    }
     // 1. Infrastructure: the episode did not run to a verdict.
     if !ep.complete || matches!(termination, Some("infrastructure_error" | "interrupted")) {
         return d("infrastructure_error", None);
     }
     // 2-3. Knock-outs, the target first.
+    // Which object is the target: unknown for a recording that does not
+    // name it, and then a knock-out cannot be blamed on either rule.
+    let target_name = ep
+        .target
+        .as_deref()
+        .or_else(|| steps.iter().all(|s| s.knocked_out.is_empty()).then_some(""))?;
     let knocked = |target: bool| {
         steps
             .iter()
-            .any(|s| s.knocked_out.iter().any(|n| (*n == ep.target) == target))
+            .any(|s| s.knocked_out.iter().any(|n| (n == target_name) == target))
     };
     let max_lift_m = ep.max_lift_m.unwrap_or(0.0);
     if knocked(true) || termination == Some("target_knocked_out") {
         // Lifted, dropped and rolled out: the target rose in the step that
         // lost it (a target pushed out by a later failed grasp was not
         // dropped). Without the step's peak, the episode's.
-        let lost_in = steps.iter().find(|s| s.knocked_out.contains(&ep.target));
+        let lost_in = steps
+            .iter()
+            .find(|s| s.knocked_out.iter().any(|n| n == target_name));
         let peak = lost_in
             .and_then(|s| s.max_target_lift_m)
             .unwrap_or(max_lift_m);
@@ -360,7 +362,7 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         // Without the poses to time it (format 1.0) nothing is made up.
         let ko = steps
             .iter()
-            .find(|s| s.knocked_out.iter().any(|n| *n != ep.target));
+            .find(|s| s.knocked_out.iter().any(|n| n != target_name));
         let detail = ko.and_then(|s| {
             if s.knockout_target_state.as_deref() == Some("held") {
                 return Some("target_secured");
@@ -400,9 +402,12 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         );
     }
     // 6. Grasp miss: no grasp touched the target and nothing else was lifted.
-    let contact = grasps
-        .iter()
-        .any(|s| s.finger_contacts_max.unwrap_or(0) > 0);
+    // Without a trajectory (a skill server's feedback only), a grasp that
+    // lifted the target by `lift_min_m` touched it.
+    let contact = grasps.iter().any(|s| match s.finger_contacts_max {
+        Some(n) => n > 0,
+        None => s.max_target_lift_m.is_some_and(|l| l >= cfg.lift_min_m),
+    });
     let lifted_other = grasps.iter().any(|s| {
         s.obstacle_rise_m
             .is_some_and(|r| r > cfg.wrong_object_lift_m)
@@ -464,7 +469,7 @@ pub fn planner_finding(
     steps: &[StepRow],
     cfg: &TaxonomyConfig,
 ) -> Option<&'static str> {
-    if ep.success || ep.root_cause.as_deref() == Some("infrastructure_error") {
+    if ep.success != Some(false) || ep.root_cause.as_deref() == Some("infrastructure_error") {
         return None;
     }
     let cleared = steps.iter().any(|s| s.valid && s.is_clearing());
@@ -513,8 +518,8 @@ mod tests {
         StepRow {
             episode_id: "e".into(),
             method: "full".into(),
-            target: "mug".into(),
-            level: 2,
+            target: Some("mug".into()),
+            level: Some(2),
             scene: "mug-l2-00".into(),
             step: i,
             action: action.map(str::to_string),
@@ -526,6 +531,7 @@ mod tests {
                 None
             },
             feedback_code: None,
+            server_code: None,
             success: action.is_some(),
             labels: Vec::new(),
             target_displacement_m: Some(0.0),
@@ -565,13 +571,13 @@ mod tests {
             method: "full".into(),
             planner: "heuristic".into(),
             model: None,
-            target: "mug".into(),
-            level: 2,
+            target: Some("mug".into()),
+            level: Some(2),
             scene: "mug-l2-00".into(),
             source: "sim".into(),
             lineage: None,
             complete: true,
-            success: false,
+            success: Some(false),
             termination: Some("step_budget".into()),
             root_cause: None,
             root_cause_detail: None,
@@ -628,7 +634,7 @@ mod tests {
     #[test]
     fn success_has_no_root_cause() {
         let mut ep = failed_episode();
-        ep.success = true;
+        ep.success = Some(true);
         assert_eq!(cause(&ep, vec![grasp(0, 3)]), None);
     }
 

@@ -23,12 +23,19 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
 use cleartrace_vlm::{
-    from_openai, redact, CacheDir, CachedReply, ChatClient, ClientConfig, KeyedRequest,
+    from_openai, redact, CacheDir, CachedReply, ChatClient, ClientConfig, KeyedRequest, ServedLog,
+    ServedRequest,
 };
 use serde_json::{json, Value};
 
 /// The largest request body accepted (images are inline), in bytes.
 pub const MAX_REQUEST_BYTES: usize = 64 << 20;
+
+/// The request header that names the agent's session, kept with the
+/// exchange so that `proxy mcp --session ID` can join by it.
+pub const SESSION_HEADER: &str = "x-cleartrace-session";
+/// The longest session id kept, in bytes.
+const MAX_SESSION_BYTES: usize = 256;
 
 /// What to do when the cache has no reply for a request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -103,6 +110,8 @@ struct Shared {
     entries: Mutex<Entries>,
     upstream: Option<Arc<ChatClient>>,
     log: Option<Mutex<std::fs::File>>,
+    /// Every request served, in the cache directory (`served/`), for the joins of `proxy mcp`.
+    served: Option<ServedLog>,
     /// One upstream request at a time per key: a request that misses while
     /// another with the same key is upstream waits for its reply, so that
     /// every client is answered from the one stored entry.
@@ -182,7 +191,15 @@ impl Proxy {
                 addr: config.listen,
                 source: e,
             })?;
+        let served = match ServedLog::create(&dir) {
+            Ok(l) => Some(l),
+            Err(e) => {
+                eprintln!("warning: requests will not be logged for joins: {e}");
+                None
+            }
+        };
         let shared = Arc::new(Shared {
+            served,
             dir,
             entries: Mutex::new(Entries {
                 by_key,
@@ -350,8 +367,30 @@ fn log(s: &Shared, l: LogLine<'_>) {
     }
 }
 
+/// The session id a request names, if any.
+fn session_of(headers: &HeaderMap) -> Option<String> {
+    let v = headers.get(SESSION_HEADER)?.to_str().ok()?.trim();
+    (!v.is_empty() && v.len() <= MAX_SESSION_BYTES).then(|| v.to_string())
+}
+
+/// Notes a request answered with 200 in `served/`.
+fn served(s: &Shared, key: &str, cache: &str, session: Option<&str>, started: Instant) {
+    let Some(log) = &s.served else { return };
+    let line = ServedRequest {
+        t_unix_ns: unix_ns(),
+        key: key.to_string(),
+        cache: cache.to_string(),
+        session: session.map(str::to_string),
+        latency_s: started.elapsed().as_secs_f64(),
+    };
+    if let Err(e) = log.append(&line) {
+        eprintln!("warning: a served request was not logged: {e}");
+    }
+}
+
 async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
     let started = Instant::now();
+    let session = session_of(&headers);
     let body: Value = match serde_json::from_slice(&body) {
         Ok(v) => v,
         Err(e) => {
@@ -403,6 +442,7 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
     };
     if let Some((entry, how)) = hit {
         line(how, 200, None);
+        served(&s, &entry.key, how, session.as_deref(), started);
         return answer(&entry, &keyed);
     }
     match (s.config.miss, s.upstream.clone()) {
@@ -419,6 +459,7 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
                 .and_then(|e| e.by_key.get(&keyed.key).cloned());
             if let Some(entry) = answered {
                 line("hit", 200, None);
+                served(&s, &entry.key, "hit", session.as_deref(), started);
                 return answer(&entry, &keyed);
             }
             let client_key = bearer(&headers);
@@ -469,6 +510,9 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
                 request: Some(keyed.request.clone()),
                 messages: keyed.messages.clone(),
                 recorded_unix_ns: Some(unix_ns()),
+                latency_s: Some(c.latency_s),
+                time_to_first_token_s: c.time_to_first_token_s,
+                session: session.clone(),
                 ..CachedReply::new(keyed.key.clone(), step, Some(content))
             };
             let dir = s.dir.clone();
@@ -487,6 +531,7 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
                 e.by_key.insert(entry.key.clone(), entry.clone());
             }
             line("miss", 200, store_error.as_deref());
+            served(&s, &entry.key, "live", session.as_deref(), started);
             answer(&entry, &keyed)
         }
         (policy, _) => {

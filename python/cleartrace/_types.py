@@ -207,8 +207,11 @@ class Episode:
 
     @property
     def success(self) -> Optional[bool]:
-        """The recorded verdict, or None for an episode without an outcome."""
-        return None if self.outcome is None else bool(self.outcome["success"])
+        """The recorded verdict; None for an episode without an outcome, or
+        whose success nobody could tell (`success` null, format 1.3)."""
+        if self.outcome is None or self.outcome.get("success") is None:
+            return None
+        return bool(self.outcome["success"])
 
 
 @dataclass

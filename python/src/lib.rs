@@ -630,7 +630,7 @@ impl Recorder {
         });
         let (last, max, hold, episode_s, wall_s) = seen.unwrap_or_default();
         let outcome = EpisodeOutcome {
-            success: false,
+            success: Some(false),
             termination: Termination::Interrupted,
             root_cause: None,
             steps: rec.steps_written(),

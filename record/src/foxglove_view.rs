@@ -221,13 +221,13 @@ pub(crate) fn decision_log(t: Time, step: &StepRecord) -> Log {
 pub(crate) fn outcome_log(t: Time, outcome: &cleartrace_schemas::EpisodeOutcome) -> Log {
     Log {
         timestamp: t,
-        level: if outcome.success { 2 } else { 3 },
+        level: if outcome.failed() { 3 } else { 2 },
         message: format!(
             "episode {}: {:?} after {} steps: {}",
-            if outcome.success {
-                "succeeded"
-            } else {
-                "failed"
+            match outcome.success {
+                Some(true) => "succeeded",
+                Some(false) => "failed",
+                None => "ended (success unknown)",
             },
             outcome.termination,
             outcome.steps,

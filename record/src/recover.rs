@@ -102,7 +102,17 @@ pub fn recover(input: impl AsRef<Path>, output: impl AsRef<Path>) -> Result<Reco
             }
             let last = ep.steps[..keep].last();
             EpisodeOutcome {
-                success: false,
+                // An interrupted episode did not succeed, unless nobody
+                // could tell whether it did.
+                success: if ep
+                    .header
+                    .absent
+                    .contains(&cleartrace_schemas::AbsentPart::EpisodeSuccess)
+                {
+                    None
+                } else {
+                    Some(false)
+                },
                 termination: Termination::Interrupted,
                 root_cause: None,
                 steps,

@@ -338,12 +338,14 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
                 } else {
                     "gripper slip: target dropped".into()
                 },
+                code: None,
             },
             (None, Some(e)) => Feedback {
                 action: "unknown".into(),
                 success: false,
                 error: Some(e.code),
                 message: e.message.clone(),
+                code: None,
             },
             (None, None) => unreachable!("synthetic steps always have an action or an error"),
         };
@@ -382,7 +384,7 @@ pub fn episode(spec: &SynthSpec) -> (EpisodeHeader, Vec<StepRecord>, EpisodeOutc
         }
     }
     let outcome = EpisodeOutcome {
-        success: spec.success,
+        success: Some(spec.success),
         termination: if spec.success {
             Termination::Success
         } else {

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use cleartrace_schemas::fields::{differences, Difference, Rule, Tree};
 use cleartrace_schemas::{
-    topics, trajectory_pb, EpisodeIndex, EpisodeOutcome, SceneConfig, Termination,
+    topics, trajectory_pb, EpisodeIndex, EpisodeOutcome, SceneConfig, Source, Termination,
 };
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 
@@ -104,10 +104,13 @@ pub fn validate_file(path: impl AsRef<Path>) -> ValidationReport {
             problems.push(format!("[{rule}] step {}: {p}", s.step()));
         }
         // What the header says no step has, no step may have.
-        for part in header_absent
-            .iter()
-            .filter(|p| **p != cleartrace_schemas::AbsentPart::Scene)
-        {
+        for part in header_absent.iter().filter(|p| {
+            !matches!(
+                **p,
+                cleartrace_schemas::AbsentPart::Scene
+                    | cleartrace_schemas::AbsentPart::EpisodeSuccess
+            )
+        }) {
             if !s.observation.is_absent(*part) {
                 problems.push(format!(
                     "[absent] step {}: the header lists {} as absent but the step does not",
@@ -268,14 +271,33 @@ fn check_index(index: &EpisodeIndex, messages: &EpisodeIndex, problems: &mut Vec
 /// The episode outcome against the steps: what can be checked without physics.
 fn check_outcome(ep: &crate::Episode, o: &EpisodeOutcome, problems: &mut Vec<String>) {
     let mut bad = |p: String| problems.push(format!("[outcome] episode outcome: {p}"));
-    if o.success != (o.termination == Termination::Success) {
-        bad(format!(
-            "success is {} but termination is {:?}",
-            o.success,
+    let success_text = match o.success {
+        Some(s) => s.to_string(),
+        None => "null (unknown)".to_string(),
+    };
+    let unknown = ep
+        .header
+        .absent
+        .contains(&cleartrace_schemas::AbsentPart::EpisodeSuccess);
+    match o.success {
+        Some(s) if s != (o.termination == Termination::Success) => bad(format!(
+            "success is {success_text} but termination is {:?}",
             termination_name(o.termination)
+        )),
+        None if o.termination == Termination::Success => {
+            bad("success is null (unknown) but termination is \"success\"".into())
+        }
+        _ => {}
+    }
+    if o.success.is_none() && !unknown {
+        bad("success is null (unknown) but the header does not mark episode_success absent".into());
+    }
+    if o.success.is_some() && unknown {
+        bad(format!(
+            "success is {success_text} but the header marks episode_success absent"
         ));
     }
-    if o.success && o.root_cause.is_some() {
+    if o.succeeded() && o.root_cause.is_some() {
         bad("success is true but a root_cause is given".into());
     }
     let failed = ep
@@ -301,11 +323,24 @@ fn check_outcome(ep: &crate::Episode, o: &EpisodeOutcome, problems: &mut Vec<Str
             o.episode_time_s, lo.t_end_ns
         ));
     }
-    if (o.final_target_lift_m - lo.target_lift_m).abs() > 1e-9 {
-        bad(format!(
-            "final_target_lift_m is {} but the last step (step {k}) has outcome.target_lift_m = {}",
-            o.final_target_lift_m, lo.target_lift_m
-        ));
+    // The last lift measured: a step that marks `target_lift` absent (a
+    // boundary recording's `observe` or `reset`) has only a placeholder.
+    let measured = ep.steps.iter().rev().find(|s| {
+        !s.observation
+            .is_absent(cleartrace_schemas::AbsentPart::TargetLift)
+    });
+    if let Some(m) = measured {
+        if (o.final_target_lift_m - m.outcome.target_lift_m).abs() > 1e-9 {
+            let which = if m.step() == k {
+                format!("the last step (step {k})")
+            } else {
+                format!("the last step that measured it (step {})", m.step())
+            };
+            bad(format!(
+                "final_target_lift_m is {} but {which} has outcome.target_lift_m = {}",
+                o.final_target_lift_m, m.outcome.target_lift_m
+            ));
+        }
     }
     if let Some(s) = ep
         .steps
@@ -321,7 +356,9 @@ fn check_outcome(ep: &crate::Episode, o: &EpisodeOutcome, problems: &mut Vec<Str
     }
     let target = &ep.header.scene.target.name;
     match o.termination {
-        Termination::Success if !lo.feedback.success => bad(format!(
+        // At a boundary the success is the user's rule (`proxy mcp
+        // --success-tool`), which need not be about the last call.
+        Termination::Success if !lo.feedback.success && ep.header.source != Source::External => bad(format!(
             "termination is success but the last step (step {k}) has outcome.feedback.success = false"
         )),
         Termination::TargetKnockedOut if !lo.knocked_out.contains(target) => bad(format!(

@@ -451,6 +451,24 @@ impl Recorder {
             return Err(self
                 .invalid("episode outcome holds a non-finite number; it was not written".into()));
         }
+        // Unknown success is said by the header, up front; a success
+        // nobody could tell is not a failure, nor the other way round.
+        let unknown = self
+            .header
+            .absent
+            .contains(&cleartrace_schemas::AbsentPart::EpisodeSuccess);
+        if outcome.success.is_none() != unknown {
+            self.close(None)?;
+            return Err(self.invalid(if unknown {
+                "the header says nobody can tell the episode's success (episode_success absent), \
+                 but the outcome gives one; it was not written"
+                    .into()
+            } else {
+                "the outcome's success is null (unknown), but the header does not list \
+                 episode_success as absent; it was not written"
+                    .into()
+            }));
+        }
         self.close(Some(outcome))
     }
 

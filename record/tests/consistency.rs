@@ -152,11 +152,36 @@ fn the_episode_outcome_is_checked_against_the_last_step() {
         })),
         index: Some(|i| {
             let o = i.outcome.as_mut().unwrap();
-            o.success = !o.success;
+            o.success = o.success.map(|s| !s);
         }),
         ..Edit::default()
     });
     assert!(has(&p, "episode outcome: success is"), "{p:?}");
+}
+
+/// `success: null` means unknown, and only a header that says nobody
+/// could tell (`episode_success` absent) may carry it.
+#[test]
+fn an_unknown_success_needs_the_header_to_say_so() {
+    let p = problems(Edit {
+        topic: Some((topics::EPISODE_OUTCOME, |v| {
+            v["success"] = serde_json::Value::Null;
+            v["termination"] = "ended".into();
+        })),
+        index: Some(|i| {
+            let o = i.outcome.as_mut().unwrap();
+            o.success = None;
+            o.termination = cleartrace_schemas::Termination::Ended;
+        }),
+        ..Edit::default()
+    });
+    assert!(
+        has(
+            &p,
+            "success is null (unknown) but the header does not mark episode_success absent"
+        ),
+        "{p:?}"
+    );
 }
 
 #[test]

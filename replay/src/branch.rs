@@ -201,7 +201,7 @@ pub fn run_branch(
         replaced: recorded,
         action: action.clone(),
         path: out.to_path_buf(),
-        success: r.outcome.success,
+        success: r.outcome.succeeded(),
         termination: r.outcome.termination,
         steps: r.outcome.steps,
     })

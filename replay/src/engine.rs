@@ -287,6 +287,7 @@ impl Episode {
                     success: false,
                     error: Some(e.code),
                     message: e.message.clone(),
+                    code: None,
                 },
                 Vec::new(),
                 Vec::new(),
@@ -624,7 +625,7 @@ pub fn run_episode(
     }
     let final_lift = f64::from(ep.world.pose(ep.world.target().body).translation.z) - ep.target_z0;
     let outcome = EpisodeOutcome {
-        success: termination == Termination::Success,
+        success: Some(termination == Termination::Success),
         termination,
         root_cause: None,
         steps,
@@ -781,7 +782,7 @@ impl Session {
             Termination::Interrupted
         };
         let outcome = EpisodeOutcome {
-            success: self.ep.success,
+            success: Some(self.ep.success),
             termination,
             root_cause: None,
             steps: self.steps,

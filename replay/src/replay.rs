@@ -485,7 +485,7 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
         trials.push(Trial {
             trial,
             path: out,
-            success: r.outcome.success,
+            success: r.outcome.succeeded(),
             termination: r.outcome.termination,
             steps: r.outcome.steps,
         });
@@ -493,7 +493,7 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
     let k = trials.iter().filter(|t| t.success).count() as u32;
     Ok(WhatIfReport {
         source: path.to_path_buf(),
-        recorded_success: ep.outcome.as_ref().map(|o| o.success),
+        recorded_success: ep.outcome.as_ref().and_then(|o| o.success),
         interval: wilson(k, trials.len() as u32),
         successes: k,
         trials,

@@ -315,6 +315,7 @@ impl Planner for Cache {
                         }),
                         messages: req.messages.to_vec(),
                         recorded_unix_ns: Some(unix_ns()),
+                        latency_s: Some(r.latency_s),
                         ..CachedReply::new(req.cache_key, req.step, r.raw.clone())
                     };
                     if let Some(dir) = &self.dir {

@@ -218,7 +218,7 @@ fn a_flipped_episode_success_is_named_with_or_without_a_matching_index() {
         let dst = dir.path().join(format!("success-{rewrite_index}.mcap"));
         let mut index_edit = |i: &mut cleartrace_schemas::EpisodeIndex| {
             if let Some(o) = i.outcome.as_mut() {
-                o.success = !o.success;
+                o.success = o.success.map(|s| !s);
             }
         };
         let mut edit = flip_success;

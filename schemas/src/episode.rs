@@ -186,7 +186,14 @@ pub enum RootCause {
 /// The last message of every finished episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct EpisodeOutcome {
-    pub success: bool,
+    /// Whether the episode succeeded; `null` (format 1.3) when no rule
+    /// tells, as for an episode recorded at the MCP boundary without
+    /// `--success-tool` or `--success-pointer`. Read it as unknown, never
+    /// as a failure. Required: a file that leaves it out is refused, not
+    /// read as unknown.
+    #[serde(deserialize_with = "present_option")]
+    #[schemars(with = "Option<bool>", required)]
+    pub success: Option<bool>,
     pub termination: Termination,
     /// A root cause written by format 1.0 recorders; 1.1 recorders leave it
     /// out: the root cause is the analysis taxonomy's (docs/TAXONOMY.md),
@@ -206,4 +213,47 @@ pub struct EpisodeOutcome {
     /// Wall-clock time spent recording, including the planner.
     pub wall_time_s: f64,
     pub message: String,
+}
+
+/// An `Option` that must be present (`null` is `None`); serde reads a
+/// missing `Option` field as `None` otherwise.
+fn present_option<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+    Option::<bool>::deserialize(d)
+}
+
+impl EpisodeOutcome {
+    /// Whether the episode is known to have succeeded.
+    pub fn succeeded(&self) -> bool {
+        self.success == Some(true)
+    }
+
+    /// Whether the episode is known to have failed.
+    pub fn failed(&self) -> bool {
+        self.success == Some(false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `success` may be null (unknown) but not missing: a missing field is
+    /// a damaged outcome, not an unknown verdict.
+    #[test]
+    fn an_outcome_without_success_is_refused_and_null_is_unknown() {
+        let mut v = serde_json::json!({
+            "success": null, "termination": "ended", "steps": 0, "replans": 0,
+            "final_target_lift_m": 0.0, "max_target_lift_m": 0.0, "hold_time_s": 0.0,
+            "episode_time_s": 0.0, "wall_time_s": 0.0, "message": ""
+        });
+        let o: EpisodeOutcome = serde_json::from_value(v.clone()).unwrap();
+        assert_eq!(o.success, None);
+        assert!(!o.succeeded() && !o.failed());
+        v["success"] = true.into();
+        let o: EpisodeOutcome = serde_json::from_value(v.clone()).unwrap();
+        assert!(o.succeeded());
+        v.as_object_mut().unwrap().remove("success");
+        let e = serde_json::from_value::<EpisodeOutcome>(v).unwrap_err();
+        assert!(e.to_string().contains("missing field `success`"), "{e}");
+    }
 }

@@ -150,6 +150,9 @@ pub enum AbsentPart {
     Trajectory,
     /// `outcome.target_lift_m` (and the episode's lift and hold figures) were not measured.
     TargetLift,
+    /// No rule tells whether the episode succeeded: the episode outcome's
+    /// `success` is null (header only; unknown, never a failure).
+    EpisodeSuccess,
 }
 
 impl AbsentPart {
@@ -163,6 +166,7 @@ impl AbsentPart {
             AbsentPart::Vlm => "vlm",
             AbsentPart::Trajectory => "trajectory",
             AbsentPart::TargetLift => "target_lift",
+            AbsentPart::EpisodeSuccess => "episode_success",
         }
     }
 }
@@ -748,8 +752,14 @@ impl CheckFinite for Trajectory {
 pub struct Feedback {
     pub action: String,
     pub success: bool,
+    /// The feedback code, canonical: the server's own code mapped when it
+    /// is one of these or the paper's name for one.
     pub error: Option<ErrorCode>,
     pub message: String,
+    /// The error code exactly as a server at a boundary wrote it (steps
+    /// recorded by `proxy mcp`), whether or not `error` could name it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
 }
 
 /// How a step ended.

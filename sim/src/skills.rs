@@ -115,12 +115,14 @@ fn feedback(action: &str, result: Step<String>) -> Feedback {
             success: true,
             error: None,
             message,
+            code: None,
         },
         Err((code, message)) => Feedback {
             action: action.into(),
             success: false,
             error: Some(code),
             message,
+            code: None,
         },
     }
 }
@@ -511,6 +513,7 @@ impl SkillOutcome {
                 success: false,
                 error: Some(code),
                 message,
+                code: None,
             },
             samples: Vec::new(),
             episode_success: false,

@@ -571,7 +571,7 @@ pub fn run_counterfactual(
     let failures: Vec<PathBuf> = crate::cmd::validate::parallel_map_jobs(&files, jobs, |f| {
         let r = cleartrace_record::read_index(f).ok().filter(|i| {
             let h = &i.index.header;
-            i.index.outcome.as_ref().is_some_and(|o| !o.success)
+            i.index.outcome.as_ref().is_some_and(|o| o.failed())
                 && cleartrace_replay::replay::not_simulable(h).is_none()
                 && method.is_none_or(|m| h.method == m)
         });
@@ -606,8 +606,9 @@ pub fn run_counterfactual(
                 file: rel,
                 episode_id: row.episode_id,
                 method: row.method,
-                level: row.level,
-                target: row.target,
+                // Simulated episodes: their scene names both.
+                level: row.level.unwrap_or_default(),
+                target: row.target.unwrap_or_default(),
                 root_cause: row.root_cause,
                 steps: ep.steps.len() as u32,
                 decisive_step: d.step,

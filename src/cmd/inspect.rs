@@ -136,16 +136,39 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
     }
     match &read.index.outcome {
         Some(o) => {
+            let h = &read.index.header;
+            // What the recorder could not measure is said so, not printed as 0.
+            let lift = if h
+                .absent
+                .contains(&cleartrace_schemas::AbsentPart::TargetLift)
+            {
+                "lift not measured".to_string()
+            } else {
+                format!(
+                    "lift {:.3} m (max {:.3})",
+                    o.final_target_lift_m, o.max_target_lift_m
+                )
+            };
+            let held = if h
+                .absent
+                .contains(&cleartrace_schemas::AbsentPart::Trajectory)
+                && h.source == cleartrace_schemas::Source::External
+            {
+                "hold not measured".to_string()
+            } else {
+                format!("held {:.2} s", o.hold_time_s)
+            };
             let _ = writeln!(
                 s,
-                "  outcome   {}, termination {} after {} steps, {} replans; lift {:.3} m (max {:.3}), held {:.2} s",
-                if o.success { "SUCCESS" } else { "FAILURE" },
+                "  outcome   {}, termination {} after {} steps, {} replans; {lift}, {held}",
+                match o.success {
+                    Some(true) => "SUCCESS",
+                    Some(false) => "FAILURE",
+                    None => "SUCCESS UNKNOWN (no rule told)",
+                },
                 name(&o.termination),
                 o.steps,
                 o.replans,
-                o.final_target_lift_m,
-                o.max_target_lift_m,
-                o.hold_time_s
             );
             // The root cause is the taxonomy's (`analyze export`); a 1.0
             // recorder wrote its own guess, shown as such.

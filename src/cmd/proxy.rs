@@ -119,6 +119,28 @@ pub struct McpArgs {
     /// episode; the next call starts a new file.
     #[arg(long, value_name = "TOOL")]
     pub episode_boundary: Option<String>,
+    /// This agent's session id, as its VLM requests send it in the
+    /// `X-Cleartrace-Session` header: joins then take only that session's
+    /// exchanges. Without it an id is made up and printed (stderr).
+    #[arg(long, value_name = "ID")]
+    pub session: Option<String>,
+    /// The episode succeeded when its last call of this tool succeeded.
+    /// Without a rule the episode's success is recorded as unknown.
+    #[arg(long, value_name = "TOOL", conflicts_with = "success_pointer")]
+    pub success_tool: Option<String>,
+    /// The episode succeeded when this JSON pointer into the boundary
+    /// tool's result (structured content, or JSON text) is `true`.
+    #[arg(long, value_name = "POINTER", requires = "episode_boundary")]
+    pub success_pointer: Option<String>,
+    /// Where object poses are in tool results that do not use the
+    /// FORMAT.md object shape: a JSON file of JSON pointers (docs/PROXY.md).
+    #[arg(long, value_name = "FILE")]
+    pub observe_map: Option<PathBuf>,
+    /// The scene the episodes start from, as a Clutter-Bench scene file
+    /// (`sim scenes` writes them): its target and level go into the header,
+    /// so that reports name them. Without it both are unknown.
+    #[arg(long, value_name = "FILE")]
+    pub scene: Option<PathBuf>,
     /// The MCP server to start, with its arguments (after `--`).
     #[arg(required = true, last = true, value_name = "COMMAND")]
     pub command: Vec<OsString>,
@@ -134,6 +156,21 @@ pub fn mcp(args: McpArgs) -> Result<u8> {
     }
     if let Some(tool) = &args.episode_boundary {
         opts = opts.episode_boundary(tool);
+    }
+    if let Some(id) = &args.session {
+        opts = opts.session(id);
+    }
+    if let Some(tool) = &args.success_tool {
+        opts = opts.success_tool(tool);
+    }
+    if let Some(p) = &args.success_pointer {
+        opts = opts.success_pointer(p)?;
+    }
+    if let Some(f) = &args.observe_map {
+        opts = opts.observe_map(f)?;
+    }
+    if let Some(f) = &args.scene {
+        opts = opts.scene(cleartrace_sim::bench::read_scene(f)?);
     }
     let proxy = opts.spawn(program, rest)?;
     let stopper = proxy.stopper();

@@ -229,7 +229,7 @@ fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
             r
         });
         progress.finish();
-        let recorded_success = ep.outcome.as_ref().map(|o| o.success);
+        let recorded_success = ep.outcome.as_ref().and_then(|o| o.success);
         if !args.json {
             println!(
                 "{}: recorded {} in {n} steps; {} branch{} carried on by the {} planner, in {}",

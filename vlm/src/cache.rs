@@ -44,6 +44,18 @@ pub struct CachedReply {
     /// When the reply was received (Unix time, ns).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recorded_unix_ns: Option<u64>,
+    /// How long the upstream took to answer, as measured by the writer
+    /// (request sent to reply complete, retries included).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_s: Option<f64>,
+    /// For a streamed reply: request sent to the first content or
+    /// reasoning token.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_to_first_token_s: Option<f64>,
+    /// The `X-Cleartrace-Session` header of the request that was forwarded
+    /// upstream (the agent's session id), when it had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session: Option<String>,
 }
 
 impl CachedReply {
@@ -60,8 +72,93 @@ impl CachedReply {
             request: None,
             messages: Vec::new(),
             recorded_unix_ns: None,
+            latency_s: None,
+            time_to_first_token_s: None,
+            session: None,
         }
     }
+}
+
+/// The folder of a cache directory that logs every request served.
+pub const SERVED_DIR: &str = "served";
+
+/// One request served by `proxy vlm`: a line of `DIR/served/*.jsonl`. A
+/// cache entry says what a request got; these lines say who asked, when,
+/// and whether it was answered from the cache or upstream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServedRequest {
+    /// When the answer was sent (Unix time, ns).
+    pub t_unix_ns: u64,
+    /// The cache key of the request (the entry `DIR/<key>.json`).
+    pub key: String,
+    /// `hit`, `live` (forwarded upstream and stored) or `sequential`.
+    pub cache: String,
+    /// The request's `X-Cleartrace-Session` header.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session: Option<String>,
+    /// Request received to answer sent, at the proxy.
+    pub latency_s: f64,
+}
+
+/// An append-only log of served requests, one file per writer process.
+#[derive(Debug)]
+pub struct ServedLog {
+    file: std::sync::Mutex<std::fs::File>,
+}
+
+impl ServedLog {
+    /// Creates `DIR/served/<unix_ns>-<pid>.jsonl`.
+    pub fn create(cache: &CacheDir) -> Result<ServedLog, Error> {
+        let dir = cache.dir.join(SERVED_DIR);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let path = dir.join(format!("{t}-{}.jsonl", std::process::id()));
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| Error::io(&path, e))?;
+        Ok(ServedLog {
+            file: std::sync::Mutex::new(file),
+        })
+    }
+
+    /// Appends one line (a single write, so concurrent readers see whole lines).
+    pub fn append(&self, served: &ServedRequest) -> std::io::Result<()> {
+        let mut line = serde_json::to_vec(served).map_err(std::io::Error::other)?;
+        line.push(b'\n');
+        let mut f = self.file.lock().unwrap_or_else(|p| p.into_inner());
+        f.write_all(&line)?;
+        f.flush()
+    }
+}
+
+/// Every complete line of `DIR/served/*.jsonl`, in file-name then line
+/// order; lines that do not parse (a line being written) are skipped.
+pub fn read_served(cache_dir: &Path) -> Vec<ServedRequest> {
+    let dir = cache_dir.join(SERVED_DIR);
+    let Ok(rd) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    let mut paths: Vec<PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "jsonl"))
+        .collect();
+    paths.sort();
+    let mut out = Vec::new();
+    for p in paths {
+        let Ok(text) = std::fs::read(&p) else {
+            continue;
+        };
+        for line in text.split(|b| *b == b'\n') {
+            if let Ok(s) = serde_json::from_slice::<ServedRequest>(line) {
+                out.push(s);
+            }
+        }
+    }
+    out
 }
 
 /// A cache directory.

@@ -16,6 +16,9 @@ use std::time::{Duration, Instant};
 use cleartrace_schemas::{TokenUsage, ToolCall};
 use serde_json::Value;
 
+use rustls::pki_types::pem::PemObject;
+use rustls::pki_types::CertificateDer;
+
 use crate::redact::redact;
 use crate::Error;
 
@@ -93,7 +96,11 @@ pub struct Completion {
     /// Why no reply arrived (redacted).
     pub transport_error: Option<String>,
     pub attempts: u32,
+    /// Request sent to reply complete, retries included.
     pub latency_s: f64,
+    /// For a streamed reply: request sent to the first content, reasoning
+    /// or tool-call delta.
+    pub time_to_first_token_s: Option<f64>,
 }
 
 /// A pooled client for one endpoint.
@@ -111,7 +118,7 @@ impl std::fmt::Debug for ChatClient {
     }
 }
 
-fn read_ca(path: &Path) -> Result<Vec<reqwest::Certificate>, Error> {
+fn read_ca(path: &Path) -> Result<Vec<CertificateDer<'static>>, Error> {
     let len = std::fs::metadata(path)
         .map_err(|e| Error::io(path, e))?
         .len();
@@ -122,8 +129,14 @@ fn read_ca(path: &Path) -> Result<Vec<reqwest::Certificate>, Error> {
         )));
     }
     let pem = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let certs = reqwest::Certificate::from_pem_bundle(&pem)
-        .map_err(|_| Error::Config(format!("{}: not a PEM certificate file", path.display())))?;
+    let certs = CertificateDer::pem_slice_iter(&pem)
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| {
+            Error::Config(format!(
+                "{}: not a PEM certificate file: {e}",
+                path.display()
+            ))
+        })?;
     if certs.is_empty() {
         return Err(Error::Config(format!(
             "{}: no PEM certificate in the file",
@@ -151,9 +164,10 @@ impl ChatClient {
             .user_agent(concat!("cleartrace/", env!("CARGO_PKG_VERSION")))
             .pool_idle_timeout(Duration::from_secs(90));
         if let Some(p) = &config.ca_cert {
-            for c in read_ca(p)? {
-                b = b.add_root_certificate(c);
-            }
+            let certs = read_ca(p)?;
+            let tls = crate::tls::client_config(certs)
+                .map_err(|e| Error::Config(format!("{}: {e}", p.display())))?;
+            b = b.use_preconfigured_tls(tls);
         }
         let http = b
             .build()
@@ -178,9 +192,9 @@ impl ChatClient {
             req = req.bearer_auth(k);
         }
         let result = (|| {
-            let resp = req
-                .send()
-                .map_err(|e| describe(e, &url, self.config.timeout))?;
+            let resp = req.send().map_err(|e| {
+                describe(e, &url, self.config.timeout, self.config.ca_cert.as_deref())
+            })?;
             let status = resp.status().as_u16();
             let body = read_body(resp).map_err(|e| match e {
                 BodyError::TooLarge => {
@@ -237,7 +251,7 @@ impl ChatClient {
         let mut delay = self.config.backoff;
         for attempt in 1..=self.config.retries + 1 {
             out.attempts = attempt;
-            let retry_after = match self.attempt(&bytes, key.as_deref(), stream, &mut out) {
+            let retry_after = match self.attempt(&bytes, key.as_deref(), stream, start, &mut out) {
                 Attempt::Done => break,
                 Attempt::Retry(after) => after,
             };
@@ -261,6 +275,7 @@ impl ChatClient {
         body: &[u8],
         key: Option<&str>,
         stream: bool,
+        start: Instant,
         out: &mut Completion,
     ) -> Attempt {
         let mut req = self
@@ -284,8 +299,20 @@ impl ChatClient {
             Err(e) => {
                 out.http_status = None;
                 out.content = None;
-                out.transport_error = Some(describe(e, &self.url, self.config.timeout));
-                return Attempt::Retry(None);
+                // A certificate the client does not trust will not be
+                // trusted a second later: no retry.
+                let certificate = crate::tls::certificate_error(&e).is_some();
+                out.transport_error = Some(describe(
+                    e,
+                    &self.url,
+                    self.config.timeout,
+                    self.config.ca_cert.as_deref(),
+                ));
+                return if certificate {
+                    Attempt::Done
+                } else {
+                    Attempt::Retry(None)
+                };
             }
         };
         let status = resp.status().as_u16();
@@ -297,7 +324,7 @@ impl ChatClient {
             .and_then(|v| v.to_str().ok())
             .is_some_and(|v| v.starts_with("text/event-stream"));
         if status == 200 && is_sse {
-            return match read_sse(resp, out) {
+            return match read_sse(resp, start, out) {
                 Ok(()) => Attempt::Done,
                 Err(BodyError::TooLarge) => {
                     out.content = None;
@@ -489,8 +516,12 @@ fn read_choice(choice: &Value, out: &mut Completion) {
 }
 
 /// Reads a server-sent event stream of `chat.completion.chunk`s into one reply.
-fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(), BodyError> {
-    read_sse_inner(resp, out).map_err(|e| match e {
+fn read_sse(
+    resp: reqwest::blocking::Response,
+    start: Instant,
+    out: &mut Completion,
+) -> Result<(), BodyError> {
+    read_sse_inner(resp, start, out).map_err(|e| match e {
         None => BodyError::TooLarge,
         Some(e) => BodyError::Io(e),
     })
@@ -499,8 +530,10 @@ fn read_sse(resp: reqwest::blocking::Response, out: &mut Completion) -> Result<(
 /// [`read_sse`], with `None` for a stream over the size limit.
 fn read_sse_inner(
     resp: reqwest::blocking::Response,
+    start: Instant,
     out: &mut Completion,
 ) -> Result<(), Option<String>> {
+    out.time_to_first_token_s = None;
     let mut r = BufReader::new(resp.take(MAX_BODY_BYTES + 1));
     let mut content = String::new();
     let mut reasoning = String::new();
@@ -546,6 +579,12 @@ fn read_sse_inner(
         };
         seen_choice = true;
         let d = &choice["delta"];
+        let has_token = content_text(&d["content"]).is_some_and(|t| !t.is_empty())
+            || reasoning_of(d).is_some_and(|t| !t.is_empty())
+            || d["tool_calls"].as_array().is_some_and(|a| !a.is_empty());
+        if has_token && out.time_to_first_token_s.is_none() {
+            out.time_to_first_token_s = Some(start.elapsed().as_secs_f64());
+        }
         if let Some(t) = content_text(&d["content"]) {
             content.push_str(&t);
         }
@@ -607,8 +646,20 @@ fn io_chain(e: &std::io::Error) -> String {
 
 /// A transport error without the URL text reqwest puts in it (a query
 /// string may carry a key); the configured URL is named instead.
-fn describe(e: reqwest::Error, url: &str, timeout: Duration) -> String {
+fn describe(e: reqwest::Error, url: &str, timeout: Duration, ca_cert: Option<&Path>) -> String {
     let e = e.without_url();
+    if let Some(reason) = crate::tls::certificate_error(&e) {
+        let trusted = match ca_cert {
+            Some(p) => format!(
+                "trusted: the platform's roots, the Mozilla roots and {}",
+                p.display()
+            ),
+            None => "trusted: the platform's roots and the Mozilla roots; \
+                     --ca-cert FILE adds a private CA or a self-signed certificate"
+                .into(),
+        };
+        return format!("cannot connect to {url}: {reason} ({trusted})");
+    }
     let causes = chain(&e);
     if e.is_timeout() {
         return format!(
@@ -616,15 +667,10 @@ fn describe(e: reqwest::Error, url: &str, timeout: Duration) -> String {
             timeout.as_secs_f64()
         );
     }
-    let hint = if causes.contains("certificate") || causes.contains("UnknownIssuer") {
-        " (the server's certificate is not trusted: pass --ca-cert FILE with its CA in PEM)"
-    } else {
-        ""
-    };
     if e.is_connect() {
-        format!("cannot connect to {url}: {causes}{hint}")
+        format!("cannot connect to {url}: {causes}")
     } else {
-        format!("{url}: {causes}{hint}")
+        format!("{url}: {causes}")
     }
 }
 

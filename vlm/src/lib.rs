@@ -19,9 +19,11 @@ mod client;
 mod error;
 mod key;
 mod redact;
+mod tls;
 
 pub use cache::{
-    by_key, read_entry, CacheDir, CachedReply, SkippedEntry, MAX_ENTRY_BYTES, MAX_IMAGE_BYTES,
+    by_key, read_entry, read_served, CacheDir, CachedReply, ServedLog, ServedRequest, SkippedEntry,
+    MAX_ENTRY_BYTES, MAX_IMAGE_BYTES, SERVED_DIR,
 };
 pub use client::{
     completions_url, ChatClient, ClientConfig, Completion, MAX_BODY_BYTES, MAX_CA_BYTES,

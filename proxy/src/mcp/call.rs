@@ -2,7 +2,7 @@
 //! action (a skill when the tool is one, the call as made in any case) and
 //! the feedback.
 
-use cleartrace_replay::parse::{extract_json, parse_reply};
+use cleartrace_replay::parse::parse_reply;
 use cleartrace_schemas::{
     Action, ActionKind, ErrorCode, Feedback, McpCall, ParseWarning, StepAction,
 };
@@ -63,8 +63,11 @@ pub(crate) fn step_action(step: u32, name: &str, arguments: &Value) -> StepActio
         Err(message) => (
             None,
             vec![ParseWarning {
-                code: "not_a_skill_call".into(),
-                message: format!("the arguments are not those of the {name} skill: {message}"),
+                code: "user_skill_arguments".into(),
+                message: format!(
+                    "the server's {name} takes other arguments than cleartrace's {name} skill ({message}); \
+                     the call is recorded as made, without a canonical action"
+                ),
             }],
         ),
     };
@@ -103,31 +106,79 @@ fn result_text(result: &Value) -> String {
     parts.join("\n")
 }
 
-/// A feedback error code in the result text, as the paper's skills write it:
-/// `{"action": "push", "success": false, "error": "stuck_detected", ...}`.
-fn error_code_in(text: &str) -> Option<ErrorCode> {
-    let v = extract_json(Some(text), &mut Vec::new()).ok()?;
-    serde_json::from_value(v.get("error")?.clone()).ok()
+/// The feedback JSON of a result: structured content, or JSON in its text
+/// (`{"action": "push", "success": false, "error": "stuck_detected", ...}`).
+fn feedback_json(result: &Value) -> Option<Value> {
+    crate::mcp::observe::json_values(result)
+        .into_iter()
+        .find(|v| v.get("success").is_some() || v.get("error").is_some())
 }
 
-/// The feedback of a call from the JSON-RPC response: `isError` and the content text.
-pub(crate) fn feedback(name: &str, response: &Value) -> Feedback {
+/// The canonical code of a server's own: cleartrace's names, and the
+/// names the paper's skill servers use for the same failures.
+pub(crate) fn canonical_code(code: &str) -> Option<ErrorCode> {
+    let code = code.trim().to_ascii_lowercase();
+    if let Ok(c) = serde_json::from_value::<ErrorCode>(Value::String(code.clone())) {
+        return Some(c);
+    }
+    Some(match code.as_str() {
+        "collision_with_obstacle" | "collision" | "obstacle_collision" => {
+            ErrorCode::CollisionDetected
+        }
+        "invalid_action" | "unknown_tool" | "unknown_skill" => ErrorCode::UnknownAction,
+        "invalid_arguments" | "invalid_argument" | "bad_arguments" => ErrorCode::InvalidArgs,
+        "object_not_found" | "unknown_object" | "no_object" => ErrorCode::NoSuchObject,
+        "stuck" => ErrorCode::StuckDetected,
+        "slip" | "object_slipped" | "grasp_slip" => ErrorCode::GripperSlip,
+        "ik_failure" | "ik_error" | "unreachable" => ErrorCode::IkFailed,
+        "knocked_out" | "object_knocked_out" | "target_knocked_out" => ErrorCode::KnockedOut,
+        "grasp_failure" | "no_grasp" => ErrorCode::GraspFailed,
+        "lift_failed" | "dropped" => ErrorCode::HoldFailed,
+        _ => return None,
+    })
+}
+
+/// The feedback of a call from the JSON-RPC response: the server's
+/// feedback JSON when it has one (`success`, `error` kept verbatim), else
+/// `isError` and the content text. `known` says whether the tool is in
+/// the server's `tools/list`, when one was seen.
+pub(crate) fn feedback(name: &str, response: &Value, known: Option<bool>) -> Feedback {
     if let Some(result) = response.get("result") {
-        let success = !result
+        let is_error = result
             .get("isError")
             .and_then(Value::as_bool)
             .unwrap_or(false);
         let message = result_text(result);
-        let error = if success {
-            None
-        } else {
-            error_code_in(&message)
-        };
+        let json = feedback_json(result);
+        let said = json
+            .as_ref()
+            .and_then(|v| v.get("success"))
+            .and_then(Value::as_bool);
+        let success = said.unwrap_or(!is_error) && !is_error;
+        let code = (!success)
+            .then(|| {
+                let e = json.as_ref()?.get("error")?;
+                match e {
+                    Value::String(s) => Some(s.clone()),
+                    Value::Null => None,
+                    Value::Object(o) => o
+                        .get("code")
+                        .map(|c| c.as_str().map_or_else(|| c.to_string(), str::to_string)),
+                    other => Some(other.to_string()),
+                }
+            })
+            .flatten();
+        let mut error = code.as_deref().and_then(canonical_code);
+        if !success && error.is_none() && known == Some(false) {
+            // The server refused a tool it does not list.
+            error = Some(ErrorCode::UnknownAction);
+        }
         return Feedback {
             action: name.to_string(),
             success,
             error,
             message,
+            code,
         };
     }
     let e = response.get("error");
@@ -139,11 +190,17 @@ pub(crate) fn feedback(name: &str, response: &Value) -> Feedback {
         .and_then(|e| e.get("message"))
         .and_then(Value::as_str)
         .unwrap_or("no message");
+    let error = match (known, code.as_str()) {
+        (Some(false), _) => Some(ErrorCode::UnknownAction),
+        (_, "-32602") => Some(ErrorCode::InvalidArgs),
+        _ => None,
+    };
     Feedback {
         action: name.to_string(),
         success: false,
-        error: None,
+        error,
         message: format!("JSON-RPC error {code}: {message}"),
+        code: Some(format!("jsonrpc:{code}")),
     }
 }
 
@@ -154,6 +211,7 @@ pub(crate) fn no_result(name: &str, why: &str) -> Feedback {
         success: false,
         error: None,
         message: format!("no result: {why}"),
+        code: None,
     }
 }
 
@@ -193,7 +251,7 @@ mod tests {
 
         let bad = step_action(4, "push", &json!({"side": "up", "dist_m": 0.05}));
         assert!(bad.action.is_none() && bad.error.is_none());
-        assert_eq!(bad.warnings[0].code, "not_a_skill_call");
+        assert_eq!(bad.warnings[0].code, "user_skill_arguments");
         assert!(bad.display().starts_with("push({"), "{}", bad.display());
     }
 
@@ -202,12 +260,14 @@ mod tests {
         let ok = feedback(
             "push",
             &json!({"jsonrpc": "2.0", "id": 1, "result": {"content": [{"type": "text", "text": "done"}]}}),
+            None,
         );
         assert!(ok.success);
         assert_eq!(ok.message, "done");
         let failed = feedback(
             "grasp",
             &json!({"id": 2, "result": {"isError": true, "content": [{"type": "text", "text": "Error executing tool grasp: {\"success\": false, \"error\": \"gripper_slip\"}"}, {"type": "image", "data": ""}]}}),
+            None,
         );
         assert!(!failed.success);
         assert_eq!(failed.error, Some(ErrorCode::GripperSlip));
@@ -215,8 +275,28 @@ mod tests {
         let rpc = feedback(
             "teleport",
             &json!({"id": 3, "error": {"code": -32602, "message": "Unknown tool: teleport"}}),
+            Some(false),
         );
         assert!(!rpc.success);
+        assert_eq!(rpc.error, Some(ErrorCode::UnknownAction));
+        // The server's own code, verbatim and mapped; success from its JSON.
+        let own = feedback(
+            "push",
+            &json!({"id": 4, "result": {"content": [{"type": "text", "text": "{\"success\": false, \"error\": \"collision_with_obstacle\"}"}]}}),
+            Some(true),
+        );
+        assert!(!own.success);
+        assert_eq!(own.code.as_deref(), Some("collision_with_obstacle"));
+        assert_eq!(own.error, Some(ErrorCode::CollisionDetected));
+        let odd = feedback(
+            "push",
+            &json!({"id": 5, "result": {"content": [{"type": "text", "text": "{\"success\": false, \"error\": \"wrist_overheated\"}"}]}}),
+            Some(true),
+        );
+        assert_eq!(
+            (odd.code.as_deref(), odd.error),
+            (Some("wrist_overheated"), None)
+        );
         assert_eq!(rpc.message, "JSON-RPC error -32602: Unknown tool: teleport");
     }
 }

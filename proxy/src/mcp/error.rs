@@ -14,6 +14,10 @@ pub enum McpError {
     Record(#[from] cleartrace_record::RecordError),
     #[error("{path}: {message}")]
     VlmCache { path: PathBuf, message: String },
+    #[error("{path}: not an observe map: {message}")]
+    ObserveMap { path: PathBuf, message: String },
+    #[error("--success-pointer {pointer:?}: {message}")]
+    SuccessRule { pointer: String, message: String },
     #[error("{what}: {source}")]
     Io {
         what: &'static str,

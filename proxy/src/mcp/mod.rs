@@ -13,6 +13,7 @@ mod call;
 mod episode;
 mod error;
 mod lines;
+mod observe;
 mod vlm_cache;
 
 use std::ffi::{OsStr, OsString};
@@ -28,8 +29,9 @@ use serde_json::Value;
 
 pub use episode::episode_path;
 pub use error::{McpError, Result};
+pub use observe::ObserveMap;
 
-use episode::{now_unix_ns, Session};
+use episode::{now_unix_ns, Rules, Session};
 use lines::{Line, LineSplitter};
 use vlm_cache::VlmCache;
 
@@ -45,6 +47,22 @@ pub struct McpProxyOptions {
     vlm_cache: Option<PathBuf>,
     episode_boundary: Option<String>,
     max_line_bytes: usize,
+    session: Option<String>,
+    success: SuccessRule,
+    observe_map: Option<ObserveMap>,
+    scene: Option<cleartrace_schemas::SceneConfig>,
+}
+
+/// How an episode's success is known: never assumed.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum SuccessRule {
+    /// No rule: the success is recorded as unknown (`episode_success` absent).
+    #[default]
+    Unknown,
+    /// The episode's last call of this tool succeeded.
+    LastCallOf(String),
+    /// This JSON pointer into the boundary tool's result is `true`.
+    BoundaryPointer(String),
 }
 
 impl McpProxyOptions {
@@ -55,7 +73,52 @@ impl McpProxyOptions {
             vlm_cache: None,
             episode_boundary: None,
             max_line_bytes: 64 << 20,
+            session: None,
+            success: SuccessRule::Unknown,
+            observe_map: None,
+            scene: None,
         }
+    }
+
+    /// The agent's session id, as its VLM requests carry it in the
+    /// `X-Cleartrace-Session` header.
+    pub fn session(mut self, id: impl Into<String>) -> Self {
+        self.session = Some(id.into());
+        self
+    }
+
+    /// The episode succeeded when its last call of `tool` succeeded.
+    pub fn success_tool(mut self, tool: impl Into<String>) -> Self {
+        self.success = SuccessRule::LastCallOf(tool.into());
+        self
+    }
+
+    /// The episode succeeded when `pointer` (RFC 6901) into the boundary
+    /// tool's result is `true`.
+    pub fn success_pointer(mut self, pointer: impl Into<String>) -> Result<Self> {
+        let pointer = pointer.into();
+        if !(pointer.is_empty() || pointer.starts_with('/')) {
+            return Err(McpError::SuccessRule {
+                pointer,
+                message: "a JSON pointer is empty or starts with /".into(),
+            });
+        }
+        self.success = SuccessRule::BoundaryPointer(pointer);
+        Ok(self)
+    }
+
+    /// Reads where object poses are in tool results of another shape.
+    pub fn observe_map(mut self, path: impl AsRef<std::path::Path>) -> Result<Self> {
+        self.observe_map = Some(ObserveMap::read(path.as_ref())?);
+        Ok(self)
+    }
+
+    /// The scene the episodes start from, as the user states it (a
+    /// Clutter-Bench scene file): the header's target and level, so that
+    /// the analysis knows them. Without it both are unknown.
+    pub fn scene(mut self, scene: cleartrace_schemas::SceneConfig) -> Self {
+        self.scene = Some(scene);
+        self
     }
 
     /// Join each step with the VLM exchange that produced it, from a `proxy vlm` cache.
@@ -100,12 +163,23 @@ impl McpProxyOptions {
             .unwrap_or(command)
             .to_string_lossy()
             .into_owned();
+        let session_id = self.session.clone().unwrap_or_else(|| {
+            let id = format!("mcp-{}-{}", std::process::id(), now_unix_ns());
+            eprintln!("cleartrace proxy mcp: session {id} (send it as the X-Cleartrace-Session header of the VLM requests, or pass --session ID)");
+            id
+        });
         let session = Session::start(
             self.record.clone(),
-            self.episode_boundary.clone(),
+            Rules {
+                boundary: self.episode_boundary.clone(),
+                session: session_id,
+                success: self.success.clone(),
+                observe_map: self.observe_map.clone(),
+                scene: self.scene.clone(),
+            },
             program,
             vlm,
-        )?;
+        );
         let spawned = Command::new(command)
             .args(args)
             .stdin(Stdio::piped())

@@ -6,17 +6,18 @@
 //! `messages` (images as `image_url` parts by SHA-256), `reasoning` and
 //! `recorded_unix_ns`; the image bytes in `DIR/images/<sha256>`.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::ffi::OsString;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use cleartrace_replay::parse::extract_json;
-use cleartrace_schemas::{sha256_hex, Action, ChatMessage, ContentPart, Image, ImageFormat};
-use cleartrace_vlm::{read_entry, CachedReply, MAX_IMAGE_BYTES};
+use cleartrace_schemas::{sha256_hex, Action, CacheStatus, ChatMessage, ContentPart, Image};
+use cleartrace_vlm::{read_entry, read_served, CachedReply, MAX_IMAGE_BYTES};
 use serde_json::{Map, Value};
 
 use crate::mcp::call::skill_of;
+use crate::mcp::observe::{image_of, Evidence};
 
 /// An exchange of the cache, as `proxy vlm` and `record --cache` write it.
 pub(crate) type Exchange = CachedReply;
@@ -25,24 +26,67 @@ struct Entry {
     exchange: Exchange,
     /// When the reply was received: `recorded_unix_ns`, else the file's modification time.
     t_unix_ns: u64,
-    file: OsString,
+    /// The request's image hashes and text, for the evidence of a join.
+    images: BTreeSet<String>,
+    text: String,
+}
+
+/// One time an exchange was answered: a line of `served/`, or (for caches
+/// without that log) the entry itself when it was received.
+#[derive(Debug, Clone)]
+pub(crate) struct Served {
+    pub t_unix_ns: u64,
+    pub key: String,
+    /// Hit or miss at the proxy; `None` when only the entry is known.
+    pub cache: Option<CacheStatus>,
+    pub session: Option<String>,
+    /// Request received to answer sent, measured by `proxy vlm`.
+    pub latency_s: Option<f64>,
 }
 
 /// The exchange that produced a call, with the image of its request.
 #[derive(Debug, Clone)]
 pub(crate) struct Joined {
     pub exchange: Exchange,
+    pub served: Served,
     /// The last image of the request, when its bytes are in `DIR/images`.
     pub image: Option<Image>,
     /// Why the request's image could not be attached, if it has one.
     pub image_problem: Option<String>,
 }
 
+/// The outcome of a join.
+#[derive(Debug, Clone)]
+pub(crate) enum Join {
+    /// No exchange holds the call.
+    None,
+    Joined(Box<Joined>),
+    /// More than one exchange fits: none is taken.
+    Ambiguous {
+        keys: Vec<String>,
+        reason: String,
+    },
+}
+
+/// What the join of one call knows of its session.
+pub(crate) struct Session<'a> {
+    /// This agent's session id (`X-Cleartrace-Session`).
+    pub id: &'a str,
+    /// What each earlier tool result of this session showed, in order.
+    pub seen: &'a [Evidence],
+    /// When the exchange joined with the previous step was answered: an
+    /// exchange answered then or before belongs to an earlier step.
+    pub after_unix_ns: u64,
+    /// When this connection started: a logged answer from before it was
+    /// given to another run (a live run, when this one is offline).
+    pub started_unix_ns: u64,
+}
+
 /// The exchanges of a cache directory, read again for new files at every join.
 pub(crate) struct VlmCache {
     dir: PathBuf,
     seen: BTreeSet<OsString>,
-    entries: Vec<Entry>,
+    entries: BTreeMap<String, Entry>,
 }
 
 impl VlmCache {
@@ -53,7 +97,7 @@ impl VlmCache {
         let mut c = VlmCache {
             dir: dir.to_path_buf(),
             seen: BTreeSet::new(),
-            entries: Vec::new(),
+            entries: BTreeMap::new(),
         };
         c.refresh();
         Ok(c)
@@ -80,12 +124,17 @@ impl VlmCache {
             let path = self.dir.join(&name);
             match read_exchange(&path) {
                 Ok(Some((exchange, t_unix_ns))) => {
-                    self.seen.insert(name.clone());
-                    self.entries.push(Entry {
+                    self.seen.insert(name);
+                    let (images, text) = request_content(&exchange.messages);
+                    let key = exchange.key.clone();
+                    let e = Entry {
                         exchange,
                         t_unix_ns,
-                        file: name,
-                    });
+                        images,
+                        text,
+                    };
+                    // Two files of one key: the later file name wins, as in `by_key`.
+                    self.entries.insert(key, e);
                 }
                 // Still being written: try again at the next join.
                 Ok(None) => {}
@@ -100,20 +149,66 @@ impl VlmCache {
         }
     }
 
-    /// The latest exchange received no later than `call_unix_ns` whose reply
-    /// holds the call `name(arguments)`.
+    /// Every answer of an exchange in the cache: the `served/` log, and
+    /// entries the log does not name, at the time they were received.
+    fn served(&self) -> Vec<Served> {
+        let mut out: Vec<Served> = read_served(&self.dir)
+            .into_iter()
+            .filter(|s| self.entries.contains_key(&s.key))
+            .map(|s| Served {
+                t_unix_ns: s.t_unix_ns,
+                cache: Some(if s.cache == "hit" {
+                    CacheStatus::Hit
+                } else {
+                    CacheStatus::Miss
+                }),
+                key: s.key,
+                session: s.session,
+                latency_s: Some(s.latency_s),
+            })
+            .collect();
+        let logged: BTreeSet<&str> = out.iter().map(|s| s.key.as_str()).collect();
+        let unlogged: Vec<Served> = self
+            .entries
+            .values()
+            .filter(|e| !logged.contains(e.exchange.key.as_str()))
+            .map(|e| Served {
+                t_unix_ns: e.t_unix_ns,
+                key: e.exchange.key.clone(),
+                cache: None,
+                session: e.exchange.session.clone(),
+                latency_s: e.exchange.latency_s,
+            })
+            .collect();
+        out.extend(unlogged);
+        out.sort_by(|a, b| {
+            a.t_unix_ns
+                .cmp(&b.t_unix_ns)
+                .then_with(|| a.key.cmp(&b.key))
+        });
+        out
+    }
+
+    /// The exchange that asked for the call `name(arguments)` made at
+    /// `call_unix_ns` by this session (docs/PROXY.md, "Joining"): among the
+    /// answers given by then, after the previous step's (and, when logged,
+    /// since this connection started), whose reply
+    /// holds the call, those of another session are left out; of the rest,
+    /// those whose request carries the latest of this session's tool
+    /// results; when exchanges of more than one key still fit, the join is
+    /// ambiguous.
     pub(crate) fn join(
         &mut self,
         name: &str,
         arguments: &Value,
         call_unix_ns: u64,
-    ) -> Option<Joined> {
+        session: &Session<'_>,
+    ) -> Join {
         self.refresh();
         let skill = skill_of(name, arguments).ok().flatten().map(|(a, _)| a);
-        let best = self
+        let holds: BTreeSet<&str> = self
             .entries
-            .iter()
-            .filter(|e| e.t_unix_ns <= call_unix_ns)
+            .values()
             .filter(|e| {
                 reply_holds(
                     e.exchange.raw_reply.as_deref(),
@@ -125,12 +220,65 @@ impl VlmCache {
                     call_matches(&t.name, &args, name, arguments, skill.as_ref())
                 })
             })
-            .max_by(|a, b| {
-                a.t_unix_ns
-                    .cmp(&b.t_unix_ns)
-                    .then_with(|| a.file.cmp(&b.file))
-            })?;
-        let exchange = best.exchange.clone();
+            .map(|e| e.exchange.key.as_str())
+            .collect();
+        let served = self.served();
+        let mut fits: Vec<&Served> = served
+            .iter()
+            .filter(|s| holds.contains(s.key.as_str()))
+            .filter(|s| s.t_unix_ns <= call_unix_ns && s.t_unix_ns > session.after_unix_ns)
+            .filter(|s| s.cache.is_none() || s.t_unix_ns >= session.started_unix_ns)
+            .filter(|s| s.session.as_deref().is_none_or(|id| id == session.id))
+            .collect();
+        if fits.is_empty() {
+            return Join::None;
+        }
+        let mut how = Vec::new();
+        if fits
+            .iter()
+            .any(|s| s.session.as_deref() == Some(session.id))
+        {
+            fits.retain(|s| s.session.as_deref() == Some(session.id));
+            how.push(format!("session {}", session.id));
+        }
+        // The latest tool result of this session that each request carries.
+        let carried = |s: &Served| -> Option<usize> {
+            let e = self.entries.get(&s.key)?;
+            session.seen.iter().rposition(|ev| {
+                ev.images.iter().any(|h| e.images.contains(h))
+                    || ev.texts.iter().any(|t| e.text.contains(t.as_str()))
+            })
+        };
+        if let Some(best) = fits.iter().filter_map(|s| carried(s)).max() {
+            fits.retain(|s| carried(s) == Some(best));
+            how.push(format!(
+                "the request carries tool result {} of this session",
+                best + 1
+            ));
+        }
+        let keys: BTreeSet<&str> = fits.iter().map(|s| s.key.as_str()).collect();
+        if keys.len() > 1 {
+            let reason = if how.is_empty() {
+                "their replies all hold the call and nothing ties one of them to this session (no session header, no tool result of this session in the request)".to_string()
+            } else {
+                format!(
+                    "their replies all hold the call and each fits by {}",
+                    how.join(" and ")
+                )
+            };
+            return Join::Ambiguous {
+                keys: keys.into_iter().map(str::to_string).collect(),
+                reason,
+            };
+        }
+        // One exchange: its latest answer (the one this call followed).
+        let Some(s) = fits.iter().max_by_key(|s| s.t_unix_ns) else {
+            return Join::None;
+        };
+        let Some(entry) = self.entries.get(&s.key) else {
+            return Join::None;
+        };
+        let exchange = entry.exchange.clone();
         let (image, image_problem) = match last_image(&exchange.messages) {
             None => (None, None),
             Some((sha, media_type)) => match load_image(&self.dir, &sha, &media_type) {
@@ -138,12 +286,33 @@ impl VlmCache {
                 Err(e) => (None, Some(e)),
             },
         };
-        Some(Joined {
+        Join::Joined(Box::new(Joined {
             exchange,
+            served: (*s).clone(),
             image,
             image_problem,
-        })
+        }))
     }
+}
+
+/// The image hashes and the text of a request's messages.
+fn request_content(messages: &[ChatMessage]) -> (BTreeSet<String>, String) {
+    let mut images = BTreeSet::new();
+    let mut text = String::new();
+    for m in messages {
+        for p in &m.content {
+            match p {
+                ContentPart::ImageUrl { image_sha256, .. } => {
+                    images.insert(image_sha256.clone());
+                }
+                ContentPart::Text { text: t } => {
+                    text.push_str(t);
+                    text.push('\n');
+                }
+            }
+        }
+    }
+    (images, text)
 }
 
 fn read_exchange(path: &Path) -> Result<Option<(Exchange, u64)>, String> {
@@ -272,57 +441,7 @@ fn load_image(dir: &Path, sha: &str, media_type: &str) -> Result<Image, String> 
             path.display()
         ));
     }
-    let (format, (width, height)) = match media_type {
-        "image/png" => (ImageFormat::Png, png_size(&data)?),
-        "image/jpeg" | "image/jpg" => (ImageFormat::Jpeg, jpeg_size(&data)?),
-        other => {
-            return Err(format!(
-                "media type {other:?} is neither image/png nor image/jpeg"
-            ))
-        }
-    };
-    Ok(Image {
-        format,
-        width,
-        height,
-        data,
-    })
-}
-
-fn png_size(data: &[u8]) -> Result<(u32, u32), String> {
-    let reader = png::Decoder::new(std::io::Cursor::new(data))
-        .read_info()
-        .map_err(|e| format!("not a PNG: {e}"))?;
-    Ok((reader.info().width, reader.info().height))
-}
-
-/// Width and height from a JPEG's start-of-frame segment.
-fn jpeg_size(data: &[u8]) -> Result<(u32, u32), String> {
-    let bad = || "not a JPEG (no start-of-frame segment)".to_string();
-    if !data.starts_with(&[0xff, 0xd8]) {
-        return Err(bad());
-    }
-    let mut i = 2;
-    while i + 4 <= data.len() {
-        if data[i] != 0xff {
-            return Err(bad());
-        }
-        let marker = data[i + 1];
-        if marker == 0xff {
-            i += 1;
-            continue;
-        }
-        let len = usize::from(u16::from_be_bytes([data[i + 2], data[i + 3]]));
-        let sof = matches!(marker, 0xc0..=0xcf) && !matches!(marker, 0xc4 | 0xc8 | 0xcc);
-        if sof {
-            let s = data.get(i + 5..i + 9).ok_or_else(bad)?;
-            let h = u32::from(u16::from_be_bytes([s[0], s[1]]));
-            let w = u32::from(u16::from_be_bytes([s[2], s[3]]));
-            return Ok((w, h));
-        }
-        i += 2 + len;
-    }
-    Err(bad())
+    image_of(data, media_type)
 }
 
 #[cfg(test)]
@@ -363,15 +482,110 @@ mod tests {
         ));
     }
 
+    /// A cache of three agents' exchanges that all reply the same grasp,
+    /// with the `served/` log of the proxy that answered them.
+    fn three_agents() -> (tempfile::TempDir, Vec<String>) {
+        let d = tempfile::tempdir().unwrap();
+        let grasp = r#"{"action": "grasp", "args": {"target": "mug"}}"#;
+        let mut keys = Vec::new();
+        let mut served = String::new();
+        for (i, who) in ["a", "b", "c"].iter().enumerate() {
+            let key = format!("{i}").repeat(64);
+            let seen = format!("{{\"objects\": \"scene of agent {who}, seen\"}}");
+            let x = json!({
+                "key": key, "step": i, "raw_reply": grasp,
+                "messages": [{"role": "user", "content": [{"type": "text", "text": format!("Observed: {seen}")}]}],
+                "recorded_unix_ns": 100 + i, "latency_s": 0.5,
+            });
+            std::fs::write(d.path().join(format!("{key}.json")), x.to_string()).unwrap();
+            let session = if *who == "c" {
+                Value::Null
+            } else {
+                json!(format!("agent-{who}"))
+            };
+            served.push_str(&format!(
+                "{}\n",
+                json!({"t_unix_ns": 100 + i, "key": key, "cache": "live", "session": session, "latency_s": 0.25})
+            ));
+            keys.push(key);
+        }
+        std::fs::create_dir_all(d.path().join("served")).unwrap();
+        std::fs::write(d.path().join("served/1-1.jsonl"), served).unwrap();
+        (d, keys)
+    }
+
+    fn evidence(text: &str) -> Evidence {
+        Evidence {
+            images: BTreeSet::new(),
+            texts: vec![text.to_string()],
+        }
+    }
+
     #[test]
-    fn jpeg_size_reads_the_frame_header() {
-        // SOI, APP0 (length 4), SOF0 with height 2, width 3.
-        let jpeg = [
-            0xff, 0xd8, 0xff, 0xe0, 0x00, 0x04, 0x00, 0x00, 0xff, 0xc0, 0x00, 0x0b, 0x08, 0x00,
-            0x02, 0x00, 0x03, 0x01, 0x01, 0x11, 0x00,
-        ];
-        assert_eq!(jpeg_size(&jpeg), Ok((3, 2)));
-        assert!(jpeg_size(b"\xff\xd8").is_err());
-        assert!(jpeg_size(b"GIF89a").is_err());
+    fn joins_take_the_session_and_the_evidence_and_never_guess() {
+        let (d, keys) = three_agents();
+        let mut c = VlmCache::open(d.path()).unwrap();
+        let args = json!({"target": "mug"});
+        let session = |id, seen| Session {
+            id,
+            seen,
+            after_unix_ns: 0,
+            started_unix_ns: 0,
+        };
+        // By the session header alone.
+        match c.join("grasp", &args, 1_000, &session("agent-b", &[])) {
+            Join::Joined(j) => {
+                assert_eq!(j.exchange.key, keys[1]);
+                assert_eq!(j.served.latency_s, Some(0.25));
+                assert_eq!(j.served.cache, Some(CacheStatus::Miss));
+            }
+            other => panic!("{other:?}"),
+        }
+        // No header (agent c): by what its tools returned.
+        let seen = [evidence(r#"{"objects": "scene of agent c, seen"}"#)];
+        match c.join("grasp", &args, 1_000, &session("mcp-c", &seen)) {
+            Join::Joined(j) => assert_eq!(j.exchange.key, keys[2]),
+            other => panic!("{other:?}"),
+        }
+        // Neither: the one answer no other session claims, by ordering alone
+        // (docs/PROXY.md: an agent without the header and without evidence).
+        match c.join("grasp", &args, 1_000, &session("mcp-x", &[])) {
+            Join::Joined(j) => assert_eq!(j.exchange.key, keys[2]),
+            other => panic!("{other:?}"),
+        }
+        // An answer after the call, or not after the previous step's, is
+        // not this step's.
+        let early = Session {
+            id: "agent-b",
+            seen: &[],
+            after_unix_ns: 102,
+            started_unix_ns: 0,
+        };
+        assert!(matches!(c.join("grasp", &args, 1_000, &early), Join::None));
+        assert!(matches!(
+            c.join("grasp", &args, 50, &session("agent-b", &[])),
+            Join::None
+        ));
+    }
+
+    #[test]
+    fn two_exchanges_that_fit_alike_are_ambiguous() {
+        let (d, keys) = three_agents();
+        // Drop the log and the sessions: only the entries, all alike.
+        std::fs::remove_dir_all(d.path().join("served")).unwrap();
+        let mut c = VlmCache::open(d.path()).unwrap();
+        let s = Session {
+            id: "mcp-z",
+            seen: &[],
+            after_unix_ns: 0,
+            started_unix_ns: 0,
+        };
+        match c.join("grasp", &json!({"target": "mug"}), 1_000, &s) {
+            Join::Ambiguous { keys: k, reason } => {
+                assert_eq!(k, keys);
+                assert!(reason.contains("nothing ties"), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
     }
 }
