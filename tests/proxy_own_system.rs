@@ -19,6 +19,9 @@ use cleartrace_record::{read_episode, Episode};
 use cleartrace_schemas::{AbsentPart, CacheStatus, ContentPart, ErrorCode, ResponseSource};
 use serde_json::Value;
 
+mod common;
+use common::{proxy_vlm, python, root, Running};
+
 const MODEL: &str = "qwen3-vl-thinking-stand-in";
 
 /// Scene, streamed, whether the agent sends a session header.
@@ -67,26 +70,8 @@ fn scene_file(dir: &Path, scene: &str) -> PathBuf {
     p
 }
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn python() -> String {
-    std::env::var("CLEARTRACE_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// A child process killed when dropped.
-struct Running(Child);
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 /// A self-signed certificate made the common way (`CA:TRUE`).
@@ -125,30 +110,6 @@ fn upstream(cert: &Path, key: &Path) -> (Running, String) {
         .unwrap();
     let port = line.trim().trim_start_matches("listening on ").to_string();
     (Running(child), format!("https://127.0.0.1:{port}/v1"))
-}
-
-fn proxy_vlm(args: &[&str]) -> (Running, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-        .args(["proxy", "vlm", "--listen", "127.0.0.1:0"])
-        .args(args)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut r = BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    r.read_line(&mut line).unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("the proxy said {line:?}"))
-        .to_string();
-    std::thread::spawn(move || {
-        let mut sink = String::new();
-        while r.read_line(&mut sink).unwrap_or(0) > 0 {
-            sink.clear();
-        }
-    });
-    (Running(child), url)
 }
 
 /// The six agents, three at a time; their outputs in `AGENTS` order.

@@ -7,31 +7,12 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 
 use serde_json::Value;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn python() -> String {
-    std::env::var("CLEARTRACE_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-fn skip() -> bool {
-    std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_some()
-}
-
-/// A child process killed when dropped.
-struct Running(Child);
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+mod common;
+use common::{proxy_vlm, python, root, Running};
 
 /// The fake upstream; returns it and its base URL.
 fn upstream(tls_dir: Option<&Path>) -> (Running, String) {
@@ -54,29 +35,8 @@ fn upstream(tls_dir: Option<&Path>) -> (Running, String) {
     (Running(child), format!("{scheme}://127.0.0.1:{port}"))
 }
 
-/// `cleartrace proxy vlm` on a free port; returns it and its `/v1` URL.
-fn proxy(args: &[&str]) -> (Running, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
-        .args(["proxy", "vlm", "--listen", "127.0.0.1:0"])
-        .args(args)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut r = BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    r.read_line(&mut line).unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("the proxy said {line:?}"))
-        .to_string();
-    std::thread::spawn(move || {
-        let mut sink = String::new();
-        while r.read_line(&mut sink).unwrap_or(0) > 0 {
-            sink.clear();
-        }
-    });
-    (Running(child), url)
+fn skip() -> bool {
+    std::env::var_os("CLEARTRACE_SKIP_INTEROP").is_some()
 }
 
 fn agent(base_url: &str, extra: &[&str]) -> Value {
@@ -137,7 +97,7 @@ fn the_openai_sdk_is_recorded_live_and_replayed_offline_byte_for_byte() {
     let dir = tempfile::tempdir().unwrap();
     let cache = dir.path().join("cache");
     let (up, up_url) = upstream(None);
-    let (live, url) = proxy(&["--upstream", &up_url, "--cache", s(&cache)]);
+    let (live, url) = proxy_vlm(&["--upstream", &up_url, "--cache", s(&cache)]);
     let first = agent(&url, &["--concurrent", "4"]);
     drop(live);
     drop(up);
@@ -192,7 +152,7 @@ fn the_openai_sdk_is_recorded_live_and_replayed_offline_byte_for_byte() {
     assert!(!text.contains("sk-agent-side-key"), "no key in the cache");
 
     // Offline: the upstream is gone, and every reply comes back identical.
-    let (_offline, url) = proxy(&["--cache", s(&cache), "--miss", "fail"]);
+    let (_offline, url) = proxy_vlm(&["--cache", s(&cache), "--miss", "fail"]);
     let second = agent(&url, &["--unseen"]);
     assert_eq!(first["replies"], second["replies"]);
     assert_eq!(
@@ -310,13 +270,13 @@ fn caches_of_the_engine_and_of_the_proxy_serve_each_other() {
         &["--cache", s(&engine_cache)],
     );
     {
-        let (_p, url) = proxy(&["--cache", s(&engine_cache), "--miss", "fail"]);
+        let (_p, url) = proxy_vlm(&["--cache", s(&engine_cache), "--miss", "fail"]);
         record(&url, &dir.path().join("b"), &[]);
     }
     // The proxy writes a cache; the engine reads it with no server at all.
     let proxy_cache = dir.path().join("proxy-cache");
     {
-        let (_p, url) = proxy(&["--upstream", &up_url, "--cache", s(&proxy_cache)]);
+        let (_p, url) = proxy_vlm(&["--upstream", &up_url, "--cache", s(&proxy_cache)]);
         record(&url, &dir.path().join("c"), &[]);
     }
     drop(up);
@@ -413,7 +373,7 @@ fn an_agent_loop_is_recorded_through_both_proxies_and_reruns_offline_with_the_sa
     std::fs::create_dir_all(live_out.parent().unwrap()).unwrap();
     let live = {
         let (_up, up_url) = upstream(None);
-        let (_vlm, url) = proxy(&["--upstream", &up_url, "--cache", s(&cache)]);
+        let (_vlm, url) = proxy_vlm(&["--upstream", &up_url, "--cache", s(&cache)]);
         grasp_agent(&url, &live_out, &cache)
     };
     let tools: Vec<&str> = live["calls"]
@@ -491,7 +451,7 @@ fn an_agent_loop_is_recorded_through_both_proxies_and_reruns_offline_with_the_sa
     // Offline: the upstream gone, every request answered from the cache.
     let offline_out = dir.path().join("offline/episode.mcap");
     std::fs::create_dir_all(offline_out.parent().unwrap()).unwrap();
-    let (_vlm, url) = proxy(&["--cache", s(&cache), "--miss", "fail"]);
+    let (_vlm, url) = proxy_vlm(&["--cache", s(&cache), "--miss", "fail"]);
     let offline = grasp_agent(&url, &offline_out, &cache);
     assert_eq!(offline["replies"], live["replies"]);
     assert_eq!(offline["calls"], live["calls"]);

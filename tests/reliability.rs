@@ -224,7 +224,8 @@ fn a_full_disk_is_named_with_its_path_and_leaves_no_partial_files() {
     ];
     // An episode file needs far more than 20 kB.
     let o = with_file_size_limit(bin().args(args).arg(&run), 20_000);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // The machine failed, not the input: exit 4.
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(
         e.contains(&run.join("apple-l1-00-no-vlm.mcap").display().to_string()),
@@ -243,7 +244,7 @@ fn a_full_disk_is_named_with_its_path_and_leaves_no_partial_files() {
     let o = bin().args(args).arg(&run).output().unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let o = with_file_size_limit(bin().args(args).arg(&run).arg("--resume"), 300);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("manifest.json"), "{e}");
     assert!(e.contains("file size limit"), "{e}");
@@ -263,7 +264,7 @@ fn a_full_disk_is_named_with_its_path_and_leaves_no_partial_files() {
             .arg(&run2),
         8_000,
     );
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let e = stderr(&o);
     let errors: Vec<&str> = e.lines().filter(|l| l.starts_with("error:")).collect();
     assert!(!errors.is_empty(), "{e}");

@@ -429,6 +429,7 @@ figure img,.noframe{width:256px;height:auto;image-rendering:pixelated;border:1px
 .ok{color:#070}
 .label{display:inline-block;background:#fde2e1;border-radius:3px;padding:0 4px;margin:1px}
 .pair{display:flex;gap:8px;align-items:flex-start}
+.exchange pre{white-space:pre-wrap;word-break:break-word;max-height:20em;overflow:auto;background:#f6f6f6;padding:4px;font-size:11px}
 .note{color:#555;font-size:14px}
 svg{display:block;margin:0.5em 0}
 svg text{font-family:system-ui,sans-serif}
@@ -522,10 +523,59 @@ fn episode_page(
         for l in labels.get(&k).into_iter().flatten() {
             let _ = write!(out, " <span class=\"label\">{}</span>", escape(l));
         }
+        out.push_str(&exchange_details(s));
         out.push_str("</figcaption></figure>\n");
     }
     out.push_str("</div>\n</body>\n</html>\n");
     out
+}
+
+/// The prompt as sent and the reply as received, folded under a step's
+/// frame; what the recording does not hold is said so.
+fn exchange_details(s: &StepRecord) -> String {
+    use cleartrace_schemas::{ChatRole, ContentPart};
+    let mut prompt = String::new();
+    for m in &s.prompt.messages {
+        let role = match m.role {
+            ChatRole::System => "system",
+            ChatRole::User => "user",
+            ChatRole::Assistant => "assistant",
+            ChatRole::Tool => "tool",
+        };
+        let _ = writeln!(prompt, "[{role}]");
+        for c in &m.content {
+            match c {
+                ContentPart::Text { text } => {
+                    prompt.push_str(text);
+                    prompt.push('\n');
+                }
+                ContentPart::ImageUrl { image_sha256, .. } => {
+                    let _ = writeln!(
+                        prompt,
+                        "[image sha256 {}]",
+                        image_sha256.get(..12).unwrap_or(image_sha256)
+                    );
+                }
+            }
+        }
+    }
+    if prompt.is_empty() {
+        prompt = "no prompt recorded".into();
+    }
+    let mut reply = match &s.vlm.raw_reply {
+        Some(r) => r.clone(),
+        None => "no reply recorded".into(),
+    };
+    if let Some(r) = s.vlm.reasoning.as_deref().filter(|r| !r.is_empty()) {
+        reply = format!("[reasoning]\n{r}\n[answer]\n{reply}");
+    }
+    format!(
+        "<details class=\"exchange\"><summary>prompt and reply</summary><p>prompt (template {}):</p><pre>{}</pre><p>reply ({}):</p><pre>{}</pre></details>",
+        escape(&s.prompt.template_version),
+        escape(&prompt),
+        escape(&serde_json::to_value(s.vlm.source).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()),
+        escape(&reply)
+    )
 }
 
 fn named<'a>(it: impl Iterator<Item = (&'a str, [f64; 3])>) -> Vec<(&'a str, [f64; 3])> {

@@ -11,26 +11,19 @@ pub fn jobs_or_all_cores(jobs: Option<usize>) -> usize {
     .max(1)
 }
 
-/// Maps `f` over `items` on `jobs` threads, keeping the input order. Items
-/// are handed out one at a time, so slow items do not hold up a thread's share.
+/// Maps `f` over `items` on a rayon pool of `jobs` threads, keeping the
+/// input order. Items are handed out one at a time, so slow items (a long
+/// episode, a deep lookahead) do not hold up a thread's share; the result
+/// does not depend on `jobs`.
 pub fn map<T: Sync, R: Send>(items: &[T], jobs: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    use rayon::prelude::*;
     let jobs = jobs.max(1).min(items.len().max(1));
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let mut slots: Vec<Option<R>> = (0..items.len()).map(|_| None).collect();
-    let results = std::sync::Mutex::new(&mut slots);
-    std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                if i >= items.len() {
-                    break;
-                }
-                let r = f(&items[i]);
-                if let Ok(mut g) = results.lock() {
-                    g[i] = Some(r);
-                }
-            });
-        }
-    });
-    slots.into_iter().flatten().collect()
+    if jobs == 1 {
+        return items.iter().map(f).collect();
+    }
+    match rayon::ThreadPoolBuilder::new().num_threads(jobs).build() {
+        Ok(pool) => pool.install(|| items.par_iter().with_max_len(1).map(&f).collect()),
+        // No threads to be had: the same work, in order, on this one.
+        Err(_) => items.iter().map(f).collect(),
+    }
 }

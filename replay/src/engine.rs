@@ -18,9 +18,9 @@ use cleartrace_schemas::{
 use cleartrace_sim::camera::Camera;
 use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
 
-use crate::parse::{parse_plan, Parsed};
 use crate::prompt::{self, StepInput, TEMPLATE_VERSION};
 use crate::source::{cache_key, PlanRequest, Planner, Reply};
+use cleartrace_schemas::reply::{parse_plan, Parsed};
 
 /// Errors that stop an episode before it could be recorded.
 #[derive(Debug, thiserror::Error)]
@@ -54,7 +54,7 @@ pub struct EngineConfig {
     pub lineage: Option<Lineage>,
     /// An extra line for the system prompt: a changed prompt, as an experiment.
     pub prompt_note: Option<String>,
-    pub parser: crate::parse::ParseOptions,
+    pub parser: cleartrace_schemas::reply::ParseOptions,
     /// When the recording is synced to the disk (default: every step).
     pub durability: Durability,
 }
@@ -75,7 +75,7 @@ impl EngineConfig {
             source: Source::Sim,
             lineage: None,
             prompt_note: None,
-            parser: crate::parse::ParseOptions::default(),
+            parser: cleartrace_schemas::reply::ParseOptions::default(),
             durability: Durability::default(),
         }
     }
@@ -201,7 +201,7 @@ fn exchange(step: u32, request: &VlmRequest, key: &str, r: &Reply) -> VlmExchang
 /// What the parser reads of a reply: its text, or a skill's tool call when
 /// the text is empty.
 fn answer_text(r: &Reply) -> Option<std::borrow::Cow<'_, str>> {
-    crate::parse::answer_text(r.raw.as_deref(), &r.tool_calls)
+    cleartrace_schemas::reply::answer_text(r.raw.as_deref(), &r.tool_calls)
 }
 
 /// The step's action from a parsed reply; a rejection becomes feedback.
@@ -530,7 +530,7 @@ pub fn run_episode(
                     whole_plan: false,
                 };
                 let r = ask(planner, &request, &req, &mut planner_time_s);
-                let parsed = crate::parse::parse_reply_with(
+                let parsed = cleartrace_schemas::reply::parse_reply_with(
                     answer_text(&r).as_deref(),
                     &names,
                     &config.parser,

@@ -18,7 +18,6 @@ pub mod compare;
 pub mod engine;
 pub mod heuristic;
 pub mod lookahead;
-pub mod parse;
 pub mod prompt;
 pub mod replay;
 pub mod source;

@@ -327,26 +327,10 @@ impl Lookahead {
         let work: Vec<(usize, usize)> = (0..actions.len())
             .flat_map(|a| (0..scenes.len()).map(move |m| (a, m)))
             .collect();
-        let jobs = self.params.jobs.clamp(1, work.len().max(1));
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let slots: Vec<std::sync::Mutex<Option<Evaluation>>> =
-            work.iter().map(|_| std::sync::Mutex::new(None)).collect();
-        std::thread::scope(|s| {
-            for _ in 0..jobs {
-                s.spawn(|| loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(&(a, m)) = work.get(i) else { break };
-                    let e = self.evaluate(&scenes[m], &actions[a], history);
-                    if let Ok(mut slot) = slots[i].lock() {
-                        *slot = e;
-                    }
-                });
-            }
-        });
-        let per_model: Vec<Option<Evaluation>> = slots
-            .into_iter()
-            .map(|m| m.into_inner().ok().flatten())
-            .collect();
+        let per_model: Vec<Option<Evaluation>> =
+            cleartrace_record::parallel::map(&work, self.params.jobs, |&(a, m)| {
+                self.evaluate(&scenes[m], &actions[a], history)
+            });
         per_model.chunks(scenes.len().max(1)).map(combine).collect()
     }
 

@@ -1,6 +1,6 @@
 //! Every reply of `fixtures/replies/corpus.jsonl` gets its expected code.
 
-use cleartrace_replay::parse::{answer_text, parse_reply};
+use cleartrace_schemas::reply::{answer_text, parse_reply};
 use cleartrace_schemas::ToolCall;
 
 #[test]

@@ -3,8 +3,9 @@
 //! One episode is one MCAP file. It holds an [`EpisodeHeader`], one
 //! [`StepRecord`] per planning step (six parts: observation + image, prompt,
 //! VLM exchange, action, trajectory, outcome) and one [`EpisodeOutcome`].
-//! This crate holds the serde types, the topic names, the format version and
-//! the JSON Schemas generated from the types. It does no I/O.
+//! This crate holds the serde types, the topic names, the format version,
+//! the JSON Schemas generated from the types and the grammar of a planner's
+//! reply ([`reply`]). It does no I/O.
 //!
 //! ```
 //! use cleartrace_schemas::{Action, Side, StepAction};
@@ -24,6 +25,7 @@ mod hash;
 mod index;
 pub mod ingest;
 mod names;
+pub mod reply;
 mod robot;
 mod scene;
 pub mod schema;

@@ -49,17 +49,19 @@ impl Camera {
     /// of the workspace centre and 40 cm above the table, looking at the
     /// workspace centre (3 cm above the table).
     pub fn front() -> Camera {
-        Camera::look_at(
-            128,
-            128,
-            60.0,
-            Vector::new(0.45, 0.0, 0.40),
-            Vector::new(0.0, 0.0, 0.03),
-        )
+        Camera::look_at(128, 128, 60.0, [0.45, 0.0, 0.40], [0.0, 0.0, 0.03])
     }
 
-    /// A camera at `eye` looking at `target`, with `fov_deg` horizontal field of view.
-    pub fn look_at(width: u32, height: u32, fov_deg: f32, eye: Vector, target: Vector) -> Camera {
+    /// A camera at `eye` looking at `target` (world frame, metres), with
+    /// `fov_deg` horizontal field of view.
+    pub fn look_at(
+        width: u32,
+        height: u32,
+        fov_deg: f32,
+        eye: [f32; 3],
+        target: [f32; 3],
+    ) -> Camera {
+        let (eye, target) = (Vector::from_array(eye), Vector::from_array(target));
         let f = (width as f32 / 2.0) / libm::tanf(fov_deg.to_radians() / 2.0);
         let forward = (target - eye).normalize();
         let right = forward.cross(Vector::Z).normalize();

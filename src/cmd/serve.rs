@@ -8,8 +8,8 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use base64::Engine as _;
 use cleartrace_replay::engine::{EngineConfig, Session};
-use cleartrace_replay::parse::Parsed;
 use cleartrace_replay::source::{PlanRequest, Planner, Reply};
+use cleartrace_schemas::reply::Parsed;
 use cleartrace_schemas::{
     Action, ErrorCode, Method, PlannerKind, SceneConfig, Side, Source, StepError, VlmRequest,
 };

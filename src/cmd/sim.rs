@@ -40,13 +40,7 @@ pub fn view(args: ViewArgs) -> Result<u8> {
         scene.scene_id
     );
     if args.overhead {
-        let cam = Camera::look_at(
-            384,
-            384,
-            50.0,
-            rapier3d::prelude::Vector::new(0.001, 0.0, 0.55),
-            rapier3d::prelude::Vector::ZERO,
-        );
+        let cam = Camera::look_at(384, 384, 50.0, [0.001, 0.0, 0.55], [0.0, 0.0, 0.0]);
         let f = cam.render(&world);
         let path = args.output.with_extension("overhead.png");
         std::fs::write(

@@ -2,7 +2,7 @@
 //! action (a skill when the tool is one, the call as made in any case) and
 //! the feedback.
 
-use cleartrace_replay::parse::parse_reply;
+use cleartrace_schemas::reply::parse_reply;
 use cleartrace_schemas::{
     Action, ActionKind, ErrorCode, Feedback, McpCall, ParseWarning, StepAction,
 };

@@ -576,7 +576,7 @@ fn build_step(p: StepParts<'_>) -> StepRecord {
                 absent.push(AbsentPart::Prompt);
             }
             if action.reason.is_empty() {
-                if let Ok(p) = cleartrace_replay::parse::parse_reply(x.raw_reply.as_deref(), &[]) {
+                if let Ok(p) = cleartrace_schemas::reply::parse_reply(x.raw_reply.as_deref(), &[]) {
                     action.reason = p.reason;
                 }
             }

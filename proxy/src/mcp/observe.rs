@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 
 use base64::Engine as _;
-use cleartrace_replay::parse::extract_json;
+use cleartrace_schemas::reply::extract_json;
 use cleartrace_schemas::{sha256_hex, DetectedObject, Image, ImageFormat, ObjectRole, Pose3};
 use serde::Deserialize;
 use serde_json::Value;

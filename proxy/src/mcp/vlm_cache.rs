@@ -11,7 +11,7 @@ use std::ffi::OsString;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use cleartrace_replay::parse::extract_json;
+use cleartrace_schemas::reply::extract_json;
 use cleartrace_schemas::{sha256_hex, Action, CacheStatus, ChatMessage, ContentPart, Image};
 use cleartrace_vlm::{read_entry, read_served, CachedReply, MAX_IMAGE_BYTES};
 use serde_json::{Map, Value};

@@ -3,10 +3,14 @@
 //! `dist`/`height`/`target` for `dist_m`/`height_m`/`name`, a missing reason
 //! or lift height. Rejected, with a step-error code: everything else that is
 //! not exactly one valid action inside the bounds.
+//!
+//! Pure (text in, action out), so that everything that reads a planner's
+//! reply uses the same grammar: the closed loop (`cleartrace-replay`) and the
+//! MCP proxy, which needs no simulation.
 
 use std::borrow::Cow;
 
-use cleartrace_schemas::{
+use crate::{
     Action, ActionKind, ErrorCode, ParseWarning, Side, StepError, ToolCall, DIST_M_MAX,
     HEIGHT_M_MAX,
 };
