@@ -5,10 +5,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use cleartrace_analyze::dataset::{self, DatasetManifest, ExportOptions, RunInput};
+use cleartrace_analyze::taxonomy::TaxonomyConfig;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions};
 use serde_json::{json, Value};
-
-use crate::cmd;
 
 /// Episode files below the given files and directories (`*.mcap`,
 /// recursively), as every command finds them.
@@ -19,7 +19,43 @@ pub fn mcap_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 /// One file as `cleartrace inspect --json` prints it.
 pub fn inspect(path: &Path) -> Result<Value> {
     let read = cleartrace_record::read_index(path)?;
-    Ok(cmd::inspect::to_json(path, &read))
+    Ok(inspect_json(path, &read))
+}
+
+/// The episode time of a file: the end of its last step.
+pub fn duration_s(read: &cleartrace_record::IndexRead) -> f64 {
+    read.index
+        .steps
+        .last()
+        .map(|s| s.t_end_ns as f64 * 1e-9)
+        .unwrap_or(0.0)
+}
+
+/// [`inspect`] of an index already read. A target or level the recording
+/// does not state (a boundary recording without `--scene`) is null.
+pub fn inspect_json(path: &Path, read: &cleartrace_record::IndexRead) -> Value {
+    let h = &read.index.header;
+    let target = Some(h.scene.target.name.as_str()).filter(|t| !t.is_empty());
+    let level = Some(h.scene.level).filter(|l| *l > 0);
+    json!({
+        "path": path,
+        "file_bytes": read.file_bytes,
+        "messages": read.messages,
+        "from_summary": read.from_summary,
+        "damage": read.damage,
+        "episode_id": h.episode_id,
+        "source": h.source,
+        "method": h.method,
+        "planner": h.planner.kind,
+        "model": h.planner.request.model,
+        "scene_id": h.scene.scene_id,
+        "target": target,
+        "level": level,
+        "scene_index": h.scene.scene_index,
+        "duration_s": duration_s(read),
+        "steps": read.index.steps,
+        "outcome": read.index.outcome,
+    })
 }
 
 /// `cleartrace validate` of one file: the format's checks, and warnings
@@ -76,21 +112,126 @@ pub struct ExportRequest {
     pub taxonomy_config: Option<PathBuf>,
     pub append: bool,
     pub run_name: Option<String>,
+    /// Only this shard of each run's files (by their path in the run).
+    pub shard: Option<cleartrace_schemas::Shard>,
 }
 
 /// `cleartrace analyze export`; returns the dataset's manifest (`dataset.json`).
 pub fn export(req: ExportRequest) -> Result<Value> {
-    let args = cmd::analyze::ExportArgs {
-        runs: req.runs,
-        out: req.out,
-        jobs: req.jobs,
-        taxonomy_config: req.taxonomy_config,
-        append: req.append,
-        run_name: req.run_name,
-        shard: None,
-    };
-    let manifest = cmd::analyze::export_manifest(&args)?;
+    let manifest = export_dataset(&req, None, None)?;
     Ok(serde_json::to_value(&manifest)?)
+}
+
+/// The export itself, printing nothing: `on_total` hears how many files
+/// there are, `on_file` each one read (a progress bar's two calls).
+pub fn export_dataset(
+    req: &ExportRequest,
+    on_total: Option<&dyn Fn(u64)>,
+    on_file: Option<&(dyn Fn() + Sync)>,
+) -> Result<DatasetManifest> {
+    let taxonomy = match (&req.taxonomy_config, req.append) {
+        (Some(p), _) => TaxonomyConfig::load(p)?,
+        // Appended rows use the thresholds the dataset was made with.
+        (None, true) => dataset::read_manifest(&req.out)?.taxonomy,
+        (None, false) => TaxonomyConfig::default(),
+    };
+    let mut runs = runs_of(&req.runs)?;
+    if let Some(name) = &req.run_name {
+        if runs.len() != 1 {
+            anyhow::bail!("--run-name names one run, and {} were given", runs.len());
+        }
+        if let Err(why) = cleartrace_schemas::check_file_name(name) {
+            anyhow::bail!("--run-name {why}");
+        }
+        runs[0].name = name.clone();
+    }
+    if let Some(shard) = req.shard {
+        for r in &mut runs {
+            let root = r.root.clone();
+            r.files.retain(|f| {
+                let key = f
+                    .strip_prefix(&root)
+                    .unwrap_or(f)
+                    .to_string_lossy()
+                    .into_owned();
+                shard.contains(&key)
+            });
+        }
+    }
+    if let Some(f) = on_total {
+        f(runs.iter().map(|r| r.files.len() as u64).sum());
+    }
+    export_runs(
+        &runs,
+        &req.out,
+        cleartrace_record::parallel::jobs_or_all_cores(req.jobs),
+        taxonomy,
+        req.append,
+        on_file,
+    )
+}
+
+/// Exports `runs` into the dataset at `out` (added to it with `append`),
+/// printing nothing.
+pub fn export_runs(
+    runs: &[RunInput],
+    out: &Path,
+    jobs: usize,
+    taxonomy: TaxonomyConfig,
+    append: bool,
+    on_file: Option<&(dyn Fn() + Sync)>,
+) -> Result<DatasetManifest> {
+    let opts = ExportOptions {
+        jobs,
+        taxonomy,
+        on_file,
+    };
+    Ok(if append {
+        dataset::export_append(runs, out, &opts)?
+    } else {
+        dataset::export(runs, out, &opts)?
+    })
+}
+
+/// The runs of the given directories and files: a directory is a run of
+/// the episode files below it (an empty run when it holds none); a file
+/// belongs to the run of its directory.
+pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
+    let mut runs: Vec<RunInput> = Vec::new();
+    for p in paths {
+        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
+        let (root, files) = if meta.is_dir() {
+            let files = crate::files::expand_mcap_paths_or_none(std::slice::from_ref(p))?;
+            // The run of a shard that got nothing to do: an empty run, so
+            // that the gathering step of an array job takes it in stride.
+            (p.clone(), files)
+        } else {
+            (
+                p.parent().map(Path::to_path_buf).unwrap_or_default(),
+                vec![p.clone()],
+            )
+        };
+        // `./runs/x` and `runs/x/a.mcap` are the same run.
+        let root = std::fs::canonicalize(&root).unwrap_or(root);
+        let files: Vec<PathBuf> = files
+            .into_iter()
+            .map(|f| std::fs::canonicalize(&f).unwrap_or(f))
+            .collect();
+        let name = root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        if let Some(r) = runs.iter_mut().find(|r| r.root == root) {
+            r.files.extend(files);
+        } else {
+            runs.push(RunInput { name, root, files });
+        }
+    }
+    for r in &mut runs {
+        r.files.sort();
+        r.files.dedup();
+    }
+    Ok(runs)
 }
 
 /// `cleartrace replay FILE --json`: a simulated episode is re-executed

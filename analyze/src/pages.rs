@@ -356,6 +356,107 @@ fn frame(image: Option<&Image>, alt: &str, missing: &str) -> String {
     }
 }
 
+/// The knock-out bound the recording was made with (the simulation's
+/// `sim.table_region_half_m` in the header's settings); `None` when the
+/// recording does not say.
+fn bound_m(ep: &Episode) -> Option<f64> {
+    ep.header
+        .planner
+        .settings
+        .get("sim.table_region_half_m")
+        .or_else(|| ep.header.settings.get("sim.table_region_half_m"))
+        .and_then(|v| v.parse::<f64>().ok())
+        .filter(|v| v.is_finite() && *v > 0.0)
+}
+
+/// A world point in the image of `cam` (pixels; the camera frame is x
+/// right, y down, z forward), `None` behind the camera.
+pub(crate) fn project(cam: &cleartrace_schemas::CameraInfo, p: [f64; 3]) -> Option<[f64; 2]> {
+    let t = cam.world_from_camera.translation_m;
+    let [qx, qy, qz, qw] = cam.world_from_camera.rotation_xyzw;
+    let d = [p[0] - t[0], p[1] - t[1], p[2] - t[2]];
+    // The inverse rotation (conjugate quaternion) applied to d.
+    let (x, y, z, w) = (-qx, -qy, -qz, qw);
+    let u = [
+        y * d[2] - z * d[1],
+        z * d[0] - x * d[2],
+        x * d[1] - y * d[0],
+    ];
+    let uu = [
+        y * u[2] - z * u[1],
+        z * u[0] - x * u[2],
+        x * u[1] - y * u[0],
+    ];
+    let c = [
+        d[0] + 2.0 * (w * u[0] + uu[0]),
+        d[1] + 2.0 * (w * u[1] + uu[1]),
+        d[2] + 2.0 * (w * u[2] + uu[2]),
+    ];
+    (c[2] > 1e-6).then(|| [cam.fx * c[0] / c[2] + cam.cx, cam.fy * c[1] / c[2] + cam.cy])
+}
+
+/// A step's frame with, drawn over it from the recorded camera, the
+/// knock-out bound on the table (dashed) and the target (a ring): what a
+/// caption saying "left the workspace" is read against. Without camera
+/// intrinsics (absent), the frame alone.
+fn marked_frame(s: &StepRecord, bound: Option<f64>, alt: &str) -> String {
+    let img = frame(Some(&s.image), alt, "no camera frame recorded");
+    let cam = &s.observation.camera;
+    if s.observation
+        .is_absent(cleartrace_schemas::AbsentPart::Camera)
+        || cam.width == 0
+        || cam.height == 0
+        || cam.fx <= 0.0
+        || !img.starts_with("<img")
+    {
+        return img;
+    }
+    let mut marks = String::new();
+    if let Some(b) = bound {
+        let corners = [[-b, -b], [b, -b], [b, b], [-b, b]];
+        let pts: Option<Vec<[f64; 2]>> = corners
+            .iter()
+            .map(|c| project(cam, [c[0], c[1], 0.0]))
+            .collect();
+        if let Some(pts) = pts {
+            let points: Vec<String> = pts
+                .iter()
+                .map(|p| format!("{:.1},{:.1}", p[0], p[1]))
+                .collect();
+            let _ = write!(
+                marks,
+                "<polygon class=\"bound\" points=\"{}\"><title>knock-out bound: {:.2} m either side of the workspace centre</title></polygon>",
+                points.join(" "),
+                b
+            );
+        }
+    }
+    if let Some(t) = s
+        .observation
+        .objects
+        .iter()
+        .find(|o| o.role == cleartrace_schemas::ObjectRole::Target)
+    {
+        if let Some(p) = project(cam, t.world_from_object.translation_m) {
+            let _ = write!(
+                marks,
+                "<circle class=\"target\" cx=\"{:.1}\" cy=\"{:.1}\" r=\"{:.1}\"><title>target: {}</title></circle>",
+                p[0],
+                p[1],
+                (cam.width as f64 / 24.0).max(3.0),
+                escape(&t.name)
+            );
+        }
+    }
+    if marks.is_empty() {
+        return img;
+    }
+    format!(
+        "<div class=\"marked\">{img}<svg class=\"marks\" viewBox=\"0 0 {} {}\" preserveAspectRatio=\"none\" aria-hidden=\"true\">{marks}</svg></div>",
+        cam.width, cam.height
+    )
+}
+
 /// A recorded text as shown: a length that rounded to zero is written
 /// "0 mm", not "-0 mm" (the recording keeps its text).
 fn shown(text: String) -> String {
@@ -429,6 +530,10 @@ figure img,.noframe{width:256px;height:auto;image-rendering:pixelated;border:1px
 .ok{color:#070}
 .label{display:inline-block;background:#fde2e1;border-radius:3px;padding:0 4px;margin:1px}
 .pair{display:flex;gap:8px;align-items:flex-start}
+.marked{position:relative;width:256px}
+.marked svg.marks{position:absolute;left:0;top:0;width:100%;height:100%;margin:0;pointer-events:none}
+.marks .bound{fill:none;stroke:#ffd400;stroke-width:0.8;stroke-dasharray:3 2}
+.marks .target{fill:none;stroke:#00e0ff;stroke-width:1}
 .exchange pre{white-space:pre-wrap;word-break:break-word;max-height:20em;overflow:auto;background:#f6f6f6;padding:4px;font-size:11px}
 .note{color:#555;font-size:14px}
 svg{display:block;margin:0.5em 0}
@@ -508,7 +613,7 @@ fn episode_page(
         let _ = write!(
             out,
             "<figure id=\"step-{k}\">{}<figcaption><b>step {k}</b>: {}<br>feedback: <span class=\"{}\">{}</span>",
-            frame(Some(&s.image), &format!("camera frame at step {k}"), "no camera frame recorded"),
+            marked_frame(s, bound_m(ep), &format!("camera frame at step {k}")),
             escape(&action_text(s)),
             if s.outcome.feedback.success { "ok" } else { "fail" },
             escape(&feedback_text(s))
@@ -889,4 +994,89 @@ fn examples_section(
     }
     out.push_str("</section>\n");
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The front camera looks at the workspace centre, 3 cm above the table
+    /// (sim/src/camera.rs): projected with the recorded camera, that point
+    /// is the image centre, and every step's target is inside the image.
+    #[test]
+    fn the_recorded_camera_projects_the_workspace_centre_to_the_image_centre() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/episodes/00-mug-l2-00-full.mcap");
+        let ep = cleartrace_record::read_episode(&path).unwrap();
+        for s in &ep.steps {
+            let cam = &s.observation.camera;
+            let c = project(cam, [0.0, 0.0, 0.03]).unwrap();
+            assert!(
+                (c[0] - cam.cx).abs() < 0.5 && (c[1] - cam.cy).abs() < 0.5,
+                "{c:?} vs ({}, {})",
+                cam.cx,
+                cam.cy
+            );
+            let t = s
+                .observation
+                .objects
+                .iter()
+                .find(|o| o.role == cleartrace_schemas::ObjectRole::Target)
+                .unwrap();
+            let p = project(cam, t.world_from_object.translation_m).unwrap();
+            assert!(
+                (0.0..cam.width as f64).contains(&p[0]) && (0.0..cam.height as f64).contains(&p[1]),
+                "{p:?}"
+            );
+            // A point behind the camera has no image.
+            let behind = cam.world_from_camera.translation_m;
+            assert!(project(cam, [behind[0] + 1.0, behind[1], behind[2] + 0.5]).is_none());
+        }
+    }
+
+    /// Every caption that says an object left the workspace (`knocked_out`
+    /// of the step) is read against the poses after that step: the object
+    /// is outside the bound drawn on the frame, or below the table top.
+    #[test]
+    fn every_left_the_workspace_caption_agrees_with_the_poses_after_its_step() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/episodes");
+        let mut checked = 0;
+        for f in std::fs::read_dir(&dir).unwrap() {
+            let ep = cleartrace_record::read_episode(f.unwrap().path()).unwrap();
+            let bound = bound_m(&ep).unwrap_or(0.25);
+            for (i, s) in ep.steps.iter().enumerate() {
+                if left_text(s).is_none() {
+                    continue;
+                }
+                let after: Vec<(&str, [f64; 3])> = if s.outcome.objects_after.is_empty() {
+                    let next = &ep.steps[i + 1].observation.objects;
+                    next.iter()
+                        .map(|o| (o.name.as_str(), o.world_from_object.translation_m))
+                        .collect()
+                } else {
+                    s.outcome
+                        .objects_after
+                        .iter()
+                        .map(|o| (o.name.as_str(), o.world_from_object.translation_m))
+                        .collect()
+                };
+                for name in &s.outcome.knocked_out {
+                    let p = after
+                        .iter()
+                        .find(|(n, _)| n == name)
+                        .map(|(_, p)| *p)
+                        .unwrap_or_else(|| {
+                            panic!("{}: {name} has no pose after step {i}", ep.path.display())
+                        });
+                    assert!(
+                        p[0].abs() > bound || p[1].abs() > bound || p[2] < -0.01,
+                        "{}: step {i} says {name} left the workspace, but it is at {p:?} (bound {bound} m)",
+                        ep.path.display()
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 0, "the golden episodes have knock-outs to check");
+    }
 }

@@ -896,6 +896,7 @@ fn export(
         taxonomy_config,
         append,
         run_name,
+        shard: None,
     };
     let v = py
         .detach(|| cleartrace::api::export(req))

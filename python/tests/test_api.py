@@ -367,7 +367,7 @@ def test_recorder_used_from_two_threads(tmp_path):
     assert r.stdout.strip() == "30"
 
 
-def test_export_and_open_with_pyarrow(tmp_path):
+def test_export_and_open_with_pyarrow(tmp_path, capfd):
     run = tmp_path / "run"
     run.mkdir()
     golden = sorted(GOLDEN.glob("*.mcap"))[:4]
@@ -375,6 +375,10 @@ def test_export_and_open_with_pyarrow(tmp_path):
         shutil.copy(f, run / f.name)
     manifest = ct.export(run, tmp_path / "ds")
     assert manifest["runs"][0]["episodes"] == 4
+    # A library call returns its result and prints nothing: no progress
+    # bar, no summary line (the command line does that).
+    out, err = capfd.readouterr()
+    assert out == "" and err == "", (out, err)
     episodes = ct.open_dataset(tmp_path / "ds", "episodes").to_table()
     assert episodes.num_rows == 4 and "run" in episodes.column_names
     steps = ct.open_dataset(tmp_path / "ds", "steps").to_table()

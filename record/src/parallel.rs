@@ -27,3 +27,8 @@ pub fn map<T: Sync, R: Send>(items: &[T], jobs: usize, f: impl Fn(&T) -> R + Syn
         Err(_) => items.iter().map(f).collect(),
     }
 }
+
+/// [`map`] on every core.
+pub fn map_all_cores<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    map(items, jobs_or_all_cores(None), f)
+}

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cleartrace_analyze::dataset::{self, DatasetManifest, ExportOptions, RunInput};
+use cleartrace_analyze::dataset::{DatasetManifest, RunInput};
 use cleartrace_analyze::diff::Diff;
 use cleartrace_analyze::pages::{write_pages, PagesOptions, Selection};
 use cleartrace_analyze::query::Dataset;
@@ -138,52 +138,6 @@ pub struct DiffArgs {
     pub json: bool,
 }
 
-/// Groups path arguments into runs: a directory is a run; files go to the
-/// run of their parent directory.
-pub fn runs_of(paths: &[PathBuf]) -> Result<Vec<RunInput>> {
-    let mut runs: Vec<RunInput> = Vec::new();
-    for p in paths {
-        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
-        let (root, files) = if meta.is_dir() {
-            let files = crate::files::expand_mcap_paths_or_none(std::slice::from_ref(p))?;
-            // The run of a shard that got nothing to do: an empty run, so
-            // that the gathering step of an array job takes it in stride.
-            if files.is_empty() {
-                eprintln!(
-                    "warning: {} holds no episode files; it is exported as an empty run",
-                    p.display()
-                );
-            }
-            (p.clone(), files)
-        } else {
-            (
-                p.parent().map(Path::to_path_buf).unwrap_or_default(),
-                vec![p.clone()],
-            )
-        };
-        // `./runs/x` and `runs/x/a.mcap` are the same run.
-        let root = std::fs::canonicalize(&root).unwrap_or(root);
-        let files: Vec<PathBuf> = files
-            .into_iter()
-            .map(|f| std::fs::canonicalize(&f).unwrap_or(f))
-            .collect();
-        let name = root
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        if let Some(r) = runs.iter_mut().find(|r| r.root == root) {
-            r.files.extend(files);
-        } else {
-            runs.push(RunInput { name, root, files });
-        }
-    }
-    for r in &mut runs {
-        r.files.sort();
-        r.files.dedup();
-    }
-    Ok(runs)
-}
-
 /// Exports runs into a dataset with a progress bar; prints one line.
 pub fn export_runs(
     runs: &[RunInput],
@@ -206,23 +160,14 @@ pub fn export_runs_with(
     let progress = Progress::new("exporting", total as u64);
     let on_file = || progress.inc();
     let start = Instant::now();
-    let opts = ExportOptions {
-        jobs,
-        taxonomy,
-        on_file: Some(&on_file),
-    };
-    let manifest = if append {
-        dataset::export_append(runs, out, &opts)?
-    } else {
-        dataset::export(runs, out, &opts)?
-    };
+    let manifest = crate::api::export_runs(runs, out, jobs, taxonomy, append, Some(&on_file))?;
     progress.finish();
-    let secs = start.elapsed().as_secs_f64();
-    let skipped: Vec<_> = manifest
-        .runs
-        .iter()
-        .flat_map(|r| r.skipped.iter())
-        .collect();
+    print_export(&manifest, out, start.elapsed().as_secs_f64());
+    Ok(manifest)
+}
+
+/// The line and the warnings an export prints.
+fn print_export(manifest: &DatasetManifest, out: &Path, secs: f64) {
     println!(
         "{}: {} episodes, {} steps from {} run(s) in {:.1} s ({:.0} step rows/s)",
         out.display(),
@@ -232,59 +177,59 @@ pub fn export_runs_with(
         secs,
         manifest.steps() as f64 / secs.max(1e-9)
     );
+    for r in manifest.runs.iter().filter(|r| r.episodes == 0) {
+        eprintln!(
+            "warning: run {} holds no episode files; it is exported as an empty run",
+            r.name
+        );
+    }
     let incomplete: u64 = manifest.runs.iter().map(|r| r.incomplete).sum();
     if incomplete > 0 {
         eprintln!("warning: {incomplete} episode(s) are incomplete (no outcome or a damaged file); their complete steps are included");
     }
-    for s in &skipped {
+    for s in manifest.runs.iter().flat_map(|r| r.skipped.iter()) {
         eprintln!("warning: skipped {}: {}", s.file.display(), s.reason);
     }
-    Ok(manifest)
 }
 
 pub fn export(args: ExportArgs) -> Result<u8> {
-    export_manifest(&args)?;
+    let progress = std::sync::Mutex::new(None::<Progress>);
+    let on_total = |n: u64| {
+        if let Ok(mut p) = progress.lock() {
+            *p = Some(Progress::new("exporting", n));
+        }
+    };
+    let on_file = || {
+        if let Ok(p) = progress.lock() {
+            if let Some(p) = p.as_ref() {
+                p.inc();
+            }
+        }
+    };
+    let start = Instant::now();
+    let manifest = crate::api::export_dataset(&args.request(), Some(&on_total), Some(&on_file))?;
+    if let Ok(mut p) = progress.lock() {
+        if let Some(p) = p.take() {
+            p.finish();
+        }
+    }
+    print_export(&manifest, &args.out, start.elapsed().as_secs_f64());
     Ok(exit::OK)
 }
 
-/// `analyze export`, returning the dataset's manifest.
-pub fn export_manifest(args: &ExportArgs) -> Result<DatasetManifest> {
-    let taxonomy = match (&args.taxonomy_config, args.append) {
-        (Some(p), _) => TaxonomyConfig::load(p)?,
-        // Appended rows use the thresholds the dataset was made with.
-        (None, true) => dataset::read_manifest(&args.out)?.taxonomy,
-        (None, false) => TaxonomyConfig::default(),
-    };
-    let mut runs = runs_of(&args.runs)?;
-    if let Some(name) = &args.run_name {
-        if runs.len() != 1 {
-            bail!("--run-name names one run, and {} were given", runs.len());
-        }
-        if let Err(why) = cleartrace_schemas::check_file_name(name) {
-            bail!("--run-name {why}");
-        }
-        runs[0].name = name.clone();
-    }
-    if let Some(shard) = args.shard {
-        for r in &mut runs {
-            let root = r.root.clone();
-            r.files.retain(|f| {
-                let key = f
-                    .strip_prefix(&root)
-                    .unwrap_or(f)
-                    .to_string_lossy()
-                    .into_owned();
-                shard.contains(&key)
-            });
+impl ExportArgs {
+    /// The library call these flags stand for.
+    pub fn request(&self) -> crate::api::ExportRequest {
+        crate::api::ExportRequest {
+            runs: self.runs.clone(),
+            out: self.out.clone(),
+            jobs: self.jobs,
+            taxonomy_config: self.taxonomy_config.clone(),
+            append: self.append,
+            run_name: self.run_name.clone(),
+            shard: self.shard,
         }
     }
-    export_runs_with(
-        &runs,
-        &args.out,
-        cleartrace_record::parallel::jobs_or_all_cores(args.jobs),
-        taxonomy,
-        args.append,
-    )
 }
 
 /// Builds and writes a report with its episode pages; returns it with the
@@ -400,7 +345,7 @@ pub fn report(args: ReportArgs) -> Result<u8> {
                 args.dataset[0].display()
             )
         };
-        let runs = runs_of(&args.dataset).map_err(|e| not_either(e.to_string()))?;
+        let runs = crate::api::runs_of(&args.dataset).map_err(|e| not_either(e.to_string()))?;
         if runs.iter().all(|r| r.files.is_empty()) {
             return Err(not_either("no .mcap files".into()));
         }
@@ -565,10 +510,10 @@ pub fn run_counterfactual(
     std::fs::create_dir_all(&branches)
         .with_context(|| format!("{}: cannot create", branches.display()))?;
     let continuation: Continuation = planner.into();
-    let jobs = crate::cmd::validate::jobs_or_all_cores(jobs);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(jobs);
     // The failures: complete, simulated, failed episodes (of one method if asked).
     let scan = Progress::new("reading", files.len() as u64);
-    let failures: Vec<PathBuf> = crate::cmd::validate::parallel_map_jobs(&files, jobs, |f| {
+    let failures: Vec<PathBuf> = cleartrace_record::parallel::map(&files, jobs, |f| {
         let r = cleartrace_record::read_index(f).ok().filter(|i| {
             let h = &i.index.header;
             i.index.outcome.as_ref().is_some_and(|o| o.failed())
@@ -586,10 +531,8 @@ pub fn run_counterfactual(
         eprintln!("no failed simulated episodes in {}", paths[0].display());
     }
     let progress = Progress::new("branching failures", failures.len() as u64);
-    let rows = crate::cmd::validate::parallel_map_jobs(
-        &failures,
-        jobs,
-        |f| -> Result<CounterfactualRow> {
+    let rows =
+        cleartrace_record::parallel::map(&failures, jobs, |f| -> Result<CounterfactualRow> {
             let ep = cleartrace_record::read_episode(f)?;
             let rel = f
                 .strip_prefix(&root)
@@ -623,8 +566,7 @@ pub fn run_counterfactual(
                         .map(|p| p.to_string_lossy().into_owned())
                 }),
             })
-        },
-    );
+        });
     progress.finish();
     let mut c = Counterfactual {
         run: root

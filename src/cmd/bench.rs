@@ -5,8 +5,8 @@ use cleartrace_sim::bench::{self, Manifest, ManifestEntry, Protocol};
 use cleartrace_sim::SimParams;
 
 use crate::cli::exit;
-use crate::cmd::validate::parallel_map;
 use crate::progress::Progress;
+use cleartrace_record::parallel::map_all_cores as parallel_map;
 
 #[derive(Debug, clap::Args)]
 pub struct GenerateArgs {
@@ -223,7 +223,7 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         root: out.join("episodes"),
         files,
     }];
-    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
     let dataset = out.join("dataset");
     crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
     let full = out.join("episodes").join("full");

@@ -292,7 +292,7 @@ fn record_jobs(out: &Path, prefix: &str, jobs: &[Job]) -> Result<u8> {
     use cleartrace_replay::engine::{run_episode, EngineConfig};
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let scenes = Path::new("fixtures/clutter-bench");
-    let results = crate::cmd::validate::parallel_map(jobs, |job| -> Result<String> {
+    let results = cleartrace_record::parallel::map_all_cores(jobs, |job| -> Result<String> {
         let s = cleartrace_sim::bench::read_scene(&scenes.join(format!("{}.json", job.scene)))?;
         let mut planner = (job.make)();
         let mut cfg = EngineConfig::new(job.method, format!("{prefix}/{}", job.name));

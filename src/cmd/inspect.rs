@@ -29,7 +29,7 @@ pub fn run(args: Args) -> Result<u8> {
         match read_index(f) {
             Ok(read) => {
                 if args.json {
-                    json_out.push(to_json(f, &read));
+                    json_out.push(crate::api::inspect_json(f, &read));
                 } else {
                     print!("{}", table(f, &read, !args.no_steps));
                 }
@@ -60,37 +60,6 @@ fn name<T: serde::Serialize>(v: &T) -> String {
         Ok(serde_json::Value::String(s)) => s,
         _ => "?".into(),
     }
-}
-
-fn duration_s(read: &IndexRead) -> f64 {
-    read.index
-        .steps
-        .last()
-        .map(|s| s.t_end_ns as f64 * 1e-9)
-        .unwrap_or(0.0)
-}
-
-pub(crate) fn to_json(path: &std::path::Path, read: &IndexRead) -> serde_json::Value {
-    let h = &read.index.header;
-    json!({
-        "path": path,
-        "file_bytes": read.file_bytes,
-        "messages": read.messages,
-        "from_summary": read.from_summary,
-        "damage": read.damage,
-        "episode_id": h.episode_id,
-        "source": h.source,
-        "method": h.method,
-        "planner": h.planner.kind,
-        "model": h.planner.request.model,
-        "scene_id": h.scene.scene_id,
-        "target": h.scene.target.name,
-        "level": h.scene.level,
-        "scene_index": h.scene.scene_index,
-        "duration_s": duration_s(read),
-        "steps": read.index.steps,
-        "outcome": read.index.outcome,
-    })
 }
 
 fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
@@ -125,7 +94,7 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
         "  file      {}, {} messages, {:.1} s episode time{}",
         human_bytes(read.file_bytes),
         read.messages,
-        duration_s(read),
+        crate::api::duration_s(read),
         match read.full_read_reason {
             Some(why) => format!(" ({why}: read in full)"),
             None => String::new(),

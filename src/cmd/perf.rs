@@ -341,7 +341,7 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
     let tmp = tempfile::tempdir()?;
     let dir = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
     std::fs::create_dir_all(&dir)?;
-    let jobs = crate::cmd::validate::jobs_or_all_cores(None);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(None);
 
     // 1. Export from MCAP: read, derive the rows and the taxonomy, write Parquet.
     let run_dir = dir.join("mcap-run");

@@ -16,8 +16,8 @@ use cleartrace_sim::bench::read_scene;
 use serde::Serialize;
 
 use crate::cli::exit;
-use crate::cmd::validate::parallel_map;
 use crate::progress::Progress;
+use cleartrace_record::parallel::map_all_cores as parallel_map;
 
 #[derive(Debug, Subcommand)]
 pub enum RecordCommand {
@@ -466,7 +466,7 @@ pub fn run(args: Args) -> Result<u8> {
         eprintln!("\ninterrupted: finishing the episodes in flight (Ctrl-C again to stop at once)");
     });
 
-    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
     let done: Mutex<Vec<ManifestEpisode>> = Mutex::new(Vec::new());
     let planner_name = format!("{:?}", args.planner).to_lowercase();
     let manifest_of = |eps: &[ManifestEpisode], interrupted: bool| -> Result<()> {

@@ -4,9 +4,9 @@ use anyhow::Result;
 use clap::ValueEnum;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions, Verdict};
 
-use crate::cmd::validate::parallel_map_jobs;
 use crate::files::expand_mcap_paths;
 use crate::progress::Progress;
+use cleartrace_record::parallel::map as parallel_map_jobs;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ModeArg {
@@ -222,7 +222,7 @@ fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
             })
             .collect();
         let progress = Progress::new("branching", work.len() as u64);
-        let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
+        let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
         let results = parallel_map_jobs(&work, jobs, |(k, i, a)| {
             let r = run_branch(&ep, *k, a, continuation, &branch_path(&out_dir, f, *k, *i));
             progress.inc();
@@ -373,7 +373,7 @@ pub fn run(args: Args) -> Result<u8> {
     }
     let progress = Progress::new("replaying", files.len() as u64);
     let t = std::time::Instant::now();
-    let jobs = crate::cmd::validate::jobs_or_all_cores(args.jobs);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
     let reports = parallel_map_jobs(&files, jobs, |f| {
         let out = args
             .out

@@ -138,7 +138,7 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
         .collect::<std::result::Result<_, _>>()?;
     let all: Vec<&SceneConfig> = jobs.iter().chain(bench.iter()).collect();
     let progress = crate::progress::Progress::new("grasping", all.len() as u64);
-    let results = crate::cmd::validate::parallel_map(&all, |s| {
+    let results = cleartrace_record::parallel::map_all_cores(&all, |s| {
         let r = direct_grasp(s);
         progress.inc();
         r

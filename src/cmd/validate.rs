@@ -20,7 +20,8 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
-    let reports = parallel_map(&files, |f| crate::api::validate_file(f));
+    let reports =
+        cleartrace_record::parallel::map_all_cores(&files, |f| crate::api::validate_file(f));
     let bad = reports.iter().filter(|r| !r.is_valid()).count();
     if args.json {
         let v: Vec<_> = reports.iter().map(crate::api::validation_json).collect();
@@ -50,10 +51,3 @@ pub fn run(args: Args) -> Result<u8> {
     }
     Ok(if bad > 0 { exit::FAILURE } else { exit::OK })
 }
-
-/// Maps `f` over `items` on all cores, keeping the input order.
-pub fn parallel_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    parallel_map_jobs(items, jobs_or_all_cores(None), f)
-}
-
-pub use cleartrace_record::parallel::{jobs_or_all_cores, map as parallel_map_jobs};
