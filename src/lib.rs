@@ -5,10 +5,12 @@
 pub mod api;
 mod cli;
 mod cmd;
+mod date;
+pub mod exit;
 mod files;
 mod progress;
 
-pub use cli::{error_chain, exit};
+pub use cli::error_chain;
 
 /// Runs the command line on `args` (the program name first) and returns its
 /// exit code: 0 success, 1 failure, 2 usage or input error, 3 data loss.

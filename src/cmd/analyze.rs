@@ -12,7 +12,7 @@ use cleartrace_analyze::render::{self, markdown_table, Format};
 use cleartrace_analyze::report::Report;
 use cleartrace_analyze::taxonomy::TaxonomyConfig;
 
-use crate::cli::exit;
+use crate::exit;
 use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
@@ -325,7 +325,7 @@ fn utc_now() -> String {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs()) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let (y, m, d) = crate::cmd::bench::civil_from_days(days);
+    let (y, m, d) = crate::date::civil_from_days(days);
     format!(
         "{y:04}-{m:02}-{d:02} {:02}:{:02} UTC",
         rem / 3600,

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use cleartrace_sim::bench::{self, Manifest, ManifestEntry, Protocol};
 use cleartrace_sim::SimParams;
 
-use crate::cli::exit;
+use crate::exit;
 use crate::progress::Progress;
 use cleartrace_record::parallel::map_all_cores as parallel_map;
 
@@ -81,7 +81,7 @@ pub fn generate(args: GenerateArgs) -> Result<u8> {
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct BenchArgs {
     #[command(subcommand)]
-    pub command: Option<crate::cli::BenchCommand>,
+    pub command: Option<BenchCommand>,
     /// Scene files or a directory of them.
     #[arg(long, default_value = "fixtures/clutter-bench")]
     pub scenes: PathBuf,
@@ -144,36 +144,10 @@ impl From<BenchPlanner> for crate::cmd::record::PlannerArg {
     }
 }
 
-/// Year, month and day of a day count since 1970-01-01 (civil-from-days,
-/// H. Hinnant).
-pub fn civil_from_days(days: i64) -> (i64, i64, i64) {
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    (yoe + era * 400 + i64::from(m <= 2), m, d)
-}
-
-/// `20261213T104500Z` for a time in seconds since the Unix epoch (UTC).
-pub fn utc_stamp(unix_s: u64) -> String {
-    let (days, secs) = ((unix_s / 86_400) as i64, unix_s % 86_400);
-    let (y, m, d) = civil_from_days(days);
-    format!(
-        "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z",
-        secs / 3600,
-        secs / 60 % 60,
-        secs % 60
-    )
-}
-
 /// `cleartrace bench`: every method on the bundled scenes, then the
 /// dataset and the report.
 pub fn run(args: BenchArgs) -> Result<u8> {
-    if let Some(crate::cli::BenchCommand::Generate(g)) = args.command {
+    if let Some(BenchCommand::Generate(g)) = args.command {
         return generate(g);
     }
     if args.methods.is_empty() {
@@ -190,7 +164,7 @@ pub fn run(args: BenchArgs) -> Result<u8> {
     let out = args
         .out
         .clone()
-        .unwrap_or_else(|| PathBuf::from("runs").join(utc_stamp(now)));
+        .unwrap_or_else(|| PathBuf::from("runs").join(crate::date::utc_stamp(now)));
     if out.join("episodes").exists() || out.join("dataset").exists() {
         bail!(
             "{}: already holds a benchmark run; choose another --out",
@@ -291,4 +265,12 @@ fn short(method: &str) -> &str {
         "no-vlm" => "novlm",
         m => m,
     }
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Generate the 210 Clutter-Bench scenes (7 targets x 3 levels x 10) by
+    /// the paper's protocol, as JSON files and a manifest. The same seed gives
+    /// byte-identical files.
+    Generate(GenerateArgs),
 }

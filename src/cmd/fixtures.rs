@@ -9,7 +9,7 @@ use cleartrace_record::RecordOptions;
 use cleartrace_schemas::ingest::{IngestImage, IngestLine, IngestPrompt, IngestStep};
 use cleartrace_schemas::{ImageFormat, Source};
 
-use crate::cli::exit;
+use crate::exit;
 
 fn spec(id: &str) -> SynthSpec {
     SynthSpec {

@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use cleartrace_record::{ingest_jsonl, IngestOptions};
 
-use crate::cli::exit;
+use crate::exit;
 use crate::files::human_bytes;
 
 #[derive(Debug, clap::Args)]

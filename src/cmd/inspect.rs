@@ -5,7 +5,7 @@ use anyhow::Result;
 use cleartrace_record::{read_index, IndexRead};
 use serde_json::json;
 
-use crate::cli::exit;
+use crate::exit;
 use crate::files::{expand_mcap_paths, human_bytes};
 
 #[derive(Debug, clap::Args)]

@@ -14,7 +14,7 @@ use cleartrace_record::synth::{self, SynthSpec};
 use cleartrace_record::{read_episode, read_index, RecordOptions};
 use cleartrace_schemas::{trajectory_pb, StepRecord};
 
-use crate::cli::exit;
+use crate::exit;
 
 #[derive(Debug, clap::Args)]
 pub struct IoArgs {

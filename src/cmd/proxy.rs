@@ -10,7 +10,7 @@ use anyhow::Result;
 use cleartrace_proxy::mcp::{EndReason, McpProxyOptions};
 use cleartrace_proxy::vlm::{Miss, Proxy, ProxyConfig};
 
-use crate::cli::exit;
+use crate::exit;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum MissArg {

@@ -15,7 +15,7 @@ use cleartrace_schemas::{Method, SceneConfig};
 use cleartrace_sim::bench::read_scene;
 use serde::Serialize;
 
-use crate::cli::exit;
+use crate::exit;
 use crate::progress::Progress;
 use cleartrace_record::parallel::map_all_cores as parallel_map;
 

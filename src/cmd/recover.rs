@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::cli::exit;
+use crate::exit;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

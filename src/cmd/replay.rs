@@ -346,7 +346,7 @@ pub fn run(args: Args) -> Result<u8> {
             if args.json {
                 println!("[]");
             }
-            return Ok(crate::cli::exit::OK);
+            return Ok(crate::exit::OK);
         }
         eprintln!("shard {shard}: {} of {all} files", files.len());
     }

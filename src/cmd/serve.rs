@@ -19,7 +19,7 @@ use rmcp::model::{CallToolResult, ContentBlock, ServerCapabilities, ServerConfig
 use rmcp::{tool, tool_handler, tool_router, ErrorData, ServerHandler, ServiceExt};
 use serde::Deserialize;
 
-use crate::cli::exit;
+use crate::exit;
 
 #[derive(Debug, clap::Args)]
 pub struct McpArgs {

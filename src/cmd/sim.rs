@@ -5,7 +5,7 @@ use cleartrace_sim::bench::read_scene;
 use cleartrace_sim::camera::Camera;
 use cleartrace_sim::{SimParams, SimWorld};
 
-use crate::cli::exit;
+use crate::exit;
 
 #[derive(Debug, clap::Args)]
 pub struct ViewArgs {

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::cli::exit;
+use crate::exit;
 use crate::files::expand_mcap_paths;
 
 #[derive(Debug, clap::Args)]
