@@ -91,7 +91,26 @@ fn ingest_inner(input: &Path, tmp: &Path, opts: &IngestOptions) -> Result<Record
     match result {
         Ok((outcome, at)) => {
             let rec = recorder.ok_or_else(|| err(1, "no header line".into()))?;
-            rec.finish(&outcome).map_err(|e| err(at, strip_path(&e)))
+            let summary = rec.finish(&outcome).map_err(|e| err(at, strip_path(&e)))?;
+            // What validate would refuse is refused here, before the file
+            // takes the output's name: an outcome that contradicts the
+            // steps (a lift, a time, a count) is named by its line.
+            let report = crate::validate_file(tmp);
+            if let Some(p) = report.problems.first() {
+                let more = report.problems.len() - 1;
+                return Err(err(
+                    at,
+                    format!(
+                        "the episode would not be valid: {p}{}",
+                        if more > 0 {
+                            format!(" (and {more} more problem(s))")
+                        } else {
+                            String::new()
+                        }
+                    ),
+                ));
+            }
+            Ok(summary)
         }
         Err(e) => {
             // The output is discarded; close it quietly.

@@ -94,6 +94,44 @@ fn malformed_lines_are_named_by_line_number() {
     );
 }
 
+/// An outcome that contradicts the steps (a lift, a time, a success
+/// nobody could tell) is refused with its line, not written as a file
+/// that `validate` then rejects.
+#[test]
+fn an_outcome_that_contradicts_the_steps_is_refused_by_line() {
+    let last = |l: &Vec<String>| l.len() - 1;
+    let edit = |key: &'static str, value: serde_json::Value| {
+        move |l: &mut Vec<String>| {
+            let k = last(l);
+            let mut v: serde_json::Value = serde_json::from_str(&l[k]).unwrap();
+            v[key] = value.clone();
+            l[k] = v.to_string();
+        }
+    };
+    for (key, value, says) in [
+        (
+            "final_target_lift_m",
+            serde_json::json!(0.0195),
+            "final_target_lift_m is 0.0195",
+        ),
+        (
+            "max_target_lift_m",
+            serde_json::json!(0.0195),
+            "max_target_lift_m is 0.0195",
+        ),
+        (
+            "episode_time_s",
+            serde_json::json!(20.7),
+            "episode_time_s is 20.7",
+        ),
+        ("success", serde_json::Value::Null, "success is null"),
+    ] {
+        let e = ingest_error(edit(key, value));
+        assert!(e.contains("line 6: "), "{key}: {e}");
+        assert!(e.contains(says), "{key}: {e}");
+    }
+}
+
 #[test]
 fn image_paths_may_not_leave_the_images_directory() {
     let e = ingest_error(|l| set_image_path(l, 1, "../episode.jsonl"));
