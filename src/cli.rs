@@ -121,6 +121,15 @@ pub enum AnalyzeCommand {
     ///
     /// Exit 0, or 1 with --fail-on-regression when a regression is significant.
     Diff(cmd::analyze::DiffArgs),
+    /// How often the root causes of a dataset agree with blind judgements
+    /// (JSON Lines written from `inspect --digest`, never from the rules'
+    /// output), per half (dev, held_out) and per method and level.
+    ///
+    /// Every labelled recording is digested again first: a recording that
+    /// differs from the one judged is refused. Disagreements are listed for
+    /// the dev half only, unless --show-held-out. Exit 0, 1 when a
+    /// recording differs (docs/TAXONOMY.md, "How far to trust it").
+    Agreement(cmd::analyze::AgreementArgs),
     /// For every failed episode of a run, the decisive step: the latest step
     /// from which some other action still succeeds (docs/COUNTERFACTUAL.md).
     ///
@@ -267,6 +276,7 @@ where
         Command::Analyze(AnalyzeCommand::Export(a)) => cmd::analyze::export(a),
         Command::Analyze(AnalyzeCommand::Report(a)) => cmd::analyze::report(a),
         Command::Analyze(AnalyzeCommand::Diff(a)) => cmd::analyze::diff(a),
+        Command::Analyze(AnalyzeCommand::Agreement(a)) => cmd::analyze::agreement(a),
         Command::Analyze(AnalyzeCommand::Counterfactual(a)) => cmd::analyze::counterfactual(a),
         Command::Serve(ServeCommand::Mcp(a)) => cmd::serve::mcp(a),
         Command::Proxy(ProxyCommand::Vlm(a)) => cmd::proxy::vlm(a),

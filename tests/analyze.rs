@@ -409,3 +409,116 @@ fn export_is_byte_identical_across_runs_and_job_counts() {
     }
     assert!(digests.windows(2).all(|w| w[0] == w[1]), "{digests:?}");
 }
+
+/// `analyze agreement`: labels written from digests are compared per half;
+/// a recording that is not the one judged is refused; `--out` writes the
+/// figure reports quote, with both commits.
+#[test]
+fn agreement_compares_halves_and_refuses_other_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = golden_dataset(dir.path());
+    let episodes = root().join("fixtures/episodes");
+    let picks = [
+        (
+            "00-apple-l1-00-no-replan.mcap",
+            "no-replan",
+            "apple-l1-00",
+            1,
+            "dev",
+        ),
+        ("00-mug-l2-00-full.mcap", "full", "mug-l2-00", 2, "dev"),
+        (
+            "00-pear-l3-00-full.mcap",
+            "full",
+            "pear-l3-00",
+            3,
+            "held_out",
+        ),
+        (
+            "00-mug-l1-00-no-vlm.mcap",
+            "no-vlm",
+            "mug-l1-00",
+            1,
+            "held_out",
+        ),
+    ];
+    let mut lines = Vec::new();
+    for (file, method, scene, level, half) in picks {
+        let o = Command::new(env!("CARGO_BIN_EXE_cleartrace"))
+            .args(["inspect", "--digest", file])
+            .current_dir(&episodes)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let sha = cleartrace_schemas::sha256_hex(&o.stdout);
+        lines.push(serde_json::json!({
+            "episode": file, "method": method, "scene": scene, "level": level,
+            "half": half, "digest_sha256": sha, "root_cause": null, "detail": null,
+            "judgement": "read from the digest",
+        }));
+    }
+    let labels = dir.path().join("labels.jsonl");
+    let write = |v: &[serde_json::Value]| {
+        let t: Vec<String> = v.iter().map(|l| l.to_string()).collect();
+        std::fs::write(&labels, t.join("\n") + "\n").unwrap();
+    };
+    write(&lines);
+    let out = dir.path().join("agreement.json");
+    let o = cleartrace(&[
+        "analyze",
+        "agreement",
+        p(&ds),
+        "--labels",
+        p(&labels),
+        "--episodes",
+        p(&episodes),
+        "--out",
+        p(&out),
+        "--labels-commit",
+        "aaaa",
+        "--rules-commit",
+        "bbbb",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("dev: 2 episodes") && t.contains("held_out: 2 episodes"),
+        "{t}"
+    );
+    let a: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(
+        (a["labels_commit"].as_str(), a["rules_commit"].as_str()),
+        (Some("aaaa"), Some("bbbb"))
+    );
+    assert_eq!(a["held_out"]["episodes"], 2);
+    // Each label says null: the episodes the rules call failures disagree,
+    // the dev ones are listed and the held-out ones are not.
+    let failed_dev = a["dev"]["failures"].as_u64().unwrap();
+    assert_eq!(a["dev"]["failures_root_cause_agreed"], 0);
+    assert_eq!(t.matches("[dev]").count() as u64, failed_dev, "{t}");
+    assert!(!t.contains("[held_out]"), "{t}");
+    // Another recording under a judged name.
+    lines[1]["digest_sha256"] = "0".repeat(64).into();
+    write(&lines);
+    let o = cleartrace(&[
+        "analyze",
+        "agreement",
+        p(&ds),
+        "--labels",
+        p(&labels),
+        "--episodes",
+        p(&episodes),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("00-mug-l2-00-full.mcap: differs from the recording judged"),
+        "{}",
+        text(&o)
+    );
+    assert!(
+        text(&o).contains("1 of 4 labelled recordings are not the ones judged"),
+        "{}",
+        text(&o)
+    );
+}

@@ -119,3 +119,78 @@ fn the_taxonomy_agrees_with_the_labelled_episodes() {
         labels.len()
     );
 }
+
+/// The digests judges read hold measurements, never the taxonomy's
+/// conclusions: no root cause (except as the recorder's termination), no
+/// detail, phase, lift kind, planner finding or step-error category; they
+/// are the same bits each time; every recorded knock-out is in them with
+/// its time, and an object that fell off the table is said to have.
+#[test]
+fn digests_hold_measurements_and_no_conclusion() {
+    let dir = fixtures().join("taxonomy/episodes");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 40);
+    let conclusions: Vec<&str> = cleartrace_analyze::taxonomy::PLANNER_FINDINGS
+        .iter()
+        .chain(&cleartrace_analyze::taxonomy::STEP_LABELS)
+        .copied()
+        .chain([
+            "target_secured",
+            "after_drop",
+            "oscillation",
+            "hand_touched_obstacle",
+            "descent_and_closing",
+            "carry_and_hold",
+            "clearing_stroke",
+            "between_skills",
+            "other_skill",
+            "never_gripped",
+            "carried_too_low",
+            "slipped_in_hand",
+            "root cause",
+            "root_cause",
+        ])
+        .collect();
+    let mut fell = 0;
+    for f in &files {
+        let ep = cleartrace_record::read_episode(f).unwrap();
+        // The fixtures' file names say what they show; the digest names the
+        // file as given, so a neutral name is given.
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        let d = cleartrace_analyze::digest::digest(&ep, "episode.mcap");
+        assert_eq!(d, cleartrace_analyze::digest::digest(&ep, "episode.mcap"));
+        for line in d.lines() {
+            for c in &conclusions {
+                assert!(!line.contains(c), "{name}: the digest says {c:?}: {line}");
+            }
+            if !line.starts_with("recorded result:") {
+                for c in ROOT_CAUSES {
+                    assert!(!line.contains(c), "{name}: the digest says {c:?}: {line}");
+                }
+            }
+        }
+        for s in &ep.steps {
+            for (i, o) in s.outcome.knocked_out.iter().enumerate() {
+                let t = s.outcome.knocked_out_t_ns[i] as f64 * 1e-9;
+                let said = format!("{o} (first seen outside at {t:.2} s)");
+                assert!(d.contains(&said), "{name}: no {said:?}");
+            }
+            for a in &s.outcome.objects_after {
+                if a.world_from_object.translation_m[2] < -0.05 {
+                    fell += 1;
+                    assert!(
+                        d.contains(&format!("{} (fallen off the table)", a.name)),
+                        "{name}: {} fell and the digest does not say so",
+                        a.name
+                    );
+                }
+            }
+        }
+    }
+    assert!(fell > 0, "no labelled episode has an object off the table");
+}

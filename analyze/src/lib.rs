@@ -17,10 +17,12 @@
 //! # Ok(()) }
 //! ```
 
+pub mod agreement;
 mod causal;
 pub mod counterfactual;
 pub mod dataset;
 pub mod diff;
+pub mod digest;
 mod error;
 pub mod pages;
 pub mod query;

@@ -313,25 +313,32 @@ impl Report {
     /// What is known of how far the root causes can be trusted.
     pub fn agreement_sentence(&self) -> String {
         match &self.taxonomy_agreement {
-            Some(a) => format!(
-                "Taxonomy version {} agrees with judgements written by hand for {} labelled episodes (fixtures/taxonomy/): same root cause for {}, same root cause and detail for {}.",
-                a.taxonomy_version,
-                a.episodes,
-                Rate::new(u64::from(a.root_cause_agreed), u64::from(a.episodes)).cell(),
-                Rate::new(u64::from(a.detail_agreed), u64::from(a.episodes)).cell(),
-            ),
-            None => {
-                let measured = crate::taxonomy::measured_agreement_version();
+            Some(a) => {
+                let h = &a.held_out;
                 format!(
-                    "The agreement of these rules (taxonomy version {}{}) with judgements written blind has not been measured: {}.",
-                    self.taxonomy_version,
-                    if self.taxonomy == crate::taxonomy::TaxonomyConfig::default() { "" } else { ", with thresholds of its own" },
-                    match measured {
-                        Some(v) => format!("the only measured figure is for version {v}, against judgements written alongside those rules (in-sample), and is not quoted"),
-                        None => "no agreement figure is committed".to_string(),
-                    }
+                    "On the held-out half of the blind judgements (fixtures/taxonomy/blind/: written from raw-data digests without the rules' output, committed in {}; rules of {}), taxonomy version {} agrees with the judged root cause on {} of the failures, and with root cause and detail on {}; the development half, which rules may have been fitted to, is not quoted.",
+                    short(&a.labels_commit),
+                    short(&a.rules_commit),
+                    a.taxonomy_version,
+                    Rate::new(u64::from(h.failures_root_cause_agreed), u64::from(h.failures)).cell(),
+                    Rate::new(u64::from(h.failures_detail_agreed), u64::from(h.failures)).cell(),
                 )
             }
+            None => format!(
+                "The agreement of these rules (taxonomy version {}{}) with blind judgements has not been measured{}.",
+                self.taxonomy_version,
+                if self.taxonomy == crate::taxonomy::TaxonomyConfig::default() {
+                    ""
+                } else {
+                    ", with thresholds of its own"
+                },
+                match crate::agreement::committed_version() {
+                    Some(v) if v != self.taxonomy_version => format!(
+                        ": the committed figure is for version {v}, and is not quoted"
+                    ),
+                    _ => String::new(),
+                }
+            ),
         }
     }
 
@@ -1216,4 +1223,9 @@ fn method_rank(methods: &[String], method: &str) -> usize {
         .iter()
         .position(|m| m == method)
         .unwrap_or(usize::MAX)
+}
+
+/// A commit named by its first 12 hex digits.
+fn short(commit: &str) -> &str {
+    commit.get(..12).unwrap_or(commit)
 }

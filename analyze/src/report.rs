@@ -176,9 +176,10 @@ pub struct Report {
     pub taxonomy: crate::taxonomy::TaxonomyConfig,
     /// The version of the rules the dataset was exported with.
     pub taxonomy_version: u32,
-    /// The rules' agreement with the labelled episodes, when the dataset
-    /// used the version and the default thresholds it was measured for.
-    pub taxonomy_agreement: Option<crate::taxonomy::Agreement>,
+    /// The rules' agreement with the blind judgements
+    /// (`fixtures/taxonomy/blind/`), when the dataset used the version and
+    /// the default thresholds it was measured for.
+    pub taxonomy_agreement: Option<crate::agreement::BlindAgreement>,
     pub methods: Vec<String>,
     pub levels: Vec<i32>,
     pub targets: Vec<String>,
@@ -532,10 +533,8 @@ impl Report {
             summary,
             taxonomy: m.taxonomy.clone(),
             taxonomy_version: m.taxonomy_version,
-            taxonomy_agreement: crate::taxonomy::labelled_agreement().filter(|a| {
-                a.taxonomy_version == m.taxonomy_version
-                    && m.taxonomy == crate::taxonomy::TaxonomyConfig::default()
-            }),
+            taxonomy_agreement: crate::agreement::committed(m.taxonomy_version)
+                .filter(|_| m.taxonomy == crate::taxonomy::TaxonomyConfig::default()),
             methods,
             levels,
             targets,

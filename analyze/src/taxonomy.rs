@@ -166,13 +166,6 @@ pub fn labelled_agreement() -> Option<Agreement> {
     (a.taxonomy_version == TAXONOMY_VERSION).then_some(a)
 }
 
-/// The taxonomy version the committed agreement figure was measured for.
-pub fn measured_agreement_version() -> Option<u32> {
-    serde_json::from_str::<Agreement>(include_str!("../../fixtures/taxonomy/agreement.json"))
-        .ok()
-        .map(|a| a.taxonomy_version)
-}
-
 /// Largest taxonomy config file read, in bytes.
 pub const TAXONOMY_CONFIG_MAX_BYTES: u64 = 1 << 20;
 

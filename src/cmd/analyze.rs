@@ -138,6 +138,129 @@ pub struct DiffArgs {
     pub json: bool,
 }
 
+#[derive(Debug, clap::Args)]
+pub struct AgreementArgs {
+    /// The dataset whose root causes are checked (`bench --out B` writes `B/dataset`).
+    pub dataset: PathBuf,
+    /// The blind judgements (`fixtures/taxonomy/blind/labels.jsonl`).
+    #[arg(long)]
+    pub labels: PathBuf,
+    /// The directory the labels' `episode` paths are relative to (`B/episodes`).
+    #[arg(long)]
+    pub episodes: PathBuf,
+    /// List the held-out half's disagreements too. Rules fitted after
+    /// reading them are no longer measured by that half.
+    #[arg(long)]
+    pub show_held_out: bool,
+    /// Write the figure reports quote to this file, with the two commits.
+    #[arg(long, requires_all = ["labels_commit", "rules_commit"])]
+    pub out: Option<PathBuf>,
+    /// The commit that added the labels.
+    #[arg(long)]
+    pub labels_commit: Option<String>,
+    /// The commit of the rules measured.
+    #[arg(long)]
+    pub rules_commit: Option<String>,
+}
+
+pub fn agreement(args: AgreementArgs) -> Result<u8> {
+    use cleartrace_analyze::agreement as ag;
+    let labels = ag::read_labels(&args.labels)?;
+    if labels.is_empty() {
+        bail!("{}: no labels", args.labels.display());
+    }
+    // The recordings must be the ones judged.
+    let differ: Vec<String> = cleartrace_record::parallel::map_all_cores(&labels, |l| {
+        let path = args.episodes.join(&l.episode);
+        match cleartrace_record::read_episode(&path) {
+            Ok(ep) => {
+                let d = cleartrace_analyze::digest::digest(&ep, &l.episode);
+                (cleartrace_schemas::sha256_hex(d.as_bytes()) != l.digest_sha256)
+                    .then(|| format!("{}: differs from the recording judged", path.display()))
+            }
+            Err(e) => Some(format!("{}: {e}", path.display())),
+        }
+    })
+    .into_iter()
+    .flatten()
+    .collect();
+    if !differ.is_empty() {
+        for d in differ.iter().take(10) {
+            eprintln!("error: {d}");
+        }
+        eprintln!(
+            "error: {} of {} labelled recordings are not the ones judged: the labels are for another simulation or run; draw and judge again (docs/TAXONOMY.md)",
+            differ.len(),
+            labels.len()
+        );
+        return Ok(exit::FAILURE);
+    }
+    let ds = Dataset::open(&args.dataset)?;
+    let compared = ag::compare(&labels, &ds.episode_refs()?, &args.dataset)?;
+    let tallies = ag::tally(&compared);
+    let pct =
+        |a: u32, n: u32| cleartrace_analyze::stats::Rate::new(u64::from(a), u64::from(n)).cell();
+    for half in ag::HALVES {
+        let Some((all, cells)) = tallies.get(half) else {
+            continue;
+        };
+        println!(
+            "{half}: {} episodes, {} failed; root cause agreed on failures {}, with detail {}; on all episodes {}",
+            all.episodes,
+            all.failures,
+            pct(all.failures_root_cause_agreed, all.failures),
+            pct(all.failures_detail_agreed, all.failures),
+            pct(all.root_cause_agreed, all.episodes),
+        );
+        for ((m, l), t) in cells {
+            println!(
+                "  {m:<10} level {l}: {:>3} episodes, {:>3} failed, root cause {}, detail {}",
+                t.episodes,
+                t.failures,
+                pct(t.failures_root_cause_agreed, t.failures),
+                pct(t.failures_detail_agreed, t.failures)
+            );
+        }
+    }
+    for c in &compared {
+        if c.detail_agrees() || (c.label.half == "held_out" && !args.show_held_out) {
+            continue;
+        }
+        let show = |c: &Option<String>, d: &Option<String>| match (c, d) {
+            (Some(c), Some(d)) => format!("{c}/{d}"),
+            (Some(c), None) => c.clone(),
+            (None, _) => "none".into(),
+        };
+        println!(
+            "\n{} [{}]: judged {}, rules {}\n  {}",
+            c.label.episode,
+            c.label.half,
+            show(&c.label.root_cause, &c.label.detail),
+            show(&c.rules_cause, &c.rules_detail),
+            c.label.judgement
+        );
+    }
+    if let Some(out) = &args.out {
+        let a = ag::BlindAgreement {
+            taxonomy_version: ds.manifest.taxonomy_version,
+            labels_commit: args.labels_commit.clone().unwrap_or_default(),
+            rules_commit: args.rules_commit.clone().unwrap_or_default(),
+            dev: tallies.get("dev").map(|t| t.0.clone()).unwrap_or_default(),
+            held_out: tallies
+                .get("held_out")
+                .map(|t| t.0.clone())
+                .unwrap_or_default(),
+        };
+        cleartrace_record::durable::write_atomic(
+            out,
+            format!("{}\n", serde_json::to_string_pretty(&a)?).as_bytes(),
+            cleartrace_record::durable::Durability::None,
+        )?;
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(exit::OK)
+}
+
 /// Exports runs into a dataset with a progress bar; prints one line.
 pub fn export_runs(
     runs: &[RunInput],

@@ -19,10 +19,20 @@ pub struct Args {
     /// Leave out the per-step lines.
     #[arg(long)]
     pub no_steps: bool,
+    /// Print what the recording measured, step by step, as plain text: the
+    /// scene, each action and reason, the skill's feedback and every 0.2 s
+    /// the hand's height, the target's rise, fingers on the target, hand
+    /// links pressing obstacles and obstacles displaced. It holds no
+    /// conclusion of the taxonomy, for judging an episode by hand.
+    #[arg(long, conflicts_with_all = ["json", "no_steps"])]
+    pub digest: bool,
 }
 
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
+    if args.digest {
+        return digest(&files);
+    }
     let mut json_out = Vec::new();
     let mut failures = 0;
     for f in &files {
@@ -170,4 +180,32 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
     }
     s.push('\n');
     s
+}
+
+/// `--digest`: every file's digest in turn; a file that cannot be read is
+/// named on stderr and makes the exit code 1.
+fn digest(files: &[PathBuf]) -> Result<u8> {
+    let mut failures = 0;
+    for (i, f) in files.iter().enumerate() {
+        match cleartrace_record::read_episode(f) {
+            Ok(ep) => {
+                if i > 0 {
+                    println!();
+                }
+                print!(
+                    "{}",
+                    cleartrace_analyze::digest::digest(&ep, &f.display().to_string())
+                );
+            }
+            Err(e) => {
+                failures += 1;
+                eprintln!("error: {}: {e}", f.display());
+            }
+        }
+    }
+    Ok(if failures > 0 {
+        exit::FAILURE
+    } else {
+        exit::OK
+    })
 }
