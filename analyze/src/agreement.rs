@@ -129,7 +129,12 @@ pub fn compare(
                     label: l.clone(),
                     recorded_success: r.success,
                     rules_cause: r.root_cause.clone(),
-                    rules_detail: r.root_cause_detail.clone(),
+                    // `hand_touched_obstacle` is a tag of a grasp miss, not a
+                    // detail (docs/TAXONOMY.md); the judges' guide offers none.
+                    rules_detail: r
+                        .root_cause_detail
+                        .clone()
+                        .filter(|d| d != "hand_touched_obstacle"),
                 }),
                 [] => Err(AnalyzeError::Input {
                     path: dataset.into(),

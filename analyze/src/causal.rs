@@ -1,4 +1,4 @@
-//! Causes before effects (taxonomy version 3): for a knocked-out object,
+//! Causes before effects (taxonomy version 3 and later): for a knocked-out object,
 //! when it started moving, what moved it, which part of which skill was
 //! running and what state the target was in at that moment; for a grasp
 //! that touched the target and failed, what kind of lift failure it was.
@@ -113,20 +113,32 @@ fn grasp_marks(samples: &[TrajectorySample]) -> Option<(usize, usize)> {
     Some((low_end, top))
 }
 
-/// The cause of the earliest-starting knock-out of a step; `None` without a
-/// knock-out, or without the poses to time it (format 1.0).
+/// The cause of a step's first knock-out: the object first seen outside
+/// the workspace (the one that failed the trial; the recorder's
+/// `knocked_out_t_ns`), ties and recordings without those times by the
+/// earliest onset. `None` without a knock-out, or without the poses to time
+/// it (format 1.0).
 pub fn knockout_cause(
     s: &StepRecord,
     target_z0: Option<f64>,
     cfg: &TaxonomyConfig,
 ) -> Option<KnockoutCause> {
+    let left_ns = |name: &str| {
+        s.outcome
+            .knocked_out
+            .iter()
+            .position(|n| n == name)
+            .and_then(|i| s.outcome.knocked_out_t_ns.get(i).copied())
+            .unwrap_or(u64::MAX)
+    };
     s.outcome
         .knocked_out
         .iter()
         .filter_map(|name| one_knockout(s, name, target_z0, cfg))
         .min_by(|a, b| {
-            a.onset_s
-                .total_cmp(&b.onset_s)
+            left_ns(&a.object)
+                .cmp(&left_ns(&b.object))
+                .then(a.onset_s.total_cmp(&b.onset_s))
                 .then_with(|| a.object.cmp(&b.object))
         })
 }
@@ -183,11 +195,14 @@ fn one_knockout(
     // between two poses): it started at the last pose.
     let (first, still_ns) = motion_start(&poses, start, t0, move_m)
         .unwrap_or((poses.len() - 1, poses[poses.len() - 1].0));
+    let moving_from_start = first == 0 && poses.len() > 1;
     let moved_ns = poses[first].0;
+    // The motion began between the last still pose and the first moved one.
+    let onset_mid_ns = still_ns + (moved_ns.saturating_sub(still_ns)) / 2;
     let samples = &s.trajectory.samples;
     let action = s.action.kind().map(|k| k.as_str());
     // Already moving when the skill began: its first recorded pose is moved.
-    let phase = if first == 0 && poses.len() > 1 {
+    let phase = if moving_from_start {
         "between_skills"
     } else {
         match action {
@@ -195,7 +210,7 @@ fn one_knockout(
                 Some((low_end, top)) => {
                     let i = samples
                         .iter()
-                        .rposition(|t| t.t_ns <= still_ns)
+                        .rposition(|t| t.t_ns <= onset_mid_ns)
                         .unwrap_or(0);
                     if i <= low_end {
                         "descent_and_closing"
@@ -317,16 +332,16 @@ pub fn lift_kind(
     }
     let (_, top) = grasp_marks(samples)?;
     let peak = samples.iter().map(lift).fold(f64::MIN, f64::max);
-    let reached = peak >= cfg.success_height_m;
-    // A lift that never reached the height is judged at the top of the
-    // lift (before the skill opens the hand); one that reached it, at the
-    // end of the hold.
-    let at = if reached { samples.len() - 1 } else { top };
-    let peak_before = samples[..=at].iter().map(lift).fold(f64::MIN, f64::max);
+    if peak >= cfg.success_height_m {
+        return Some(hold_end_kind(samples, z0, rate, cfg));
+    }
+    // A lift that never reached the height is judged at the top of the lift
+    // (before the skill opens the hand).
+    let peak_before = samples[..=top].iter().map(lift).fold(f64::MIN, f64::max);
     // In the hand: still above `lift_min_m`, whatever the finger-contact
     // count of that one sample says (it flickers on a target resting in the
     // palm at 0.5 N).
-    let end = lift(&samples[at]);
+    let end = lift(&samples[top]);
     Some(if end < cfg.lift_min_m {
         "dropped"
     } else if peak_before - end > cfg.slip_min_m {
@@ -334,6 +349,51 @@ pub fn lift_kind(
     } else {
         "carried_too_low"
     })
+}
+
+/// How long a target that leaves the hand takes to fall from the success
+/// height to the table, with margin (s): 15 cm of free fall takes 0.17 s. A
+/// target still above `lift_min_m` this long after it sank below the height
+/// was sinking in the fingers, not falling.
+const FALL_S: f64 = 0.3;
+
+/// What ended the hold of a target that reached the success height: the
+/// end of its longest stretch at or above it. It fell to the table within
+/// [`FALL_S`] (`dropped`), sank below the height in the fingers
+/// (`slipped_in_hand`), or stayed up until the samples ended
+/// (`carried_too_low`: the skill ended the hold early).
+fn hold_end_kind(
+    samples: &[TrajectorySample],
+    z0: f64,
+    rate_hz: f64,
+    cfg: &TaxonomyConfig,
+) -> &'static str {
+    let lift = |t: &TrajectorySample| t.world_from_target.translation_m[2] - z0;
+    let (mut run, mut best, mut best_end) = (0usize, 0usize, 0usize);
+    for (i, t) in samples.iter().enumerate() {
+        if lift(t) >= cfg.success_height_m {
+            run += 1;
+            if run > best {
+                best = run;
+                best_end = i;
+            }
+        } else {
+            run = 0;
+        }
+    }
+    let after = best_end + 1;
+    if after >= samples.len() {
+        return "carried_too_low";
+    }
+    let window = (FALL_S * rate_hz).ceil() as usize;
+    let fell = samples[after..(after + window).min(samples.len())]
+        .iter()
+        .any(|t| lift(t) < cfg.lift_min_m);
+    if fell {
+        "dropped"
+    } else {
+        "slipped_in_hand"
+    }
 }
 
 #[cfg(test)]
@@ -468,5 +528,116 @@ mod tests {
             _ => 0.0,
         });
         assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("slipped_in_hand"));
+    }
+
+    /// Moves the obstacle's 10 Hz poses by `dx(i)` along x from where the
+    /// step found it.
+    fn move_obstacle(s: &mut StepRecord, name: &str, dx: impl Fn(usize) -> f64) {
+        let start = s
+            .observation
+            .objects
+            .iter()
+            .find(|o| o.name == name)
+            .unwrap()
+            .world_from_object;
+        for (i, t) in s.trajectory.samples.iter_mut().enumerate() {
+            for p in t.obstacle_poses.iter_mut().filter(|p| p.name == name) {
+                p.world_from_object = start;
+                p.world_from_object.translation_m[0] += dx(i);
+            }
+        }
+    }
+
+    #[test]
+    fn the_phase_is_read_in_the_middle_of_the_onset_interval() {
+        let cfg = TaxonomyConfig::default();
+        let (mut s, z0) = grasp_step(599, rides);
+        let name = s.outcome.knocked_out[0].clone();
+        // Still on the pose at sample 198 (the closing plateau, the TCP
+        // within 5 mm of its lowest, ends at 203), the pose at 204 missing,
+        // 5 cm away on the one at 210: it started moving between 198 and
+        // 210, and the middle of that interval (204) is the lift.
+        move_obstacle(&mut s, &name, |i| {
+            if i > 198 {
+                0.05 + 0.01 * (i - 198) as f64
+            } else {
+                0.0
+            }
+        });
+        s.trajectory.samples[204].obstacle_poses.clear();
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!(k.phase, "lift", "{k:?}");
+        assert!((k.onset_s - 198.0 / RATE_HZ).abs() < 1e-9, "{}", k.onset_s);
+        // Shoved during the closing itself: the closing.
+        move_obstacle(&mut s, &name, |i| match i {
+            0..150 => 0.0,
+            _ => 0.01 * (i - 150) as f64,
+        });
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!(k.phase, "descent_and_closing", "{k:?}");
+    }
+
+    #[test]
+    fn the_first_object_out_is_the_one_described() {
+        let cfg = TaxonomyConfig::default();
+        let (mut s, z0) = grasp_step(260, rides);
+        let first = s.outcome.knocked_out[0].clone();
+        // A second obstacle set moving during the closing, slower, out later.
+        let mut other = s
+            .observation
+            .objects
+            .iter()
+            .find(|o| o.name == first)
+            .unwrap()
+            .clone();
+        other.name = "slow_ball".into();
+        other.world_from_object.translation_m[1] += 0.3;
+        s.observation.objects.push(other.clone());
+        for (i, t) in s.trajectory.samples.iter_mut().enumerate() {
+            if !t.obstacle_poses.is_empty() {
+                let mut p = other.world_from_object;
+                if i > 120 {
+                    p.translation_m[1] += 0.004 * (i - 120) as f64;
+                }
+                t.obstacle_poses.push(ObjectPose {
+                    name: other.name.clone(),
+                    world_from_object: p,
+                });
+            }
+        }
+        let out_first = s.outcome.knocked_out_t_ns[0];
+        s.outcome.knocked_out_t_ns[0] = s.trajectory.samples[300].t_ns;
+        s.outcome.knocked_out.push(other.name.clone());
+        s.outcome.knocked_out_t_ns.push(out_first);
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!(
+            (k.object.as_str(), k.phase),
+            (first.as_str(), "lift"),
+            "{k:?}"
+        );
+        // Without the times, the earliest onset.
+        s.outcome.knocked_out_t_ns.clear();
+        let k = knockout_cause(&s, Some(z0), &cfg).unwrap();
+        assert_eq!(k.object, "slow_ball", "{k:?}");
+    }
+
+    #[test]
+    fn a_hold_is_ended_by_a_drop_or_a_slip_in_the_fingers() {
+        let cfg = TaxonomyConfig::default();
+        // Up to 16.5 cm, then sinking 1 mm a sample in the fingers: below
+        // 15 cm and still 8 cm up 0.3 s later, on the table only later.
+        let (s, z0) = grasp_step(599, |i, z| match i {
+            200..300 => z - 0.05,
+            300..400 => (0.165 - 0.001 * (i - 300) as f64).max(0.0),
+            _ => 0.0,
+        });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("slipped_in_hand"));
+        // Falling out: on the table 0.1 s after it left the height.
+        let (s, z0) = grasp_step(599, |i, z| match i {
+            200..300 => z - 0.05,
+            300..306 => 0.14 - 0.02 * (i - 300) as f64,
+            _ => 0.0,
+        });
+        assert_eq!(lift_kind(&s, Some(z0), &cfg), Some("dropped"));
     }
 }

@@ -624,8 +624,8 @@ impl Report {
         Table {
             name: "knockouts",
             title: "Knock-outs: which object, when it started to move, what moved it".into(),
-            note: "Every step in which an object left the workspace (the object that started moving first), counted per method. \
-                   Phase: the part of the skill running at the last recorded pose at which the object was still where the step found it \
+            note: "Every step in which an object left the workspace (the first object out), counted per method. \
+                   Phase: the part of the skill running when it started to move, between the last recorded pose at which it was still where the step found it and the next \
                    (descent_and_closing, lift, carry_and_hold of a grasp; clearing_stroke; between_skills: already moving when the step began). \
                    Moved by: a hand link in contact with it just before (hand), a moving neighbour beside it (object), or neither recorded (unknown). \
                    Target then: untouched, touched, lifted (above lift_min_m), at_height (success height), held (the 2 s hold complete). docs/TAXONOMY.md."

@@ -109,7 +109,7 @@ pub struct StepRow {
     pub obstacle_contact_ticks: Option<i32>,
     /// The obstacles a robot link touched, sorted (format 1.1).
     pub contacted_obstacles: Vec<String>,
-    /// The knocked-out object of this step that started moving first; null
+    /// The knocked-out object of this step first seen outside the workspace; null
     /// without a knock-out or without the poses to time it (1.0 files), as
     /// are the other `knockout_` columns.
     pub knockout_object: Option<String>,

@@ -143,7 +143,7 @@ impl TaxonomyConfig {
 
 /// Version of the rules. It changes whenever a rule does, so that an
 /// agreement rate is quoted only for the rules it was measured on.
-pub const TAXONOMY_VERSION: u32 = 3;
+pub const TAXONOMY_VERSION: u32 = 4;
 
 /// How often the taxonomy agrees with the hand-labelled episodes of
 /// `fixtures/taxonomy/` (measured by the `taxonomy_labels` test, which
@@ -439,17 +439,22 @@ pub fn root_cause(ep: &EpisodeRow, steps: &[StepRow], cfg: &TaxonomyConfig) -> O
         if max_lift_m < cfg.success_height_m {
             // Below `lift_min_m` without samples to say more: never gripped.
             let kind = kind.or((max_lift_m < cfg.lift_min_m).then_some("never_gripped"));
+            // A hand that lifted an obstacle while the target only got a
+            // touch lifted the wrong object.
+            if kind == Some("never_gripped") && lifted_other {
+                return d("wrong_object", None);
+            }
             return d("lift_failure", kind);
         }
         if !crate::causal::hold_complete(hold_time_s, cfg) {
             return d("hold_failure", kind);
         }
     }
-    // 10. Something other than the target went up.
+    // 9. Something other than the target went up.
     if lifted_other {
         return d("wrong_object", None);
     }
-    // 11. Everything else: the budget ran out.
+    // 10. Everything else: the budget ran out.
     d("budget_exhausted", None)
 }
 
@@ -896,6 +901,23 @@ mod tests {
         let mut g = grasp(0, 0);
         g.obstacle_rise_m = Some(0.12);
         assert_eq!(cause(&ep, vec![g]), Some(("wrong_object", None)));
+        // An obstacle went up while the target only got a touch: the wrong
+        // object, not a lift failure.
+        let mut touched = grasp(0, 4);
+        touched.obstacle_rise_m = Some(0.12);
+        touched.lift_kind = Some("never_gripped".into());
+        touched.max_target_lift_m = Some(0.01);
+        assert_eq!(
+            cause(&ep, vec![touched.clone()]),
+            Some(("wrong_object", None))
+        );
+        // Carried, if too low: the target's lift failure.
+        touched.lift_kind = Some("carried_too_low".into());
+        touched.max_target_lift_m = Some(0.1);
+        assert_eq!(
+            cause(&ep, vec![touched]),
+            Some(("lift_failure", Some("carried_too_low")))
+        );
     }
 
     #[test]
