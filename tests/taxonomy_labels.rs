@@ -194,3 +194,43 @@ fn digests_hold_measurements_and_no_conclusion() {
     }
     assert!(fell > 0, "no labelled episode has an object off the table");
 }
+
+/// The blind set as committed: every line reads, each method and level
+/// cell holds at least 60 drawn episodes split into two halves, and the
+/// figure reports quote counts the held-out half of this very file.
+#[test]
+fn the_blind_set_is_well_formed_and_the_quoted_figure_counts_it() {
+    use cleartrace_analyze::agreement::{read_labels, BlindAgreement};
+    let labels = read_labels(&fixtures().join("taxonomy/blind/labels.jsonl")).unwrap();
+    let mut cells: std::collections::BTreeMap<(String, i32), (u32, u32)> = Default::default();
+    for l in &labels {
+        let c = cells.entry((l.method.clone(), l.level)).or_default();
+        if l.half == "dev" {
+            c.0 += 1;
+        } else {
+            c.1 += 1;
+        }
+        assert!(
+            l.judgement.len() >= 40,
+            "{}: the judgement says too little",
+            l.episode
+        );
+        assert_eq!(l.digest_sha256.len(), 64, "{}", l.episode);
+    }
+    assert_eq!(cells.len(), 9, "{cells:?}");
+    for (cell, (dev, held)) in &cells {
+        assert!(dev + held >= 60, "{cell:?}: {dev} + {held}");
+        assert!(dev.abs_diff(*held) <= 1, "{cell:?}: {dev} against {held}");
+    }
+    let text = std::fs::read_to_string(fixtures().join("taxonomy/blind/agreement.json")).unwrap();
+    let a: Option<BlindAgreement> = serde_json::from_str(&text).unwrap();
+    if let Some(a) = a {
+        let held: Vec<_> = labels.iter().filter(|l| l.half == "held_out").collect();
+        assert_eq!(a.held_out.episodes as usize, held.len());
+        assert_eq!(
+            a.held_out.failures as usize,
+            held.iter().filter(|l| l.root_cause.is_some()).count()
+        );
+        assert!(a.labels_commit.len() == 40 && a.rules_commit.len() == 40);
+    }
+}
