@@ -120,3 +120,231 @@ fn the_knockout_bound_is_recorded_and_replays_use_it() {
         text(&o)
     );
 }
+
+/// `replay --replan`: a planner that agrees with the recording keeps every
+/// episode and simulates nothing; one that differs branches at the first
+/// step it differs, and its outcomes, step digests included, are those of a
+/// full new run with that planner on the same scenes.
+#[test]
+fn replanning_keeps_what_agrees_and_branches_where_it_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = dir.path().join("scenes");
+    std::fs::create_dir_all(&scenes).unwrap();
+    for s in [
+        "apple-l1-00",
+        "mug-l2-04",
+        "mini_soccer_ball-l2-03",
+        "pear-l3-08",
+    ] {
+        std::fs::copy(
+            common::root().join(format!("fixtures/clutter-bench/{s}.json")),
+            scenes.join(format!("{s}.json")),
+        )
+        .unwrap();
+    }
+    // A scripted planner that pushes at every step, and the heuristic.
+    let script = dir.path().join("push.txt");
+    std::fs::write(
+        &script,
+        "{\"action\": \"push\", \"args\": {\"side\": \"left\", \"dist_m\": 0.05}, \"reason\": \"scripted\"}\n"
+            .repeat(40),
+    )
+    .unwrap();
+    let scripted = dir.path().join("scripted");
+    ok(&[
+        "record",
+        "--scenes",
+        p(&scenes),
+        "--planner",
+        "scripted",
+        "--script",
+        p(&script),
+        "--out",
+        p(&scripted),
+    ]);
+    let heuristic = dir.path().join("heuristic");
+    ok(&[
+        "record",
+        "--scenes",
+        p(&scenes),
+        "--planner",
+        "heuristic",
+        "--out",
+        p(&heuristic),
+    ]);
+    let episodes = |d: &std::path::Path| {
+        let mut v: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+            .collect();
+        v.sort();
+        v
+    };
+
+    // The heuristic on its own recordings: every episode kept.
+    let same = dir.path().join("same");
+    let s = ok(&[
+        "replay",
+        p(&heuristic),
+        "--replan",
+        "--planner",
+        "heuristic",
+        "--out",
+        p(&same),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&s[s.find('{').unwrap()..]).unwrap();
+    let eps = v["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 4);
+    for e in eps {
+        assert_eq!(e["verdict"], "kept", "{e}");
+        assert_eq!(e["steps_simulated"], 0, "{e}");
+        assert!(e["path"].is_null(), "{e}");
+    }
+    let calls: u64 = eps
+        .iter()
+        .map(|e| e["planner_calls"].as_u64().unwrap())
+        .sum();
+    let steps: usize = episodes(&heuristic)
+        .iter()
+        .map(|f| cleartrace_record::read_episode(f).unwrap().steps.len())
+        .sum();
+    assert_eq!(calls as usize, steps, "one planner call per recorded step");
+
+    // The heuristic on the pushing planner's recordings: a branch at the
+    // first step the heuristic does not push, equal to the full heuristic run.
+    let out = dir.path().join("replanned");
+    let o = cleartrace(&[
+        "replay",
+        p(&scripted),
+        "--replan",
+        "--planner",
+        "heuristic",
+        "--out",
+        p(&out),
+        "--json",
+        "--fail-on-regression",
+    ]);
+    let s = text(&o);
+    let v: serde_json::Value = serde_json::from_str(&s[s.find('{').unwrap()..]).unwrap();
+    let eps = v["episodes"].as_array().unwrap();
+    let mut branched = 0;
+    for (e, full) in eps.iter().zip(episodes(&heuristic)) {
+        let full = cleartrace_record::read_episode(&full).unwrap();
+        let full_success = full.outcome.as_ref().unwrap().succeeded();
+        assert_eq!(e["success"], full_success, "{e}");
+        if e["verdict"] == "kept" {
+            continue;
+        }
+        branched += 1;
+        let at = e["changed_step"].as_u64().unwrap() as usize;
+        assert!(
+            e["new_action"].as_str().unwrap() != "push(left, 0.05)",
+            "{e}"
+        );
+        let b = cleartrace_record::read_episode(e["path"].as_str().unwrap()).unwrap();
+        assert_eq!(b.steps.len(), full.steps.len(), "{e}");
+        for (x, y) in b.steps.iter().zip(&full.steps) {
+            assert_eq!(x.trajectory.final_digest, y.trajectory.final_digest, "{e}");
+        }
+        let lineage = b.header.lineage.as_ref().unwrap();
+        assert_eq!(lineage.mode, "replan");
+        assert!(
+            lineage
+                .changes
+                .contains(&format!("replanned_from_step={at}")),
+            "{lineage:?}"
+        );
+        assert_eq!(
+            e["steps_simulated"].as_u64().unwrap() as usize,
+            b.steps.len()
+        );
+    }
+    assert!(branched >= 1, "{s}");
+    let broken = eps.iter().any(|e| e["verdict"] == "broken");
+    assert_eq!(o.status.code(), Some(if broken { 1 } else { 0 }), "{s}");
+    // The table and the summary file.
+    let s = ok(&[
+        "replay",
+        p(&scripted),
+        "--replan",
+        "--planner",
+        "heuristic",
+        "--out",
+        p(&out),
+    ]);
+    assert!(
+        s.contains("| level | episodes | kept |") && s.contains("cost:"),
+        "{s}"
+    );
+    assert!(out.join("replan.json").is_file());
+}
+
+/// `--prompt FILE`: every step names the template and its SHA-256, the
+/// messages are rendered from it, the header carries its text so that a
+/// strict replay finds the same prompts; a broken template stops `record`
+/// before any episode, naming the file and the line.
+#[test]
+fn a_prompt_file_is_recorded_by_name_and_hash_and_replays_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let builtin =
+        std::fs::read_to_string(common::root().join("replay/prompts/adaclear-v1.j2")).unwrap();
+    let mine = builtin.replace(
+        "Your goal is to clear obstacles and grasp the target object.",
+        "Your goal is to clear obstacles and grasp the target object. Prefer pulling toward the robot.",
+    );
+    assert_ne!(mine, builtin);
+    let prompt = dir.path().join("pull-first.j2");
+    std::fs::write(&prompt, &mine).unwrap();
+    let run = dir.path().join("run");
+    ok(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/mug-l2-04.json",
+        "--prompt",
+        p(&prompt),
+        "--out",
+        p(&run),
+    ]);
+    let file = run.join("mug-l2-04-full.mcap");
+    let ep = cleartrace_record::read_episode(&file).unwrap();
+    let version = format!(
+        "pull-first sha256:{}",
+        cleartrace_schemas::sha256_hex(mine.as_bytes())
+    );
+    assert_eq!(
+        ep.header.planner.prompt_template_version.as_deref(),
+        Some(version.as_str())
+    );
+    for s in &ep.steps {
+        assert_eq!(s.prompt.template_version, version);
+        let system = serde_json::to_string(&s.prompt.messages[0]).unwrap();
+        assert!(
+            system.contains("Prefer pulling toward the robot."),
+            "{system}"
+        );
+    }
+    let s = ok(&["replay", p(&file)]);
+    assert!(s.contains("identical") || s.contains("IDENTICAL"), "{s}");
+
+    let broken = dir.path().join("broken.j2");
+    std::fs::write(&broken, "{% block system %}{{ target }{% endblock %}").unwrap();
+    let out = dir.path().join("never");
+    let o = cleartrace(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/mug-l2-04.json",
+        "--prompt",
+        p(&broken),
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("broken.j2") && text(&o).contains("line 1"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.join("mug-l2-04-full.mcap").exists());
+}

@@ -18,7 +18,7 @@ use cleartrace_schemas::{
 use cleartrace_sim::camera::Camera;
 use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
 
-use crate::prompt::{self, StepInput, TEMPLATE_VERSION};
+use crate::prompt::{StepInput, TEMPLATE_VERSION};
 use crate::source::{cache_key, PlanRequest, Planner, Reply};
 use cleartrace_schemas::reply::{parse_plan, Parsed};
 
@@ -32,6 +32,15 @@ pub enum EngineError {
     /// The episode has no scene to simulate (recorded at an external boundary).
     #[error("{0}")]
     NotSimulable(String),
+    /// The planner could not be built.
+    #[error("planner: {0}")]
+    Planner(String),
+    /// A re-planned episode's replayed prefix is not the recording's.
+    #[error("{0}")]
+    PrefixDiverged(String),
+    /// The prompt template failed to render.
+    #[error(transparent)]
+    Prompt(#[from] crate::prompt::PromptError),
 }
 
 /// How an episode is run.
@@ -54,6 +63,9 @@ pub struct EngineConfig {
     pub lineage: Option<Lineage>,
     /// An extra line for the system prompt: a changed prompt, as an experiment.
     pub prompt_note: Option<String>,
+    /// The template the prompts are rendered from (default: the paper's,
+    /// `adaclear-v1`; `--prompt FILE`).
+    pub prompt: std::sync::Arc<crate::prompt::PromptTemplate>,
     pub parser: cleartrace_schemas::reply::ParseOptions,
     /// When the recording is synced to the disk (default: every step).
     pub durability: Durability,
@@ -75,6 +87,7 @@ impl EngineConfig {
             source: Source::Sim,
             lineage: None,
             prompt_note: None,
+            prompt: crate::prompt::PromptTemplate::builtin(),
             parser: cleartrace_schemas::reply::ParseOptions::default(),
             durability: Durability::default(),
         }
@@ -146,6 +159,11 @@ pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig)
         "skills.stuck_fraction".into(),
         config.skills.stuck_fraction.to_string(),
     );
+    // A template other than the built-in one travels with the recording,
+    // so that a replay renders the same prompts.
+    if config.prompt.version() != TEMPLATE_VERSION {
+        settings.insert("prompt.template".into(), config.prompt.text().into());
+    }
     let robot = RobotDescription {
         control_rate_hz: config.sim.control_rate_hz(),
         ..RobotDescription::default()
@@ -165,7 +183,7 @@ pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig)
         planner: PlannerConfig {
             kind,
             request,
-            prompt_template_version: Some(TEMPLATE_VERSION.into()),
+            prompt_template_version: Some(config.prompt.version().into()),
             max_steps: config.max_steps,
             max_replans: config.max_replans,
             settings: planner.settings(),
@@ -455,7 +473,11 @@ pub fn run_episode(
                     message = "the plan ran to its end without success".into();
                     break;
                 };
-                let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/plan-step"), Vec::new());
+                let p = Prompt::new(
+                    step,
+                    format!("{}/plan-step", config.prompt.version()),
+                    Vec::new(),
+                );
                 let raw = parsed.as_ref().ok().map(|x| {
                     let mut v = serde_json::to_value(&x.action).unwrap_or_default();
                     v["reason"] = x.reason.clone().into();
@@ -470,7 +492,10 @@ pub fn run_episode(
                 (p, r, parsed)
             }
             Method::NoReplan => {
-                let messages = prompt::plan_messages(&ep.target, &obs.objects, &obs.image.sha256);
+                let messages =
+                    config
+                        .prompt
+                        .plan_messages(&ep.target, &obs.objects, &obs.image.sha256)?;
                 let req = Ask {
                     step,
                     messages: &messages,
@@ -493,7 +518,11 @@ pub fn run_episode(
                     })
                 });
                 plan = Some(items);
-                (Prompt::new(step, TEMPLATE_VERSION, messages), r, first)
+                (
+                    Prompt::new(step, config.prompt.version(), messages),
+                    r,
+                    first,
+                )
             }
             Method::Full => {
                 let shown: Vec<(String, Feedback)> = ep
@@ -508,13 +537,13 @@ pub fn run_episode(
                         )
                     })
                     .collect();
-                let mut messages = prompt::step_messages(&StepInput {
+                let mut messages = config.prompt.step_messages(&StepInput {
                     step,
                     target: &ep.target,
                     objects: &obs.objects,
                     image_sha256: &obs.image.sha256,
                     history: &shown,
-                });
+                })?;
                 if let Some(note) = &config.prompt_note {
                     messages[0]
                         .content
@@ -535,7 +564,11 @@ pub fn run_episode(
                     &names,
                     &config.parser,
                 );
-                (Prompt::new(step, TEMPLATE_VERSION, messages), r, parsed)
+                (
+                    Prompt::new(step, config.prompt.version(), messages),
+                    r,
+                    parsed,
+                )
             }
         };
         let key = cache_key(&request, &prompt.messages);

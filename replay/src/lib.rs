@@ -19,6 +19,7 @@ pub mod engine;
 pub mod heuristic;
 pub mod lookahead;
 pub mod prompt;
+pub mod replan;
 pub mod replay;
 pub mod source;
 pub mod vlm;

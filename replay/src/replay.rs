@@ -185,6 +185,16 @@ pub fn config_of(ep: &Episode) -> EngineConfig {
     // The simulation parameters the episode was recorded with (an unreadable
     // value keeps the default, and the replay then says where it diverges).
     let _ = c.sim.apply_settings(&h.settings);
+    // The prompt template it was recorded with (an unreadable one keeps the
+    // built-in template, and the replay says where the prompts diverge).
+    if let (Some(text), Some(version)) = (
+        h.settings.get("prompt.template"),
+        h.planner.prompt_template_version.as_deref(),
+    ) {
+        if let Ok(t) = crate::prompt::PromptTemplate::from_recorded(version, text) {
+            c.prompt = std::sync::Arc::new(t);
+        }
+    }
     c
 }
 

@@ -114,6 +114,11 @@ pub struct BenchArgs {
     /// Taxonomy thresholds for the export (JSON, see docs/TAXONOMY.md).
     #[arg(long)]
     pub taxonomy_config: Option<PathBuf>,
+    /// Render the prompts from this template instead of the paper's
+    /// (docs/PROMPTS.md); with the built-in planners the prompts are
+    /// recorded but do not change their decisions.
+    #[arg(long, value_name = "FILE")]
+    pub prompt: Option<PathBuf>,
     /// Also search the decisive step of every failure of `full` (analyze
     /// counterfactual, with the heuristic carrying the branches on) and put
     /// the decisive-mistake tables in the report. Slow: tens of branches per

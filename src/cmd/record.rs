@@ -171,9 +171,57 @@ pub struct Args {
     /// scene once (docs/SCALE.md).
     #[arg(long, value_name = "I/N")]
     pub shard: Option<cleartrace_schemas::Shard>,
+    /// Render the prompts from this template (minijinja; docs/PROMPTS.md)
+    /// instead of the paper's (`adaclear-v1`). Its name and SHA-256 go into
+    /// every recorded step, and its text into the header, so that replays
+    /// render the same prompts.
+    #[arg(long, value_name = "FILE")]
+    pub prompt: Option<PathBuf>,
+}
+
+/// The template of `--prompt`, or the built-in one.
+pub fn prompt_template(
+    path: Option<&std::path::Path>,
+) -> Result<std::sync::Arc<cleartrace_replay::prompt::PromptTemplate>> {
+    Ok(match path {
+        Some(p) => std::sync::Arc::new(cleartrace_replay::prompt::PromptTemplate::from_file(p)?),
+        None => cleartrace_replay::prompt::PromptTemplate::builtin(),
+    })
 }
 
 impl Args {
+    /// Every option at its default, with `planner`: the start of a planner
+    /// configuration built outside `record` (`replay --replan`).
+    pub fn builtin(planner: PlannerArg) -> Args {
+        Args {
+            command: None,
+            scenes: "fixtures/clutter-bench".into(),
+            method: MethodArg::Full,
+            planner,
+            knockout_bound: 0.25,
+            lookahead_depth: 2,
+            vlm_url: None,
+            model: None,
+            api_key_env: "OPENAI_API_KEY".into(),
+            json_mode: false,
+            stream: false,
+            ca_cert: None,
+            vlm_timeout: 120.0,
+            script: None,
+            cache: None,
+            miss_policy: MissArg::Live,
+            fault_rate: 0.0,
+            fault_seed: 1,
+            jobs: None,
+            limit: None,
+            out: None,
+            resume: false,
+            durability: DurabilityArg::Episode,
+            shard: None,
+            prompt: None,
+        }
+    }
+
     /// A built-in planner, no faults, no cache: what `cleartrace bench`
     /// runs for one method of `bench`, into `out`.
     pub fn for_bench(
@@ -187,6 +235,7 @@ impl Args {
             jobs,
             shard,
             knockout_bound,
+            prompt,
             ..
         } = bench;
         let (planner, knockout_bound) = (bench.planner.into(), *knockout_bound);
@@ -216,6 +265,7 @@ impl Args {
             resume: false,
             durability: DurabilityArg::Episode,
             shard,
+            prompt: prompt.clone(),
         }
     }
 }
@@ -264,7 +314,7 @@ fn now_ns() -> u64 {
         .unwrap_or(0)
 }
 
-fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
+pub fn make_planner(a: &Args) -> Result<Box<dyn Planner>> {
     let base: Box<dyn Planner> = match a.planner {
         PlannerArg::Heuristic => Box::new(Heuristic::new()),
         PlannerArg::Lookahead => {
@@ -421,6 +471,7 @@ pub fn run(args: Args) -> Result<u8> {
         bail!("--fault-rate {} is not in [0, 1]", args.fault_rate);
     }
     make_planner(&args)?; // check the configuration before any work
+    let template = prompt_template(args.prompt.as_deref())?;
     let files = crate::files::expand_json_paths(&args.scenes)?;
     let mut scenes: Vec<SceneConfig> = files
         .iter()
@@ -536,6 +587,7 @@ pub fn run(args: Args) -> Result<u8> {
                 cfg.seed = scene.seed.unwrap_or(0);
                 cfg.durability = durability;
                 cfg.sim.table_region_half_m = args.knockout_bound;
+                cfg.prompt = template.clone();
                 let r = run_episode(scene, planner.as_mut(), &cfg, &path)
                     .with_context(|| format!("episode {}", scene.scene_id))?;
                 recorded += 1;

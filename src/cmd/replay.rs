@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::ValueEnum;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions, Verdict};
 
@@ -24,16 +24,23 @@ pub enum WhatIfPlanner {
     Heuristic,
     /// The planner that simulates every candidate in a model of the observed scene.
     Lookahead,
+    /// An OpenAI-compatible endpoint (`--vlm-url`, `--model`), with `--replan`.
+    Vlm,
 }
 
 impl WhatIfPlanner {
     pub fn name(self) -> &'static str {
-        cleartrace_replay::branch::Continuation::from(self).as_str()
+        match self {
+            WhatIfPlanner::Vlm => "vlm",
+            p => cleartrace_replay::branch::Continuation::from(p).as_str(),
+        }
     }
 
     pub fn make(self) -> fn() -> Box<dyn cleartrace_replay::source::Planner> {
         match self {
-            WhatIfPlanner::Heuristic => || Box::new(cleartrace_replay::heuristic::Heuristic::new()),
+            WhatIfPlanner::Heuristic | WhatIfPlanner::Vlm => {
+                || Box::new(cleartrace_replay::heuristic::Heuristic::new())
+            }
             WhatIfPlanner::Lookahead => || Box::new(cleartrace_replay::lookahead::Lookahead::new()),
         }
     }
@@ -95,6 +102,33 @@ pub struct Args {
     /// the shards of a suite together replay every file once (docs/SCALE.md).
     #[arg(long, value_name = "I/N")]
     pub shard: Option<cleartrace_schemas::Shard>,
+    /// Re-plan (docs/REPLAN.md): ask --planner at each recorded step with
+    /// that step's recorded observation; while it chooses the recorded
+    /// action nothing is simulated; at the first step it differs, replay
+    /// up to it and let it carry the episode on (written to --out, with
+    /// lineage). Prints kept, changed, fixed and broken per level with
+    /// exact McNemar tests, and the cost against a full new run.
+    #[arg(long)]
+    pub replan: bool,
+    /// With --replan: exit 1 when any recorded success is broken.
+    #[arg(long, requires = "replan")]
+    pub fail_on_regression: bool,
+    /// Base URL of an OpenAI-compatible server, for `--planner vlm`.
+    #[arg(long)]
+    pub vlm_url: Option<String>,
+    /// Model name, for `--planner vlm`.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Environment variable holding the API key (never recorded).
+    #[arg(long, default_value = "OPENAI_API_KEY")]
+    pub api_key_env: String,
+    /// Reply cache directory, for `--planner vlm`: a second run against it
+    /// needs no server.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// With --replan: render the prompts from this template (docs/PROMPTS.md).
+    #[arg(long, value_name = "FILE", requires = "replan")]
+    pub prompt: Option<PathBuf>,
 }
 
 fn parse_perturb(spec: &str) -> Result<f64> {
@@ -167,7 +201,9 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
 impl From<WhatIfPlanner> for cleartrace_replay::branch::Continuation {
     fn from(p: WhatIfPlanner) -> Self {
         match p {
-            WhatIfPlanner::Heuristic => cleartrace_replay::branch::Continuation::Heuristic,
+            WhatIfPlanner::Heuristic | WhatIfPlanner::Vlm => {
+                cleartrace_replay::branch::Continuation::Heuristic
+            }
             WhatIfPlanner::Lookahead => cleartrace_replay::branch::Continuation::Lookahead,
         }
     }
@@ -350,6 +386,12 @@ pub fn run(args: Args) -> Result<u8> {
         }
         eprintln!("shard {shard}: {} of {all} files", files.len());
     }
+    if args.replan {
+        return replan(&args, &files);
+    }
+    if args.planner == Some(WhatIfPlanner::Vlm) {
+        anyhow::bail!("--planner vlm re-plans recorded episodes: add --replan");
+    }
     if let Some(spec) = &args.branch {
         return branch(&args, spec, &files);
     }
@@ -453,4 +495,179 @@ pub fn run(args: Args) -> Result<u8> {
         );
     }
     Ok(worst)
+}
+
+/// `replay RUN --replan --planner P`.
+fn replan(args: &Args, files: &[PathBuf]) -> Result<u8> {
+    use cleartrace_replay::replan::{replan, Replan, Verdict};
+    if args.method.is_some() || args.perturb.is_some() || args.trials > 1 || args.branch.is_some() {
+        anyhow::bail!("--replan does not combine with --method, --perturb, --trials or --branch");
+    }
+    let which = args
+        .planner
+        .context("--replan needs --planner heuristic|lookahead|vlm")?;
+    let planner_arg = match which {
+        WhatIfPlanner::Heuristic => crate::cmd::record::PlannerArg::Heuristic,
+        WhatIfPlanner::Lookahead => crate::cmd::record::PlannerArg::Lookahead,
+        WhatIfPlanner::Vlm => crate::cmd::record::PlannerArg::Vlm,
+    };
+    let mut rec = crate::cmd::record::Args::builtin(planner_arg);
+    rec.vlm_url = args.vlm_url.clone();
+    rec.model = args.model.clone();
+    rec.api_key_env = args.api_key_env.clone();
+    rec.cache = args.cache.clone();
+    // Check the planner and the template before any work.
+    crate::cmd::record::make_planner(&rec)?;
+    let prompt = crate::cmd::record::prompt_template(args.prompt.as_deref())?;
+    let planner_name = match which {
+        WhatIfPlanner::Vlm => format!("vlm model={}", args.model.as_deref().unwrap_or("")),
+        p => p.name().to_string(),
+    };
+    let out_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/replan"));
+    let r = Replan {
+        planner: Box::new(move || {
+            crate::cmd::record::make_planner(&rec).map_err(|e| crate::error_chain(&e))
+        }),
+        planner_name: planner_name.clone(),
+        prompt: prompt.clone(),
+        out_dir: out_dir.clone(),
+    };
+    let progress = Progress::new("re-planning", files.len() as u64);
+    let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
+    let results = parallel_map_jobs(files, jobs, |f| {
+        let out = replan(f, &r);
+        progress.inc();
+        out
+    });
+    progress.finish();
+    let mut reports = Vec::new();
+    for (f, res) in files.iter().zip(results) {
+        reports.push(res.map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?);
+    }
+    std::fs::create_dir_all(&out_dir)?;
+    let summary = serde_json::json!({
+        "planner": planner_name,
+        "prompt": prompt.version(),
+        "episodes": reports,
+    });
+    std::fs::write(
+        out_dir.join("replan.json"),
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print!(
+            "{}",
+            replan_table(&reports, &planner_name, prompt.version())
+        );
+        println!("episodes and replan.json in {}", out_dir.display());
+    }
+    let broken = reports.iter().any(|r| r.verdict == Verdict::Broken);
+    Ok(if args.fail_on_regression && broken {
+        crate::exit::FAILURE
+    } else {
+        crate::exit::OK
+    })
+}
+
+/// The re-planning answer: per episode that changed, then per level.
+fn replan_table(
+    reports: &[cleartrace_replay::replan::ReplanReport],
+    planner: &str,
+    prompt: &str,
+) -> String {
+    use cleartrace_replay::replan::Verdict;
+    use std::fmt::Write as _;
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "re-planned {} episodes with {planner}, prompt {prompt}",
+        reports.len()
+    );
+    for r in reports.iter().filter(|r| r.verdict != Verdict::Kept) {
+        let _ = writeln!(
+            o,
+            "  {:<40} {:<22} step {}: {} -> {}",
+            r.source
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            r.verdict.as_str(),
+            r.changed_step.unwrap_or(0),
+            r.recorded_action.as_deref().unwrap_or("-"),
+            r.new_action.as_deref().unwrap_or("-"),
+        );
+    }
+    let mut levels: Vec<u8> = reports.iter().map(|r| r.level).collect();
+    levels.sort_unstable();
+    levels.dedup();
+    let count = |rs: &[&cleartrace_replay::replan::ReplanReport], v: Verdict| {
+        rs.iter().filter(|r| r.verdict == v).count() as u64
+    };
+    let rows: Vec<(String, Vec<&cleartrace_replay::replan::ReplanReport>)> = levels
+        .iter()
+        .map(|l| {
+            (
+                format!("L{l}"),
+                reports.iter().filter(|r| r.level == *l).collect(),
+            )
+        })
+        .collect();
+    let p: Vec<f64> = rows
+        .iter()
+        .map(|(_, rs)| {
+            cleartrace_analyze::stats::mcnemar_exact(
+                count(rs, Verdict::Fixed),
+                count(rs, Verdict::Broken),
+            )
+        })
+        .collect();
+    let holm = cleartrace_analyze::stats::holm(&p);
+    let _ = writeln!(
+        o,
+        "\n| level | episodes | kept | changed, same outcome | fixed | broken | McNemar p | p (Holm) |\n|---|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for (i, (name, rs)) in rows.iter().enumerate() {
+        let _ = writeln!(
+            o,
+            "| {name} | {} | {} | {} | {} | {} | {:.3} | {:.3} |",
+            rs.len(),
+            count(rs, Verdict::Kept),
+            count(rs, Verdict::ChangedSameOutcome),
+            count(rs, Verdict::Fixed),
+            count(rs, Verdict::Broken),
+            p[i],
+            holm[i]
+        );
+    }
+    let all: Vec<&cleartrace_replay::replan::ReplanReport> = reports.iter().collect();
+    let (fixed, broken) = (count(&all, Verdict::Fixed), count(&all, Verdict::Broken));
+    let _ = writeln!(
+        o,
+        "| all | {} | {} | {} | {fixed} | {broken} | {:.3} | - |",
+        all.len(),
+        count(&all, Verdict::Kept),
+        count(&all, Verdict::ChangedSameOutcome),
+        cleartrace_analyze::stats::mcnemar_exact(fixed, broken)
+    );
+    if fixed + broken < 6 {
+        let _ = writeln!(
+            o,
+            "{} discordant episode(s) (fixed plus broken): fewer than the 6 an exact McNemar test needs to reach p < 0.05; the two planners cannot be told apart on these episodes.",
+            fixed + broken
+        );
+    }
+    let calls: u64 = reports.iter().map(|r| u64::from(r.planner_calls)).sum();
+    let simulated: u64 = reports.iter().map(|r| u64::from(r.steps_simulated)).sum();
+    let full: u64 = reports.iter().map(|r| u64::from(r.steps_full_run)).sum();
+    let _ = writeln!(
+        o,
+        "\ncost: {calls} planner calls; {simulated} steps simulated, where a full new run simulates {full} ({:.0}% saved)",
+        if full > 0 { 100.0 * (1.0 - simulated as f64 / full as f64) } else { 0.0 }
+    );
+    o
 }
