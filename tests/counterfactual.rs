@@ -240,7 +240,7 @@ fn replanning_keeps_what_agrees_and_branches_where_it_differs() {
         branched += 1;
         let at = e["changed_step"].as_u64().unwrap() as usize;
         assert!(
-            e["new_action"].as_str().unwrap() != "push(left, 0.05)",
+            e["new_action"].as_str().unwrap() != "push(left, 0.050)",
             "{e}"
         );
         let b = cleartrace_record::read_episode(e["path"].as_str().unwrap()).unwrap();

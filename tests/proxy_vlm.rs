@@ -523,3 +523,114 @@ fn bad_cache_entries_are_skipped_by_name_and_the_proxy_starts_with_the_rest() {
         );
     }
 }
+
+/// `replay --replan --planner vlm` against the loopback stand-in: a model
+/// that answers as the recording did keeps every episode; one that pushes
+/// at step 0 where the recording grasped branches at exactly step 0 of each
+/// episode, with the outcomes of a full new run of that model; and the
+/// comparison runs again from the cache alone, with no server.
+#[test]
+fn replanning_under_a_new_model_branches_where_it_answers_differently() {
+    if skip() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (up, url) = upstream(None);
+    let scenes = dir.path().join("scenes");
+    std::fs::create_dir_all(&scenes).unwrap();
+    for sc in ["mug-l2-04", "pear-l3-08"] {
+        std::fs::copy(
+            root().join(format!("fixtures/clutter-bench/{sc}.json")),
+            scenes.join(format!("{sc}.json")),
+        )
+        .unwrap();
+    }
+    let recorded = dir.path().join("plain");
+    let o = record_vlm(s(&scenes), &url, "plain", &recorded, &[]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let full = dir.path().join("agent-full");
+    let o = record_vlm(s(&scenes), &url, "agent", &full, &[]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let replan = |model: &str, vlm: &str, cache: &Path, out: &Path| -> Value {
+        let o = cleartrace(&[
+            "replay",
+            s(&recorded),
+            "--replan",
+            "--planner",
+            "vlm",
+            "--vlm-url",
+            vlm,
+            "--model",
+            model,
+            "--cache",
+            s(cache),
+            "--out",
+            s(out),
+            "--json",
+        ]);
+        let t = String::from_utf8_lossy(&o.stdout).to_string();
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{t}{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        serde_json::from_str(&t[t.find('{').unwrap()..]).unwrap()
+    };
+    let kept = replan(
+        "plain",
+        &url,
+        &dir.path().join("cache-plain"),
+        &dir.path().join("same"),
+    );
+    for e in kept["episodes"].as_array().unwrap() {
+        assert_eq!(e["verdict"], "kept", "{e}");
+    }
+    let cache = dir.path().join("cache-agent");
+    let changed = replan("agent", &url, &cache, &dir.path().join("agent"));
+    let eps = changed["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    for e in eps {
+        assert_eq!(e["changed_step"], 0, "{e}");
+        assert_eq!(e["recorded_action"], "grasp()", "{e}");
+        assert_eq!(e["new_action"], "push(left, 0.050)", "{e}");
+        let name = Path::new(e["source"].as_str().unwrap())
+            .file_name()
+            .unwrap()
+            .to_owned();
+        let f = cleartrace_record::read_episode(full.join(&name)).unwrap();
+        assert_eq!(e["success"], f.outcome.as_ref().unwrap().succeeded(), "{e}");
+        let b = cleartrace_record::read_episode(e["path"].as_str().unwrap()).unwrap();
+        assert_eq!(b.steps.len(), f.steps.len(), "{e}");
+        for (x, y) in b.steps.iter().zip(&f.steps) {
+            assert_eq!(x.trajectory.final_digest, y.trajectory.final_digest, "{e}");
+        }
+    }
+    // No server: the cache answers the same requests.
+    drop(up);
+    let again = replan(
+        "agent",
+        "http://127.0.0.1:9",
+        &cache,
+        &dir.path().join("agent-offline"),
+    );
+    let verdicts = |v: &Value| -> Vec<String> {
+        v["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["verdict"].to_string())
+            .collect()
+    };
+    assert_eq!(verdicts(&again), verdicts(&changed));
+}
