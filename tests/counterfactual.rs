@@ -63,11 +63,53 @@ fn the_decisive_step_of_a_recoverable_failure_is_found_and_reported() {
     let row = &v["rows"][0];
     assert_eq!(row["decisive_step"], 4);
     assert_eq!(row["alternative"], "grasp()");
+    // A scripted planner cannot be run again: no fragility.
+    assert!(row["noisy_successes"].is_null(), "{row}");
     assert_eq!(row["root_cause"], "planner_format_failure");
+    // Every alternative was tried at the decisive step; the one named is
+    // the saving alternative that took the fewest steps, and each saving
+    // branch is kept and valid.
+    let saving = row["saving"].as_array().unwrap();
+    assert!(
+        !saving.is_empty() && saving.len() as u64 <= row["tried_at_step"].as_u64().unwrap(),
+        "{row}"
+    );
+    let fewest = saving
+        .iter()
+        .map(|a| a["steps"].as_u64().unwrap())
+        .min()
+        .unwrap();
+    let named = saving
+        .iter()
+        .find(|a| a["action"] == row["alternative"])
+        .unwrap();
+    assert_eq!(named["steps"].as_u64().unwrap(), fewest, "{row}");
+    for a in saving {
+        ok(&["validate", p(&cf.join(a["branch_file"].as_str().unwrap()))]);
+    }
     let branch = cf.join(row["branch_file"].as_str().unwrap());
     ok(&["validate", p(&branch)]);
     let s = ok(&["inspect", p(&branch)]);
     assert!(s.contains("SUCCESS"), "{s}");
+    // One numbering: `replay --branch` wrote the same alternative under the
+    // same name.
+    let name = std::path::Path::new(row["branch_file"].as_str().unwrap())
+        .file_name()
+        .unwrap()
+        .to_owned();
+    assert!(
+        branches.join(&name).is_file(),
+        "{name:?} not in replay --branch's output"
+    );
+    // The branch's replies are keyed apart from the parent's, and the
+    // branch replays identically against its own.
+    let parent = cleartrace_record::read_episode(&episode).unwrap();
+    let b = cleartrace_record::read_episode(&branch).unwrap();
+    for (x, y) in b.steps.iter().zip(&parent.steps) {
+        assert_ne!(x.vlm.cache_key, y.vlm.cache_key, "step {}", x.step());
+    }
+    let s = ok(&["replay", p(&branch)]);
+    assert!(s.contains("identical"), "{s}");
 
     let report = dir.path().join("report");
     ok(&[
@@ -81,7 +123,7 @@ fn the_decisive_step_of_a_recoverable_failure_is_found_and_reported() {
     ]);
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("## Decisive mistakes"), "{md}");
-    assert!(md.contains("| full | L1 | 1 | 1/1 = 1.00"), "{md}");
+    assert!(md.contains("| full | L1 | 1 | - | 1/1 = 1.00"), "{md}");
     assert!(md.contains("## Recoverable failures by root cause"), "{md}");
 }
 
@@ -347,4 +389,88 @@ fn a_prompt_file_is_recorded_by_name_and_hash_and_replays_identically() {
         text(&o)
     );
     assert!(!out.join("mug-l2-04-full.mcap").exists());
+}
+
+/// Fragility: a heuristic failure is run again from scratch under 2 mm of
+/// pose noise, the successes counted and the trial files gone.
+#[test]
+fn a_failure_of_a_built_in_planner_gets_its_fragility_under_pose_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    ok(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/pear-l1-04.json",
+        "--out",
+        p(&run),
+    ]);
+    let cf = dir.path().join("cf");
+    let s = ok(&[
+        "analyze",
+        "counterfactual",
+        p(&run),
+        "-o",
+        p(&cf),
+        "--fragility",
+        "4",
+        "--candidates",
+        "2",
+    ]);
+    assert!(s.contains("knife edges"), "{s}");
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cf.join("counterfactual.json")).unwrap()).unwrap();
+    assert_eq!(v["noise_sigma_m"], 0.002);
+    let row = &v["rows"][0];
+    assert_eq!(row["noisy_trials"], 4, "{row}");
+    assert!(row["noisy_successes"].as_u64().unwrap() <= 4, "{row}");
+    assert!(!cf.join("fragility").exists());
+}
+
+/// Robustness of a fix: `--mode actions --perturb` replays the recorded
+/// actions (a branch's, its replaced action included) open loop under pose
+/// noise, instead of planning from scratch.
+#[test]
+fn recorded_actions_are_replayed_under_pose_noise_with_mode_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    ok(&[
+        "record",
+        "--scenes",
+        "fixtures/clutter-bench/mug-l2-04.json",
+        "--out",
+        p(&run),
+    ]);
+    let file = run.join("mug-l2-04-full.mcap");
+    let rec = cleartrace_record::read_episode(&file).unwrap();
+    let out = dir.path().join("noisy");
+    let s = ok(&[
+        "replay",
+        p(&file),
+        "--mode",
+        "actions",
+        "--perturb",
+        "poses:sigma=0.002",
+        "--trials",
+        "3",
+        "--out",
+        p(&out),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&s[s.find('[').unwrap()..]).unwrap();
+    let trials = v[0]["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 3);
+    for t in trials {
+        let ep = cleartrace_record::read_episode(t["path"].as_str().unwrap()).unwrap();
+        let lineage = ep.header.lineage.as_ref().unwrap();
+        assert!(
+            lineage
+                .changes
+                .contains(&"planner=recorded-actions".to_string()),
+            "{lineage:?}"
+        );
+        // The recorded actions, in order, as far as the noisy episode went.
+        for (a, b) in ep.steps.iter().zip(&rec.steps) {
+            assert_eq!(a.action.action, b.action.action);
+        }
+    }
 }

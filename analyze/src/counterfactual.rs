@@ -31,13 +31,39 @@ pub struct CounterfactualRow {
     pub decisive_step: Option<u32>,
     /// The recorded action at the decisive step (`None`: a rejected reply).
     pub recorded_action: Option<String>,
-    /// The alternative that succeeded from there.
+    /// The best alternative from there: the one that succeeded in the
+    /// fewest steps (the first in candidate order on a tie).
     pub alternative: Option<String>,
     /// Its skill: `grasp`, `push`, `pull`.
     pub alternative_kind: Option<String>,
+    /// Every alternative that succeeded from the decisive step.
+    #[serde(default)]
+    pub saving: Vec<SavingAlternative>,
+    /// Alternatives tried at the decisive step (the share that save it is
+    /// `saving` over this).
+    #[serde(default)]
+    pub tried_at_step: u32,
+    /// Fragility: successes of the same scene run again from scratch under
+    /// pose noise (`noise_sigma_m`), of `noisy_trials`; null when not run.
+    #[serde(default)]
+    pub noisy_successes: Option<u32>,
+    #[serde(default)]
+    pub noisy_trials: u32,
     /// Branches run for this episode.
     pub branches: u32,
     /// The successful branch's recording, relative to the output directory.
+    pub branch_file: Option<String>,
+}
+
+/// One alternative that saved a failure from its decisive step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavingAlternative {
+    pub action: String,
+    /// `grasp`, `push`, `pull`.
+    pub kind: String,
+    /// Planning steps of the successful branch.
+    pub steps: u32,
+    /// Its recording, relative to the output directory.
     pub branch_file: Option<String>,
 }
 
@@ -50,6 +76,9 @@ pub struct Counterfactual {
     pub continuation: String,
     /// Alternatives tried per step.
     pub alternatives_per_step: usize,
+    /// Standard deviation of the fragility trials' pose noise (m).
+    #[serde(default)]
+    pub noise_sigma_m: f64,
     pub rows: Vec<CounterfactualRow>,
     pub wall_time_s: f64,
 }
@@ -119,19 +148,46 @@ impl Counterfactual {
                     .filter(|r| r.decisive_step == Some(r.steps.saturating_sub(1)))
                     .count();
                 let first = rec.iter().filter(|r| r.decisive_step == Some(0)).count();
+                // Skills over every saving alternative (a row of 1.0 files
+                // without the list counts its one alternative).
                 let kind = |k: &str| {
                     rec.iter()
-                        .filter(|r| r.alternative_kind.as_deref() == Some(k))
-                        .count()
+                        .map(|r| {
+                            if r.saving.is_empty() {
+                                usize::from(r.alternative_kind.as_deref() == Some(k))
+                            } else {
+                                r.saving.iter().filter(|a| a.kind == k).count()
+                            }
+                        })
+                        .sum::<usize>()
                         .to_string()
                 };
+                let saving: usize = rec.iter().map(|r| r.saving.len().max(1)).sum();
+                // Failures that succeed in at least half of the noisy trials.
+                let measured: Vec<&&CounterfactualRow> =
+                    rs.iter().filter(|r| r.noisy_successes.is_some()).collect();
+                let knife = measured
+                    .iter()
+                    .filter(|r| 2 * r.noisy_successes.unwrap_or(0) >= r.noisy_trials.max(1))
+                    .count();
+                let tried: usize = rec.iter().map(|r| r.tried_at_step as usize).sum();
                 vec![
                     method,
                     format!("L{level}"),
                     rs.len().to_string(),
+                    if measured.is_empty() {
+                        "-".into()
+                    } else {
+                        Self::share(knife, measured.len())
+                    },
                     Self::share(rec.len(), rs.len()),
                     last.to_string(),
                     first.to_string(),
+                    if tried > 0 {
+                        Self::share(saving, tried)
+                    } else {
+                        "-".into()
+                    },
                     kind("grasp"),
                     kind("push"),
                     kind("pull"),
@@ -142,10 +198,11 @@ impl Counterfactual {
             name: "decisive_mistakes",
             title: "Decisive mistakes (counterfactual branches)".into(),
             note: format!(
-                "For every failed episode of run {}, the recording was replayed exactly up to a step, that step's action replaced by each of the {} actions of the bounded action space other than the recorded one (grasp; push and pull from three sides at three stroke lengths), and the {} planner carried each branch to its end; steps were searched from the last back to the first. A failure is recoverable when some branch succeeds; its decisive step is the latest such step. \"At the last step\": the failing action itself was the mistake; \"from step 0\": only a different first action saves it. A failure that no branch saves was lost from the start for these alternatives, or needed two changes. {} of {} failures were recoverable ({:.0} s of simulation).",
+                "For every failed episode of run {}, the recording was replayed exactly up to a step, that step's action replaced by each of the {} actions of the bounded action space other than the recorded one (grasp; push and pull from three sides at three stroke lengths), and the {} planner carried each branch to its end; steps were searched from the last back to the first. A failure is recoverable when some branch succeeds; its decisive step is the latest such step, where every alternative is run. \"At the last step\": the failing action itself was the mistake; \"from step 0\": only a different first action saves it. \"Alternatives that save\": of the alternatives tried at the decisive steps, the share that succeed (a knife edge when few do); the skills are counted over every saving alternative, not only the best one. A failure that no branch saves was lost from the start for these alternatives, or needed two changes. \"Knife edges\": failures that succeed in at least half of their trials when the same scene is run again from scratch by the recording's own planner with Gaussian noise of {} mm on the initial poses (measured for the built-in planners only): not a mistake of the planner so much as a scene on the edge. {} of {} failures were recoverable ({:.0} s of simulation).",
                 self.run,
                 self.alternatives_per_step,
                 self.continuation,
+                self.noise_sigma_m * 1000.0,
                 self.recoverable(),
                 self.rows.len(),
                 self.wall_time_s
@@ -154,12 +211,14 @@ impl Counterfactual {
                 "method",
                 "level",
                 "failures",
+                "knife edges",
                 "recoverable (Wilson 95%)",
                 "at the last step",
                 "from step 0",
-                "by a grasp",
-                "by a push",
-                "by a pull",
+                "alternatives that save",
+                "saving grasps",
+                "saving pushes",
+                "saving pulls",
             ]
             .map(String::from)
             .to_vec(),
@@ -198,13 +257,13 @@ impl Counterfactual {
     /// Every row, for `counterfactual.csv`.
     pub fn csv(&self) -> String {
         let mut out = String::from(
-            "file,episode_id,method,level,target,root_cause,steps,decisive_step,recorded_action,alternative,alternative_kind,branches,branch_file\n",
+            "file,episode_id,method,level,target,root_cause,steps,decisive_step,recorded_action,alternative,alternative_kind,saving,tried_at_step,noisy_successes,noisy_trials,branches,branch_file\n",
         );
         let q = crate::render::csv;
         let o = |s: &Option<String>| s.as_deref().map(q).unwrap_or_default();
         for r in &self.rows {
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 q(&r.file),
                 q(&r.episode_id),
                 q(&r.method),
@@ -216,6 +275,14 @@ impl Counterfactual {
                 o(&r.recorded_action),
                 o(&r.alternative),
                 o(&r.alternative_kind),
+                q(&r.saving
+                    .iter()
+                    .map(|a| format!("{} in {} steps", a.action, a.steps))
+                    .collect::<Vec<_>>()
+                    .join("; ")),
+                r.tried_at_step,
+                r.noisy_successes.map(|k| k.to_string()).unwrap_or_default(),
+                r.noisy_trials,
                 r.branches,
                 o(&r.branch_file)
             ));
@@ -241,6 +308,27 @@ mod tests {
             recorded_action: Some("grasp()".into()),
             alternative: decisive.map(|_| "push(left, 0.100)".into()),
             alternative_kind: decisive.map(|_| kind.into()),
+            saving: decisive
+                .map(|_| {
+                    vec![
+                        SavingAlternative {
+                            action: "push(left, 0.100)".into(),
+                            kind: kind.into(),
+                            steps: 3,
+                            branch_file: None,
+                        },
+                        SavingAlternative {
+                            action: "pull(left, 0.100)".into(),
+                            kind: "pull".into(),
+                            steps: 4,
+                            branch_file: None,
+                        },
+                    ]
+                })
+                .unwrap_or_default(),
+            tried_at_step: decisive.map_or(0, |_| 18),
+            noisy_successes: Some(if decisive == Some(1) { 8 } else { 1 }),
+            noisy_trials: 10,
             branches: 5,
             branch_file: None,
         }
@@ -252,6 +340,7 @@ mod tests {
             run: "r".into(),
             continuation: "heuristic".into(),
             alternatives_per_step: 18,
+            noise_sigma_m: 0.002,
             rows: vec![
                 row("full", "obstacle_knocked_out", Some(1), "push"),
                 row("full", "obstacle_knocked_out", None, ""),
@@ -262,8 +351,13 @@ mod tests {
         let t = c.decisive_view();
         assert_eq!(t.rows.len(), 1);
         assert_eq!(t.rows[0][2], "3");
-        assert!(t.rows[0][3].starts_with("2/3 = 0.67"), "{:?}", t.rows[0]);
-        assert_eq!(&t.rows[0][4..], ["1", "1", "1", "1", "0"]);
+        // One of the three succeeds 8 times in 10 under noise.
+        assert!(t.rows[0][3].starts_with("1/3"), "{:?}", t.rows[0]);
+        assert!(t.rows[0][4].starts_with("2/3 = 0.67"), "{:?}", t.rows[0]);
+        assert_eq!(&t.rows[0][5..7], ["1", "1"]);
+        assert!(t.rows[0][7].starts_with("4/36"), "{:?}", t.rows[0]);
+        // Skills over every saving alternative: a grasp, a push, two pulls.
+        assert_eq!(&t.rows[0][8..], ["1", "1", "2"]);
         let b = c.by_cause_view();
         assert_eq!(b.rows[0][0], "obstacle_knocked_out");
         assert!(b.rows[0][2].starts_with("1/2"));

@@ -41,8 +41,8 @@ impl Continuation {
 
 /// Steps `< k` from the recording, step `k` the replacement (or the
 /// recording's own reply when the replacement is the recorded action), then
-/// the continuation planner. It reports the recording's planner request so
-/// that the recorded replies are found under the same cache keys.
+/// the continuation planner. Its request is the recording's marked with the
+/// branch, so that the branch's replies have keys of their own.
 struct BranchPlanner {
     prefix: Box<dyn Planner>,
     at: u32,
@@ -75,6 +75,18 @@ impl Planner for BranchPlanner {
         }
         self.then.respond(req)
     }
+}
+
+/// The parent's request, marked with the branch: every reply of a branch
+/// is cached under a key of its own, so that no key holds the parent's
+/// reply in one file and the branch's in another.
+fn branch_request(parent: &VlmRequest, at: u32, action: &Action) -> VlmRequest {
+    let mut r = parent.clone();
+    r.extra.insert(
+        "cleartrace_branch".into(),
+        format!("step {at}: {}", action.display()).into(),
+    );
+    r
 }
 
 /// One branch and how it ended.
@@ -141,9 +153,10 @@ pub fn run_branch(
         format!("continuation={}", continuation.as_str()),
     ];
     // The closed loop carries every branch on; an ablation's prefix is
-    // served as its recorded actions.
+    // served as its recorded actions. The branch's requests are keyed apart
+    // from the parent's (below), so its prefix is served by step.
     let prefix: Box<dyn Planner> = if ep.header.method == Method::Full {
-        source_of(ep, ReplayMode::Strict)
+        source_of(ep, ReplayMode::Sequential)
     } else {
         changes.push("method=full".into());
         config.method = Method::Full;
@@ -192,7 +205,13 @@ pub fn run_branch(
         }),
         then: continuation.planner(),
         kind: ep.header.planner.kind,
-        request: ep.header.planner.request.clone(),
+        // A branch that repeats the recorded action is the recording: its
+        // replies are the parent's, under the parent's keys.
+        request: if same {
+            ep.header.planner.request.clone()
+        } else {
+            branch_request(&ep.header.planner.request, at, action)
+        },
         settings,
     };
     let r = run_episode(&ep.header.scene, &mut planner, &config, out)?;
@@ -207,13 +226,19 @@ pub fn run_branch(
     })
 }
 
-/// The file of branch `n` at step `at` of the recording at `source`.
-pub fn branch_path(dir: &Path, source: &Path, at: u32, n: usize) -> PathBuf {
+/// The file of the branch at step `at` of the recording at `source` that
+/// runs alternative `n` of [`alternatives`] (the same number in `replay
+/// --branch` and `analyze counterfactual`), or the recorded action itself
+/// (`None`).
+pub fn branch_path(dir: &Path, source: &Path, at: u32, n: Option<usize>) -> PathBuf {
     let stem = source
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "episode".into());
-    dir.join(format!("{stem}-branch-s{at}-{n:02}.mcap"))
+    match n {
+        Some(n) => dir.join(format!("{stem}-branch-s{at}-{n:02}.mcap")),
+        None => dir.join(format!("{stem}-branch-s{at}-recorded.mcap")),
+    }
 }
 
 /// The decisive step of a failed episode: the latest step from which some
@@ -222,8 +247,14 @@ pub fn branch_path(dir: &Path, source: &Path, at: u32, n: usize) -> PathBuf {
 pub struct Decisive {
     /// `None`: no alternative at any step succeeded.
     pub step: Option<u32>,
-    /// The branch that succeeded from the decisive step.
+    /// The best branch from the decisive step: the saving alternative that
+    /// succeeded in the fewest steps (the first in candidate order on a tie).
     pub branch: Option<Branch>,
+    /// Every alternative that succeeded from the decisive step, in
+    /// candidate order.
+    pub saving: Vec<Branch>,
+    /// Alternatives tried at the decisive step.
+    pub tried_at_step: u32,
     /// Branches run, across every step tried.
     pub branches: u32,
     /// Steps searched, latest first.
@@ -231,8 +262,9 @@ pub struct Decisive {
 }
 
 /// Searches the steps of `ep` from the last to the first; at each, tries
-/// the alternatives in order until one succeeds. Branch files are kept only
-/// for the successful branch.
+/// every alternative; the first step (from the end) at which any succeeds
+/// is the decisive one. Branch files are kept only for the successful
+/// branches.
 pub fn decisive_step(
     ep: &Episode,
     continuation: Continuation,
@@ -242,22 +274,30 @@ pub fn decisive_step(
     let mut d = Decisive {
         step: None,
         branch: None,
+        saving: Vec::new(),
+        tried_at_step: 0,
         branches: 0,
         steps_searched: 0,
     };
     for at in (0..ep.steps.len() as u32).rev() {
         d.steps_searched += 1;
         let recorded = ep.steps[at as usize].action.action.clone();
-        for (n, a) in alternatives(recorded.as_ref(), limit).iter().enumerate() {
-            let out = branch_path(dir, &ep.path, at, n);
+        let alts = alternatives(recorded.as_ref(), limit);
+        for (n, a) in alts.iter().enumerate() {
+            let out = branch_path(dir, &ep.path, at, Some(n));
             let b = run_branch(ep, at, a, continuation, &out)?;
             d.branches += 1;
             if b.success {
-                d.step = Some(at);
-                d.branch = Some(b);
-                return Ok(d);
+                d.saving.push(b);
+            } else {
+                let _ = std::fs::remove_file(&out);
             }
-            let _ = std::fs::remove_file(&out);
+        }
+        if !d.saving.is_empty() {
+            d.step = Some(at);
+            d.tried_at_step = alts.len() as u32;
+            d.branch = d.saving.iter().min_by_key(|b| b.steps).cloned();
+            return Ok(d);
         }
     }
     Ok(d)

@@ -390,6 +390,9 @@ pub struct WhatIf {
     pub method: Option<cleartrace_schemas::Method>,
     /// Builds the planner for each trial (default: the heuristic planner).
     pub planner: Option<fn() -> Box<dyn Planner>>,
+    /// Replay the recorded actions, open loop, instead of a planner (the
+    /// robustness of a recorded fix: a branch's actions under noise).
+    pub recorded_actions: bool,
     pub planner_name: String,
     /// Standard deviation of Gaussian noise on each object's x and y (m).
     pub pose_sigma_m: f64,
@@ -487,6 +490,17 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
             changes,
         });
         let mut planner: Box<dyn Planner> = match w.planner {
+            _ if w.recorded_actions => Box::new(crate::source::Scripted::with_gaps(
+                ep.steps
+                    .iter()
+                    .map(|s| {
+                        s.action
+                            .action
+                            .as_ref()
+                            .map(|a| crate::source::action_reply(a, &s.action.reason).to_string())
+                    })
+                    .collect(),
+            )),
             Some(make) => make(),
             None => Box::new(crate::heuristic::Heuristic::new()),
         };

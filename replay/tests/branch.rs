@@ -181,9 +181,27 @@ fn the_decisive_step_of_a_constructed_recoverable_failure_is_found() {
     let ep = read_episode(&src).unwrap();
     let d = decisive_step(&ep, Continuation::Heuristic, None, dir.path()).unwrap();
     assert_eq!(d.step, Some(4));
+    // Every alternative is run at the decisive step; the best saving one
+    // is named, every saving one is kept, the failed ones are not.
+    assert_eq!(d.branches, d.tried_at_step, "one step searched");
+    assert!(!d.saving.is_empty() && d.saving.iter().all(|b| b.success && b.path.exists()));
     let b = d.branch.unwrap();
-    assert_eq!(b.action, Action::Grasp {});
     assert!(b.success);
-    assert_eq!(d.branches, 1, "the grasp is the first alternative");
+    assert_eq!(b.steps, d.saving.iter().map(|b| b.steps).min().unwrap());
+    assert!(
+        d.saving.iter().any(|s| s.action == Action::Grasp {}),
+        "the grasp saves it"
+    );
     assert!(b.path.exists(), "the successful branch is kept");
+    let kept = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .to_string_lossy()
+                .contains("-branch-")
+        })
+        .count();
+    assert_eq!(kept, d.saving.len(), "failed branches are deleted");
 }

@@ -204,6 +204,7 @@ fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
     let dir = tempfile::tempdir().unwrap();
     let run = |sub: &str| {
         let w = WhatIf {
+            recorded_actions: false,
             method: None,
             planner: None,
             planner_name: "heuristic".into(),
@@ -247,6 +248,7 @@ fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
         );
     }
     let w = WhatIf {
+        recorded_actions: false,
         method: Some(cleartrace_schemas::Method::NoVlm),
         planner: None,
         planner_name: "heuristic".into(),

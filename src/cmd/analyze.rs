@@ -116,7 +116,17 @@ pub struct CounterfactualArgs {
     /// Failed episodes branched in parallel (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Fragility: run each failure again this many times from scratch with
+    /// its own planner (when it is --planner) under Gaussian noise of 2 mm
+    /// on the initial poses; a failure that mostly succeeds under noise is a
+    /// knife edge, not a mistake (0: off).
+    #[arg(long, default_value_t = 10, value_name = "TRIALS")]
+    pub fragility: u32,
 }
+
+/// Standard deviation of the pose noise of the fragility trials (m): the
+/// pose estimator's jitter, far below any clearing stroke.
+pub const FRAGILITY_SIGMA_M: f64 = 0.002;
 
 #[derive(Debug, clap::Args)]
 pub struct DiffArgs {
@@ -597,6 +607,7 @@ pub fn counterfactual(args: CounterfactualArgs) -> Result<u8> {
         args.candidates,
         args.method.map(Into::into),
         args.jobs,
+        args.fragility,
     )?;
     println!("{}", markdown_table(&c.decisive_view()));
     println!("{}", markdown_table(&c.by_cause_view()));
@@ -620,6 +631,7 @@ pub fn run_counterfactual(
     candidates: Option<usize>,
     method: Option<cleartrace_schemas::Method>,
     jobs: Option<usize>,
+    fragility_trials: u32,
 ) -> Result<cleartrace_analyze::counterfactual::Counterfactual> {
     use cleartrace_analyze::counterfactual::{Counterfactual, CounterfactualRow};
     use cleartrace_replay::branch::{alternatives, decisive_step, Continuation};
@@ -666,6 +678,42 @@ pub fn run_counterfactual(
                 cleartrace_analyze::rows::episode_rows(&ep, &rel, &TaxonomyConfig::default());
             let d = decisive_step(&ep, continuation, candidates, &branches)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+            // Fragility: the same scene from scratch under pose noise, by
+            // the recording's own planner (only a built-in planner can be
+            // run again); the trial files go once counted.
+            let same_planner = matches!(
+                (ep.header.planner.kind, planner),
+                (
+                    cleartrace_schemas::PlannerKind::Heuristic,
+                    crate::cmd::replay::WhatIfPlanner::Heuristic
+                ) | (
+                    cleartrace_schemas::PlannerKind::Lookahead,
+                    crate::cmd::replay::WhatIfPlanner::Lookahead
+                )
+            );
+            let fragility = if fragility_trials > 0 && same_planner {
+                let dir = out.join("fragility").join(
+                    f.file_stem()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                );
+                let w = cleartrace_replay::replay::WhatIf {
+                    method: None,
+                    planner: Some(planner.make()),
+                    recorded_actions: false,
+                    planner_name: planner.name().into(),
+                    pose_sigma_m: FRAGILITY_SIGMA_M,
+                    trials: fragility_trials,
+                    seed: 0,
+                    out_dir: dir.clone(),
+                };
+                let r = cleartrace_replay::replay::what_if(f, &w)
+                    .map_err(|e| anyhow::anyhow!("{}: fragility: {e}", f.display()))?;
+                let _ = std::fs::remove_dir_all(&dir);
+                Some(r.successes)
+            } else {
+                None
+            };
             progress.inc();
             let b = d.branch.as_ref();
             Ok(CounterfactualRow {
@@ -681,6 +729,23 @@ pub fn run_counterfactual(
                 recorded_action: b.and_then(|b| b.replaced.as_ref().map(|a| a.display())),
                 alternative: b.map(|b| b.action.display()),
                 alternative_kind: b.map(|b| b.action.kind().as_str().to_string()),
+                saving: d
+                    .saving
+                    .iter()
+                    .map(|s| cleartrace_analyze::counterfactual::SavingAlternative {
+                        action: s.action.display(),
+                        kind: s.action.kind().as_str().to_string(),
+                        steps: s.steps,
+                        branch_file: s
+                            .path
+                            .strip_prefix(out)
+                            .ok()
+                            .map(|p| p.to_string_lossy().into_owned()),
+                    })
+                    .collect(),
+                tried_at_step: d.tried_at_step,
+                noisy_successes: fragility,
+                noisy_trials: fragility_trials,
                 branches: d.branches,
                 branch_file: b.and_then(|b| {
                     b.path
@@ -698,6 +763,7 @@ pub fn run_counterfactual(
             .unwrap_or_else(|| "run".into()),
         continuation: continuation.as_str().into(),
         alternatives_per_step: alternatives(None, candidates).len(),
+        noise_sigma_m: FRAGILITY_SIGMA_M,
         rows: rows.into_iter().collect::<Result<Vec<_>>>()?,
         wall_time_s: 0.0,
     };
@@ -719,5 +785,6 @@ pub fn run_counterfactual(
         md.push('\n');
     }
     put("counterfactual.md", md)?;
+    let _ = std::fs::remove_dir(out.join("fragility"));
     Ok(c)
 }

@@ -215,6 +215,7 @@ pub fn run(args: BenchArgs) -> Result<u8> {
             None,
             None,
             args.jobs,
+            10,
         )?)
     } else {
         None

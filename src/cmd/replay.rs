@@ -156,14 +156,21 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/what-if"));
+    // `--mode actions` without a planner: the recorded actions, open loop
+    // (the robustness of a recorded fix under --perturb).
+    let recorded_actions = args.mode == ModeArg::Actions && args.planner.is_none();
     let w = WhatIf {
         method: args.method.map(Into::into),
         planner: args.planner.map(WhatIfPlanner::make),
-        planner_name: args
-            .planner
-            .unwrap_or(WhatIfPlanner::Heuristic)
-            .name()
-            .into(),
+        recorded_actions,
+        planner_name: if recorded_actions {
+            "recorded-actions".into()
+        } else {
+            args.planner
+                .unwrap_or(WhatIfPlanner::Heuristic)
+                .name()
+                .into()
+        },
         pose_sigma_m: sigma,
         trials: args.trials.max(1),
         seed: args.seed,
@@ -244,17 +251,19 @@ fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
             Some(k) => vec![k],
             None => (0..n).collect(),
         };
-        let work: Vec<(u32, usize, cleartrace_schemas::Action)> = steps
+        let work: Vec<(u32, Option<usize>, cleartrace_schemas::Action)> = steps
             .iter()
             .flat_map(|&k| {
                 let recorded = ep.steps[k as usize].action.action.clone();
-                let mut alts = alternatives(recorded.as_ref(), args.candidates);
                 // The recorded action itself comes first: the branch that must
-                // reproduce the recording.
-                if let Some(r) = recorded {
-                    alts.insert(0, r);
-                }
-                alts.into_iter().enumerate().map(move |(i, a)| (k, i, a))
+                // reproduce the recording. The alternatives keep their numbers
+                // in the candidate list, as `analyze counterfactual` numbers them.
+                let alts = alternatives(recorded.as_ref(), args.candidates);
+                recorded.map(|r| (k, None, r)).into_iter().chain(
+                    alts.into_iter()
+                        .enumerate()
+                        .map(move |(i, a)| (k, Some(i), a)),
+                )
             })
             .collect();
         let progress = Progress::new("branching", work.len() as u64);
