@@ -244,6 +244,36 @@ fn replanning_keeps_what_agrees_and_branches_where_it_differs() {
         assert_eq!(e["steps_simulated"], 0, "{e}");
         assert!(e["path"].is_null(), "{e}");
     }
+    // `no-replan` asks once for a whole plan: the same plan keeps it, for
+    // one planner call an episode.
+    let plans = dir.path().join("no-replan");
+    ok(&[
+        "record",
+        "--scenes",
+        p(&scenes),
+        "--method",
+        "no-replan",
+        "--out",
+        p(&plans),
+    ]);
+    let s = ok(&[
+        "replay",
+        p(&plans),
+        "--replan",
+        "--planner",
+        "heuristic",
+        "--out",
+        p(&dir.path().join("same-plans")),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&s[s.find('{').unwrap()..]).unwrap();
+    for e in v["episodes"].as_array().unwrap() {
+        assert_eq!(
+            (e["verdict"].as_str(), e["planner_calls"].as_u64()),
+            (Some("kept"), Some(1)),
+            "{e}"
+        );
+    }
     let calls: u64 = eps
         .iter()
         .map(|e| e["planner_calls"].as_u64().unwrap())

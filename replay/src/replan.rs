@@ -233,6 +233,14 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
             if changed.is_none() && plan.len() < ep.steps.len() {
                 changed = Some((plan.len(), "end of the plan".into()));
             }
+            // The recording ran its plan to the end; a longer plan goes on.
+            let exhausted = ep
+                .outcome
+                .as_ref()
+                .is_some_and(|o| o.termination == Termination::PlanExhausted);
+            if changed.is_none() && exhausted && plan.len() > ep.steps.len() {
+                changed = Some((ep.steps.len(), shown(&plan[ep.steps.len()])));
+            }
             break;
         }
         let parsed = if reply.raw.is_none() && reply.transport_error.is_some() {
