@@ -76,17 +76,6 @@ fn enum_str<T: serde::Serialize>(v: &T) -> String {
     }
 }
 
-/// The knock-out bound the recording was made with, when it says.
-fn bound_m(ep: &Episode) -> Option<f64> {
-    ep.header
-        .planner
-        .settings
-        .get("sim.table_region_half_m")
-        .or_else(|| ep.header.settings.get("sim.table_region_half_m"))
-        .and_then(|v| v.parse::<f64>().ok())
-        .filter(|v| v.is_finite() && *v > 0.0)
-}
-
 /// One row of a step's table: what held at a grid time, with the contacts
 /// and the largest finger count of the interval that ends there.
 #[derive(Debug, Clone, PartialEq)]
@@ -355,7 +344,7 @@ pub fn digest(ep: &Episode, name: &str) -> String {
     let _ = writeln!(
         o,
         "success (the paper): the target 15 cm above its start, held 2 s{}",
-        match bound_m(ep) {
+        match crate::pages::bound_m(ep) {
             Some(b) => format!(
                 "; an object whose centre leaves |x|, |y| <= {} cm is knocked out; the table top is z = 0",
                 cm(b)

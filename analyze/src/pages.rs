@@ -359,7 +359,7 @@ fn frame(image: Option<&Image>, alt: &str, missing: &str) -> String {
 /// The knock-out bound the recording was made with (the simulation's
 /// `sim.table_region_half_m` in the header's settings); `None` when the
 /// recording does not say.
-fn bound_m(ep: &Episode) -> Option<f64> {
+pub(crate) fn bound_m(ep: &Episode) -> Option<f64> {
     ep.header
         .planner
         .settings

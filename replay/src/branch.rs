@@ -160,17 +160,7 @@ pub fn run_branch(
     } else {
         changes.push("method=full".into());
         config.method = Method::Full;
-        Box::new(Scripted::with_gaps(
-            ep.steps
-                .iter()
-                .map(|s| {
-                    s.action
-                        .action
-                        .as_ref()
-                        .map(|a| action_reply(a, &s.action.reason).to_string())
-                })
-                .collect(),
-        ))
+        Box::new(Scripted::recorded_actions(ep))
     };
     let same = recorded.as_ref() == Some(action) && ep.header.method == Method::Full;
     let stem = out

@@ -490,17 +490,7 @@ pub fn what_if(path: &Path, w: &WhatIf) -> Result<WhatIfReport, crate::engine::E
             changes,
         });
         let mut planner: Box<dyn Planner> = match w.planner {
-            _ if w.recorded_actions => Box::new(crate::source::Scripted::with_gaps(
-                ep.steps
-                    .iter()
-                    .map(|s| {
-                        s.action
-                            .action
-                            .as_ref()
-                            .map(|a| crate::source::action_reply(a, &s.action.reason).to_string())
-                    })
-                    .collect(),
-            )),
+            _ if w.recorded_actions => Box::new(crate::source::Scripted::recorded_actions(&ep)),
             Some(make) => make(),
             None => Box::new(crate::heuristic::Heuristic::new()),
         };

@@ -120,6 +120,22 @@ impl Scripted {
         Scripted { replies, next: 0 }
     }
 
+    /// The recorded actions of an episode as replies, step by step (a
+    /// rejected reply is a step without one): the recording open loop.
+    pub fn recorded_actions(ep: &cleartrace_record::Episode) -> Scripted {
+        Scripted::with_gaps(
+            ep.steps
+                .iter()
+                .map(|s| {
+                    s.action
+                        .action
+                        .as_ref()
+                        .map(|a| action_reply(a, &s.action.reason).to_string())
+                })
+                .collect(),
+        )
+    }
+
     /// One reply per line of a file (JSON Lines of strings, or raw lines).
     pub fn from_file(path: &Path) -> Result<Scripted, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
