@@ -56,7 +56,7 @@ fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ds.join("dataset.json")).unwrap()).unwrap();
     assert_eq!(m["runs"][0]["name"], "episodes");
-    assert_eq!(m["runs"][0]["episodes"], 33);
+    assert_eq!(m["runs"][0]["episodes"], 34);
     assert!(ds.join("episodes/run=episodes/part-0.parquet").is_file());
     assert!(ds.join("steps/run=episodes/part-0.parquet").is_file());
 
@@ -70,7 +70,7 @@ fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
         .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["pyarrow_episodes"], 33);
+    assert_eq!(v["pyarrow_episodes"], 34);
     assert_eq!(v["pyarrow_runs"], serde_json::json!(["episodes"]));
     assert_eq!(v["duckdb_runs"], serde_json::json!(["episodes"]));
     assert!(v["pyarrow_episodes_columns"]

@@ -332,7 +332,7 @@ fn replay_check_passes_on_the_golden_episodes_with_one_or_two_jobs() {
         let o = cleartrace(&["replay", "--check", "--jobs", jobs, "fixtures/episodes"]);
         assert_eq!(o.status.code(), Some(0), "{}", stdout(&o));
         assert!(
-            stdout(&o).contains("33 identical, 0 diverged"),
+            stdout(&o).contains("34 identical, 0 diverged"),
             "{}",
             stdout(&o)
         );

@@ -430,7 +430,7 @@ fn a_failure_of_a_built_in_planner_gets_its_fragility_under_pose_noise() {
     ok(&[
         "record",
         "--scenes",
-        "fixtures/clutter-bench/pear-l1-04.json",
+        "fixtures/clutter-bench/pear-l1-08.json",
         "--out",
         p(&run),
     ]);

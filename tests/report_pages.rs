@@ -106,12 +106,12 @@ fn the_report_links_to_episode_pages_with_filmstrips_and_examples() {
 
     // Every golden episode has a page, with one frame per step.
     let pages = pages(&report);
-    assert_eq!(pages.len(), 33);
+    assert_eq!(pages.len(), 34);
     let page =
-        std::fs::read_to_string(report.join("episodes/episodes/golden_00-apple-l3-00-full.html"))
+        std::fs::read_to_string(report.join("episodes/episodes/golden_01-mug-l2-04-full.html"))
             .unwrap();
-    assert!(page.contains("<h1>golden/00-apple-l3-00-full</h1>"));
-    assert_eq!(page.matches("<img src=\"data:image/png;base64,").count(), 1);
+    assert!(page.contains("<h1>golden/01-mug-l2-04-full</h1>"));
+    assert_eq!(page.matches("<img src=\"data:image/png;base64,").count(), 3);
     assert!(page.contains("feedback: <span class=\"fail\">knocked_out"));
     assert!(page.contains("Target height above its start (m)"));
     assert!(page.contains("docs/foxglove-layout.json"));
@@ -317,13 +317,18 @@ fn the_foxglove_layout_names_only_what_a_recording_holds() {
     let mut messages: BTreeMap<String, Vec<serde_json::Value>> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        if m.channel.message_encoding != "json" {
-            continue; // the protobuf trajectory of format 1.2
-        }
+        // The trajectory is protobuf since format 1.2; its fields are named
+        // as in the JSON trajectory, which is what the layout's paths read.
+        let value = if m.channel.message_encoding == "protobuf" {
+            serde_json::to_value(cleartrace_schemas::trajectory_pb::decode(&m.data).unwrap())
+                .unwrap()
+        } else {
+            serde_json::from_slice(&m.data).unwrap()
+        };
         messages
             .entry(m.channel.topic.clone())
             .or_default()
-            .push(serde_json::from_slice(&m.data).unwrap());
+            .push(value);
     }
     let frames: BTreeSet<String> = messages["/tf"]
         .iter()

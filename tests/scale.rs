@@ -248,9 +248,9 @@ fn an_append_killed_or_failed_anywhere_is_all_or_nothing_for_every_reader() {
         .iter()
         .map(|r| r["episodes"].as_u64().unwrap())
         .sum();
-    assert_eq!(total, 33, "the two halves hold every golden episode once");
+    assert_eq!(total, 34, "the two halves hold every golden episode once");
     if let (Some((e0, s0)), Some((e1, s1))) = (before_counts, pyarrow_counts(&ds)) {
-        assert_eq!(e1, 33);
+        assert_eq!(e1, 34);
         let steps: u64 = m["runs"]
             .as_array()
             .unwrap()
@@ -394,7 +394,7 @@ fn the_shards_of_a_replay_suite_replay_every_file_once() {
             .unwrap_or_else(|| panic!("no shard line in {t}"));
         replayed += n;
     }
-    assert_eq!(replayed, 33);
+    assert_eq!(replayed, 34);
 }
 
 /// The verdicts of a replay report list, by file name.

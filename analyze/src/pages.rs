@@ -233,7 +233,8 @@ fn cell_anchor(r: &EpisodeRef) -> String {
 /// or the last step when none failed before it) and every step-error label
 /// (the labelled step), in an order fixed by the seed. Within a group the
 /// examples are taken in turn from each (method, level) stratum, and no
-/// episode is an example twice in the report.
+/// episode is an example twice in the report, except as the one example of
+/// a group whose every episode is already shown.
 fn choose_examples(
     refs: &[EpisodeRef],
     labels: &BTreeMap<(String, String), BTreeMap<i32, Vec<String>>>,
@@ -246,7 +247,12 @@ fn choose_examples(
     let mut pick = |mut candidates: Vec<(usize, i32)>| -> Vec<Example> {
         candidates.sort_by_cached_key(|&(i, step)| (order(i), step));
         candidates.dedup_by_key(|c| c.0);
+        // No episode twice, unless the group would otherwise show none.
+        let first = candidates.first().copied();
         candidates.retain(|c| !used.contains(&c.0));
+        if candidates.is_empty() {
+            candidates.extend(first);
+        }
         // Strata in a fixed order; one from each in turn.
         let mut strata: BTreeMap<
             (String, i32, Option<String>),
@@ -906,7 +912,7 @@ fn examples_section(
     rendered: &BTreeMap<(usize, i32), std::result::Result<Image, String>>,
 ) -> String {
     let mut out = String::from(
-        "<section id=\"examples\">\n<h2>Failure examples</h2>\n<p class=\"note\">For every root cause and every step-error label, example episodes (chosen in a seeded order, the same for the same dataset, taken in turn from each method, level and detail, and no episode twice): the camera frame at the step that shows the failure and the frame after it. Each links to the episode's page.</p>\n",
+        "<section id=\"examples\">\n<h2>Failure examples</h2>\n<p class=\"note\">For every root cause and every step-error label, example episodes (chosen in a seeded order, the same for the same dataset, taken in turn from each method, level and detail, and no episode twice unless a group has no other): the camera frame at the step that shows the failure and the frame after it. Each links to the episode's page.</p>\n",
     );
     if groups.is_empty() {
         out.push_str("<p>No failed episode and no step error in this dataset.</p>\n");

@@ -8,7 +8,11 @@
 //!    act on): `push` it straight away from the target far enough to leave
 //!    the clear radius, if its destination is inside the workspace and free;
 //!    else `pull` it toward the robot base if that path is free; else push
-//!    anyway with the longest stroke.
+//!    anyway with the longest stroke. A stroke is feasible where the closed
+//!    hand has room beside the obstacle, or, for an obstacle that is not
+//!    round, where the skill's one-finger stroke has room
+//!    (`cleartrace_sim::stroke`) and neither the finger nor the obstacle it
+//!    drives runs into another object on the way.
 //! 3. Feedback: after `stuck_detected` or `collision_detected`, the same
 //!    obstacle is tried with the other skill, then from the next side; after
 //!    a failed grasp with clutter still near, clear more; after two failed
@@ -18,7 +22,8 @@ use cleartrace_schemas::{
     Action, ActionKind, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, Side,
     VlmRequest, DIST_M_MAX,
 };
-use cleartrace_sim::{clearing_path, SkillParams, HAND_RADIUS_M};
+use cleartrace_sim::stroke::FINGER_RADIUS_M;
+use cleartrace_sim::{clearing_path, plan_finger_stroke, Footprint, SkillParams, HAND_RADIUS_M};
 
 use crate::source::{action_reply, plan_reply, PlanRequest, Planner, Reply};
 
@@ -85,6 +90,36 @@ pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 const ROBOT_BASE_XY: [f64; 2] = [-0.45, 0.0];
+
+/// An object's footprint and top as the finger stroke's check reads them:
+/// round when the catalog says so, otherwise its box (a top of 10 cm and a
+/// box of 8 cm when the size is unknown).
+fn footprint(o: &DetectedObject) -> Footprint {
+    let t = o.world_from_object.translation_m;
+    let half = o
+        .size_m
+        .map(|s| [0.5 * s[0], 0.5 * s[1]])
+        .unwrap_or([0.04, 0.04]);
+    let round = cleartrace_sim::catalog::lookup(&o.object_id)
+        .or_else(|| cleartrace_sim::catalog::lookup(&o.name))
+        .is_some_and(|spec| spec.rolling_damping > 0.0);
+    Footprint {
+        xy: [t[0], t[1]],
+        yaw: crate::replay::planar_pose(&o.world_from_object).yaw_rad,
+        half,
+        round,
+        top_z: o.size_m.map(|s| t[2] + 0.5 * s[2]).unwrap_or(0.1),
+    }
+}
+
+fn lerp(a: [f64; 2], b: [f64; 2], s: f64) -> [f64; 2] {
+    [a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s]
+}
+
+fn unit_toward(from: [f64; 2], to: [f64; 2]) -> [f64; 2] {
+    let d = dist(from, to).max(1e-9);
+    [(to[0] - from[0]) / d, (to[1] - from[1]) / d]
+}
 
 /// Reach of the fingers and thumb along the hand's closing axis (m).
 const SWEEP_REACH_M: f64 = 0.13;
@@ -210,6 +245,15 @@ impl Heuristic {
             })
             .collect();
         let mut best: Option<(f64, ActionKind, Side)> = None;
+        // The target first, then the obstacles: what the finger stroke's check sees.
+        let footprints: Vec<Footprint> = std::iter::once(t)
+            .chain(obstacles.iter().map(|(k, _)| *k))
+            .map(footprint)
+            .collect();
+        let pushed = 1 + obstacles
+            .iter()
+            .position(|(k, _)| k.name == o.name)
+            .unwrap_or(0);
         for (kind, side) in [
             (ActionKind::Push, Side::Center),
             (ActionKind::Push, Side::Left),
@@ -247,7 +291,28 @@ impl Heuristic {
             // The stroke must not drive the obstacle through the target.
             let toward_target =
                 (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / d.max(1e-6);
-            if !room(path.start) || !lands || toward_target > 0.3 {
+            // The closed hand where it has room, else one finger where
+            // the finger has room and neither it nor the obstacle it drives
+            // runs into anything else on the way.
+            let finger_clear = || match plan_finger_stroke(&path, dist_m, &footprints, pushed) {
+                Err(_) => false,
+                // A finger on a ball sends it rolling sideways.
+                Ok(_) if footprints[pushed].round => false,
+                Ok(stroke) => {
+                    let moving = &footprints[pushed];
+                    !footprints.iter().enumerate().skip(1).any(|(i, k)| {
+                        i != pushed
+                            && (0..=8).any(|j| {
+                                let s = f64::from(j) / 8.0;
+                                let finger = lerp(stroke.start, stroke.end, s);
+                                let carried = lerp(op, end, s);
+                                k.gap(finger) < FINGER_RADIUS_M
+                                    || k.gap(carried) < moving.reach(unit_toward(carried, k.xy))
+                            })
+                    })
+                }
+            };
+            if !lands || toward_target > 0.3 || !(room(path.start) || finger_clear()) {
                 continue;
             }
             let score = dist(end, tp);

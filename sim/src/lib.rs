@@ -20,10 +20,12 @@ pub mod kinematics;
 mod rng;
 pub mod robot;
 pub mod skills;
+pub mod stroke;
 mod world;
 
 pub use error::{Result, SimError};
 pub use rng::SplitMix64;
 pub use robot::{Robot, RobotConfig};
 pub use skills::{clearing_path, ClearingPath, SkillOutcome, SkillParams, HAND_RADIUS_M};
+pub use stroke::{plan_finger_stroke, FingerStroke, Footprint, StrokeBlock};
 pub use world::{SimObject, SimParams, SimWorld, Snapshot, TABLE_HALF_M};

@@ -62,7 +62,7 @@ impl Default for RobotConfig {
 pub const PALM_HALF_M: [f32; 3] = [0.04, 0.045, 0.012];
 /// Proximal and distal phalanx lengths (REFERENCE.md: about 0.056 and 0.042).
 pub const PHALANX_M: [f32; 2] = [0.056, 0.042];
-const PHALANX_RADIUS_M: f32 = 0.009;
+pub const PHALANX_RADIUS_M: f32 = 0.009;
 const PHALANX_MASS_KG: f32 = 0.025;
 const KNUCKLE_MASS_KG: f32 = 0.04;
 
@@ -89,6 +89,12 @@ pub const HAND_OPEN: [f32; 12] = [
 /// Push and pull: fingers curled into a paddle, thumb rolled under the palm
 /// so that nothing trails behind the hand.
 pub const HAND_FIST: [f32; 12] = [1.5, 1.6, 1.6, 0.0, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6];
+/// The one-finger stroke (`sim::stroke`): the index finger straight down
+/// from the palm's edge, the other fingers and the thumb straight out at the
+/// palm's height, so that only the index enters the clutter.
+pub const HAND_POKE: [f32; 12] = [0.0, 0.0, 0.0, 0.0, 1.571, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+/// The index finger's root on the palm (palm frame: x toward the fingers, y across).
+pub const INDEX_ROOT_M: [f32; 2] = [PALM_HALF_M[0], 0.03];
 /// Grasp: every flexion joint toward its limit; the torque limit decides the squeeze.
 pub const HAND_CLOSED: [f32; 12] = [1.5, 0.0, 1.6, 0.0, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6, 1.7, 1.6];
 
@@ -315,7 +321,7 @@ impl Robot {
         let open = HAND_OPEN;
         // Four fingers on the +x edge, flexing about -y.
         let fingers: [(&'static str, f32, Option<usize>, usize, usize); 4] = [
-            ("index", 0.03, Some(3), 4, 5),
+            ("index", INDEX_ROOT_M[1], Some(3), 4, 5),
             ("middle", 0.01, None, 6, 7),
             ("ring", -0.01, None, 8, 9),
             ("pinky", -0.03, None, 10, 11),

@@ -9,7 +9,8 @@ use cleartrace_schemas::{
 use rapier3d::prelude::*;
 
 use crate::kinematics::{self, Mat4};
-use crate::robot::{HAND_CLOSED, HAND_FIST, HAND_OPEN};
+use crate::robot::{HAND_CLOSED, HAND_FIST, HAND_OPEN, HAND_POKE};
+use crate::stroke::{plan_finger_stroke, FingerStroke, Footprint, StrokeBlock};
 use crate::world::{to_pose3, SimWorld};
 
 /// Skill thresholds and speeds.
@@ -40,6 +41,10 @@ pub struct SkillParams {
     pub grasp_lift_m: f64,
     /// Ticks to close the hand.
     pub close_ticks: u32,
+    /// A finger that presses an obstacle harder than this while the hand
+    /// closes stops where it is, its joints held at their angles, so that a
+    /// grasp in clutter does not flick its neighbours away (N).
+    pub finger_stop_force_n: f32,
     /// Finger-target contacts count when the contact force exceeds this (paper: 0.5 N).
     pub contact_force_n: f32,
     /// Yaw offset of the end effector for `left` (and minus for `right`), paper: pi/6.
@@ -66,6 +71,7 @@ impl Default for SkillParams {
             success_hold_s: 2.0,
             grasp_lift_m: 0.20,
             close_ticks: 90,
+            finger_stop_force_n: 5.0,
             contact_force_n: 0.5,
             side_yaw_rad: core::f64::consts::FRAC_PI_6,
             policy: None,
@@ -282,6 +288,54 @@ impl<'a> Run<'a> {
         }
     }
 
+    /// Closes the hand like [`Run::set_hand`] to [`HAND_CLOSED`], but a
+    /// finger that presses an obstacle (any object but the target) harder
+    /// than [`SkillParams::finger_stop_force_n`] at a tick stops there: its
+    /// joints keep the angles they had, while the other fingers close on.
+    fn close_sparing_obstacles(&mut self, ticks: u32) {
+        let stop_n = self.params.finger_stop_force_n;
+        const FINGERS: [(&str, &[usize]); 5] = [
+            ("thumb", &[0, 1, 2]),
+            ("index", &[3, 4, 5]),
+            ("middle", &[6, 7]),
+            ("ring", &[8, 9]),
+            ("pinky", &[10, 11]),
+        ];
+        let start = self
+            .world
+            .robot()
+            .map(|r| r.hand_targets())
+            .unwrap_or(HAND_OPEN);
+        let mut held: [Option<f32>; 12] = [None; 12];
+        for i in 1..=ticks.max(1) {
+            let s = i as f32 / ticks.max(1) as f32;
+            let mut t = [0.0; 12];
+            for k in 0..12 {
+                t[k] = held[k].unwrap_or(start[k] + (HAND_CLOSED[k] - start[k]) * s);
+            }
+            if let Some((r, phys)) = self.world.robot_mut() {
+                r.set_hand_targets(phys, t);
+            }
+            self.tick();
+            let w = &*self.world;
+            let Some(robot) = w.robot() else { return };
+            let q = robot.hand_q(w.physics());
+            for c in w.tick_contacts() {
+                if c.object == 0 || c.force_n <= stop_n || !w.is_hand_collider(c.robot_collider) {
+                    continue;
+                }
+                let link = w.robot_link_name(c.robot_collider);
+                for (finger, joints) in FINGERS {
+                    if link.starts_with(finger) {
+                        for &k in joints {
+                            held[k].get_or_insert(q[k]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     fn wait(&mut self, ticks: u32) {
         for _ in 0..ticks {
             self.tick();
@@ -381,6 +435,20 @@ impl SimWorld {
             .filter(|c| c.object == index)
             .map(|c| c.force_n)
             .fold(0.0, f32::max)
+    }
+
+    /// Object `index`'s footprint for the finger stroke's checks (round
+    /// when the catalog gives it rolling damping).
+    pub fn footprint(&self, index: usize) -> Footprint {
+        let o = &self.objects()[index];
+        let [hx, hy, _] = o.spec.half_extents;
+        Footprint {
+            xy: self.xy(index),
+            yaw: yaw_of(self.pose(o.body).rotation),
+            half: [f64::from(hx), f64::from(hy)],
+            round: o.spec.rolling_damping > 0.0,
+            top_z: self.top_z(index),
+        }
     }
 
     fn xy(&self, index: usize) -> [f64; 2] {
@@ -724,39 +792,106 @@ impl Run<'_> {
         let rt = f64::from(self.world.objects()[0].spec.footprint_radius_m());
         let room = libm::hypot(start[0] - t[0], start[1] - t[1]) - rt - HAND_RADIUS_M;
         if room < 0.0 {
-            let target = self.world.objects()[0].name.clone();
-            return Err((
-                ErrorCode::PreconditionFailed,
-                format!("no room to lower the hand beside {name}: the {target} is in the way ({:.0} mm short); try another side or skill", -room * 1e3),
-            ));
+            // No room for the closed hand: the one-finger stroke, if the
+            // finger has room.
+            let footprints: Vec<Footprint> = (0..self.world.objects().len())
+                .map(|i| self.world.footprint(i))
+                .collect();
+            return match plan_finger_stroke(&path, dist, &footprints, obs) {
+                Ok(stroke) => self.finger_stroke(&stroke, obs, dir, dist, action),
+                Err((k, block)) => {
+                    let other = &self.world.objects()[k].name;
+                    let target = &self.world.objects()[0].name;
+                    let why = match block {
+                        StrokeBlock::FingerLanding => {
+                            format!("the {other} stands where it would come down")
+                        }
+                        StrokeBlock::UnderHand => format!(
+                            "the {other} stands taller than the hand's underside on the stroke"
+                        ),
+                    };
+                    Err((
+                        ErrorCode::PreconditionFailed,
+                        format!("no room to lower the hand beside {name}: the {target} is in the way ({:.0} mm short), and none for one finger ({why}); try another side or skill", -room * 1e3),
+                    ))
+                }
+            };
         }
         let height = (self.world.top_z(obs) * 0.5).max(0.02) + 0.075;
-        self.set_hand(HAND_FIST, 20);
-        self.transit([start[0], start[1], height], yaw)?;
-        let before = self.world.xy(obs);
         let end = [
             start[0] + dir[0] * (dist + 0.05),
             start[1] + dir[1] * (dist + 0.05),
         ];
-        let goal = kinematics::top_down([end[0], end[1], height], yaw);
+        let stroke = Stroke {
+            hand: HAND_FIST,
+            shape_above: false,
+            start: [start[0], start[1], height],
+            end,
+            yaw,
+            dir,
+            how: "",
+        };
+        self.stroke(&stroke, obs, dist, action)
+    }
+
+    /// The one-finger stroke of `push` or `pull` on object `obs`.
+    fn finger_stroke(
+        &mut self,
+        stroke: &FingerStroke,
+        obs: usize,
+        dir: [f64; 2],
+        dist: f64,
+        action: &str,
+    ) -> Step<String> {
+        let stroke = Stroke {
+            hand: HAND_POKE,
+            shape_above: true,
+            start: [stroke.tcp_start[0], stroke.tcp_start[1], stroke.tcp_z],
+            end: stroke.tcp_end,
+            yaw: stroke.yaw,
+            dir,
+            how: " with one finger",
+        };
+        self.stroke(&stroke, obs, dist, action)
+    }
+
+    /// A clearing stroke on object `obs`: the hand shaped (above the
+    /// clutter first, for the finger), down at the start, along to the end
+    /// at the same height, straight up again, opened; stuck when the object
+    /// moved less than the stuck fraction of `dist` along the stroke.
+    fn stroke(&mut self, s: &Stroke, obs: usize, dist: f64, action: &str) -> Step<String> {
         let params = self.params;
-        let stroke = self.move_line(
+        let name = self.world.objects()[obs].name.clone();
+        let mut free = |_: &SimWorld| None;
+        if s.shape_above {
+            let safe = self.world.highest_top() + params.safe_height_m;
+            let cur = kinematics::position(&self.tcp());
+            if cur[2] < safe - 1e-3 {
+                let up = kinematics::top_down([cur[0], cur[1], safe], yaw_of_mat(&self.tcp()));
+                self.move_line(&up, params.move_speed_m_s, &mut free)?;
+            }
+        }
+        self.set_hand(s.hand, 20);
+        self.transit(s.start, s.yaw)?;
+        let before = self.world.xy(obs);
+        let goal = kinematics::top_down([s.end[0], s.end[1], s.start[2]], s.yaw);
+        let moved_line = self.move_line(
             &goal,
             params.contact_speed_m_s,
             &mut Run::collision_check(params, Some(obs)),
         );
         let after = self.world.xy(obs);
+        let dir = s.dir;
         let moved = ((after[0] - before[0]) * dir[0] + (after[1] - before[1]) * dir[1]).max(0.0);
         // Back up and out of the clutter, hand open again.
         let p = kinematics::position(&self.tcp());
         let up = kinematics::top_down(
             [p[0], p[1], self.world.highest_top() + params.safe_height_m],
-            yaw,
+            s.yaw,
         );
-        let mut free = |_: &SimWorld| None;
         let _ = self.move_line(&up, params.move_speed_m_s, &mut free);
         self.set_hand(HAND_OPEN, 15);
-        stroke?;
+        moved_line?;
         if moved < params.stuck_fraction * dist {
             return Err((
                 ErrorCode::StuckDetected,
@@ -767,12 +902,12 @@ impl Run<'_> {
                 ),
             ));
         }
-        Ok(format!("{action}ed {name} {:.0} mm", moved * 1e3))
+        Ok(format!("{action}ed {name} {:.0} mm{}", moved * 1e3, s.how))
     }
 
     /// The scripted GeoGrasp controller: hover, descend guided by the
-    /// observation's keypoint distances, close with force-limited fingers,
-    /// lift, hold.
+    /// observation's keypoint distances, close with force-limited fingers
+    /// (each stopping on an obstacle it presses), lift, hold.
     fn grasp(&mut self, success_hold: &mut f64) -> Step<String> {
         let params = self.params;
         let [x, y] = self.world.xy(0);
@@ -813,7 +948,7 @@ impl Run<'_> {
                 break;
             }
         }
-        self.set_hand(HAND_CLOSED, params.close_ticks);
+        self.close_sparing_obstacles(params.close_ticks);
         self.wait(10);
         self.lift_and_hold(yaw, touched_obstacle, success_hold)
     }
@@ -943,6 +1078,20 @@ impl Run<'_> {
             *success_hold
         ))
     }
+}
+
+/// A clearing stroke's motion: the hand's shape, where the TCP comes down
+/// and where it goes, its yaw, the stroke's direction in the table plane,
+/// and how the feedback says it was made.
+struct Stroke {
+    hand: [f32; 12],
+    /// Shape the hand above the clutter (the finger hangs below the palm).
+    shape_above: bool,
+    start: [f64; 3],
+    end: [f64; 2],
+    yaw: f64,
+    dir: [f64; 2],
+    how: &'static str,
 }
 
 /// Radius of the closed hand's footprint around the TCP, for placing it.

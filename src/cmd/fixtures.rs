@@ -225,6 +225,12 @@ pub fn episodes(out: &Path) -> Result<u8> {
         }),
     )); // planner format failure
     jobs.push((
+        "rubiks_cube-l3-02".into(),
+        Method::Full,
+        9,
+        Box::new(|| Box::new(Heuristic::new())),
+    )); // the replan budget spent
+    jobs.push((
         "apple-l3-02".into(),
         Method::Full,
         10,
