@@ -351,6 +351,48 @@ fn replanning_keeps_what_agrees_and_branches_where_it_differs() {
         "{s}"
     );
     assert!(out.join("replan.json").is_file());
+    // The report of the re-planned run shows what changed, with the counts
+    // of replan.json.
+    let report = dir.path().join("report");
+    ok(&["analyze", "report", p(&out), "-o", p(&report)]);
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    let section = md
+        .split("## Re-planning: what the new planner changes")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no re-planning section:\n{md}"));
+    let all = section
+        .lines()
+        .find(|l| l.starts_with("| all |"))
+        .unwrap_or_else(|| panic!("{section}"));
+    let cells: Vec<&str> = all.split('|').map(str::trim).collect();
+    let count = |v: &str| eps.iter().filter(|e| e["verdict"] == v).count().to_string();
+    assert_eq!(cells[2], eps.len().to_string(), "{all}");
+    assert_eq!(cells[3], count("kept"), "{all}");
+    assert_eq!(cells[4], count("changed_same_outcome"), "{all}");
+    assert_eq!(cells[5], count("fixed"), "{all}");
+    assert_eq!(cells[6], count("broken"), "{all}");
+    assert!(
+        md.contains("## Re-planning: the episodes that changed"),
+        "{md}"
+    );
+    // A replan.json that is not one is named.
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"planner\": 3}").unwrap();
+    let o = cleartrace(&[
+        "analyze",
+        "report",
+        p(&out),
+        "-o",
+        p(&report),
+        "--replan",
+        p(&bad),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        text(&o).contains("bad.json") && text(&o).contains("not a replan.json"),
+        "{}",
+        text(&o)
+    );
 }
 
 /// `--prompt FILE`: every step names the template and its SHA-256, the

@@ -11,7 +11,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{AnalyzeError, Result};
+use crate::error::Result;
 use crate::render::Table;
 
 /// One failed episode and what its branches found.
@@ -88,18 +88,7 @@ pub const MAX_BYTES: u64 = 64 << 20;
 
 impl Counterfactual {
     pub fn read(path: &Path) -> Result<Counterfactual> {
-        let meta = std::fs::metadata(path).map_err(|e| AnalyzeError::io(path, e))?;
-        if meta.len() > MAX_BYTES {
-            return Err(AnalyzeError::Input {
-                path: path.to_path_buf(),
-                message: format!("{} bytes is more than the {MAX_BYTES} read", meta.len()),
-            });
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| AnalyzeError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|e| AnalyzeError::Input {
-            path: path.to_path_buf(),
-            message: format!("not a counterfactual.json: {e}"),
-        })
+        crate::error::read_json(path, MAX_BYTES, "counterfactual.json")
     }
 
     pub fn recoverable(&self) -> usize {

@@ -27,6 +27,7 @@ mod error;
 pub mod pages;
 pub mod query;
 pub mod render;
+pub mod replan;
 pub mod report;
 pub mod rows;
 pub mod stats;

@@ -96,9 +96,9 @@ fn comparison_reading(baseline: &str, candidate: &str, x: &crate::stats::Compari
 
 /// Fewest discordant pairs with which an exact two-sided McNemar test can
 /// reach p < 0.05 (5 all one way give p = 0.0625).
-const MCNEMAR_MIN_DISCORDANT: u64 = 6;
+pub(crate) const MCNEMAR_MIN_DISCORDANT: u64 = 6;
 
-fn p_value(p: f64) -> String {
+pub(crate) fn p_value(p: f64) -> String {
     if p < 0.001 {
         "<0.001".to_string()
     } else {
@@ -790,6 +790,10 @@ impl Report {
         if let Some(c) = &self.counterfactual {
             v.push(c.decisive_view());
             v.push(c.by_cause_view());
+        }
+        if let Some(r) = &self.replan {
+            v.push(r.levels_view());
+            v.push(r.changed_view());
         }
         // Tables with nothing to show are left out (a dataset of an older
         // taxonomy has no diagnosis; a library call records no provenance).

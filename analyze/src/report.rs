@@ -201,6 +201,9 @@ pub struct Report {
     /// Decisive steps of the failures, when `analyze counterfactual` ran.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub counterfactual: Option<crate::counterfactual::Counterfactual>,
+    /// What a new planner changed, when the report is of a `replay
+    /// --replan` output (its `replan.json`).
+    pub replan: Option<crate::replan::Replanned>,
     /// The planners of the episodes (`heuristic`, `vlm`, ...), sorted.
     pub planners: Vec<String>,
     /// What made the report: version, revision, command line, date (set by
@@ -551,6 +554,7 @@ impl Report {
             recovery,
             costs,
             counterfactual: None,
+            replan: None,
             planners,
             provenance: Vec::new(),
             diag_episodes,

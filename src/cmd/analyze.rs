@@ -94,6 +94,10 @@ pub struct ReportArgs {
     /// counterfactual.json).
     #[arg(long, value_name = "FILE")]
     pub counterfactual: Option<PathBuf>,
+    /// Add the re-planning tables of `replay --replan` (its replan.json;
+    /// read from the run directory given when it holds one).
+    #[arg(long, value_name = "FILE")]
+    pub replan: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -365,6 +369,15 @@ impl ExportArgs {
     }
 }
 
+/// Tables from outside the dataset that a report shows.
+#[derive(Debug, Default)]
+pub struct Additions {
+    /// `analyze counterfactual`'s counterfactual.json.
+    pub counterfactual: Option<cleartrace_analyze::counterfactual::Counterfactual>,
+    /// `replay --replan`'s replan.json.
+    pub replan: Option<cleartrace_analyze::replan::Replanned>,
+}
+
 /// Builds and writes a report with its episode pages; returns it with the
 /// path of report.html. Without a selection, pages are written for the
 /// default of the dataset's size.
@@ -374,11 +387,12 @@ pub fn write_report(
     formats: &[Format],
     selection: Option<Selection>,
     pages: PagesOptions,
-    counterfactual: Option<cleartrace_analyze::counterfactual::Counterfactual>,
+    additions: Additions,
 ) -> Result<(Report, PathBuf)> {
     let ds = Dataset::open(dataset)?;
     let mut report = Report::build(&ds)?;
-    report.counterfactual = counterfactual;
+    report.counterfactual = additions.counterfactual;
+    report.replan = additions.replan;
     report.provenance = provenance(&ds, &report)?;
     let pages = PagesOptions {
         selection: selection
@@ -527,7 +541,22 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         .as_deref()
         .map(cleartrace_analyze::counterfactual::Counterfactual::read)
         .transpose()?;
-    let (report, html) = write_report(&dataset, &out, &formats, selection, pages, counterfactual)?;
+    // A `replay --replan` output directory says what the new planner changed.
+    let replan = match &args.replan {
+        Some(p) => Some(p.clone()),
+        None => (args.dataset.len() == 1)
+            .then(|| args.dataset[0].join("replan.json"))
+            .filter(|p| p.is_file()),
+    };
+    let replan = replan
+        .as_deref()
+        .map(cleartrace_analyze::replan::Replanned::read)
+        .transpose()?;
+    let additions = Additions {
+        counterfactual,
+        replan,
+    };
+    let (report, html) = write_report(&dataset, &out, &formats, selection, pages, additions)?;
     print_summary(&report);
     println!(
         "report: {} and {} ({:.2} s)",

@@ -88,8 +88,9 @@ pub struct BenchArgs {
     /// Run at most this many scenes per method (in file order).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Methods to run.
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [
+    /// Methods to run, comma-separated (`--methods full,no-replan`) or the
+    /// option repeated (default: all three).
+    #[arg(long, value_enum, value_delimiter = ',', hide_default_value = true, default_values_t = [
         crate::cmd::record::MethodArg::Full,
         crate::cmd::record::MethodArg::NoReplan,
         crate::cmd::record::MethodArg::NoVlm,
@@ -226,7 +227,10 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         &[cleartrace_analyze::render::Format::Csv],
         None,
         cleartrace_analyze::pages::PagesOptions::default(),
-        counterfactual,
+        crate::cmd::analyze::Additions {
+            counterfactual,
+            ..Default::default()
+        },
     )?;
     print_table1(&report);
     crate::cmd::analyze::print_summary(&report);

@@ -569,10 +569,7 @@ fn replan(args: &Args, files: &[PathBuf]) -> Result<u8> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        print!(
-            "{}",
-            replan_table(&reports, &planner_name, prompt.version())
-        );
+        print!("{}", replan_table(&summary)?);
         println!("episodes and replan.json in {}", out_dir.display());
     }
     let broken = reports.iter().any(|r| r.verdict == Verdict::Broken);
@@ -583,100 +580,41 @@ fn replan(args: &Args, files: &[PathBuf]) -> Result<u8> {
     })
 }
 
-/// The re-planning answer: per episode that changed, then per level.
-fn replan_table(
-    reports: &[cleartrace_replay::replan::ReplanReport],
-    planner: &str,
-    prompt: &str,
-) -> String {
-    use cleartrace_replay::replan::Verdict;
+/// The re-planning answer, as the report shows it: per episode that
+/// changed, then per level; then the cost.
+fn replan_table(summary: &serde_json::Value) -> Result<String> {
     use std::fmt::Write as _;
+    let r: cleartrace_analyze::replan::Replanned = serde_json::from_value(summary.clone())?;
     let mut o = String::new();
     let _ = writeln!(
         o,
-        "re-planned {} episodes with {planner}, prompt {prompt}",
-        reports.len()
+        "re-planned {} episodes with {}, prompt {}",
+        r.episodes.len(),
+        r.planner,
+        r.prompt
     );
-    for r in reports.iter().filter(|r| r.verdict != Verdict::Kept) {
-        let _ = writeln!(
-            o,
-            "  {:<40} {:<22} step {}: {} -> {}",
-            r.source
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-            r.verdict.as_str(),
-            r.changed_step.unwrap_or(0),
-            r.recorded_action.as_deref().unwrap_or("-"),
-            r.new_action.as_deref().unwrap_or("-"),
-        );
+    let changed = r.changed_view();
+    if !changed.rows.is_empty() {
+        o.push('\n');
+        o.push_str(&cleartrace_analyze::render::markdown_table(&changed));
     }
-    let mut levels: Vec<u8> = reports.iter().map(|r| r.level).collect();
-    levels.sort_unstable();
-    levels.dedup();
-    let count = |rs: &[&cleartrace_replay::replan::ReplanReport], v: Verdict| {
-        rs.iter().filter(|r| r.verdict == v).count() as u64
-    };
-    let rows: Vec<(String, Vec<&cleartrace_replay::replan::ReplanReport>)> = levels
+    let levels = r.levels_view();
+    o.push('\n');
+    o.push_str(&cleartrace_analyze::render::markdown_table(&levels));
+    if let Some(few) = r.too_few_discordant() {
+        let _ = writeln!(o, "{few}");
+    }
+    let calls: u64 = r.episodes.iter().map(|e| u64::from(e.planner_calls)).sum();
+    let simulated: u64 = r
+        .episodes
         .iter()
-        .map(|l| {
-            (
-                format!("L{l}"),
-                reports.iter().filter(|r| r.level == *l).collect(),
-            )
-        })
-        .collect();
-    let p: Vec<f64> = rows
-        .iter()
-        .map(|(_, rs)| {
-            cleartrace_analyze::stats::mcnemar_exact(
-                count(rs, Verdict::Fixed),
-                count(rs, Verdict::Broken),
-            )
-        })
-        .collect();
-    let holm = cleartrace_analyze::stats::holm(&p);
-    let _ = writeln!(
-        o,
-        "\n| level | episodes | kept | changed, same outcome | fixed | broken | McNemar p | p (Holm) |\n|---|---:|---:|---:|---:|---:|---:|---:|"
-    );
-    for (i, (name, rs)) in rows.iter().enumerate() {
-        let _ = writeln!(
-            o,
-            "| {name} | {} | {} | {} | {} | {} | {:.3} | {:.3} |",
-            rs.len(),
-            count(rs, Verdict::Kept),
-            count(rs, Verdict::ChangedSameOutcome),
-            count(rs, Verdict::Fixed),
-            count(rs, Verdict::Broken),
-            p[i],
-            holm[i]
-        );
-    }
-    let all: Vec<&cleartrace_replay::replan::ReplanReport> = reports.iter().collect();
-    let (fixed, broken) = (count(&all, Verdict::Fixed), count(&all, Verdict::Broken));
-    let _ = writeln!(
-        o,
-        "| all | {} | {} | {} | {fixed} | {broken} | {:.3} | - |",
-        all.len(),
-        count(&all, Verdict::Kept),
-        count(&all, Verdict::ChangedSameOutcome),
-        cleartrace_analyze::stats::mcnemar_exact(fixed, broken)
-    );
-    if fixed + broken < 6 {
-        let _ = writeln!(
-            o,
-            "{} discordant episode(s) (fixed plus broken): fewer than the 6 an exact McNemar test needs to reach p < 0.05; the two planners cannot be told apart on these episodes.",
-            fixed + broken
-        );
-    }
-    let calls: u64 = reports.iter().map(|r| u64::from(r.planner_calls)).sum();
-    let simulated: u64 = reports.iter().map(|r| u64::from(r.steps_simulated)).sum();
-    let full: u64 = reports.iter().map(|r| u64::from(r.steps_full_run)).sum();
+        .map(|e| u64::from(e.steps_simulated))
+        .sum();
+    let full: u64 = r.episodes.iter().map(|e| u64::from(e.steps_full_run)).sum();
     let _ = writeln!(
         o,
         "\ncost: {calls} planner calls; {simulated} steps simulated, where a full new run simulates {full} ({:.0}% saved)",
         if full > 0 { 100.0 * (1.0 - simulated as f64 / full as f64) } else { 0.0 }
     );
-    o
+    Ok(o)
 }
