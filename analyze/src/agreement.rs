@@ -11,6 +11,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use cleartrace_schemas::{FormatVersion, SIMULATION_CHANGED};
+
 use crate::query::EpisodeRef;
 use crate::{AnalyzeError, Result};
 
@@ -203,6 +205,11 @@ pub fn tally(compared: &[Compared]) -> BTreeMap<String, (Tally, BTreeMap<(String
 #[serde(deny_unknown_fields)]
 pub struct BlindAgreement {
     pub taxonomy_version: u32,
+    /// The format version of the recordings judged. The figure stands for
+    /// this build's simulation only when they are not older than
+    /// [`SIMULATION_CHANGED`]: a bench of another simulation holds other
+    /// episodes, which nobody judged.
+    pub recordings_format: FormatVersion,
     /// The commit that added the judgements (before any rule was fitted to them).
     pub labels_commit: String,
     /// The commit of the rules measured.
@@ -212,18 +219,22 @@ pub struct BlindAgreement {
 }
 
 /// The committed figure (`fixtures/taxonomy/blind/agreement.json`, `null`
-/// before anything was measured), when it was measured for `version`.
+/// before anything was measured), when it was measured for `version`
+/// and on recordings of this build's simulation.
 pub fn committed(version: u32) -> Option<BlindAgreement> {
-    let a: Option<BlindAgreement> =
-        serde_json::from_str(include_str!("../../fixtures/taxonomy/blind/agreement.json")).ok()?;
-    a.filter(|a| a.taxonomy_version == version)
+    committed_any().filter(|a| a.taxonomy_version == version && a.of_this_simulation())
 }
 
-/// The taxonomy version of the committed figure, if one is committed.
-pub fn committed_version() -> Option<u32> {
-    let a: Option<BlindAgreement> =
-        serde_json::from_str(include_str!("../../fixtures/taxonomy/blind/agreement.json")).ok()?;
-    a.map(|a| a.taxonomy_version)
+/// The committed figure, whatever it was measured on.
+pub fn committed_any() -> Option<BlindAgreement> {
+    serde_json::from_str(include_str!("../../fixtures/taxonomy/blind/agreement.json")).ok()?
+}
+
+impl BlindAgreement {
+    /// Whether the recordings judged were made by this build's simulation.
+    pub fn of_this_simulation(&self) -> bool {
+        self.recordings_format >= SIMULATION_CHANGED
+    }
 }
 
 #[cfg(test)]

@@ -316,7 +316,8 @@ impl Report {
             Some(a) => {
                 let h = &a.held_out;
                 format!(
-                    "On the held-out half of the blind judgements (fixtures/taxonomy/blind/: written from raw-data digests without the rules' output, committed in {}; rules of {}), taxonomy version {} agrees with the judged root cause on {} of the failures, and with root cause and detail on {}; the development half, which rules may have been fitted to, is not quoted.",
+                    "On the held-out half of the blind judgements (fixtures/taxonomy/blind/: written from raw-data digests of format {} recordings without the rules' output, committed in {}; rules of {}), taxonomy version {} agrees with the judged root cause on {} of the failures, and with root cause and detail on {}; the development half, which rules may have been fitted to, is not quoted.",
+                    a.recordings_format,
                     short(&a.labels_commit),
                     short(&a.rules_commit),
                     a.taxonomy_version,
@@ -332,9 +333,15 @@ impl Report {
                 } else {
                     ", with thresholds of its own"
                 },
-                match crate::agreement::committed_version() {
-                    Some(v) if v != self.taxonomy_version => format!(
-                        ": the committed figure is for version {v}, and is not quoted"
+                match crate::agreement::committed_any() {
+                    Some(a) if a.taxonomy_version != self.taxonomy_version => format!(
+                        ": the committed figure is for version {}, and is not quoted",
+                        a.taxonomy_version
+                    ),
+                    Some(a) if !a.of_this_simulation() => format!(
+                        " on this simulation: the committed figure was measured on recordings of format {}, made by an earlier simulation than this build's (format {}), and is not quoted",
+                        a.recordings_format,
+                        cleartrace_schemas::SIMULATION_CHANGED
                     ),
                     _ => String::new(),
                 }
@@ -457,12 +464,7 @@ impl Report {
 
     pub fn costs_view(&self) -> Table {
         // One unit for the whole table, the one the latency chart uses.
-        let longest = self
-            .costs
-            .iter()
-            .filter_map(|c| c.latency_max_s)
-            .fold(0.0f64, f64::max);
-        let (unit, scale) = svg::time_unit(longest);
+        let (unit, scale) = svg::latency_unit(&self.costs);
         let header = [
             "method".to_string(),
             "planning steps".into(),

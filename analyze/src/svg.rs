@@ -235,6 +235,17 @@ fn grouped_bars(
 
 /// The unit a duration of up to `longest_s` seconds reads best in, and the
 /// factor from seconds to it.
+/// The unit of the planner latencies, in the chart and in the table: the
+/// one that fits the typical call (the largest p95), so that one slow call
+/// does not put every other figure at a few hundredths of the unit.
+pub fn latency_unit(costs: &[crate::report::CostRow]) -> (&'static str, f64) {
+    let typical = costs
+        .iter()
+        .filter_map(|c| c.latency_p95_s.or(c.latency_max_s))
+        .fold(0.0f64, f64::max);
+    time_unit(typical)
+}
+
 pub fn time_unit(longest_s: f64) -> (&'static str, f64) {
     if longest_s >= 1.0 {
         ("s", 1.0)
@@ -613,11 +624,7 @@ pub fn charts(r: &Report) -> Vec<(&'static str, String)> {
     if !with_calls.is_empty() {
         let names: Vec<String> = with_calls.iter().map(|c| c.method.clone()).collect();
         let stats = ["median".to_string(), "p95".to_string(), "max".to_string()];
-        let longest = with_calls
-            .iter()
-            .filter_map(|c| c.latency_max_s)
-            .fold(0.0f64, f64::max);
-        let (unit, scale) = time_unit(longest);
+        let (unit, scale) = latency_unit(&r.costs);
         out.push((
             "costs",
             grouped_bars(

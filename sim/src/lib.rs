@@ -28,4 +28,4 @@ pub use rng::SplitMix64;
 pub use robot::{Robot, RobotConfig};
 pub use skills::{clearing_path, ClearingPath, SkillOutcome, SkillParams, HAND_RADIUS_M};
 pub use stroke::{plan_finger_stroke, FingerStroke, Footprint, StrokeBlock};
-pub use world::{SimObject, SimParams, SimWorld, Snapshot, TABLE_HALF_M};
+pub use world::{SimObject, SimParams, SimWorld, Snapshot, FLOOR_Z_M, TABLE_HALF_M};

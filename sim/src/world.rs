@@ -116,6 +116,13 @@ impl SimParams {
 /// Table top half extents (x, y); its top surface is at z = 0.
 pub const TABLE_HALF_M: [f32; 2] = [0.6, 0.5];
 const TABLE_THICKNESS_M: f32 = 0.04;
+/// The floor, a table's height below the table top. An object that falls
+/// off the table is caught there: once its centre reaches this height it
+/// stops and stays, instead of falling forever. The floor is a catch, not a
+/// collider, so that the world of the objects on the table (its colliders,
+/// their broad-phase tree and every contact among them) is that of a world
+/// without it, bit for bit.
+pub const FLOOR_Z_M: f32 = -0.75;
 
 /// One object of the scene in the world.
 #[derive(Debug, Clone)]
@@ -379,7 +386,29 @@ impl SimWorld {
         if let Some(r) = self.robot.as_mut() {
             r.end_tick();
         }
+        self.catch_fallen();
         self.tick += 1;
+    }
+
+    /// Catches the objects that have reached the floor (see `FLOOR_Z_M`):
+    /// no velocity and no gravity from then on.
+    fn catch_fallen(&mut self) {
+        // `get_mut` marks a body as modified, so only a body that has just
+        // reached the floor is taken mutably: the others stay untouched.
+        for o in &self.objects {
+            let falling = self
+                .phys
+                .bodies
+                .get(o.body)
+                .is_some_and(|b| b.translation().z <= FLOOR_Z_M && b.gravity_scale() != 0.0);
+            if falling {
+                if let Some(b) = self.phys.bodies.get_mut(o.body) {
+                    b.set_gravity_scale(0.0, false);
+                    b.set_linvel(Vector::ZERO, false);
+                    b.set_angvel(Vector::ZERO, false);
+                }
+            }
+        }
     }
 
     /// Adds this physics step's robot-object contacts to the tick's, keeping

@@ -200,3 +200,33 @@ fn an_object_described_by_its_geometry_is_simulated() {
         .to_string();
     assert!(err.contains("describe it by its geometry"), "{err}");
 }
+
+#[test]
+fn an_object_that_falls_off_the_table_is_caught_on_the_floor_and_stays() {
+    use cleartrace_sim::{FLOOR_Z_M, TABLE_HALF_M};
+    let rate = SimParams::default().control_rate_hz() as usize;
+    // The apple just beyond the table's edge: nothing under it.
+    let x = f64::from(TABLE_HALF_M[0]) + 0.1;
+    let mut w = SimWorld::new(
+        &scene(obj("apple", x, 0.0), vec![obj("rubiks_cube", 0.0, 0.0)]),
+        &SimParams::default(),
+    )
+    .unwrap();
+    let cube = position(&w, 1);
+    // A fall of 0.75 m takes 0.4 s.
+    for _ in 0..rate {
+        w.step();
+    }
+    let caught = position(&w, 0);
+    assert!(
+        caught[2] <= f64::from(FLOOR_Z_M) && caught[2] > f64::from(FLOOR_Z_M) - 0.1,
+        "the apple is at z {:.3}, not on the floor",
+        caught[2]
+    );
+    for _ in 0..2 * rate {
+        w.step();
+    }
+    assert_eq!(position(&w, 0), caught, "the caught apple moved");
+    assert_eq!(w.knocked_out(), vec!["apple".to_string()]);
+    assert!(distance(position(&w, 1), cube) < 0.005, "the cube moved");
+}

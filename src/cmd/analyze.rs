@@ -183,21 +183,27 @@ pub fn agreement(args: AgreementArgs) -> Result<u8> {
     if labels.is_empty() {
         bail!("{}: no labels", args.labels.display());
     }
-    // The recordings must be the ones judged.
-    let differ: Vec<String> = cleartrace_record::parallel::map_all_cores(&labels, |l| {
+    // The recordings must be the ones judged; the oldest format among them
+    // says which simulation the figure stands for.
+    let checked = cleartrace_record::parallel::map_all_cores(&labels, |l| {
         let path = args.episodes.join(&l.episode);
         match cleartrace_record::read_episode(&path) {
             Ok(ep) => {
                 let d = cleartrace_analyze::digest::digest(&ep, &l.episode);
-                (cleartrace_schemas::sha256_hex(d.as_bytes()) != l.digest_sha256)
-                    .then(|| format!("{}: differs from the recording judged", path.display()))
+                if cleartrace_schemas::sha256_hex(d.as_bytes()) == l.digest_sha256 {
+                    Ok(ep.header.format_version)
+                } else {
+                    Err(format!(
+                        "{}: differs from the recording judged",
+                        path.display()
+                    ))
+                }
             }
-            Err(e) => Some(format!("{}: {e}", path.display())),
+            Err(e) => Err(format!("{}: {e}", path.display())),
         }
-    })
-    .into_iter()
-    .flatten()
-    .collect();
+    });
+    let recordings_format = checked.iter().flatten().min().copied();
+    let differ: Vec<String> = checked.into_iter().filter_map(|r| r.err()).collect();
     if !differ.is_empty() {
         for d in differ.iter().take(10) {
             eprintln!("error: {d}");
@@ -257,6 +263,7 @@ pub fn agreement(args: AgreementArgs) -> Result<u8> {
     if let Some(out) = &args.out {
         let a = ag::BlindAgreement {
             taxonomy_version: ds.manifest.taxonomy_version,
+            recordings_format: recordings_format.unwrap_or(cleartrace_schemas::FORMAT_VERSION),
             labels_commit: args.labels_commit.clone().unwrap_or_default(),
             rules_commit: args.rules_commit.clone().unwrap_or_default(),
             dev: tallies.get("dev").map(|t| t.0.clone()).unwrap_or_default(),
