@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
+use cleartrace_api::error_chain;
 
 use crate::cmd;
 
@@ -328,24 +329,6 @@ where
             exit_code_of(&e)
         }
     }
-}
-
-/// The error and its causes, `a: b: c`, leaving out a cause whose text the
-/// message before it already holds (library errors that name their path and
-/// OS error also carry that OS error as their source).
-pub fn error_chain(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for cause in e.chain() {
-        let text = cause.to_string();
-        if out.contains(&text) {
-            continue;
-        }
-        if !out.is_empty() {
-            out.push_str(": ");
-        }
-        out.push_str(&text);
-    }
-    out
 }
 
 /// Rust ignores SIGPIPE, so a write to a closed stdout is an error that

@@ -1,16 +1,14 @@
 //! The `cleartrace` command line as a library: [`run_from`] runs it on any
-//! argument list (the Python package's `cleartrace` console script calls it),
-//! and [`api`] holds what the command line and the Python package share.
+//! argument list (the Python package's `cleartrace` console script calls it).
+//! What the command line and the Python package share is `cleartrace-api`.
 
-pub mod api;
 mod cli;
 mod cmd;
 mod date;
 pub mod exit;
-mod files;
 mod progress;
 
-pub use cli::error_chain;
+pub use cleartrace_api::error_chain;
 
 /// Runs the command line on `args` (the program name first) and returns its
 /// exit code: 0 success, 1 failure, 2 usage or input error, 3 data loss.

@@ -120,3 +120,61 @@ fn the_architecture_table_is_the_workspace() {
         above.insert(name.clone());
     }
 }
+
+/// Every package of a build and its features, as `cargo tree` resolves them
+/// for `package` alone (as `cargo build -p PACKAGE` and maturin do).
+fn features_of(package: &str) -> BTreeMap<String, String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let o = Command::new(cargo)
+        .args([
+            "tree",
+            "--offline",
+            "--locked",
+            "-p",
+            package,
+            "-e",
+            "normal,build",
+            "--prefix",
+            "none",
+            "-f",
+            "{p}|{f}",
+        ])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout)
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            let (p, f) = l.split_once('|')?;
+            Some((p.trim().to_string(), f.trim_end_matches(" (*)").to_string()))
+        })
+        .collect()
+}
+
+/// The Python package (`pip install ./python`) reuses the release build of
+/// the command line in the same build directory only if every crate they
+/// share is built with the same features: one feature more on a crate low
+/// in the tree rebuilds everything above it.
+#[test]
+fn the_python_package_builds_its_dependencies_with_the_command_lines_features() {
+    let cli = features_of("cleartrace");
+    let python = features_of("cleartrace-python");
+    let differ: Vec<String> = cli
+        .iter()
+        .filter_map(|(p, f)| match python.get(p) {
+            Some(g) if g != f => Some(format!("{p}: [{f}] for the CLI, [{g}] for Python")),
+            None => Some(format!("{p}: not in the Python build")),
+            _ => None,
+        })
+        .collect();
+    assert!(differ.is_empty(), "{differ:#?}");
+    let own: Vec<&String> = python.keys().filter(|p| !cli.contains_key(*p)).collect();
+    assert!(
+        own.iter().all(|p| p.starts_with("cleartrace-python")
+            || p.starts_with("pyo3")
+            || p.starts_with("target-lexicon")),
+        "the Python build adds more than PyO3: {own:?}"
+    );
+}

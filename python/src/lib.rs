@@ -34,7 +34,7 @@ fn err(message: impl std::fmt::Display) -> PyErr {
 }
 
 fn anyhow_err(e: anyhow::Error) -> PyErr {
-    CleartraceError::new_err(cleartrace::error_chain(&e))
+    CleartraceError::new_err(cleartrace_api::error_chain(&e))
 }
 
 fn json_text(v: &impl serde::Serialize) -> PyResult<String> {
@@ -863,7 +863,7 @@ fn decode_png<'py>(
 #[pyfunction]
 fn inspect(py: Python<'_>, path: PathBuf) -> PyResult<String> {
     let v = py
-        .detach(|| cleartrace::api::inspect(&path))
+        .detach(|| cleartrace_api::inspect(&path))
         .map_err(anyhow_err)?;
     json_text(&v)
 }
@@ -872,7 +872,7 @@ fn inspect(py: Python<'_>, path: PathBuf) -> PyResult<String> {
 #[pyfunction]
 fn validate(py: Python<'_>, path: PathBuf) -> PyResult<String> {
     let v = py
-        .detach(|| cleartrace::api::validate(&path))
+        .detach(|| cleartrace_api::validate(&path))
         .map_err(anyhow_err)?;
     json_text(&v)
 }
@@ -889,7 +889,7 @@ fn export(
     taxonomy_config: Option<PathBuf>,
     jobs: Option<usize>,
 ) -> PyResult<String> {
-    let req = cleartrace::api::ExportRequest {
+    let req = cleartrace_api::ExportRequest {
         runs,
         out,
         jobs,
@@ -899,7 +899,7 @@ fn export(
         shard: None,
     };
     let v = py
-        .detach(|| cleartrace::api::export(req))
+        .detach(|| cleartrace_api::export(req))
         .map_err(anyhow_err)?;
     json_text(&v)
 }
@@ -909,7 +909,7 @@ fn export(
 #[pyo3(signature = (path, mode = "strict", out = None))]
 fn replay(py: Python<'_>, path: PathBuf, mode: &str, out: Option<PathBuf>) -> PyResult<String> {
     let v = py
-        .detach(|| cleartrace::api::replay(&path, mode, out.as_deref()))
+        .detach(|| cleartrace_api::replay(&path, mode, out.as_deref()))
         .map_err(anyhow_err)?;
     json_text(&v)
 }
@@ -924,7 +924,7 @@ fn run_cli(py: Python<'_>, argv: Vec<String>) -> u8 {
 /// command line finds them.
 #[pyfunction]
 fn mcap_files(paths: Vec<PathBuf>) -> PyResult<Vec<PathBuf>> {
-    cleartrace::api::mcap_files(&paths).map_err(anyhow_err)
+    cleartrace_api::mcap_files(&paths).map_err(anyhow_err)
 }
 
 #[pymodule]

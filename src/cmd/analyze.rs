@@ -304,7 +304,7 @@ pub fn export_runs_with(
     let progress = Progress::new("exporting", total as u64);
     let on_file = || progress.inc();
     let start = Instant::now();
-    let manifest = crate::api::export_runs(runs, out, jobs, taxonomy, append, Some(&on_file))?;
+    let manifest = cleartrace_api::export_runs(runs, out, jobs, taxonomy, append, Some(&on_file))?;
     progress.finish();
     print_export(&manifest, out, start.elapsed().as_secs_f64());
     Ok(manifest)
@@ -351,7 +351,8 @@ pub fn export(args: ExportArgs) -> Result<u8> {
         }
     };
     let start = Instant::now();
-    let manifest = crate::api::export_dataset(&args.request(), Some(&on_total), Some(&on_file))?;
+    let manifest =
+        cleartrace_api::export_dataset(&args.request(), Some(&on_total), Some(&on_file))?;
     if let Ok(mut p) = progress.lock() {
         if let Some(p) = p.take() {
             p.finish();
@@ -363,8 +364,8 @@ pub fn export(args: ExportArgs) -> Result<u8> {
 
 impl ExportArgs {
     /// The library call these flags stand for.
-    pub fn request(&self) -> crate::api::ExportRequest {
-        crate::api::ExportRequest {
+    pub fn request(&self) -> cleartrace_api::ExportRequest {
+        cleartrace_api::ExportRequest {
             runs: self.runs.clone(),
             out: self.out.clone(),
             jobs: self.jobs,
@@ -499,7 +500,7 @@ pub fn report(args: ReportArgs) -> Result<u8> {
                 args.dataset[0].display()
             )
         };
-        let runs = crate::api::runs_of(&args.dataset).map_err(|e| not_either(e.to_string()))?;
+        let runs = cleartrace_api::runs_of(&args.dataset).map_err(|e| not_either(e.to_string()))?;
         if runs.iter().all(|r| r.files.is_empty()) {
             return Err(not_either("no .mcap files".into()));
         }
@@ -672,7 +673,7 @@ pub fn run_counterfactual(
     use cleartrace_analyze::counterfactual::{Counterfactual, CounterfactualRow};
     use cleartrace_replay::branch::{alternatives, decisive_step, Continuation};
     let t = Instant::now();
-    let files = crate::files::expand_mcap_paths(paths)?;
+    let files = cleartrace_api::files::expand_mcap_paths(paths)?;
     let root = match paths {
         [p] if p.is_dir() => p.clone(),
         _ => PathBuf::new(),

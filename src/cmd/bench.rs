@@ -197,7 +197,7 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "bench".into());
     // A shard with no scenes recorded nothing: its dataset and report are empty.
-    let files = crate::files::expand_mcap_paths_or_none(&[out.join("episodes")])?;
+    let files = cleartrace_api::files::expand_mcap_paths_or_none(&[out.join("episodes")])?;
     let runs = vec![cleartrace_analyze::dataset::RunInput {
         name: run_name,
         root: out.join("episodes"),

@@ -4,7 +4,7 @@ use anyhow::Result;
 use cleartrace_record::{ingest_jsonl, IngestOptions};
 
 use crate::exit;
-use crate::files::human_bytes;
+use cleartrace_api::files::human_bytes;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -6,7 +6,7 @@ use cleartrace_record::{read_index, IndexRead};
 use serde_json::json;
 
 use crate::exit;
-use crate::files::{expand_mcap_paths, human_bytes};
+use cleartrace_api::files::{expand_mcap_paths, human_bytes};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -39,7 +39,7 @@ pub fn run(args: Args) -> Result<u8> {
         match read_index(f) {
             Ok(read) => {
                 if args.json {
-                    json_out.push(crate::api::inspect_json(f, &read));
+                    json_out.push(cleartrace_api::inspect_json(f, &read));
                 } else {
                     print!("{}", table(f, &read, !args.no_steps));
                 }
@@ -104,7 +104,7 @@ fn table(path: &std::path::Path, read: &IndexRead, steps: bool) -> String {
         "  file      {}, {} messages, {:.1} s episode time{}",
         human_bytes(read.file_bytes),
         read.messages,
-        crate::api::duration_s(read),
+        cleartrace_api::duration_s(read),
         match read.full_read_reason {
             Some(why) => format!(" ({why}: read in full)"),
             None => String::new(),

@@ -388,7 +388,7 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
         "export from MCAP: {} episodes, {} step rows, {} in {:.2} s: {:.0} rows/s ({:.0} MB/s of MCAP), {jobs} threads",
         m.episodes(),
         m.steps(),
-        crate::files::human_bytes(bytes),
+        cleartrace_api::files::human_bytes(bytes),
         export_s,
         export_rows as f64 / export_s,
         bytes as f64 / 1e6 / export_s
@@ -413,7 +413,7 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
         "parquet write: {} episodes, {} step rows, {} in {:.2} s: {:.0} rows/s",
         m.episodes(),
         m.steps(),
-        crate::files::human_bytes(parquet_bytes),
+        cleartrace_api::files::human_bytes(parquet_bytes),
         write_s,
         (m.steps() + m.episodes()) as f64 / write_s
     );

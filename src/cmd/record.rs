@@ -472,7 +472,7 @@ pub fn run(args: Args) -> Result<u8> {
     }
     make_planner(&args)?; // check the configuration before any work
     let template = prompt_template(args.prompt.as_deref())?;
-    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let files = cleartrace_api::files::expand_json_paths(&args.scenes)?;
     let mut scenes: Vec<SceneConfig> = files
         .iter()
         .map(|f| read_scene(f))

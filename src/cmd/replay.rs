@@ -4,8 +4,8 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions, Verdict};
 
-use crate::files::expand_mcap_paths;
 use crate::progress::Progress;
+use cleartrace_api::files::expand_mcap_paths;
 use cleartrace_record::parallel::map as parallel_map_jobs;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -328,7 +328,7 @@ fn branch(args: &Args, spec: &str, files: &[PathBuf]) -> Result<u8> {
 fn sim_to_real(args: &Args, f: &std::path::Path) -> Result<u8> {
     let dir = args.out.clone().unwrap_or_else(std::env::temp_dir);
     std::fs::create_dir_all(&dir)?;
-    let out = crate::api::sim_to_real_out(f, &dir);
+    let out = cleartrace_api::sim_to_real_out(f, &dir);
     let gap = cleartrace_replay::replay::sim_to_real(f, &out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
     if args.json {
@@ -379,7 +379,7 @@ pub fn run(args: Args) -> Result<u8> {
     // A shard may get nothing to do (the run of an empty shard holds no
     // file): that is not a failure of the job.
     let mut files = if args.shard.is_some() {
-        crate::files::expand_mcap_paths_or_none(&args.paths)?
+        cleartrace_api::files::expand_mcap_paths_or_none(&args.paths)?
     } else {
         expand_mcap_paths(&args.paths)?
     };
@@ -411,7 +411,7 @@ pub fn run(args: Args) -> Result<u8> {
     {
         return what_if(&args, &files);
     }
-    if files.len() == 1 && !args.check && crate::api::is_sim_to_real(&files[0]) {
+    if files.len() == 1 && !args.check && cleartrace_api::is_sim_to_real(&files[0]) {
         return sim_to_real(&args, &files[0]);
     }
     let mode = match args.mode {

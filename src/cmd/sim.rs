@@ -131,7 +131,7 @@ pub fn validate(args: ValidateArgs) -> Result<u8> {
             });
         }
     }
-    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let files = cleartrace_api::files::expand_json_paths(&args.scenes)?;
     let bench: Vec<SceneConfig> = files
         .iter()
         .map(|f| read_scene(f))
@@ -228,7 +228,7 @@ pub struct PerfArgs {
 /// `sim perf --episodes`: the physics of what episodes do.
 fn perf_episodes(dir: &std::path::Path) -> Result<u8> {
     use std::time::Instant;
-    let files = crate::files::expand_mcap_paths(&[dir.to_path_buf()])?;
+    let files = cleartrace_api::files::expand_mcap_paths(&[dir.to_path_buf()])?;
     let (mut steps, mut points, mut secs, mut episodes, mut skills) = (0u64, 0u64, 0.0, 0, 0u64);
     let (mut grasp_steps, mut grasp_points, mut grasp_secs) = (0u64, 0u64, 0.0);
     let mut dt = 0.0;
@@ -298,7 +298,7 @@ pub fn perf(args: PerfArgs) -> Result<u8> {
     if let Some(dir) = &args.episodes {
         return perf_episodes(dir);
     }
-    let files = crate::files::expand_json_paths(&args.scenes)?;
+    let files = cleartrace_api::files::expand_json_paths(&args.scenes)?;
     let scenes: Vec<_> = files
         .iter()
         .filter_map(|f| read_scene(f).ok())

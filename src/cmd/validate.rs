@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 
 use crate::exit;
-use crate::files::expand_mcap_paths;
+use cleartrace_api::files::expand_mcap_paths;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -21,10 +21,13 @@ pub struct Args {
 pub fn run(args: Args) -> Result<u8> {
     let files = expand_mcap_paths(&args.paths)?;
     let reports =
-        cleartrace_record::parallel::map_all_cores(&files, |f| crate::api::validate_file(f));
+        cleartrace_record::parallel::map_all_cores(&files, |f| cleartrace_api::validate_file(f));
     let bad = reports.iter().filter(|r| !r.is_valid()).count();
     if args.json {
-        let v: Vec<_> = reports.iter().map(crate::api::validation_json).collect();
+        let v: Vec<_> = reports
+            .iter()
+            .map(cleartrace_api::validation_json)
+            .collect();
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for r in &reports {

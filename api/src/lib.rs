@@ -1,6 +1,10 @@
 //! What the command line does, as functions that return data instead of
-//! printing it: the Python package calls these, so that `cleartrace.inspect`
-//! and `cleartrace inspect --json` give the same objects and the same errors.
+//! printing it: the command line and the Python package both call these, so
+//! that `cleartrace.inspect` and `cleartrace inspect --json` give the same
+//! objects and the same errors. Nothing here prints or draws progress; long
+//! work takes callbacks.
+
+pub mod files;
 
 use std::path::{Path, PathBuf};
 
@@ -88,7 +92,7 @@ pub fn validate(path: &Path) -> Result<Value> {
 
 /// Whether `replay` of this file is a sim-to-real comparison: recorded
 /// outside the simulation, with a scene to simulate.
-pub(crate) fn is_sim_to_real(path: &Path) -> bool {
+pub fn is_sim_to_real(path: &Path) -> bool {
     cleartrace_record::read_index(path).is_ok_and(|idx| {
         let h = &idx.index.header;
         h.source != cleartrace_schemas::Source::Sim && h.is_simulable()
@@ -96,7 +100,7 @@ pub(crate) fn is_sim_to_real(path: &Path) -> bool {
 }
 
 /// Where the simulated run of a sim-to-real comparison of `path` is written.
-pub(crate) fn sim_to_real_out(path: &Path, dir: &Path) -> PathBuf {
+pub fn sim_to_real_out(path: &Path, dir: &Path) -> PathBuf {
     dir.join(format!(
         "{}-sim.mcap",
         path.file_stem().unwrap_or_default().to_string_lossy()
@@ -285,4 +289,23 @@ pub fn replay(path: &Path, mode: &str, out: Option<&Path>) -> Result<Value> {
     v["kind"] = json!("replay");
     v["exit_code"] = json!(report.verdict.exit_code());
     Ok(v)
+}
+
+/// The error and its causes, `a: b: c`, leaving out a cause whose text the
+/// message before it already holds (library errors that name their path and
+/// OS error also carry that OS error as their source). The command line
+/// prints it; the Python package raises it.
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
