@@ -47,7 +47,8 @@ fn level_of(scene: &str) -> u8 {
 /// (`interop/mujoco_skill_server.py`): the target and level are what the
 /// analysis needs from it.
 fn scene_file(dir: &Path, scene: &str) -> PathBuf {
-    let (target, obstacle, xy): ((f64, f64), (&str, &str), (f64, f64)) = match scene {
+    type Xy = (f64, f64);
+    let (target, obstacle, xy): (Xy, (&str, &str), Xy) = match scene {
         "clear" => ((0.0, 0.0), ("can", "002_master_chef_can"), (0.15, 0.10)),
         "blocked" => ((0.0, 0.0), ("box", "003_cracker_box"), (0.0, 0.05)),
         "knockout" => ((0.05, 0.0), ("can", "002_master_chef_can"), (0.0, 0.2)),

@@ -395,7 +395,13 @@ fn oversize_inputs_are_refused_before_they_are_read() {
 fn hand_edited_scenes_are_checked_before_anything_starts() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    // (what is wrong, the edit that makes it so, what the error must say)
+    type Case = (
+        &'static str,
+        Box<dyn Fn(&mut serde_json::Value)>,
+        &'static str,
+    );
+    let cases: Vec<Case> = vec![
         (
             "below the table",
             Box::new(|s| s["target"]["settled"]["translation_m"][2] = (-5.0).into()),

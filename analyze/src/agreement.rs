@@ -185,9 +185,12 @@ impl Tally {
     }
 }
 
+/// The agreement of one half: over all its episodes, and per (method, level).
+pub type HalfTally = (Tally, BTreeMap<(String, i32), Tally>);
+
 /// Agreement per half, and per method and level within it.
-pub fn tally(compared: &[Compared]) -> BTreeMap<String, (Tally, BTreeMap<(String, i32), Tally>)> {
-    let mut out: BTreeMap<String, (Tally, BTreeMap<(String, i32), Tally>)> = BTreeMap::new();
+pub fn tally(compared: &[Compared]) -> BTreeMap<String, HalfTally> {
+    let mut out: BTreeMap<String, HalfTally> = BTreeMap::new();
     for c in compared {
         let (all, cells) = out.entry(c.label.half.clone()).or_default();
         all.add(c);

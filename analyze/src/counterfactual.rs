@@ -245,38 +245,52 @@ impl Counterfactual {
 
     /// Every row, for `counterfactual.csv`.
     pub fn csv(&self) -> String {
-        let mut out = String::from(
-            "file,episode_id,method,level,target,root_cause,steps,decisive_step,recorded_action,alternative,alternative_kind,saving,tried_at_step,noisy_successes,noisy_trials,branches,branch_file\n",
-        );
-        let q = crate::render::csv;
-        let o = |s: &Option<String>| s.as_deref().map(q).unwrap_or_default();
+        let mut t = crate::render::CsvTable::new([
+            "file",
+            "episode_id",
+            "method",
+            "level",
+            "target",
+            "root_cause",
+            "steps",
+            "decisive_step",
+            "recorded_action",
+            "alternative",
+            "alternative_kind",
+            "saving",
+            "tried_at_step",
+            "noisy_successes",
+            "noisy_trials",
+            "branches",
+            "branch_file",
+        ]);
+        let o = |s: &Option<String>| s.clone().unwrap_or_default();
         for r in &self.rows {
-            out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-                q(&r.file),
-                q(&r.episode_id),
-                q(&r.method),
-                r.level,
-                q(&r.target),
+            t.row([
+                r.file.clone(),
+                r.episode_id.clone(),
+                r.method.clone(),
+                r.level.to_string(),
+                r.target.clone(),
                 o(&r.root_cause),
-                r.steps,
+                r.steps.to_string(),
                 r.decisive_step.map(|s| s.to_string()).unwrap_or_default(),
                 o(&r.recorded_action),
                 o(&r.alternative),
                 o(&r.alternative_kind),
-                q(&r.saving
+                r.saving
                     .iter()
                     .map(|a| format!("{} in {} steps", a.action, a.steps))
                     .collect::<Vec<_>>()
-                    .join("; ")),
-                r.tried_at_step,
+                    .join("; "),
+                r.tried_at_step.to_string(),
                 r.noisy_successes.map(|k| k.to_string()).unwrap_or_default(),
-                r.noisy_trials,
-                r.branches,
-                o(&r.branch_file)
-            ));
+                r.noisy_trials.to_string(),
+                r.branches.to_string(),
+                o(&r.branch_file),
+            ]);
         }
-        out
+        t.finish()
     }
 }
 

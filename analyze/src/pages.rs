@@ -104,13 +104,13 @@ pub fn write_pages(
 ) -> Result<HtmlExtras> {
     let refs = ds.episode_refs()?;
     let mut labels: BTreeMap<(String, String), BTreeMap<i32, Vec<String>>> = BTreeMap::new();
-    for (run, id, step, label) in ds.labelled_steps()? {
+    for l in ds.labelled_steps()? {
         labels
-            .entry((run, id))
+            .entry((l.run, l.episode_id))
             .or_default()
-            .entry(step)
+            .entry(l.step)
             .or_default()
-            .push(label);
+            .push(l.label);
     }
     let groups = choose_examples(&refs, &labels, opts);
 
@@ -253,11 +253,11 @@ fn choose_examples(
         if candidates.is_empty() {
             candidates.extend(first);
         }
-        // Strata in a fixed order; one from each in turn.
-        let mut strata: BTreeMap<
-            (String, i32, Option<String>),
-            std::collections::VecDeque<(usize, i32)>,
-        > = BTreeMap::new();
+        // Strata in a fixed order; one from each in turn: (method, level,
+        // root cause) to (episode, step) candidates.
+        type Strata =
+            BTreeMap<(String, i32, Option<String>), std::collections::VecDeque<(usize, i32)>>;
+        let mut strata: Strata = BTreeMap::new();
         for c in candidates {
             let r = &refs[c.0];
             strata
@@ -753,7 +753,8 @@ fn trajectory_plots(ep: &Episode) -> Vec<String> {
         .unwrap_or_default();
     // Every recorded obstacle pose in time order: the observation of each
     // step, its 10 Hz poses, and the poses after it.
-    let mut poses: Vec<(f64, Vec<(&str, [f64; 3])>)> = Vec::new();
+    type Poses<'a> = Vec<(f64, Vec<(&'a str, [f64; 3])>)>;
+    let mut poses: Poses<'_> = Vec::new();
     for s in &ep.steps {
         poses.push((
             secs(s.observation.t_ns),

@@ -314,7 +314,7 @@ impl Dataset {
     }
 
     /// Failed episodes by (method, level, root cause).
-    pub fn root_causes(&self) -> Result<Vec<(String, i32, String, u64)>> {
+    pub fn root_causes(&self) -> Result<Vec<RootCauseGroup>> {
         let df = self.collect(
             self.episodes()?
                 .filter(col("success").not())
@@ -329,7 +329,12 @@ impl Dataset {
             ints(&df, "n")?,
         );
         let mut out: Vec<_> = (0..df.height())
-            .map(|i| (m[i].clone(), l[i] as i32, c[i].clone(), n[i] as u64))
+            .map(|i| RootCauseGroup {
+                method: m[i].clone(),
+                level: l[i] as i32,
+                root_cause: c[i].clone(),
+                n: n[i] as u64,
+            })
             .collect();
         out.sort();
         Ok(out)
@@ -337,7 +342,7 @@ impl Dataset {
 
     /// Failed episodes by (method, level, root cause, detail), for the
     /// episodes whose root cause has a detail.
-    pub fn root_cause_details(&self) -> Result<Vec<(String, i32, String, String, u64)>> {
+    pub fn root_cause_details(&self) -> Result<Vec<RootCauseDetailGroup>> {
         let df = self.collect(
             // Every classified failure: one without a detail is counted as
             // such, so that the rows of a root cause add up to its count.
@@ -360,23 +365,20 @@ impl Dataset {
             ints(&df, "n")?,
         );
         let mut out: Vec<_> = (0..df.height())
-            .map(|i| {
-                (
-                    m[i].clone(),
-                    l[i] as i32,
-                    c[i].clone(),
-                    d[i].clone(),
-                    n[i] as u64,
-                )
+            .map(|i| RootCauseDetailGroup {
+                method: m[i].clone(),
+                level: l[i] as i32,
+                root_cause: c[i].clone(),
+                detail: d[i].clone(),
+                n: n[i] as u64,
             })
             .collect();
         out.sort();
         Ok(out)
     }
 
-    /// Step-error label counts by method: (method, label, on steps with a
-    /// VLM call, on all steps).
-    pub fn step_labels(&self) -> Result<Vec<(String, String, u64, u64)>> {
+    /// Step-error label counts by method.
+    pub fn step_labels(&self) -> Result<Vec<LabelCount>> {
         let df = self.collect(
             self.steps()?
                 .select([col("method"), col("labels"), col("vlm_called")])
@@ -404,7 +406,12 @@ impl Dataset {
             ints(&df, "n")?,
         );
         let mut out: Vec<_> = (0..df.height())
-            .map(|i| (m[i].clone(), l[i].clone(), w[i] as u64, n[i] as u64))
+            .map(|i| LabelCount {
+                method: m[i].clone(),
+                label: l[i].clone(),
+                with_call: w[i] as u64,
+                all: n[i] as u64,
+            })
             .collect();
         out.sort();
         Ok(out)
@@ -465,8 +472,8 @@ impl Dataset {
             .collect())
     }
 
-    /// Every step-error label: (run, episode, step, label), in that order.
-    pub fn labelled_steps(&self) -> Result<Vec<(String, String, i32, String)>> {
+    /// Every step-error label, in run, episode and step order.
+    pub fn labelled_steps(&self) -> Result<Vec<LabelledStep>> {
         let df = self.collect(
             self.steps()?
                 .select([
@@ -495,7 +502,12 @@ impl Dataset {
             strs(&df, "labels")?,
         );
         Ok((0..df.height())
-            .map(|i| (r[i].clone(), e[i].clone(), s[i] as i32, l[i].clone()))
+            .map(|i| LabelledStep {
+                run: r[i].clone(),
+                episode_id: e[i].clone(),
+                step: s[i] as i32,
+                label: l[i].clone(),
+            })
             .collect())
     }
 
@@ -570,9 +582,7 @@ impl Dataset {
     }
 
     /// Successful episodes by (method, number of steps taken), and episodes per method.
-    pub fn steps_to_success(
-        &self,
-    ) -> Result<(BTreeMap<String, BTreeMap<i32, u64>>, BTreeMap<String, u64>)> {
+    pub fn steps_to_success(&self) -> Result<(StepsToSuccess, BTreeMap<String, u64>)> {
         let df = self.collect(
             self.episodes()?
                 .filter(counted())
@@ -601,7 +611,7 @@ impl Dataset {
     }
 
     /// Episodes with a failure feedback, and how many still succeeded, by (method, level).
-    pub fn recovery(&self) -> Result<Vec<(String, i32, u64, u64)>> {
+    pub fn recovery(&self) -> Result<Vec<RecoveryGroup>> {
         let df = self.collect(
             self.episodes()?
                 .filter(col("first_failure_step").is_not_null().and(counted()))
@@ -618,14 +628,19 @@ impl Dataset {
             ints(&df, "k")?,
         );
         let mut out: Vec<_> = (0..df.height())
-            .map(|i| (m[i].clone(), l[i] as i32, n[i] as u64, k[i] as u64))
+            .map(|i| RecoveryGroup {
+                method: m[i].clone(),
+                level: l[i] as i32,
+                n: n[i] as u64,
+                k: k[i] as u64,
+            })
             .collect();
         out.sort();
         Ok(out)
     }
 
     /// Grasp attempts and successful grasps by (target, method).
-    pub fn grasps(&self) -> Result<Vec<(String, String, u64, u64)>> {
+    pub fn grasps(&self) -> Result<Vec<GraspCount>> {
         let df = self.collect(
             self.steps()?
                 .filter(col("action").eq(lit("grasp")).and(col("valid")))
@@ -642,11 +657,77 @@ impl Dataset {
             ints(&df, "k")?,
         );
         let mut out: Vec<_> = (0..df.height())
-            .map(|i| (t[i].clone(), m[i].clone(), n[i] as u64, k[i] as u64))
+            .map(|i| GraspCount {
+                target: t[i].clone(),
+                method: m[i].clone(),
+                n: n[i] as u64,
+                k: k[i] as u64,
+            })
             .collect();
         out.sort();
         Ok(out)
     }
+}
+
+/// Per method, how many episodes succeeded after each number of planning steps.
+pub type StepsToSuccess = BTreeMap<String, BTreeMap<i32, u64>>;
+
+/// Failed episodes of one (method, level, root cause); sorted in that order.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct RootCauseGroup {
+    pub method: String,
+    pub level: i32,
+    pub root_cause: String,
+    pub n: u64,
+}
+
+/// Failed episodes of one (method, level, root cause, detail).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct RootCauseDetailGroup {
+    pub method: String,
+    pub level: i32,
+    pub root_cause: String,
+    pub detail: String,
+    pub n: u64,
+}
+
+/// How often one method's steps carry one step-error label.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct LabelCount {
+    pub method: String,
+    pub label: String,
+    /// On steps that called the planner.
+    pub with_call: u64,
+    /// On all steps.
+    pub all: u64,
+}
+
+/// One step-error label of one step.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct LabelledStep {
+    pub run: String,
+    pub episode_id: String,
+    pub step: i32,
+    pub label: String,
+}
+
+/// Episodes of one (method, level) with a failure feedback (`n`), and how
+/// many of them still succeeded (`k`).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct RecoveryGroup {
+    pub method: String,
+    pub level: i32,
+    pub n: u64,
+    pub k: u64,
+}
+
+/// Grasp attempts (`n`) and successful grasps (`k`) of one (target, method).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct GraspCount {
+    pub target: String,
+    pub method: String,
+    pub n: u64,
+    pub k: u64,
 }
 
 /// Episodes and successes of one (target, level, method) cell.

@@ -612,8 +612,9 @@ impl Report {
             }
             row[self.methods.len()] += 1;
         }
-        let mut rows: Vec<((String, String, String, String), Vec<u64>)> =
-            counts.into_iter().collect();
+        // (object, phase, mover, target state) and the count per method, then all.
+        type Row = ((String, String, String, String), Vec<u64>);
+        let mut rows: Vec<Row> = counts.into_iter().collect();
         rows.sort_by(|a, b| b.1.last().cmp(&a.1.last()).then(a.0.cmp(&b.0)));
         let rows = rows
             .into_iter()
@@ -667,8 +668,9 @@ impl Report {
             "failed/episodes".into(),
         ];
         header.extend(causes.iter().cloned());
-        let mut cells: std::collections::BTreeMap<(usize, i32, String), (u64, u64, Vec<u64>)> =
-            Default::default();
+        // (method, level, target) to (failed, episodes, failures per cause).
+        type Cells = std::collections::BTreeMap<(usize, i32, String), (u64, u64, Vec<u64>)>;
+        let mut cells: Cells = Default::default();
         for e in &self.diag_episodes {
             let m = method_rank(&self.methods, &e.method);
             let cell = cells
@@ -927,154 +929,239 @@ impl Report {
     /// One CSV per table, in tidy form (one observation per row).
     pub fn csv_tables(&self) -> Vec<(&'static str, String)> {
         let mut out = Vec::new();
-        let rate_cols = "k,n,rate,lo,hi";
+        let rate_cols = ["k", "n", "rate", "lo", "hi"];
         let rate = |r: &Rate| {
-            format!(
-                "{},{},{},{:.6},{:.6}",
-                r.k,
-                r.n,
+            [
+                r.k.to_string(),
+                r.n.to_string(),
                 r.rate.map_or(String::new(), |v| format!("{v:.6}")),
-                r.lo,
-                r.hi
-            )
+                format!("{:.6}", r.lo),
+                format!("{:.6}", r.hi),
+            ]
         };
         let lvl = |l: Option<i32>| l.map_or("all".to_string(), |l| l.to_string());
+        let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
+        let with = |head: &[&str], tail: &[&str]| -> Vec<String> {
+            head.iter().chain(tail).map(|s| s.to_string()).collect()
+        };
 
-        let mut s = format!("target,level,method,{rate_cols}\n");
+        let mut t = CsvTable::new(with(&["target", "level", "method"], &rate_cols));
         for c in &self.table1 {
-            let _ = writeln!(
-                s,
-                "{},{},{},{}",
-                csv(&c.target),
-                csv_level(c.level),
-                csv(&c.method),
-                rate(&c.rate)
+            t.row(
+                [c.target.clone(), csv_level(c.level), c.method.clone()]
+                    .into_iter()
+                    .chain(rate(&c.rate)),
             );
         }
-        out.push(("table1", s));
+        out.push(("table1", t.finish()));
 
-        let mut s = format!("level,method,{rate_cols}\n");
+        let mut t = CsvTable::new(with(&["level", "method"], &rate_cols));
         for r in &self.ablation {
-            let _ = writeln!(s, "{},{},{}", lvl(r.level), csv(&r.method), rate(&r.rate));
+            t.row(
+                [lvl(r.level), r.method.clone()]
+                    .into_iter()
+                    .chain(rate(&r.rate)),
+            );
         }
-        out.push(("ablation", s));
+        out.push(("ablation", t.finish()));
 
-        let mut s = String::from("level,baseline,candidate,test,baseline_k,baseline_n,candidate_k,candidate_n,delta,only_baseline,only_candidate,unpaired,p,p_holm\n");
+        let mut t = CsvTable::new(with(
+            &[
+                "level",
+                "baseline",
+                "candidate",
+                "test",
+                "baseline_k",
+                "baseline_n",
+                "candidate_k",
+                "candidate_n",
+                "delta",
+                "only_baseline",
+                "only_candidate",
+                "unpaired",
+                "p",
+                "p_holm",
+            ],
+            &[],
+        ));
         for c in &self.comparisons {
             let x = &c.comparison;
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{:.6e},{:.6e}",
+            t.row([
                 lvl(c.level),
-                csv(&c.baseline),
-                csv(&c.candidate),
+                c.baseline.clone(),
+                c.candidate.clone(),
                 match x.test {
                     TestKind::McNemar => "mcnemar",
                     TestKind::Fisher => "fisher",
-                },
-                x.baseline.k,
-                x.baseline.n,
-                x.candidate.k,
-                x.candidate.n,
+                }
+                .to_string(),
+                x.baseline.k.to_string(),
+                x.baseline.n.to_string(),
+                x.candidate.k.to_string(),
+                x.candidate.n.to_string(),
                 x.delta().map_or(String::new(), |d| format!("{d:.6}")),
                 x.baseline_only.map_or(String::new(), |v| v.to_string()),
                 x.candidate_only.map_or(String::new(), |v| v.to_string()),
-                x.unpaired,
-                x.p_value,
-                x.p_adjusted
-            );
+                x.unpaired.to_string(),
+                format!("{:.6e}", x.p_value),
+                format!("{:.6e}", x.p_adjusted),
+            ]);
         }
-        out.push(("comparisons", s));
+        out.push(("comparisons", t.finish()));
 
-        let mut s = String::from("target,method,grasp_k,grasp_n,grasp_rate,grasp_lo,grasp_hi,episode_k,episode_n,episode_rate,episode_lo,episode_hi\n");
+        let mut t = CsvTable::new(with(
+            &[
+                "target",
+                "method",
+                "grasp_k",
+                "grasp_n",
+                "grasp_rate",
+                "grasp_lo",
+                "grasp_hi",
+                "episode_k",
+                "episode_n",
+                "episode_rate",
+                "episode_lo",
+                "episode_hi",
+            ],
+            &[],
+        ));
         for o in &self.objects {
-            let _ = writeln!(
-                s,
-                "{},{},{},{}",
-                csv(&o.target),
-                csv(&o.method),
-                rate(&o.grasps),
-                rate(&o.episodes)
+            t.row(
+                [o.target.clone(), o.method.clone()]
+                    .into_iter()
+                    .chain(rate(&o.grasps))
+                    .chain(rate(&o.episodes)),
             );
         }
-        out.push(("objects", s));
+        out.push(("objects", t.finish()));
 
-        let mut s = String::from("method,level,root_cause,count,failures,episodes\n");
+        let mut t = CsvTable::new(with(
+            &[
+                "method",
+                "level",
+                "root_cause",
+                "count",
+                "failures",
+                "episodes",
+            ],
+            &[],
+        ));
         for r in &self.root_causes {
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{}",
-                csv(&r.method),
+            t.row([
+                r.method.clone(),
                 csv_level(r.level),
-                csv(&r.root_cause),
-                r.count,
-                r.failures,
-                r.episodes
-            );
+                r.root_cause.clone(),
+                r.count.to_string(),
+                r.failures.to_string(),
+                r.episodes.to_string(),
+            ]);
         }
-        out.push(("root_causes", s));
+        out.push(("root_causes", t.finish()));
 
-        let mut s = String::from("method,level,root_cause,detail,count,failures,episodes\n");
+        let mut t = CsvTable::new(with(
+            &[
+                "method",
+                "level",
+                "root_cause",
+                "detail",
+                "count",
+                "failures",
+                "episodes",
+            ],
+            &[],
+        ));
         for r in &self.root_cause_details {
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{},{}",
-                csv(&r.method),
+            t.row([
+                r.method.clone(),
                 csv_level(r.level),
-                csv(&r.root_cause),
-                csv(&r.detail),
-                r.count,
-                r.failures,
-                r.episodes
-            );
+                r.root_cause.clone(),
+                r.detail.clone(),
+                r.count.to_string(),
+                r.failures.to_string(),
+                r.episodes.to_string(),
+            ]);
         }
-        out.push(("root_cause_details", s));
+        out.push(("root_cause_details", t.finish()));
 
-        let mut s = String::from("method,label,per_100_calls,call_k,call_n,call_rate,call_lo,call_hi,step_k,step_n,step_rate,step_lo,step_hi\n");
+        let mut t = CsvTable::new(with(
+            &[
+                "method",
+                "label",
+                "per_100_calls",
+                "call_k",
+                "call_n",
+                "call_rate",
+                "call_lo",
+                "call_hi",
+                "step_k",
+                "step_n",
+                "step_rate",
+                "step_lo",
+                "step_hi",
+            ],
+            &[],
+        ));
         for e in &self.step_errors {
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{}",
-                csv(&e.method),
-                csv(&e.label),
-                e.per_100_calls.map_or(String::new(), |v| format!("{v:.6}")),
-                rate(&e.per_call),
-                rate(&e.per_step)
+            t.row(
+                [e.method.clone(), e.label.clone(), opt(e.per_100_calls)]
+                    .into_iter()
+                    .chain(rate(&e.per_call))
+                    .chain(rate(&e.per_step)),
             );
         }
-        out.push(("step_errors", s));
+        out.push(("step_errors", t.finish()));
 
-        let mut s = format!("method,step,{rate_cols}\n");
+        let mut t = CsvTable::new(with(&["method", "step"], &rate_cols));
         for c in &self.cumulative_curve {
-            let _ = writeln!(s, "{},{},{}", csv(&c.method), c.step, rate(&c.rate));
-        }
-        out.push(("cumulative", s));
-
-        let mut s = format!("level,method,{rate_cols}\n");
-        for r in &self.recovery {
-            let _ = writeln!(s, "{},{},{}", lvl(r.level), csv(&r.method), rate(&r.rate));
-        }
-        out.push(("recovery", s));
-
-        let mut s = String::from("method,steps,vlm_calls,latency_median_s,latency_p95_s,latency_max_s,latency_total_s,tokens,tokens_per_call,cache_hits\n");
-        let f = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
-        for c in &self.costs {
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{},{:.6},{},{},{}",
-                csv(&c.method),
-                c.steps,
-                c.vlm_calls,
-                f(c.latency_median_s),
-                f(c.latency_p95_s),
-                f(c.latency_max_s),
-                c.latency_total_s,
-                c.tokens,
-                f(c.tokens_per_call),
-                c.cache_hits
+            t.row(
+                [c.method.clone(), c.step.to_string()]
+                    .into_iter()
+                    .chain(rate(&c.rate)),
             );
         }
-        out.push(("costs", s));
+        out.push(("cumulative", t.finish()));
+
+        let mut t = CsvTable::new(with(&["level", "method"], &rate_cols));
+        for r in &self.recovery {
+            t.row(
+                [lvl(r.level), r.method.clone()]
+                    .into_iter()
+                    .chain(rate(&r.rate)),
+            );
+        }
+        out.push(("recovery", t.finish()));
+
+        let mut t = CsvTable::new(with(
+            &[
+                "method",
+                "steps",
+                "vlm_calls",
+                "latency_median_s",
+                "latency_p95_s",
+                "latency_max_s",
+                "latency_total_s",
+                "tokens",
+                "tokens_per_call",
+                "cache_hits",
+            ],
+            &[],
+        ));
+        for c in &self.costs {
+            t.row([
+                c.method.clone(),
+                c.steps.to_string(),
+                c.vlm_calls.to_string(),
+                opt(c.latency_median_s),
+                opt(c.latency_p95_s),
+                opt(c.latency_max_s),
+                format!("{:.6}", c.latency_total_s),
+                c.tokens.to_string(),
+                opt(c.tokens_per_call),
+                c.cache_hits.to_string(),
+            ]);
+        }
+        out.push(("costs", t.finish()));
         if let Some(c) = &self.counterfactual {
             out.push(("counterfactual", c.csv()));
         }
@@ -1196,11 +1283,39 @@ pub fn escape(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-pub(crate) fn csv(s: &str) -> String {
-    if s.contains([',', '"', '\n']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
+/// One CSV table in memory, written by the csv crate: fields quoted where
+/// they need it (a comma, a quote, a line break), lines ended by `\n`.
+pub(crate) struct CsvTable(csv::Writer<Vec<u8>>);
+
+impl CsvTable {
+    pub(crate) fn new<I, S>(header: I) -> CsvTable
+    where
+        I: IntoIterator<Item = S>,
+        S: AsRef<[u8]>,
+    {
+        let mut t = CsvTable(
+            csv::WriterBuilder::new()
+                .terminator(csv::Terminator::Any(b'\n'))
+                .from_writer(Vec::new()),
+        );
+        t.row(header);
+        t
+    }
+
+    pub(crate) fn row<I, S>(&mut self, fields: I)
+    where
+        I: IntoIterator<Item = S>,
+        S: AsRef<[u8]>,
+    {
+        // A writer into memory fails only if the memory does.
+        self.0
+            .write_record(fields)
+            .expect("a CSV row written to memory");
+    }
+
+    pub(crate) fn finish(self) -> String {
+        let bytes = self.0.into_inner().expect("a CSV table flushed to memory");
+        String::from_utf8(bytes).expect("CSV of UTF-8 fields is UTF-8")
     }
 }
 
@@ -1234,4 +1349,23 @@ fn method_rank(methods: &[String], method: &str) -> usize {
 /// A commit named by its first 12 hex digits.
 fn short(commit: &str) -> &str {
     commit.get(..12).unwrap_or(commit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::CsvTable;
+
+    /// Fields that hold a comma, a quote or a line break are quoted (quotes
+    /// doubled); others are written as they are; lines end in `\n`.
+    #[test]
+    fn csv_fields_are_quoted_where_they_need_it() {
+        let mut t = CsvTable::new(["name", "note"]);
+        t.row(["plain", ""]);
+        t.row(["a,b", "say \"hi\""]);
+        t.row(["two\nlines", "cr\rhere"]);
+        assert_eq!(
+            t.finish(),
+            "name,note\nplain,\n\"a,b\",\"say \"\"hi\"\"\"\n\"two\nlines\",\"cr\rhere\"\n"
+        );
+    }
 }

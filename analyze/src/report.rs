@@ -318,212 +318,17 @@ impl Report {
             })
             .collect();
 
-        let mut ablation = Vec::new();
-        let mut comparisons = Vec::new();
-        let select = |method: &str, level: Option<i32>| -> Vec<&Outcome> {
-            outcomes
-                .iter()
-                .filter(|o| o.method == method && level.is_none_or(|l| o.level == l))
-                .collect()
-        };
-        for level in levels.iter().copied().map(Some).chain([None]) {
-            for method in &methods {
-                let v = select(method, level);
-                let k = v.iter().filter(|o| o.success).count() as u64;
-                ablation.push(LevelRate {
-                    level,
-                    method: method.clone(),
-                    rate: Rate::new(k, v.len() as u64),
-                });
-            }
-            if let Some(base) = &baseline {
-                let b = select(base, level);
-                for method in methods.iter().skip(1) {
-                    let c = select(method, level);
-                    if b.is_empty() || c.is_empty() {
-                        continue;
-                    }
-                    comparisons.push(MethodComparison {
-                        level,
-                        baseline: base.clone(),
-                        candidate: method.clone(),
-                        comparison: compare(&b, &c),
-                    });
-                }
-            }
-        }
-        // Two families: the pooled comparisons, and the per-level ones (a
-        // pooled row restates its levels, so one family would count the
-        // same evidence twice).
-        for pooled in [true, false] {
-            adjust_family(
-                &mut comparisons
-                    .iter_mut()
-                    .filter(|c| c.level.is_none() == pooled)
-                    .map(|c| &mut c.comparison)
-                    .collect::<Vec<_>>(),
-            );
-        }
-
-        let grasps = ds.grasps()?;
-        let mut objects = Vec::new();
-        for target in &targets {
-            for method in &methods {
-                let eps: Vec<&Outcome> = outcomes
-                    .iter()
-                    .filter(|o| &o.target == target && &o.method == method)
-                    .collect();
-                if eps.is_empty() {
-                    continue;
-                }
-                let (n, k) = grasps
-                    .iter()
-                    .find(|g| &g.0 == target && &g.1 == method)
-                    .map_or((0, 0), |g| (g.2, g.3));
-                let ek = eps.iter().filter(|o| o.success).count() as u64;
-                objects.push(ObjectRate {
-                    target: target.clone(),
-                    method: method.clone(),
-                    grasps: Rate::new(k, n),
-                    episodes: Rate::new(ek, eps.len() as u64),
-                });
-            }
-        }
-
-        let mut root_causes = Vec::new();
-        let rc = ds.root_causes()?;
-        for method in &methods {
-            for &level in &levels {
-                let group: Vec<&(String, i32, String, u64)> = rc
-                    .iter()
-                    .filter(|r| &r.0 == method && r.1 == level)
-                    .collect();
-                let failures: u64 = group.iter().map(|r| r.3).sum();
-                // Every episode of the group, infrastructure errors included.
-                let episodes = failures
-                    + select(method, Some(level))
-                        .iter()
-                        .filter(|o| o.success)
-                        .count() as u64;
-                let mut causes: Vec<&str> = ROOT_CAUSES.to_vec();
-                for r in &group {
-                    if !causes.contains(&r.2.as_str()) {
-                        causes.push(r.2.as_str());
-                    }
-                }
-                for cause in causes {
-                    let count = group.iter().find(|r| r.2 == cause).map_or(0, |r| r.3);
-                    if count > 0 {
-                        root_causes.push(RootCauseCount {
-                            method: method.clone(),
-                            level,
-                            root_cause: cause.to_string(),
-                            count,
-                            failures,
-                            episodes,
-                        });
-                    }
-                }
-            }
-        }
-
-        let mut root_cause_details = Vec::new();
-        for (method, level, root_cause, detail, count) in ds.root_cause_details()? {
-            let group = root_causes
-                .iter()
-                .find(|r: &&RootCauseCount| r.method == method && r.level == level);
-            root_cause_details.push(RootCauseDetailCount {
-                failures: group.map_or(0, |g| g.failures),
-                episodes: group.map_or(0, |g| g.episodes),
-                method,
-                level,
-                root_cause,
-                detail,
-                count,
-            });
-        }
-
+        let (ablation, comparisons) =
+            ablation_and_comparisons(&outcomes, &methods, &levels, baseline.as_deref());
+        let objects = object_rates(&ds.grasps()?, &outcomes, &targets, &methods);
+        let root_causes = root_cause_counts(&ds.root_causes()?, &outcomes, &methods, &levels);
+        let root_cause_details = root_cause_detail_counts(ds.root_cause_details()?, &root_causes);
         let costs_raw: Vec<Costs> = ds.planner_costs()?;
-        let mut step_errors = Vec::new();
-        for (method, label, with_call, all) in ds.step_labels()? {
-            let c = costs_raw.iter().find(|c| c.method == method);
-            let (calls, steps) = c.map_or((0, 0), |c| (c.calls, c.steps));
-            step_errors.push(StepErrorRate {
-                per_call: Rate::new(with_call.min(calls), calls),
-                per_100_calls: (calls > 0).then(|| 100.0 * with_call as f64 / calls as f64),
-                per_step: Rate::new(all.min(steps), steps),
-                method,
-                label,
-            });
-        }
-        step_errors.sort_by(|a, b| {
-            let pos = |m: &str| methods.iter().position(|x| x == m);
-            (pos(&a.method), &a.label).cmp(&(pos(&b.method), &b.label))
-        });
-
+        let step_errors = step_error_rates(ds.step_labels()?, &costs_raw, &methods);
         let (by_step, totals) = ds.steps_to_success()?;
-        let mut cumulative = Vec::new();
-        let mut cumulative_curve = Vec::new();
-        for method in &methods {
-            let n = totals.get(method).copied().unwrap_or(0);
-            let hist = by_step.get(method).cloned().unwrap_or_default();
-            let max_step = hist.keys().copied().max().unwrap_or(1).max(1);
-            let within = |s: i32| hist.range(..=s).map(|(_, v)| *v).sum::<u64>();
-            for s in CUMULATIVE_STEPS {
-                cumulative.push(CumulativeRate {
-                    method: method.clone(),
-                    step: s,
-                    rate: Rate::new(within(s), n),
-                });
-            }
-            for s in 1..=max_step {
-                cumulative_curve.push(CumulativeRate {
-                    method: method.clone(),
-                    step: s,
-                    rate: Rate::new(within(s), n),
-                });
-            }
-        }
-
-        let rec = ds.recovery()?;
-        let mut recovery = Vec::new();
-        for method in &methods {
-            let mine: Vec<_> = rec.iter().filter(|r| &r.0 == method).collect();
-            for &level in &levels {
-                if let Some(r) = mine.iter().find(|r| r.1 == level) {
-                    recovery.push(RecoveryRate {
-                        level: Some(level),
-                        method: method.clone(),
-                        rate: Rate::new(r.3, r.2),
-                    });
-                }
-            }
-            let (n, k) = mine.iter().fold((0, 0), |(n, k), r| (n + r.2, k + r.3));
-            recovery.push(RecoveryRate {
-                level: None,
-                method: method.clone(),
-                rate: Rate::new(k, n),
-            });
-        }
-
-        let costs = methods
-            .iter()
-            .filter_map(|m| costs_raw.iter().find(|c| &c.method == m))
-            .map(|c| CostRow {
-                method: c.method.clone(),
-                steps: c.steps,
-                vlm_calls: c.calls,
-                latency_median_s: c.latency_median_s,
-                latency_p95_s: c.latency_p95_s,
-                latency_max_s: c.latency_max_s,
-                latency_total_s: c.latency_total_s,
-                tokens: c.tokens,
-                tokens_per_call: (c.calls_with_usage > 0)
-                    .then(|| c.tokens as f64 / c.calls_with_usage as f64),
-                calls_with_usage: c.calls_with_usage,
-                cache_hits: c.cache_hits,
-            })
-            .collect();
+        let (cumulative, cumulative_curve) = cumulative_rates(&by_step, &totals, &methods);
+        let recovery = recovery_rates(&ds.recovery()?, &methods, &levels);
+        let costs = cost_rows(&costs_raw, &methods);
 
         let (diag_episodes, diag_knockouts) = ds.diagnosis()?;
         let planners: Vec<String> = diag_episodes
@@ -577,6 +382,281 @@ impl Report {
             .find(|r| r.level == level && r.method == method)
             .map(|r| &r.rate)
     }
+}
+
+/// The episodes of one method (and level, or all levels).
+fn select<'a>(outcomes: &'a [Outcome], method: &str, level: Option<i32>) -> Vec<&'a Outcome> {
+    outcomes
+        .iter()
+        .filter(|o| o.method == method && level.is_none_or(|l| o.level == l))
+        .collect()
+}
+
+/// Success per method and level (the ablation), and every method against
+/// the baseline per level and pooled, Holm-corrected within each family.
+fn ablation_and_comparisons(
+    outcomes: &[Outcome],
+    methods: &[String],
+    levels: &[i32],
+    baseline: Option<&str>,
+) -> (Vec<LevelRate>, Vec<MethodComparison>) {
+    let mut ablation = Vec::new();
+    let mut comparisons = Vec::new();
+    for level in levels.iter().copied().map(Some).chain([None]) {
+        for method in methods {
+            let v = select(outcomes, method, level);
+            let k = v.iter().filter(|o| o.success).count() as u64;
+            ablation.push(LevelRate {
+                level,
+                method: method.clone(),
+                rate: Rate::new(k, v.len() as u64),
+            });
+        }
+        if let Some(base) = baseline {
+            let b = select(outcomes, base, level);
+            for method in methods.iter().skip(1) {
+                let c = select(outcomes, method, level);
+                if b.is_empty() || c.is_empty() {
+                    continue;
+                }
+                comparisons.push(MethodComparison {
+                    level,
+                    baseline: base.to_string(),
+                    candidate: method.clone(),
+                    comparison: compare(&b, &c),
+                });
+            }
+        }
+    }
+    // Two families: the pooled comparisons, and the per-level ones (a
+    // pooled row restates its levels, so one family would count the
+    // same evidence twice).
+    for pooled in [true, false] {
+        adjust_family(
+            &mut comparisons
+                .iter_mut()
+                .filter(|c| c.level.is_none() == pooled)
+                .map(|c| &mut c.comparison)
+                .collect::<Vec<_>>(),
+        );
+    }
+    (ablation, comparisons)
+}
+
+/// Grasp and episode success per target and method.
+fn object_rates(
+    grasps: &[crate::query::GraspCount],
+    outcomes: &[Outcome],
+    targets: &[String],
+    methods: &[String],
+) -> Vec<ObjectRate> {
+    let mut objects = Vec::new();
+    for target in targets {
+        for method in methods {
+            let eps: Vec<&Outcome> = outcomes
+                .iter()
+                .filter(|o| &o.target == target && &o.method == method)
+                .collect();
+            if eps.is_empty() {
+                continue;
+            }
+            let (n, k) = grasps
+                .iter()
+                .find(|g| &g.target == target && &g.method == method)
+                .map_or((0, 0), |g| (g.n, g.k));
+            let ek = eps.iter().filter(|o| o.success).count() as u64;
+            objects.push(ObjectRate {
+                target: target.clone(),
+                method: method.clone(),
+                grasps: Rate::new(k, n),
+                episodes: Rate::new(ek, eps.len() as u64),
+            });
+        }
+    }
+    objects
+}
+
+/// Root causes per method and level, in the taxonomy's order, with the
+/// group's failures and episodes (infrastructure errors included).
+fn root_cause_counts(
+    rc: &[crate::query::RootCauseGroup],
+    outcomes: &[Outcome],
+    methods: &[String],
+    levels: &[i32],
+) -> Vec<RootCauseCount> {
+    let mut root_causes = Vec::new();
+    for method in methods {
+        for &level in levels {
+            let group: Vec<&crate::query::RootCauseGroup> = rc
+                .iter()
+                .filter(|r| &r.method == method && r.level == level)
+                .collect();
+            let failures: u64 = group.iter().map(|r| r.n).sum();
+            // Every episode of the group, infrastructure errors included.
+            let episodes = failures
+                + select(outcomes, method, Some(level))
+                    .iter()
+                    .filter(|o| o.success)
+                    .count() as u64;
+            let mut causes: Vec<&str> = ROOT_CAUSES.to_vec();
+            for r in &group {
+                if !causes.contains(&r.root_cause.as_str()) {
+                    causes.push(r.root_cause.as_str());
+                }
+            }
+            for cause in causes {
+                let count = group
+                    .iter()
+                    .find(|r| r.root_cause == cause)
+                    .map_or(0, |r| r.n);
+                if count > 0 {
+                    root_causes.push(RootCauseCount {
+                        method: method.clone(),
+                        level,
+                        root_cause: cause.to_string(),
+                        count,
+                        failures,
+                        episodes,
+                    });
+                }
+            }
+        }
+    }
+    root_causes
+}
+
+/// The details of every root cause, each with its group's totals.
+fn root_cause_detail_counts(
+    details: Vec<crate::query::RootCauseDetailGroup>,
+    root_causes: &[RootCauseCount],
+) -> Vec<RootCauseDetailCount> {
+    details
+        .into_iter()
+        .map(|d| {
+            let group = root_causes
+                .iter()
+                .find(|r| r.method == d.method && r.level == d.level);
+            RootCauseDetailCount {
+                failures: group.map_or(0, |g| g.failures),
+                episodes: group.map_or(0, |g| g.episodes),
+                method: d.method,
+                level: d.level,
+                root_cause: d.root_cause,
+                detail: d.detail,
+                count: d.n,
+            }
+        })
+        .collect()
+}
+
+/// Step-error labels per planner call and per step, in method order.
+fn step_error_rates(
+    labels: Vec<crate::query::LabelCount>,
+    costs: &[Costs],
+    methods: &[String],
+) -> Vec<StepErrorRate> {
+    let mut step_errors: Vec<StepErrorRate> = labels
+        .into_iter()
+        .map(|l| {
+            let c = costs.iter().find(|c| c.method == l.method);
+            let (calls, steps) = c.map_or((0, 0), |c| (c.calls, c.steps));
+            StepErrorRate {
+                per_call: Rate::new(l.with_call.min(calls), calls),
+                per_100_calls: (calls > 0).then(|| 100.0 * l.with_call as f64 / calls as f64),
+                per_step: Rate::new(l.all.min(steps), steps),
+                method: l.method,
+                label: l.label,
+            }
+        })
+        .collect();
+    step_errors.sort_by(|a, b| {
+        let pos = |m: &str| methods.iter().position(|x| x == m);
+        (pos(&a.method), &a.label).cmp(&(pos(&b.method), &b.label))
+    });
+    step_errors
+}
+
+/// Success within a number of planning steps: at the report's fixed steps,
+/// and at every step up to the longest success (the curve).
+fn cumulative_rates(
+    by_step: &BTreeMap<String, BTreeMap<i32, u64>>,
+    totals: &BTreeMap<String, u64>,
+    methods: &[String],
+) -> (Vec<CumulativeRate>, Vec<CumulativeRate>) {
+    let mut cumulative = Vec::new();
+    let mut cumulative_curve = Vec::new();
+    for method in methods {
+        let n = totals.get(method).copied().unwrap_or(0);
+        let hist = by_step.get(method).cloned().unwrap_or_default();
+        let max_step = hist.keys().copied().max().unwrap_or(1).max(1);
+        let within = |s: i32| hist.range(..=s).map(|(_, v)| *v).sum::<u64>();
+        for s in CUMULATIVE_STEPS {
+            cumulative.push(CumulativeRate {
+                method: method.clone(),
+                step: s,
+                rate: Rate::new(within(s), n),
+            });
+        }
+        for s in 1..=max_step {
+            cumulative_curve.push(CumulativeRate {
+                method: method.clone(),
+                step: s,
+                rate: Rate::new(within(s), n),
+            });
+        }
+    }
+    (cumulative, cumulative_curve)
+}
+
+/// Episodes that still succeeded after a failure feedback, per method and
+/// level and pooled.
+fn recovery_rates(
+    rec: &[crate::query::RecoveryGroup],
+    methods: &[String],
+    levels: &[i32],
+) -> Vec<RecoveryRate> {
+    let mut recovery = Vec::new();
+    for method in methods {
+        let mine: Vec<_> = rec.iter().filter(|r| &r.method == method).collect();
+        for &level in levels {
+            if let Some(r) = mine.iter().find(|r| r.level == level) {
+                recovery.push(RecoveryRate {
+                    level: Some(level),
+                    method: method.clone(),
+                    rate: Rate::new(r.k, r.n),
+                });
+            }
+        }
+        let (n, k) = mine.iter().fold((0, 0), |(n, k), r| (n + r.n, k + r.k));
+        recovery.push(RecoveryRate {
+            level: None,
+            method: method.clone(),
+            rate: Rate::new(k, n),
+        });
+    }
+    recovery
+}
+
+/// The planner's calls, latencies and tokens, in method order.
+fn cost_rows(costs: &[Costs], methods: &[String]) -> Vec<CostRow> {
+    methods
+        .iter()
+        .filter_map(|m| costs.iter().find(|c| &c.method == m))
+        .map(|c| CostRow {
+            method: c.method.clone(),
+            steps: c.steps,
+            vlm_calls: c.calls,
+            latency_median_s: c.latency_median_s,
+            latency_p95_s: c.latency_p95_s,
+            latency_max_s: c.latency_max_s,
+            latency_total_s: c.latency_total_s,
+            tokens: c.tokens,
+            tokens_per_call: (c.calls_with_usage > 0)
+                .then(|| c.tokens as f64 / c.calls_with_usage as f64),
+            calls_with_usage: c.calls_with_usage,
+            cache_hits: c.cache_hits,
+        })
+        .collect()
 }
 
 #[cfg(test)]

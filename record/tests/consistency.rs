@@ -25,10 +25,13 @@ fn good_file(dir: &Path) -> PathBuf {
     path
 }
 
+/// A change to a JSON value.
+type JsonEdit = fn(&mut serde_json::Value);
+
 /// Edits JSON of one topic (every message on it), the scene attachment or the index.
 #[derive(Default)]
 struct Edit {
-    topic: Option<(&'static str, fn(&mut serde_json::Value))>,
+    topic: Option<(&'static str, JsonEdit)>,
     scene: Option<fn(&mut serde_json::Value)>,
     index: Option<fn(&mut EpisodeIndex)>,
 }

@@ -258,6 +258,25 @@ struct Episode {
 }
 
 impl Episode {
+    /// The scene with the robot at home, nothing tried yet.
+    fn start(scene: &SceneConfig, config: &EngineConfig) -> Result<Episode, EngineError> {
+        let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
+        let target = world.target().name.clone();
+        let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+        Ok(Episode {
+            world,
+            camera: Camera::front(),
+            config: config.clone(),
+            target,
+            target_z0,
+            history: Vec::new(),
+            max_lift: 0.0,
+            hold_s: 0.0,
+            success: false,
+            skill_time_s: 0.0,
+        })
+    }
+
     fn observe(&self, step: u32) -> (Observation, Image) {
         let frame = self.camera.render(&self.world);
         let png = encode_png_rgb(&frame.rgb, frame.width, frame.height);
@@ -399,6 +418,236 @@ fn ask(
     r
 }
 
+/// What the planner decided at one step: the prompt as sent, its reply and
+/// the action parsed from it (or why there is none).
+type Decision = (Prompt, Reply, Result<Parsed, cleartrace_schemas::StepError>);
+
+/// The rest of the plan of `no-replan`, asked for once at step 0.
+type Plan = std::collections::VecDeque<Result<Parsed, cleartrace_schemas::StepError>>;
+
+/// What a step's decision needs besides the planner: the observation, the
+/// episode so far and the timers.
+struct StepContext<'a> {
+    step: u32,
+    obs: &'a Observation,
+    image: &'a Image,
+    ep: &'a Episode,
+    names: &'a [String],
+    request: &'a VlmRequest,
+    config: &'a EngineConfig,
+}
+
+impl StepContext<'_> {
+    fn ask(
+        &self,
+        planner: &mut dyn Planner,
+        messages: &[cleartrace_schemas::ChatMessage],
+        whole_plan: bool,
+        planner_time_s: &mut f64,
+    ) -> Reply {
+        let req = Ask {
+            step: self.step,
+            messages,
+            obs: self.obs,
+            image: self.image,
+            target: &self.ep.target,
+            history: &self.ep.history,
+            whole_plan,
+        };
+        ask(planner, self.request, &req, planner_time_s)
+    }
+}
+
+/// `no-vlm`: a direct grasp; no planner is asked.
+fn direct_grasp(step: u32) -> Decision {
+    let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/no-vlm"), Vec::new());
+    let r = Reply {
+        attempts: 0,
+        ..Reply::text(ResponseSource::None, String::new())
+    };
+    let parsed = Ok(Parsed {
+        action: Action::Grasp {},
+        reason: "no-vlm ablation: grasp directly, no clearing".into(),
+        warnings: Vec::new(),
+    });
+    (p, Reply { raw: None, ..r }, parsed)
+}
+
+/// `no-replan` after step 0: the plan's next action, as if replied; `None`
+/// when the plan has run out.
+fn next_of_plan(step: u32, plan: &mut Plan, config: &EngineConfig) -> Option<Decision> {
+    let parsed = plan.pop_front()?;
+    let p = Prompt::new(
+        step,
+        format!("{}/plan-step", config.prompt.version()),
+        Vec::new(),
+    );
+    let raw = parsed.as_ref().ok().map(|x| {
+        let mut v = serde_json::to_value(&x.action).unwrap_or_default();
+        v["reason"] = x.reason.clone().into();
+        v.to_string()
+    });
+    let r = Reply {
+        raw,
+        attempts: 0,
+        cache: CacheStatus::Bypass,
+        ..Reply::text(ResponseSource::None, String::new())
+    };
+    Some((p, r, parsed))
+}
+
+/// `no-replan` at step 0: asks for the whole plan; its first action is this
+/// step's, the rest is returned.
+fn ask_for_plan(
+    cx: &StepContext,
+    planner: &mut dyn Planner,
+    planner_time_s: &mut f64,
+) -> Result<(Decision, Plan), EngineError> {
+    let messages =
+        cx.config
+            .prompt
+            .plan_messages(&cx.ep.target, &cx.obs.objects, &cx.obs.image.sha256)?;
+    let r = cx.ask(planner, &messages, true, planner_time_s);
+    let mut items: Plan = match parse_plan(answer_text(&r).as_deref(), cx.names) {
+        Ok(list) => list.into(),
+        Err(e) => vec![Err(e)].into(),
+    };
+    let first = items.pop_front().unwrap_or_else(|| {
+        Err(cleartrace_schemas::StepError {
+            code: ErrorCode::EmptyReply,
+            message: "the plan is empty".into(),
+        })
+    });
+    Ok((
+        (
+            Prompt::new(cx.step, cx.config.prompt.version(), messages),
+            r,
+            first,
+        ),
+        items,
+    ))
+}
+
+/// `full`: asks for the next action, with every earlier action and its
+/// feedback in the prompt.
+fn ask_for_step(
+    cx: &StepContext,
+    planner: &mut dyn Planner,
+    planner_time_s: &mut f64,
+) -> Result<Decision, EngineError> {
+    let shown: Vec<(String, Feedback)> = cx
+        .ep
+        .history
+        .iter()
+        .map(|(a, f)| {
+            (
+                a.as_ref()
+                    .map(|a| a.display())
+                    .unwrap_or_else(|| "invalid reply".into()),
+                f.clone(),
+            )
+        })
+        .collect();
+    let mut messages = cx.config.prompt.step_messages(&StepInput {
+        step: cx.step,
+        target: &cx.ep.target,
+        objects: &cx.obs.objects,
+        image_sha256: &cx.obs.image.sha256,
+        history: &shown,
+    })?;
+    if let Some(note) = &cx.config.prompt_note {
+        messages[0]
+            .content
+            .push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
+    }
+    let r = cx.ask(planner, &messages, false, planner_time_s);
+    let parsed = cleartrace_schemas::reply::parse_reply_with(
+        answer_text(&r).as_deref(),
+        cx.names,
+        &cx.config.parser,
+    );
+    Ok((
+        Prompt::new(cx.step, cx.config.prompt.version(), messages),
+        r,
+        parsed,
+    ))
+}
+
+/// The counts the budgets are checked against.
+#[derive(Debug, Default)]
+struct Budgets {
+    failures: u32,
+    invalid_in_a_row: u32,
+}
+
+/// Whether the episode ends after a step, and why, in the order the rules
+/// are checked: success, a knock-out (the target first), an outside
+/// failure, too many rejected replies in a row, the replan budget, the one
+/// grasp of `no-vlm`.
+fn termination_after(
+    ep: &Episode,
+    config: &EngineConfig,
+    knocked: &[String],
+    feedback: &Feedback,
+    parsed_ok: bool,
+    budgets: &mut Budgets,
+) -> Option<(Termination, String)> {
+    if ep.success {
+        return Some((
+            Termination::Success,
+            format!("target lifted and held {:.1} s", ep.hold_s),
+        ));
+    }
+    if knocked.contains(&ep.target) {
+        return Some((
+            Termination::TargetKnockedOut,
+            format!("the {} left the workspace", ep.target),
+        ));
+    }
+    if let Some(n) = knocked.first() {
+        return Some((
+            Termination::ObstacleKnockedOut,
+            format!("{n} left the workspace"),
+        ));
+    }
+    if feedback.error == Some(ErrorCode::TransportError) {
+        return Some((Termination::InfrastructureError, feedback.message.clone()));
+    }
+    if parsed_ok {
+        budgets.invalid_in_a_row = 0;
+    } else {
+        budgets.invalid_in_a_row += 1;
+        if budgets.invalid_in_a_row >= config.max_invalid_in_a_row {
+            return Some((
+                Termination::PlannerFailure,
+                format!(
+                    "{} replies in a row were rejected",
+                    budgets.invalid_in_a_row
+                ),
+            ));
+        }
+    }
+    if !feedback.success {
+        budgets.failures += 1;
+        if config.method == Method::Full && budgets.failures > config.max_replans {
+            return Some((
+                Termination::ReplanBudget,
+                format!(
+                    "{} failures: the replan budget of {} is spent",
+                    budgets.failures, config.max_replans
+                ),
+            ));
+        }
+    }
+    if config.method == Method::NoVlm {
+        return Some((
+            Termination::PlanExhausted,
+            format!("direct grasp failed: {}", feedback.message),
+        ));
+    }
+    None
+}
+
 /// Runs one episode of `scene` and records it to `path`.
 pub fn run_episode(
     scene: &SceneConfig,
@@ -407,9 +656,7 @@ pub fn run_episode(
     path: &Path,
 ) -> Result<EpisodeReport, EngineError> {
     let wall = Instant::now();
-    let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
-    let target = world.target().name.clone();
-    let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+    let mut ep = Episode::start(scene, config)?;
     let header = header(scene, planner, config);
     // The recorder runs on its own thread: the loop pays for a check and a
     // move per step, not for encoding and compression.
@@ -422,154 +669,46 @@ pub fn run_episode(
     let mut record_time_s = t.elapsed().as_secs_f64();
     let mut observe_time_s = 0.0;
     let request = header.planner.request.clone();
-    let mut ep = Episode {
-        world,
-        camera: Camera::front(),
-        config: config.clone(),
-        target,
-        target_z0,
-        history: Vec::new(),
-        max_lift: 0.0,
-        hold_s: 0.0,
-        success: false,
-        skill_time_s: 0.0,
-    };
     let mut planner_time_s = 0.0;
     let names: Vec<String> = ep.world.objects().iter().map(|o| o.name.clone()).collect();
 
     let mut steps = 0u32;
-    let mut failures = 0u32;
-    let mut invalid_in_a_row = 0u32;
-    let mut termination = Termination::StepBudget;
-    let mut message = String::new();
-    // `no-replan`: the plan, asked for once at step 0.
-    let mut plan: Option<
-        std::collections::VecDeque<Result<Parsed, cleartrace_schemas::StepError>>,
-    > = None;
+    let mut budgets = Budgets::default();
+    let mut ended: Option<(Termination, String)> = None;
+    let mut plan: Option<Plan> = None;
 
     while steps < config.max_steps {
         let step = steps;
         let t = Instant::now();
         let (obs, image) = ep.observe(step);
         observe_time_s += t.elapsed().as_secs_f64();
-        let (prompt, reply, parsed) = match config.method {
-            Method::NoVlm => {
-                let p = Prompt::new(step, format!("{TEMPLATE_VERSION}/no-vlm"), Vec::new());
-                let r = Reply {
-                    attempts: 0,
-                    ..Reply::text(ResponseSource::None, String::new())
-                };
-                let parsed = Ok(Parsed {
-                    action: Action::Grasp {},
-                    reason: "no-vlm ablation: grasp directly, no clearing".into(),
-                    warnings: Vec::new(),
-                });
-                (p, Reply { raw: None, ..r }, parsed)
-            }
-            Method::NoReplan if plan.is_some() => {
-                let next = plan.as_mut().and_then(|p| p.pop_front());
-                let Some(parsed) = next else {
-                    termination = Termination::PlanExhausted;
-                    message = "the plan ran to its end without success".into();
+        let cx = StepContext {
+            step,
+            obs: &obs,
+            image: &image,
+            ep: &ep,
+            names: &names,
+            request: &request,
+            config,
+        };
+        let (prompt, reply, parsed) = match (config.method, plan.as_mut()) {
+            (Method::NoVlm, _) => direct_grasp(step),
+            (Method::NoReplan, Some(rest)) => match next_of_plan(step, rest, config) {
+                Some(d) => d,
+                None => {
+                    ended = Some((
+                        Termination::PlanExhausted,
+                        "the plan ran to its end without success".into(),
+                    ));
                     break;
-                };
-                let p = Prompt::new(
-                    step,
-                    format!("{}/plan-step", config.prompt.version()),
-                    Vec::new(),
-                );
-                let raw = parsed.as_ref().ok().map(|x| {
-                    let mut v = serde_json::to_value(&x.action).unwrap_or_default();
-                    v["reason"] = x.reason.clone().into();
-                    v.to_string()
-                });
-                let r = Reply {
-                    raw,
-                    attempts: 0,
-                    cache: CacheStatus::Bypass,
-                    ..Reply::text(ResponseSource::None, String::new())
-                };
-                (p, r, parsed)
-            }
-            Method::NoReplan => {
-                let messages =
-                    config
-                        .prompt
-                        .plan_messages(&ep.target, &obs.objects, &obs.image.sha256)?;
-                let req = Ask {
-                    step,
-                    messages: &messages,
-                    obs: &obs,
-                    image: &image,
-                    target: &ep.target,
-                    history: &ep.history,
-                    whole_plan: true,
-                };
-                let r = ask(planner, &request, &req, &mut planner_time_s);
-                let mut items: std::collections::VecDeque<_> =
-                    match parse_plan(answer_text(&r).as_deref(), &names) {
-                        Ok(list) => list.into(),
-                        Err(e) => vec![Err(e)].into(),
-                    };
-                let first = items.pop_front().unwrap_or_else(|| {
-                    Err(cleartrace_schemas::StepError {
-                        code: ErrorCode::EmptyReply,
-                        message: "the plan is empty".into(),
-                    })
-                });
-                plan = Some(items);
-                (
-                    Prompt::new(step, config.prompt.version(), messages),
-                    r,
-                    first,
-                )
-            }
-            Method::Full => {
-                let shown: Vec<(String, Feedback)> = ep
-                    .history
-                    .iter()
-                    .map(|(a, f)| {
-                        (
-                            a.as_ref()
-                                .map(|a| a.display())
-                                .unwrap_or_else(|| "invalid reply".into()),
-                            f.clone(),
-                        )
-                    })
-                    .collect();
-                let mut messages = config.prompt.step_messages(&StepInput {
-                    step,
-                    target: &ep.target,
-                    objects: &obs.objects,
-                    image_sha256: &obs.image.sha256,
-                    history: &shown,
-                })?;
-                if let Some(note) = &config.prompt_note {
-                    messages[0]
-                        .content
-                        .push(cleartrace_schemas::ContentPart::Text { text: note.clone() });
                 }
-                let req = Ask {
-                    step,
-                    messages: &messages,
-                    obs: &obs,
-                    image: &image,
-                    target: &ep.target,
-                    history: &ep.history,
-                    whole_plan: false,
-                };
-                let r = ask(planner, &request, &req, &mut planner_time_s);
-                let parsed = cleartrace_schemas::reply::parse_reply_with(
-                    answer_text(&r).as_deref(),
-                    &names,
-                    &config.parser,
-                );
-                (
-                    Prompt::new(step, config.prompt.version(), messages),
-                    r,
-                    parsed,
-                )
+            },
+            (Method::NoReplan, None) => {
+                let (d, rest) = ask_for_plan(&cx, planner, &mut planner_time_s)?;
+                plan = Some(rest);
+                d
             }
+            (Method::Full, _) => ask_for_step(&cx, planner, &mut planner_time_s)?,
         };
         let key = cache_key(&request, &prompt.messages);
         // A transport failure is not the planner's answer: no reply arrived.
@@ -605,57 +744,24 @@ pub fn run_episode(
             parsed.as_ref().ok().map(|p| p.action.clone()),
             feedback.clone(),
         ));
-
-        if ep.success {
-            termination = Termination::Success;
-            message = format!("target lifted and held {:.1} s", ep.hold_s);
-            break;
-        }
-        if knocked.contains(&ep.target) {
-            termination = Termination::TargetKnockedOut;
-            message = format!("the {} left the workspace", ep.target);
-            break;
-        }
-        if let Some(n) = knocked.first() {
-            termination = Termination::ObstacleKnockedOut;
-            message = format!("{n} left the workspace");
-            break;
-        }
-        if feedback.error == Some(ErrorCode::TransportError) {
-            termination = Termination::InfrastructureError;
-            message = feedback.message.clone();
-            break;
-        }
-        if parsed.is_err() {
-            invalid_in_a_row += 1;
-            if invalid_in_a_row >= config.max_invalid_in_a_row {
-                termination = Termination::PlannerFailure;
-                message = format!("{invalid_in_a_row} replies in a row were rejected");
-                break;
-            }
-        } else {
-            invalid_in_a_row = 0;
-        }
-        if !feedback.success {
-            failures += 1;
-            if config.method == Method::Full && failures > config.max_replans {
-                termination = Termination::ReplanBudget;
-                message = format!(
-                    "{failures} failures: the replan budget of {} is spent",
-                    config.max_replans
-                );
-                break;
-            }
-        }
-        if config.method == Method::NoVlm {
-            termination = Termination::PlanExhausted;
-            message = format!("direct grasp failed: {}", feedback.message);
+        ended = termination_after(
+            &ep,
+            config,
+            &knocked,
+            &feedback,
+            parsed.is_ok(),
+            &mut budgets,
+        );
+        if ended.is_some() {
             break;
         }
     }
-    if termination == Termination::StepBudget {
-        message = format!("{} planning steps without success", config.max_steps);
-    }
+    let (termination, message) = ended.unwrap_or_else(|| {
+        (
+            Termination::StepBudget,
+            format!("{} planning steps without success", config.max_steps),
+        )
+    });
     let final_lift = f64::from(ep.world.pose(ep.world.target().body).translation.z) - ep.target_z0;
     let outcome = EpisodeOutcome {
         success: Some(termination == Termination::Success),
@@ -663,7 +769,7 @@ pub fn run_episode(
         root_cause: None,
         steps,
         replans: if config.method == Method::Full {
-            failures.min(config.max_replans + 1)
+            budgets.failures.min(config.max_replans + 1)
         } else {
             0
         },
@@ -705,25 +811,11 @@ impl Session {
         config: &EngineConfig,
         path: &Path,
     ) -> Result<Session, EngineError> {
-        let world = SimWorld::with_robot(scene, &config.sim, &config.robot)?;
-        let target = world.target().name.clone();
-        let target_z0 = f64::from(world.pose(world.target().body).translation.z);
+        let ep = Episode::start(scene, config)?;
         let header = header(scene, planner, config);
         let rec = RecordOptions::default()
             .durability(config.durability)
             .create(path, &header)?;
-        let ep = Episode {
-            world,
-            camera: Camera::front(),
-            config: config.clone(),
-            target,
-            target_z0,
-            history: Vec::new(),
-            max_lift: 0.0,
-            hold_s: 0.0,
-            success: false,
-            skill_time_s: 0.0,
-        };
         Ok(Session {
             ep,
             rec: Some(rec),

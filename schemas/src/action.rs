@@ -136,13 +136,13 @@ impl Action {
         }
     }
 
-    /// Checks the bounded action space; the message names the argument and its range.
-    pub fn check_bounds(&self) -> Result<(), String> {
-        fn in_range(name: &str, v: f64, max: f64) -> Result<(), String> {
-            if v.is_finite() && v > 0.0 && v <= max {
+    /// Checks the bounded action space; the error names the argument and its range.
+    pub fn check_bounds(&self) -> Result<(), BoundsError> {
+        fn in_range(name: &'static str, value: f64, max: f64) -> Result<(), BoundsError> {
+            if value.is_finite() && value > 0.0 && value <= max {
                 Ok(())
             } else {
-                Err(format!("{name} {v} outside (0, {max}]"))
+                Err(BoundsError::OutOfRange { name, value, max })
             }
         }
         match self {
@@ -152,7 +152,7 @@ impl Action {
             Action::Lift { height_m } | Action::Lower { height_m } => {
                 in_range("height_m", *height_m, HEIGHT_M_MAX)
             }
-            Action::MoveTo { name } if name.is_empty() => Err("name is empty".into()),
+            Action::MoveTo { name } if name.is_empty() => Err(BoundsError::EmptyName),
             _ => Ok(()),
         }
     }
@@ -170,6 +170,21 @@ impl Action {
             Action::InitHand {} => "inithand()".into(),
         }
     }
+}
+
+/// An action outside the bounded action space.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BoundsError {
+    /// A distance or height that is not in `(0, max]` (or not a number).
+    #[error("{name} {value} outside (0, {max}]")]
+    OutOfRange {
+        name: &'static str,
+        value: f64,
+        max: f64,
+    },
+    /// `move_to` without an object name.
+    #[error("name is empty")]
+    EmptyName,
 }
 
 #[cfg(test)]
@@ -216,7 +231,7 @@ mod tests {
         }
         .check_bounds()
         .unwrap_err();
-        assert_eq!(e, "dist_m 3 outside (0, 0.2]");
+        assert_eq!(e.to_string(), "dist_m 3 outside (0, 0.2]");
         assert!(Action::Lift { height_m: 0.0 }.check_bounds().is_err());
         assert!(Action::Lift { height_m: f64::NAN }.check_bounds().is_err());
         assert!(Action::Lower { height_m: 0.31 }.check_bounds().is_err());

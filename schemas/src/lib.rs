@@ -36,14 +36,14 @@ pub mod topics;
 pub mod trajectory_pb;
 mod version;
 
-pub use action::{Action, ActionKind, Side, DIST_M_MAX, HEIGHT_M_MAX};
+pub use action::{Action, ActionKind, BoundsError, Side, DIST_M_MAX, HEIGHT_M_MAX};
 pub use episode::{
     EpisodeHeader, EpisodeOutcome, Lineage, Method, PlannerConfig, PlannerKind, RootCause,
     SoftwareInfo, Source, Termination,
 };
 pub use hash::{sha256_hex, Digest};
 pub use index::{EpisodeIndex, StepSummary};
-pub use names::{check_file_name, FILE_NAME_MAX_BYTES};
+pub use names::{check_file_name, FileNameError, FILE_NAME_MAX_BYTES};
 pub use robot::{RobotDescription, ARM_JOINTS, HAND_JOINTS, NUM_JOINTS};
 pub use scene::{
     GeometryPart, ObjectGeometry, PlanarPose, SceneConfig, SceneObject, GEOMETRY_MAX_HULL_POINTS,

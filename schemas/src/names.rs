@@ -13,35 +13,45 @@ pub const FILE_NAME_MAX_BYTES: usize = 200;
 /// directory: not empty, not `.` or `..`, no leading dot (hidden files and
 /// relative components), no path separator, no NUL or other control
 /// character, at most [`FILE_NAME_MAX_BYTES`] bytes. Returns what is wrong.
-pub fn check_file_name(id: &str) -> Result<(), String> {
+pub fn check_file_name(id: &str) -> Result<(), FileNameError> {
+    let id_ = || id.to_string();
     if id.is_empty() {
-        return Err("is empty".into());
+        return Err(FileNameError::Empty);
     }
     if id.len() > FILE_NAME_MAX_BYTES {
-        return Err(format!(
-            "is {} bytes long, over the {FILE_NAME_MAX_BYTES} byte limit for a file name",
-            id.len()
-        ));
+        return Err(FileNameError::TooLong(id.len()));
     }
     if id.starts_with('.') {
-        return Err(format!(
-            "{id:?} starts with `.` (a relative or hidden path), not a file name"
-        ));
+        return Err(FileNameError::LeadingDot(id_()));
     }
     if id.contains(['/', '\\']) {
-        return Err(format!(
-            "{id:?} holds a path separator; it must be a plain file name"
-        ));
+        return Err(FileNameError::Separator(id_()));
     }
     if id.chars().any(char::is_control) {
-        return Err(format!(
-            "{id:?} holds a NUL or control character; it must be a plain file name"
-        ));
+        return Err(FileNameError::Control(id_()));
     }
     if id.len() >= 2 && id.as_bytes()[1] == b':' {
-        return Err(format!("{id:?} looks like a drive path, not a file name"));
+        return Err(FileNameError::DrivePath(id_()));
     }
     Ok(())
+}
+
+/// Why an id cannot be one file name (the message follows the id: "scene_id
+/// is empty").
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FileNameError {
+    #[error("is empty")]
+    Empty,
+    #[error("is {0} bytes long, over the {FILE_NAME_MAX_BYTES} byte limit for a file name")]
+    TooLong(usize),
+    #[error("{0:?} starts with `.` (a relative or hidden path), not a file name")]
+    LeadingDot(String),
+    #[error("{0:?} holds a path separator; it must be a plain file name")]
+    Separator(String),
+    #[error("{0:?} holds a NUL or control character; it must be a plain file name")]
+    Control(String),
+    #[error("{0:?} looks like a drive path, not a file name")]
+    DrivePath(String),
 }
 
 #[cfg(test)]

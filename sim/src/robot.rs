@@ -327,7 +327,9 @@ impl Robot {
             ("pinky", -0.03, None, 10, 11),
         ];
         let thumb: (&'static str, f32, usize, usize, usize) = ("thumb", 0.0, 1, 2, 0);
-        let mut specs: Vec<(
+        // (name, base on the palm, direction, flex sign, the optional
+        // sideways joint and its axis, the two flexion joints)
+        type FingerSpec = (
             &'static str,
             Vector,
             Vector,
@@ -335,7 +337,8 @@ impl Robot {
             Option<(usize, Vector)>,
             usize,
             usize,
-        )> = Vec::new();
+        );
+        let mut specs: Vec<FingerSpec> = Vec::new();
         for (name, y, abd, j1, j2) in fingers {
             specs.push((
                 name,

@@ -166,12 +166,14 @@ pub fn episodes(out: &Path) -> Result<u8> {
         "mini_soccer_ball",
     ];
     let methods = [Method::Full, Method::NoReplan, Method::NoVlm];
-    let mut jobs: Vec<(
+    // (scene id, method, index in the file name, the planner's maker).
+    type Pending = (
         String,
         Method,
         u32,
         Box<dyn Fn() -> Box<dyn Planner> + Sync>,
-    )> = Vec::new();
+    );
+    let mut jobs: Vec<Pending> = Vec::new();
     for (ti, t) in targets.iter().enumerate() {
         for level in 1..=3u32 {
             let m = methods[(ti + level as usize) % 3];
