@@ -941,11 +941,8 @@ impl Report {
         };
         let lvl = |l: Option<i32>| l.map_or("all".to_string(), |l| l.to_string());
         let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
-        let with = |head: &[&str], tail: &[&str]| -> Vec<String> {
-            head.iter().chain(tail).map(|s| s.to_string()).collect()
-        };
 
-        let mut t = CsvTable::new(with(&["target", "level", "method"], &rate_cols));
+        let mut t = CsvTable::new(["target", "level", "method"].into_iter().chain(rate_cols));
         for c in &self.table1 {
             t.row(
                 [c.target.clone(), csv_level(c.level), c.method.clone()]
@@ -955,7 +952,7 @@ impl Report {
         }
         out.push(("table1", t.finish()));
 
-        let mut t = CsvTable::new(with(&["level", "method"], &rate_cols));
+        let mut t = CsvTable::new(["level", "method"].into_iter().chain(rate_cols));
         for r in &self.ablation {
             t.row(
                 [lvl(r.level), r.method.clone()]
@@ -965,25 +962,22 @@ impl Report {
         }
         out.push(("ablation", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "level",
-                "baseline",
-                "candidate",
-                "test",
-                "baseline_k",
-                "baseline_n",
-                "candidate_k",
-                "candidate_n",
-                "delta",
-                "only_baseline",
-                "only_candidate",
-                "unpaired",
-                "p",
-                "p_holm",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "level",
+            "baseline",
+            "candidate",
+            "test",
+            "baseline_k",
+            "baseline_n",
+            "candidate_k",
+            "candidate_n",
+            "delta",
+            "only_baseline",
+            "only_candidate",
+            "unpaired",
+            "p",
+            "p_holm",
+        ]);
         for c in &self.comparisons {
             let x = &c.comparison;
             t.row([
@@ -1009,23 +1003,20 @@ impl Report {
         }
         out.push(("comparisons", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "target",
-                "method",
-                "grasp_k",
-                "grasp_n",
-                "grasp_rate",
-                "grasp_lo",
-                "grasp_hi",
-                "episode_k",
-                "episode_n",
-                "episode_rate",
-                "episode_lo",
-                "episode_hi",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "target",
+            "method",
+            "grasp_k",
+            "grasp_n",
+            "grasp_rate",
+            "grasp_lo",
+            "grasp_hi",
+            "episode_k",
+            "episode_n",
+            "episode_rate",
+            "episode_lo",
+            "episode_hi",
+        ]);
         for o in &self.objects {
             t.row(
                 [o.target.clone(), o.method.clone()]
@@ -1036,17 +1027,14 @@ impl Report {
         }
         out.push(("objects", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "method",
-                "level",
-                "root_cause",
-                "count",
-                "failures",
-                "episodes",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "method",
+            "level",
+            "root_cause",
+            "count",
+            "failures",
+            "episodes",
+        ]);
         for r in &self.root_causes {
             t.row([
                 r.method.clone(),
@@ -1059,18 +1047,15 @@ impl Report {
         }
         out.push(("root_causes", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "method",
-                "level",
-                "root_cause",
-                "detail",
-                "count",
-                "failures",
-                "episodes",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "method",
+            "level",
+            "root_cause",
+            "detail",
+            "count",
+            "failures",
+            "episodes",
+        ]);
         for r in &self.root_cause_details {
             t.row([
                 r.method.clone(),
@@ -1084,24 +1069,21 @@ impl Report {
         }
         out.push(("root_cause_details", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "method",
-                "label",
-                "per_100_calls",
-                "call_k",
-                "call_n",
-                "call_rate",
-                "call_lo",
-                "call_hi",
-                "step_k",
-                "step_n",
-                "step_rate",
-                "step_lo",
-                "step_hi",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "method",
+            "label",
+            "per_100_calls",
+            "call_k",
+            "call_n",
+            "call_rate",
+            "call_lo",
+            "call_hi",
+            "step_k",
+            "step_n",
+            "step_rate",
+            "step_lo",
+            "step_hi",
+        ]);
         for e in &self.step_errors {
             t.row(
                 [e.method.clone(), e.label.clone(), opt(e.per_100_calls)]
@@ -1112,7 +1094,7 @@ impl Report {
         }
         out.push(("step_errors", t.finish()));
 
-        let mut t = CsvTable::new(with(&["method", "step"], &rate_cols));
+        let mut t = CsvTable::new(["method", "step"].into_iter().chain(rate_cols));
         for c in &self.cumulative_curve {
             t.row(
                 [c.method.clone(), c.step.to_string()]
@@ -1122,7 +1104,7 @@ impl Report {
         }
         out.push(("cumulative", t.finish()));
 
-        let mut t = CsvTable::new(with(&["level", "method"], &rate_cols));
+        let mut t = CsvTable::new(["level", "method"].into_iter().chain(rate_cols));
         for r in &self.recovery {
             t.row(
                 [lvl(r.level), r.method.clone()]
@@ -1132,21 +1114,18 @@ impl Report {
         }
         out.push(("recovery", t.finish()));
 
-        let mut t = CsvTable::new(with(
-            &[
-                "method",
-                "steps",
-                "vlm_calls",
-                "latency_median_s",
-                "latency_p95_s",
-                "latency_max_s",
-                "latency_total_s",
-                "tokens",
-                "tokens_per_call",
-                "cache_hits",
-            ],
-            &[],
-        ));
+        let mut t = CsvTable::new([
+            "method",
+            "steps",
+            "vlm_calls",
+            "latency_median_s",
+            "latency_p95_s",
+            "latency_max_s",
+            "latency_total_s",
+            "tokens",
+            "tokens_per_call",
+            "cache_hits",
+        ]);
         for c in &self.costs {
             t.row([
                 c.method.clone(),

@@ -535,19 +535,7 @@ fn ask_for_step(
     planner: &mut dyn Planner,
     planner_time_s: &mut f64,
 ) -> Result<Decision, EngineError> {
-    let shown: Vec<(String, Feedback)> = cx
-        .ep
-        .history
-        .iter()
-        .map(|(a, f)| {
-            (
-                a.as_ref()
-                    .map(|a| a.display())
-                    .unwrap_or_else(|| "invalid reply".into()),
-                f.clone(),
-            )
-        })
-        .collect();
+    let shown = crate::prompt::shown_history(&cx.ep.history);
     let mut messages = cx.config.prompt.step_messages(&StepInput {
         step: cx.step,
         target: &cx.ep.target,

@@ -9,7 +9,7 @@
 //! go into every recording.
 
 use cleartrace_schemas::{
-    ChatMessage, ChatRole, ContentPart, DetectedObject, Feedback, ObjectRole, DIST_M_MAX,
+    Action, ChatMessage, ChatRole, ContentPart, DetectedObject, Feedback, ObjectRole, DIST_M_MAX,
     HEIGHT_M_MAX,
 };
 
@@ -251,6 +251,24 @@ pub struct StepInput<'a> {
     pub image_sha256: &'a str,
     /// Earlier steps: the action as shown and its feedback, oldest first.
     pub history: &'a [(String, Feedback)],
+}
+
+/// Earlier steps as the step prompt shows them: each action in its short
+/// form ("invalid reply" for a reply that held none) with its feedback.
+/// The engine and the re-planner both build their history with it, so that
+/// the same steps give the same prompt.
+pub fn shown_history(history: &[(Option<Action>, Feedback)]) -> Vec<(String, Feedback)> {
+    history
+        .iter()
+        .map(|(a, f)| {
+            (
+                a.as_ref()
+                    .map(|a| a.display())
+                    .unwrap_or_else(|| "invalid reply".into()),
+                f.clone(),
+            )
+        })
+        .collect()
 }
 
 fn step_context(input: &StepInput<'_>) -> minijinja::Value {

@@ -184,17 +184,7 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
             r.prompt
                 .plan_messages(&target, objects, &s.observation.image.sha256)?
         } else {
-            let shown: Vec<(String, Feedback)> = history
-                .iter()
-                .map(|(a, f)| {
-                    (
-                        a.as_ref()
-                            .map(|a| a.display())
-                            .unwrap_or_else(|| "invalid reply".into()),
-                        f.clone(),
-                    )
-                })
-                .collect();
+            let shown = crate::prompt::shown_history(&history);
             r.prompt.step_messages(&StepInput {
                 step: k as u32,
                 target: &target,
