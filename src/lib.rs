@@ -2,11 +2,12 @@
 //! argument list (the Python package's `cleartrace` console script calls it).
 //! What the command line and the Python package share is `cleartrace-api`.
 
+mod args;
 mod cli;
 mod cmd;
-mod date;
 pub mod exit;
 mod progress;
+mod show;
 
 pub use cleartrace_api::error_chain;
 

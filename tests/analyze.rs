@@ -124,8 +124,8 @@ fn export_then_pyarrow_duckdb_and_polars_read_the_same_rows() {
     assert_eq!(ours, theirs);
 }
 
-/// The report tables of the golden episodes, against the committed snapshot.
-/// `CLEARTRACE_BLESS=1` rewrites it.
+/// The report tables of the golden episodes, against the committed snapshot
+/// (`tests/snapshots/golden-report.snap`; `cargo insta review` accepts a change).
 #[test]
 fn report_tables_match_the_snapshot() {
     let dir = tempfile::tempdir().unwrap();
@@ -143,28 +143,13 @@ fn report_tables_match_the_snapshot() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     // The provenance names the temporary paths, the date and the build.
-    let md: String = md
-        .lines()
-        .map(|l| {
-            for key in ["command line", "date", "revision"] {
-                if l.starts_with(&format!("| {key} |")) {
-                    return format!("| {key} | [redacted] |\n");
-                }
-            }
-            format!("{l}\n")
-        })
-        .collect();
-    let snapshot = root().join("tests/snapshots/golden-report.md");
-    if std::env::var_os("CLEARTRACE_BLESS").is_some() {
-        std::fs::create_dir_all(snapshot.parent().unwrap()).unwrap();
-        std::fs::write(&snapshot, &md).unwrap();
-    }
-    let want =
-        std::fs::read_to_string(&snapshot).expect("snapshot missing: run with CLEARTRACE_BLESS=1");
-    assert_eq!(
-        md, want,
-        "report.md differs from tests/snapshots/golden-report.md (CLEARTRACE_BLESS=1 to accept)"
-    );
+    insta::with_settings!({
+        filters => vec![(r"(?m)^\| (command line|date|revision) \|.*$", "| $1 | [redacted] |")],
+        prepend_module_to_snapshot => false,
+        omit_expression => true,
+    }, {
+        insta::assert_snapshot!("golden-report", md);
+    });
 
     // Uncertainty is visible: every rate cell has an interval.
     assert!(md.contains("## Success by target, clutter level and method (Table I)"));

@@ -178,3 +178,52 @@ fn the_python_package_builds_its_dependencies_with_the_command_lines_features() 
         "the Python build adds more than PyO3: {own:?}"
     );
 }
+
+/// Each subcommand is flags to library calls: what several of them share
+/// lives in the libraries or beside the subcommands (`src/args.rs`,
+/// `src/show.rs`), never in another subcommand.
+#[test]
+fn subcommands_do_not_import_each_other() {
+    let mut found = Vec::new();
+    let dir = root().join("src/cmd");
+    let mut files: Vec<PathBuf> = Vec::new();
+    let mut stack = vec![dir.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                files.push(p);
+            }
+        }
+    }
+    assert!(files.len() > 5, "the subcommands are in src/cmd");
+    for f in &files {
+        let rel = f.strip_prefix(&dir).unwrap();
+        // `record/ingest.rs` is `record`'s own: its first path component.
+        let own = rel
+            .components()
+            .next()
+            .unwrap()
+            .as_os_str()
+            .to_string_lossy()
+            .trim_end_matches(".rs")
+            .to_string();
+        let text = std::fs::read_to_string(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let mut rest = line;
+            while let Some(at) = rest.find("crate::cmd::") {
+                let name: String = rest[at + "crate::cmd::".len()..]
+                    .chars()
+                    .take_while(|c| c.is_alphanumeric() || *c == '_')
+                    .collect();
+                if name != own {
+                    found.push(format!("{}:{}: crate::cmd::{name}", rel.display(), i + 1));
+                }
+                rest = &rest[at + 1..];
+            }
+        }
+    }
+    assert!(found.is_empty(), "subcommands importing others: {found:#?}");
+}

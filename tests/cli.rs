@@ -369,3 +369,45 @@ fn sim_perf_times_the_physics_of_recorded_episodes() {
     let o = cleartrace(&["sim", "perf", "--episodes", "fixtures/format/ingest"]);
     assert_ne!(o.status.code(), Some(0));
 }
+
+/// Every `--help` of the command tree, against the committed snapshot
+/// (`tests/snapshots/help.snap`; `cargo insta review` accepts a change):
+/// the command line a user sees changes only on purpose.
+#[test]
+fn the_help_of_every_subcommand_matches_the_snapshot() {
+    let mut all = String::new();
+    let mut queue: Vec<Vec<String>> = vec![Vec::new()];
+    while let Some(path) = queue.pop() {
+        let mut args: Vec<&str> = path.iter().map(String::as_str).collect();
+        args.push("--help");
+        let o = cleartrace(&args);
+        assert_eq!(o.status.code(), Some(0), "cleartrace {}", args.join(" "));
+        let text = stdout(&o);
+        all.push_str(&format!("$ cleartrace {}\n{text}\n", args.join(" ")));
+        let mut children = Vec::new();
+        if let Some(at) = text.find("\nCommands:\n") {
+            for line in text[at + "\nCommands:\n".len()..].lines() {
+                if !line.starts_with("  ") {
+                    break;
+                }
+                let name = line.split_whitespace().next().unwrap_or("");
+                if !name.is_empty() && name != "help" {
+                    children.push(name.to_string());
+                }
+            }
+        }
+        // Depth first, in the order --help lists them.
+        for c in children.into_iter().rev() {
+            let mut p = path.clone();
+            p.push(c);
+            queue.push(p);
+        }
+    }
+    assert!(all.matches("$ cleartrace").count() > 20, "{all}");
+    insta::with_settings!({
+        prepend_module_to_snapshot => false,
+        omit_expression => true,
+    }, {
+        insta::assert_snapshot!("help", all);
+    });
+}

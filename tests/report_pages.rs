@@ -196,16 +196,12 @@ fn an_episode_page_keeps_its_structure() {
         std::fs::read_to_string(report.join("episodes/episodes/golden_11-mug-l3-05-full.html"))
             .unwrap();
     let got = skeleton(&page);
-    let snapshot = root().join("tests/snapshots/episode-page.txt");
-    if std::env::var_os("CLEARTRACE_BLESS").is_some() {
-        std::fs::write(&snapshot, &got).unwrap();
-    }
-    let want =
-        std::fs::read_to_string(&snapshot).expect("snapshot missing: run with CLEARTRACE_BLESS=1");
-    assert_eq!(
-        got, want,
-        "the page structure differs from tests/snapshots/episode-page.txt (CLEARTRACE_BLESS=1 to accept)"
-    );
+    insta::with_settings!({
+        prepend_module_to_snapshot => false,
+        omit_expression => true,
+    }, {
+        insta::assert_snapshot!("episode-page", got);
+    });
 }
 
 #[test]

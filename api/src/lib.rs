@@ -4,7 +4,11 @@
 //! objects and the same errors. Nothing here prints or draws progress; long
 //! work takes callbacks.
 
+pub mod batch;
+pub mod counterfactual;
+pub mod date;
 pub mod files;
+pub mod report;
 
 use std::path::{Path, PathBuf};
 
@@ -13,6 +17,23 @@ use cleartrace_analyze::dataset::{self, DatasetManifest, ExportOptions, RunInput
 use cleartrace_analyze::taxonomy::TaxonomyConfig;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions};
 use serde_json::{json, Value};
+
+/// Progress of long work, for a caller that shows it: each stage starts
+/// with its total, counts its items and finishes.
+pub trait Progress: Sync {
+    fn start(&self, label: &'static str, total: u64);
+    fn inc(&self);
+    fn finish(&self);
+}
+
+/// Progress nobody watches.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn start(&self, _: &'static str, _: u64) {}
+    fn inc(&self) {}
+    fn finish(&self) {}
+}
 
 /// Episode files below the given files and directories (`*.mcap`,
 /// recursively), as every command finds them.

@@ -1,6 +1,6 @@
 //! Proxies that record the user's own system where it already talks.
 //!
-//! - [`vlm`]: `cleartrace proxy vlm`, an OpenAI-compatible chat-completions
+//! - [`openai`]: `cleartrace proxy vlm`, an OpenAI-compatible chat-completions
 //!   server that answers from the reply cache and forwards misses to the real
 //!   endpoint.
 //! - [`mcp`]: `cleartrace proxy mcp`, a stdio proxy in front of any MCP skill
@@ -19,4 +19,4 @@
 //! ```
 
 pub mod mcp;
-pub mod vlm;
+pub mod openai;

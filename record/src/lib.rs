@@ -24,6 +24,7 @@ mod ingest;
 pub mod parallel;
 mod read;
 mod recover;
+#[cfg(feature = "test-support")]
 pub mod rewrite;
 pub mod synth;
 mod validate;

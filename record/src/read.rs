@@ -831,15 +831,10 @@ fn summary_disagreements(path: &Path, index: Option<&EpisodeIndex>) -> Vec<Strin
     let Some(footer_at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
         return out;
     };
-    let Some(tail) = read_at(&mut file, file_bytes, footer_at, FOOTER_AND_MAGIC, 64) else {
-        return vec!["footer cannot be read".into()];
-    };
-    if tail[0] != 0x02 || &tail[29..] != b"\x89MCAP0\r\n" {
+    let Some(footer) = read_footer(&mut file, file_bytes) else {
         return out;
-    }
-    let field = |a: usize| u64::from_le_bytes(tail[a..a + 8].try_into().unwrap_or_default());
-    let summary_start = field(9);
-    let summary_crc = u32::from_le_bytes(tail[25..29].try_into().unwrap_or_default());
+    };
+    let (summary_start, summary_crc) = (footer.summary_start, footer.summary_crc);
     let Some(head) = read_at(&mut file, file_bytes, 0, 8, 8) else {
         return vec!["no header magic".into()];
     };
@@ -967,17 +962,7 @@ fn summary_groups(
     file: &mut File,
     file_bytes: u64,
 ) -> Option<(Vec<mcap::records::MetadataIndex>, u64)> {
-    let tail = read_at(
-        file,
-        file_bytes,
-        file_bytes.checked_sub(FOOTER_AND_MAGIC)?,
-        FOOTER_AND_MAGIC,
-        64,
-    )?;
-    if tail[0] != 0x02 || &tail[29..] != b"\x89MCAP0\r\n" {
-        return None;
-    }
-    let summary_offset_start = u64::from_le_bytes(tail[17..25].try_into().ok()?);
+    let summary_offset_start = read_footer(file, file_bytes)?.summary_offset_start;
     if summary_offset_start == 0 {
         return None;
     }
@@ -1020,12 +1005,22 @@ fn has_summary(path: &Path) -> bool {
         return false;
     };
     let file_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-    let Some(at) = file_bytes.checked_sub(FOOTER_AND_MAGIC) else {
-        return false;
-    };
-    match read_at(&mut file, file_bytes, at, FOOTER_AND_MAGIC, 64) {
-        Some(b) if b[0] == 0x02 => u64::from_le_bytes(b[9..17].try_into().unwrap_or([0; 8])) != 0,
-        _ => false,
+    read_footer(&mut file, file_bytes).is_some_and(|f| f.summary_start != 0)
+}
+
+/// The footer record at the end of the file, parsed by mcap; `None` when
+/// the file does not end with a footer and the closing magic (a truncated
+/// or foreign file).
+fn read_footer(file: &mut File, file_bytes: u64) -> Option<mcap::records::Footer> {
+    let at = file_bytes.checked_sub(FOOTER_AND_MAGIC)?;
+    let tail = read_at(file, file_bytes, at, FOOTER_AND_MAGIC, 64)?;
+    let (record, magic) = tail.split_at(tail.len() - mcap::MAGIC.len());
+    if record[0] != 0x02 || magic != mcap::MAGIC {
+        return None;
+    }
+    match mcap::parse_record(0x02, &record[9..]) {
+        Ok(Record::Footer(f)) => Some(f),
+        _ => None,
     }
 }
 

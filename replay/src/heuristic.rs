@@ -175,153 +175,54 @@ impl Heuristic {
             .map(|o| (o, dist(xy(o), tp)))
             .collect();
         obstacles.sort_by(|a, b| a.1.total_cmp(&b.1).then_with(|| a.0.name.cmp(&b.0.name)));
-        let near: Vec<&(&DetectedObject, f64)> = obstacles
-            .iter()
-            .filter(|(_, d)| *d < p.clear_radius_m)
-            .collect();
-
+        if let Some(reset) = recovery(history) {
+            return reset;
+        }
         let last = history.last();
-        let failed_grasps = history
-            .iter()
-            .rev()
-            .take_while(|(a, f)| matches!(a, Some(Action::Grasp {})) && !f.success)
-            .count();
-        let recently_reset = history
-            .iter()
-            .rev()
-            .take(3)
-            .any(|(a, _)| matches!(a, Some(Action::InitArm {})));
-        if failed_grasps >= 2 && !recently_reset {
-            return (
-                Action::InitArm {},
-                format!(
-                    "{failed_grasps} grasps failed in a row; resetting the arm before trying again"
-                ),
-            );
-        }
-        if let Some((Some(Action::InitArm {}), _)) = last {
-            return (
-                Action::InitHand {},
-                "arm reset; opening the hand too".into(),
-            );
-        }
 
         // The hand can grasp when some closing direction leaves the fingers'
         // sweep clear of every obstacle (the grasp picks that direction).
         let sweep_clear = best_sweep_clearance(t, &obstacles) >= p.sweep_clearance_m;
         let grasp_failed_here = matches!(last, Some((Some(Action::Grasp {}), f)) if !f.success);
-        let near = if sweep_clear && !grasp_failed_here {
-            Vec::new()
-        } else {
-            near
-        };
-        let Some(&&(o, d)) = near.first() else {
+        let nearest_inside = obstacles
+            .iter()
+            .find(|(_, d)| *d < p.clear_radius_m)
+            .filter(|_| !sweep_clear || grasp_failed_here);
+        let Some(&(o, d)) = nearest_inside else {
             let why = match obstacles.first() {
                 Some((o, d)) => format!("the nearest obstacle, {}, is {:.0} mm from the {}: the hand has room; grasping", o.name, d * 1e3, t.name),
                 None => format!("nothing around the {}; grasping", t.name),
             };
             return (Action::Grasp {}, why);
         };
-        let op = xy(o);
         let needed = (p.clear_radius_m + p.margin_m - d).clamp(p.min_dist_m, DIST_M_MAX);
         let dist_m = if grasp_failed_here {
             (needed + 0.04).min(DIST_M_MAX)
         } else {
             needed
         };
-        let ro = radius(o);
-        let skill = SkillParams::default();
-        // Earlier failures with this obstacle rule their (skill, side) out.
-        let tried: Vec<(ActionKind, Side)> = history
-            .iter()
-            .rev()
-            .take_while(|(a, f)| {
-                !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. }))
-            })
-            .filter_map(|(a, _)| match a {
-                Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
-                Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
-                _ => None,
-            })
-            .collect();
-        let mut best: Option<(f64, ActionKind, Side)> = None;
-        // The target first, then the obstacles: what the finger stroke's check sees.
-        let footprints: Vec<Footprint> = std::iter::once(t)
-            .chain(obstacles.iter().map(|(k, _)| *k))
-            .map(footprint)
-            .collect();
-        let pushed = 1 + obstacles
-            .iter()
-            .position(|(k, _)| k.name == o.name)
-            .unwrap_or(0);
-        for (kind, side) in [
-            (ActionKind::Push, Side::Center),
-            (ActionKind::Push, Side::Left),
-            (ActionKind::Push, Side::Right),
-            (ActionKind::Pull, Side::Center),
-            (ActionKind::Pull, Side::Left),
-            (ActionKind::Pull, Side::Right),
-        ] {
-            if tried.contains(&(kind, side)) {
-                continue;
-            }
-            let path = clearing_path(
-                kind == ActionKind::Pull,
-                side,
-                dist_m,
-                tp,
-                op,
-                ro,
-                ROBOT_BASE_XY,
-                &skill,
-            );
-            let room = |at: [f64; 2]| {
-                dist(at, tp) >= radius(t) + HAND_RADIUS_M
-                    && obstacles.iter().all(|(k, _)| {
-                        k.name == o.name || dist(xy(k), at) >= radius(k) + HAND_RADIUS_M - 0.01
-                    })
-            };
-            let end = path.obstacle_end;
-            let lands = end[0].abs() < p.workspace_half_m
-                && end[1].abs() < p.workspace_half_m
-                && dist(end, tp) > radius(t) + ro
-                && obstacles
-                    .iter()
-                    .all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
-            // The stroke must not drive the obstacle through the target.
-            let toward_target =
-                (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / d.max(1e-6);
-            // The closed hand where it has room, else one finger where
-            // the finger has room and neither it nor the obstacle it drives
-            // runs into anything else on the way.
-            let finger_clear = || match plan_finger_stroke(&path, dist_m, &footprints, pushed) {
-                Err(_) => false,
-                // A finger on a ball sends it rolling sideways.
-                Ok(_) if footprints[pushed].round => false,
-                Ok(stroke) => {
-                    let moving = &footprints[pushed];
-                    !footprints.iter().enumerate().skip(1).any(|(i, k)| {
-                        i != pushed
-                            && (0..=8).any(|j| {
-                                let s = f64::from(j) / 8.0;
-                                let finger = lerp(stroke.start, stroke.end, s);
-                                let carried = lerp(op, end, s);
-                                k.gap(finger) < FINGER_RADIUS_M
-                                    || k.gap(carried) < moving.reach(unit_toward(carried, k.xy))
-                            })
-                    })
-                }
-            };
-            if !lands || toward_target > 0.3 || !(room(path.start) || finger_clear()) {
-                continue;
-            }
-            let score = dist(end, tp);
-            if best.is_none_or(|(b, _, _)| score > b + 0.005) {
-                best = Some((score, kind, side));
-            }
-        }
-        let (kind, side, feasible) = match best {
-            Some((_, k, s)) => (k, s, true),
+        let clearing = Clearing {
+            t,
+            tp,
+            o,
+            op: xy(o),
+            d,
+            ro: radius(o),
+            dist_m,
+            obstacles: &obstacles,
+            // The target first, then the obstacles: what the finger stroke's check sees.
+            footprints: std::iter::once(t)
+                .chain(obstacles.iter().map(|(k, _)| *k))
+                .map(footprint)
+                .collect(),
+            pushed: 1 + obstacles
+                .iter()
+                .position(|(k, _)| k.name == o.name)
+                .unwrap_or(0),
+        };
+        let tried = tried_strokes(history);
+        let (kind, side, feasible) = match clearing.best_stroke(p, &tried) {
+            Some((k, s)) => (k, s, true),
             // No stroke has room: a blind push would shove the clutter into the
             // target, so grasp first; only after a failed grasp try them anyway.
             None if !grasp_failed_here => {
@@ -347,36 +248,12 @@ impl Heuristic {
                 }
             },
         };
-        let note = match history.last() {
-            Some((Some(prev @ (Action::Push { .. } | Action::Pull { .. })), f)) if !f.success => {
-                format!(
-                    " The last {} failed ({}), so trying {} from the {} side.",
-                    prev.kind(),
-                    f.message,
-                    kind,
-                    side.as_str()
-                )
-            }
-            _ => String::new(),
-        };
         let action = if kind == ActionKind::Pull {
             Action::Pull { side, dist_m }
         } else {
             Action::Push { side, dist_m }
         };
-        let why = format!(
-            "{} is {:.0} mm from the {}, inside the {:.0} mm the hand needs; {} it {:.0} mm {} from the {} side{}.{}",
-            o.name,
-            d * 1e3,
-            t.name,
-            p.clear_radius_m * 1e3,
-            if kind == ActionKind::Pull { "pulling" } else { "pushing" },
-            dist_m * 1e3,
-            if kind == ActionKind::Pull { "toward the robot" } else { "away from the target" },
-            side.as_str(),
-            if feasible { "" } else { " (no stroke looks clear; trying anyway)" },
-            note
-        );
+        let why = clearing.explain(p, kind, side, feasible, history);
         (action, why)
     }
 
@@ -412,6 +289,207 @@ impl Heuristic {
         }
         out.push((Action::Grasp {}, "clearing planned; grasping".into()));
         out
+    }
+}
+
+/// After two failed grasps in a row, reset the arm (unless it was reset
+/// lately); after an arm reset, open the hand.
+fn recovery(history: &[(Option<Action>, Feedback)]) -> Option<(Action, String)> {
+    let failed_grasps = history
+        .iter()
+        .rev()
+        .take_while(|(a, f)| matches!(a, Some(Action::Grasp {})) && !f.success)
+        .count();
+    let recently_reset = history
+        .iter()
+        .rev()
+        .take(3)
+        .any(|(a, _)| matches!(a, Some(Action::InitArm {})));
+    if failed_grasps >= 2 && !recently_reset {
+        return Some((
+            Action::InitArm {},
+            format!(
+                "{failed_grasps} grasps failed in a row; resetting the arm before trying again"
+            ),
+        ));
+    }
+    if let Some((Some(Action::InitArm {}), _)) = history.last() {
+        return Some((
+            Action::InitHand {},
+            "arm reset; opening the hand too".into(),
+        ));
+    }
+    None
+}
+
+/// The strokes that failed on this obstacle since the last success: they
+/// are not tried again.
+fn tried_strokes(history: &[(Option<Action>, Feedback)]) -> Vec<(ActionKind, Side)> {
+    history
+        .iter()
+        .rev()
+        .take_while(|(a, f)| {
+            !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. }))
+        })
+        .filter_map(|(a, _)| match a {
+            Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
+            Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The obstacle to clear from around the target, and the scene as the
+/// strokes' checks see it.
+struct Clearing<'a> {
+    t: &'a DetectedObject,
+    tp: [f64; 2],
+    o: &'a DetectedObject,
+    op: [f64; 2],
+    /// The obstacle's distance from the target (m).
+    d: f64,
+    /// The obstacle's radius (m).
+    ro: f64,
+    dist_m: f64,
+    obstacles: &'a [(&'a DetectedObject, f64)],
+    footprints: Vec<Footprint>,
+    /// The obstacle's index in `footprints`.
+    pushed: usize,
+}
+
+impl Clearing<'_> {
+    /// The untried stroke that leaves the obstacle farthest from the target
+    /// among those that are feasible, in a fixed order of preference.
+    fn best_stroke(
+        &self,
+        p: &HeuristicParams,
+        tried: &[(ActionKind, Side)],
+    ) -> Option<(ActionKind, Side)> {
+        let skill = SkillParams::default();
+        let mut best: Option<(f64, ActionKind, Side)> = None;
+        for (kind, side) in [
+            (ActionKind::Push, Side::Center),
+            (ActionKind::Push, Side::Left),
+            (ActionKind::Push, Side::Right),
+            (ActionKind::Pull, Side::Center),
+            (ActionKind::Pull, Side::Left),
+            (ActionKind::Pull, Side::Right),
+        ] {
+            if tried.contains(&(kind, side)) {
+                continue;
+            }
+            let Some(score) = self.score(p, &skill, kind, side) else {
+                continue;
+            };
+            if best.is_none_or(|(b, _, _)| score > b + 0.005) {
+                best = Some((score, kind, side));
+            }
+        }
+        best.map(|(_, k, s)| (k, s))
+    }
+
+    /// How far from the target the stroke leaves the obstacle, when it is
+    /// feasible: the obstacle lands in the workspace clear of everything,
+    /// is not driven toward the target, and the closed hand (or else one
+    /// finger) has room.
+    fn score(
+        &self,
+        p: &HeuristicParams,
+        skill: &SkillParams,
+        kind: ActionKind,
+        side: Side,
+    ) -> Option<f64> {
+        let (t, tp, o, op, ro) = (self.t, self.tp, self.o, self.op, self.ro);
+        let obstacles = self.obstacles;
+        let path = clearing_path(
+            kind == ActionKind::Pull,
+            side,
+            self.dist_m,
+            tp,
+            op,
+            ro,
+            ROBOT_BASE_XY,
+            skill,
+        );
+        let room = |at: [f64; 2]| {
+            dist(at, tp) >= radius(t) + HAND_RADIUS_M
+                && obstacles.iter().all(|(k, _)| {
+                    k.name == o.name || dist(xy(k), at) >= radius(k) + HAND_RADIUS_M - 0.01
+                })
+        };
+        let end = path.obstacle_end;
+        let lands = end[0].abs() < p.workspace_half_m
+            && end[1].abs() < p.workspace_half_m
+            && dist(end, tp) > radius(t) + ro
+            && obstacles
+                .iter()
+                .all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
+        // The stroke must not drive the obstacle through the target.
+        let toward_target =
+            (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / self.d.max(1e-6);
+        // The closed hand where it has room, else one finger where
+        // the finger has room and neither it nor the obstacle it drives
+        // runs into anything else on the way.
+        let footprints = &self.footprints;
+        let pushed = self.pushed;
+        let finger_clear = || match plan_finger_stroke(&path, self.dist_m, footprints, pushed) {
+            Err(_) => false,
+            // A finger on a ball sends it rolling sideways.
+            Ok(_) if footprints[pushed].round => false,
+            Ok(stroke) => {
+                let moving = &footprints[pushed];
+                !footprints.iter().enumerate().skip(1).any(|(i, k)| {
+                    i != pushed
+                        && (0..=8).any(|j| {
+                            let s = f64::from(j) / 8.0;
+                            let finger = lerp(stroke.start, stroke.end, s);
+                            let carried = lerp(op, end, s);
+                            k.gap(finger) < FINGER_RADIUS_M
+                                || k.gap(carried) < moving.reach(unit_toward(carried, k.xy))
+                        })
+                })
+            }
+        };
+        if !lands || toward_target > 0.3 || !(room(path.start) || finger_clear()) {
+            return None;
+        }
+        Some(dist(end, tp))
+    }
+
+    /// The reason given for a stroke.
+    fn explain(
+        &self,
+        p: &HeuristicParams,
+        kind: ActionKind,
+        side: Side,
+        feasible: bool,
+        history: &[(Option<Action>, Feedback)],
+    ) -> String {
+        let note = match history.last() {
+            Some((Some(prev @ (Action::Push { .. } | Action::Pull { .. })), f)) if !f.success => {
+                format!(
+                    " The last {} failed ({}), so trying {} from the {} side.",
+                    prev.kind(),
+                    f.message,
+                    kind,
+                    side.as_str()
+                )
+            }
+            _ => String::new(),
+        };
+        format!(
+            "{} is {:.0} mm from the {}, inside the {:.0} mm the hand needs; {} it {:.0} mm {} from the {} side{}.{}",
+            self.o.name,
+            self.d * 1e3,
+            self.t.name,
+            p.clear_radius_m * 1e3,
+            if kind == ActionKind::Pull { "pulling" } else { "pushing" },
+            self.dist_m * 1e3,
+            if kind == ActionKind::Pull { "toward the robot" } else { "away from the target" },
+            side.as_str(),
+            if feasible { "" } else { " (no stroke looks clear; trying anyway)" },
+            note
+        )
     }
 }
 

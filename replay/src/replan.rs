@@ -21,8 +21,8 @@ use crate::source::{cache_key, PlanRequest, Planner, Reply};
 
 /// What to re-plan with.
 pub struct Replan {
-    /// Builds the new planner, once per episode.
-    pub planner: Box<dyn Fn() -> Result<Box<dyn Planner>, String> + Sync>,
+    /// The new planner, built once per episode.
+    pub planner: crate::planners::PlannerSpec,
     /// How the lineage names it (`heuristic`, `vlm model=qwen2.5-vl`).
     pub planner_name: String,
     pub prompt: Arc<PromptTemplate>,
@@ -170,7 +170,10 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
     if ep.header.method == Method::NoVlm || ep.steps.is_empty() {
         return Ok(report);
     }
-    let mut planner = (r.planner)().map_err(EngineError::Planner)?;
+    let mut planner = r
+        .planner
+        .build()
+        .map_err(|e| EngineError::Planner(e.to_string()))?;
     let request = planner.request();
     let target = ep.header.scene.target.name.clone();
     let mut replies: Vec<Reply> = Vec::new();

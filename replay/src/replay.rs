@@ -82,7 +82,11 @@ pub fn not_simulable(header: &cleartrace_schemas::EpisodeHeader) -> Option<Strin
 /// recording: its actions re-run from its scene, as `replay --mode actions`
 /// does, checked against the recorded state digest of every step on the way.
 /// For the report's examples, whose last step has no recorded frame after it.
-pub fn frame_after_step(ep: &Episode, k: u32) -> Result<cleartrace_schemas::Image, String> {
+pub fn frame_after_step(ep: &Episode, k: u32) -> Result<cleartrace_schemas::Image, FrameError> {
+    frame_after_step_text(ep, k).map_err(FrameError)
+}
+
+fn frame_after_step_text(ep: &Episode, k: u32) -> Result<cleartrace_schemas::Image, String> {
     if ep.header.source != cleartrace_schemas::Source::Sim {
         return Err("recorded outside the simulation".into());
     }
@@ -614,3 +618,8 @@ pub fn sim_to_real(path: &Path, out: &Path) -> Result<Vec<GapStep>, crate::engin
         })
         .collect())
 }
+
+/// Why the frame after a step could not be rendered again.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct FrameError(pub String);

@@ -136,14 +136,22 @@ impl Scripted {
         )
     }
 
-    /// One reply per line of a file (JSON Lines of strings, or raw lines).
-    pub fn from_file(path: &Path) -> Result<Scripted, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let replies = text
+    /// One reply per non-blank line of a file (a JSON string, or the raw
+    /// line); at most [`crate::planners::SCRIPT_MAX_BYTES`], at least one reply.
+    pub fn from_file(path: &Path) -> Result<Scripted, ScriptError> {
+        let text = cleartrace_record::durable::read_bounded_text(
+            path,
+            crate::planners::SCRIPT_MAX_BYTES,
+            "script",
+        )?;
+        let replies: Vec<String> = text
             .lines()
             .filter(|l| !l.trim().is_empty())
             .map(|l| serde_json::from_str::<String>(l).unwrap_or_else(|_| l.to_string()))
             .collect();
+        if replies.is_empty() {
+            return Err(ScriptError::Empty(path.to_path_buf()));
+        }
         Ok(Scripted::new(replies))
     }
 }
@@ -173,6 +181,31 @@ impl Planner for Scripted {
         self.next += 1;
         r
     }
+}
+
+/// Why a script of replies could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ScriptError {
+    #[error(transparent)]
+    Read(#[from] cleartrace_record::RecordError),
+    #[error("{}: the script is empty; give one reply per line", .0.display())]
+    Empty(std::path::PathBuf),
+}
+
+/// Why a reply cache directory could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CacheError {
+    #[error("{}: --cache is a file; it must be a directory of cached replies (or not exist yet)", .0.display())]
+    NotADirectory(std::path::PathBuf),
+    #[error("{}: cannot list the cache: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: cache entry is {len} bytes, over the {} byte limit", path.display(), crate::planners::CACHE_ENTRY_MAX_BYTES)]
+    EntryTooLarge { path: std::path::PathBuf, len: u64 },
+    #[error(transparent)]
+    Load(#[from] cleartrace_vlm::VlmError),
 }
 
 /// What to do when the cache has no reply for a request.
@@ -212,9 +245,9 @@ impl Cache {
     /// Loads every `*.json` reply of `dir` (created if missing); live replies
     /// are stored there, with their request and image, in the format
     /// `cleartrace proxy vlm` reads and writes.
-    pub fn with_dir(mut self, dir: &Path) -> Result<Cache, String> {
-        let d = CacheDir::open(dir).map_err(|e| e.to_string())?;
-        for r in d.load().map_err(|e| e.to_string())? {
+    pub fn with_dir(mut self, dir: &Path) -> Result<Cache, CacheError> {
+        let d = CacheDir::open(dir)?;
+        for r in d.load()? {
             self.insert(r);
         }
         self.dir = Some(d);

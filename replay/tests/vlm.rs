@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use cleartrace_replay::engine::{run_episode, EngineConfig};
-use cleartrace_replay::vlm::{VlmClient, VlmConfig};
+use cleartrace_replay::vlm_planner::{VlmClient, VlmConfig};
 use cleartrace_schemas::{ChatMessage, ChatRole, ContentPart, Method};
 
 /// What the fake server answers to the n-th request.

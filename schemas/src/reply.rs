@@ -316,6 +316,73 @@ fn parse_object(
     objects: &[String],
     mut warnings: Vec<ParseWarning>,
 ) -> Result<Parsed, StepError> {
+    check_fields(map)?;
+    let (name, kind) = action_of(map)?;
+    if name == "pick" {
+        warnings.push(warn("alias", "pick is grasp"));
+    }
+    let reason = reason_of(map, &mut warnings)?;
+    let empty = Map::new();
+    let mut args = ArgReader {
+        args: args_of(map)?.unwrap_or(&empty),
+        used: Vec::new(),
+        warnings,
+    };
+    let action = match kind {
+        ActionKind::Push | ActionKind::Pull => {
+            let side = args.side()?;
+            let dist_m = args.number("dist_m", &["dist_m", "dist", "distance"], DIST_M_MAX)?;
+            if kind == ActionKind::Push {
+                Action::Push { side, dist_m }
+            } else {
+                Action::Pull { side, dist_m }
+            }
+        }
+        ActionKind::MoveTo => {
+            let name = args.string(&["name", "target", "object"])?;
+            if !objects.contains(&name) {
+                let shown: String = name.chars().take(60).collect();
+                return Err(err(
+                    ErrorCode::UnknownObject,
+                    format!(
+                        "unknown object {shown:?}; the scene has {}",
+                        objects.join(", ")
+                    ),
+                ));
+            }
+            Action::MoveTo { name }
+        }
+        ActionKind::Lift | ActionKind::Lower => {
+            let keys = ["height_m", "height", "dist_m"];
+            let height_m = if kind == ActionKind::Lift && !args.has(&keys) {
+                args.warnings.push(warn(
+                    "default",
+                    format!("lift without height: {DEFAULT_LIFT_M} m"),
+                ));
+                DEFAULT_LIFT_M
+            } else {
+                args.number("height_m", &keys, HEIGHT_M_MAX)?
+            };
+            if kind == ActionKind::Lift {
+                Action::Lift { height_m }
+            } else {
+                Action::Lower { height_m }
+            }
+        }
+        ActionKind::Grasp => Action::Grasp {},
+        ActionKind::InitArm => Action::InitArm {},
+        ActionKind::InitHand => Action::InitHand {},
+    };
+    args.no_other(kind)?;
+    Ok(Parsed {
+        action,
+        reason,
+        warnings: args.warnings,
+    })
+}
+
+/// A reply object has an action, its args and a reason, and nothing else.
+fn check_fields(map: &Map<String, Value>) -> Result<(), StepError> {
     for key in map.keys() {
         if !matches!(
             key.as_str(),
@@ -327,6 +394,11 @@ fn parse_object(
             ));
         }
     }
+    Ok(())
+}
+
+/// The action's name, lower case, and the skill it names.
+fn action_of(map: &Map<String, Value>) -> Result<(String, ActionKind), StepError> {
     let name = match map.get("action") {
         Some(Value::String(s)) => s.trim().to_ascii_lowercase(),
         Some(other) => {
@@ -341,52 +413,74 @@ fn parse_object(
         let shown: String = name.chars().take(40).collect();
         err(ErrorCode::UnknownAction, format!("unknown action {shown:?}; use one of push, pull, move_to, lift, lower, grasp, initarm, inithand"))
     })?;
-    if name == "pick" {
-        warnings.push(warn("alias", "pick is grasp"));
-    }
-    let reason = match map.get("reason") {
-        Some(Value::String(s)) => s.clone(),
+    Ok((name, kind))
+}
+
+/// The reason, or an empty one with a warning.
+fn reason_of(
+    map: &Map<String, Value>,
+    warnings: &mut Vec<ParseWarning>,
+) -> Result<String, StepError> {
+    match map.get("reason") {
+        Some(Value::String(s)) => Ok(s.clone()),
         None | Some(Value::Null) => {
             warnings.push(warn("no_reason", "the reply gives no reason"));
-            String::new()
+            Ok(String::new())
         }
-        Some(other) => {
-            return Err(err(
-                ErrorCode::WrongType,
-                format!("reason must be a string, got {}", kind_of(other)),
-            ))
-        }
-    };
-    let empty = Map::new();
-    let args_value = map
+        Some(other) => Err(err(
+            ErrorCode::WrongType,
+            format!("reason must be a string, got {}", kind_of(other)),
+        )),
+    }
+}
+
+/// The arguments object under `args` (or `arguments`, `parameters`), if any.
+fn args_of(map: &Map<String, Value>) -> Result<Option<&Map<String, Value>>, StepError> {
+    let value = map
         .get("args")
         .or_else(|| map.get("arguments"))
         .or_else(|| map.get("parameters"));
-    let args = match args_value {
-        Some(Value::Object(a)) => a,
-        None | Some(Value::Null) => &empty,
-        Some(other) => {
-            return Err(err(
-                ErrorCode::WrongType,
-                format!("args must be an object, got {}", kind_of(other)),
-            ))
-        }
-    };
-    let mut used: Vec<&str> = Vec::new();
-    let mut get = |keys: &[&'static str], warnings: &mut Vec<ParseWarning>| -> Option<&Value> {
+    match value {
+        Some(Value::Object(a)) => Ok(Some(a)),
+        None | Some(Value::Null) => Ok(None),
+        Some(other) => Err(err(
+            ErrorCode::WrongType,
+            format!("args must be an object, got {}", kind_of(other)),
+        )),
+    }
+}
+
+/// Reads an action's arguments by name or alias, remembering which it
+/// used (so that any other is an error) and warning on aliases.
+struct ArgReader<'a> {
+    args: &'a Map<String, Value>,
+    used: Vec<&'static str>,
+    warnings: Vec<ParseWarning>,
+}
+
+impl<'a> ArgReader<'a> {
+    fn has(&self, keys: &[&str]) -> bool {
+        keys.iter().any(|k| self.args.contains_key(*k))
+    }
+
+    /// The first of `keys` present; `keys[0]` is the name, the rest aliases.
+    fn get(&mut self, keys: &[&'static str]) -> Option<&'a Value> {
         for (i, k) in keys.iter().enumerate() {
-            if let Some(v) = args.get(*k) {
-                used.push(k);
+            if let Some(v) = self.args.get(*k) {
+                self.used.push(k);
                 if i > 0 {
-                    warnings.push(warn("alias", format!("{k} is {}", keys[0])));
+                    self.warnings
+                        .push(warn("alias", format!("{k} is {}", keys[0])));
                 }
                 return Some(v);
             }
         }
         None
-    };
-    let number = |key: &str, v: Option<&Value>, max: f64| -> Result<f64, StepError> {
-        let v = v.ok_or_else(|| {
+    }
+
+    /// A number in (0, max], required.
+    fn number(&mut self, key: &str, keys: &[&'static str], max: f64) -> Result<f64, StepError> {
+        let v = self.get(keys).ok_or_else(|| {
             err(
                 ErrorCode::MissingArgument,
                 format!("invalid args: {key} is missing"),
@@ -416,115 +510,57 @@ fn parse_object(
             ));
         }
         Ok(x)
-    };
-    let action = match kind {
-        ActionKind::Push | ActionKind::Pull => {
-            let side = match get(&["side"], &mut warnings) {
-                Some(Value::String(s)) => match s.trim().to_ascii_lowercase().as_str() {
-                    "left" => Side::Left,
-                    "center" | "centre" | "middle" => Side::Center,
-                    "right" => Side::Right,
-                    other => {
-                        let shown: String = other.chars().take(40).collect();
-                        return Err(err(
-                            ErrorCode::OutOfRange,
-                            format!("invalid args: side {shown:?} is not left, center or right"),
-                        ));
-                    }
-                },
-                Some(other) => {
-                    return Err(err(
-                        ErrorCode::WrongType,
-                        format!(
-                            "invalid args: side must be a string, got {}",
-                            kind_of(other)
-                        ),
-                    ))
-                }
-                None => {
-                    return Err(err(
-                        ErrorCode::MissingArgument,
-                        "invalid args: side is missing",
-                    ))
-                }
-            };
-            let dist_m = number(
-                "dist_m",
-                get(&["dist_m", "dist", "distance"], &mut warnings),
-                DIST_M_MAX,
-            )?;
-            if kind == ActionKind::Push {
-                Action::Push { side, dist_m }
-            } else {
-                Action::Pull { side, dist_m }
-            }
-        }
-        ActionKind::MoveTo => {
-            let name = match get(&["name", "target", "object"], &mut warnings) {
-                Some(Value::String(s)) => s.trim().to_string(),
-                Some(other) => {
-                    return Err(err(
-                        ErrorCode::WrongType,
-                        format!(
-                            "invalid args: name must be a string, got {}",
-                            kind_of(other)
-                        ),
-                    ))
-                }
-                None => {
-                    return Err(err(
-                        ErrorCode::MissingArgument,
-                        "invalid args: name is missing",
-                    ))
-                }
-            };
-            if !objects.contains(&name) {
-                let shown: String = name.chars().take(60).collect();
-                return Err(err(
-                    ErrorCode::UnknownObject,
-                    format!(
-                        "unknown object {shown:?}; the scene has {}",
-                        objects.join(", ")
-                    ),
-                ));
-            }
-            Action::MoveTo { name }
-        }
-        ActionKind::Lift | ActionKind::Lower => {
-            let v = get(&["height_m", "height", "dist_m"], &mut warnings);
-            let height_m = match (kind, v) {
-                (ActionKind::Lift, None) => {
-                    warnings.push(warn(
-                        "default",
-                        format!("lift without height: {DEFAULT_LIFT_M} m"),
-                    ));
-                    DEFAULT_LIFT_M
-                }
-                (_, v) => number("height_m", v, HEIGHT_M_MAX)?,
-            };
-            if kind == ActionKind::Lift {
-                Action::Lift { height_m }
-            } else {
-                Action::Lower { height_m }
-            }
-        }
-        ActionKind::Grasp => Action::Grasp {},
-        ActionKind::InitArm => Action::InitArm {},
-        ActionKind::InitHand => Action::InitHand {},
-    };
-    if let Some(extra) = args.keys().find(|k| !used.contains(&k.as_str())) {
-        let shown: String = extra.chars().take(40).collect();
-        return Err(err(
-            ErrorCode::UnexpectedArgument,
-            format!(
-                "invalid args: {} takes no argument {shown:?}",
-                kind.as_str()
-            ),
-        ));
     }
-    Ok(Parsed {
-        action,
-        reason,
-        warnings,
-    })
+
+    /// A string, required, trimmed; named `keys[0]` in errors.
+    fn string(&mut self, keys: &[&'static str]) -> Result<String, StepError> {
+        match self.get(keys) {
+            Some(Value::String(s)) => Ok(s.trim().to_string()),
+            Some(other) => Err(err(
+                ErrorCode::WrongType,
+                format!(
+                    "invalid args: {} must be a string, got {}",
+                    keys[0],
+                    kind_of(other)
+                ),
+            )),
+            None => Err(err(
+                ErrorCode::MissingArgument,
+                format!("invalid args: {} is missing", keys[0]),
+            )),
+        }
+    }
+
+    /// `side`: left, center (centre, middle) or right.
+    fn side(&mut self) -> Result<Side, StepError> {
+        match self.string(&["side"])?.to_ascii_lowercase().as_str() {
+            "left" => Ok(Side::Left),
+            "center" | "centre" | "middle" => Ok(Side::Center),
+            "right" => Ok(Side::Right),
+            other => {
+                let shown: String = other.chars().take(40).collect();
+                Err(err(
+                    ErrorCode::OutOfRange,
+                    format!("invalid args: side {shown:?} is not left, center or right"),
+                ))
+            }
+        }
+    }
+
+    /// No argument beyond those read.
+    fn no_other(&self, kind: ActionKind) -> Result<(), StepError> {
+        match self.args.keys().find(|k| !self.used.contains(&k.as_str())) {
+            Some(extra) => {
+                let shown: String = extra.chars().take(40).collect();
+                Err(err(
+                    ErrorCode::UnexpectedArgument,
+                    format!(
+                        "invalid args: {} takes no argument {shown:?}",
+                        kind.as_str()
+                    ),
+                ))
+            }
+            None => Ok(()),
+        }
+    }
 }

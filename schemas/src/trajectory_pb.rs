@@ -311,7 +311,11 @@ fn name_at<'a>(names: &'a [String], field: &str, j: usize, i: u32) -> Result<&'a
 }
 
 /// Decodes one trajectory message, checking that its columns agree.
-pub fn decode(data: &[u8]) -> Result<Trajectory, String> {
+pub fn decode(data: &[u8]) -> Result<Trajectory, DecodeError> {
+    decode_text(data).map_err(DecodeError)
+}
+
+fn decode_text(data: &[u8]) -> Result<Trajectory, String> {
     let c =
         Columns::decode(data).map_err(|e| format!("not a protobuf cleartrace.Trajectory: {e}"))?;
     let n = c.t_ns.len();
@@ -492,12 +496,12 @@ mod tests {
         encode(&trajectory(4), &mut buf);
         let mut c = Columns::decode(buf.as_slice()).unwrap();
         c.digest.pop();
-        let e = decode(&c.encode_to_vec()).unwrap_err();
+        let e = decode(&c.encode_to_vec()).unwrap_err().to_string();
         assert_eq!(e, "digest has 3 values, expected 4 (one per sample)");
 
         let mut c = Columns::decode(buf.as_slice()).unwrap();
         *c.contact_sample.last_mut().unwrap() = 9;
-        let e = decode(&c.encode_to_vec()).unwrap_err();
+        let e = decode(&c.encode_to_vec()).unwrap_err().to_string();
         assert!(
             e.contains("contact_sample names sample 9, but the trajectory has 4 samples"),
             "{e}"
@@ -505,12 +509,12 @@ mod tests {
 
         let mut c = Columns::decode(buf.as_slice()).unwrap();
         c.contact_link[0] = 40;
-        let e = decode(&c.encode_to_vec()).unwrap_err();
+        let e = decode(&c.encode_to_vec()).unwrap_err().to_string();
         assert!(e.contains("contact_link[0] = 40, but names has"), "{e}");
 
         let mut c = Columns::decode(buf.as_slice()).unwrap();
         c.q_rad_count[0] = u32::MAX;
-        let e = decode(&c.encode_to_vec()).unwrap_err();
+        let e = decode(&c.encode_to_vec()).unwrap_err().to_string();
         assert!(e.starts_with("q_rad has 76 values, expected"), "{e}");
 
         // Many rows naming one long name: refused, not copied.
@@ -521,10 +525,10 @@ mod tests {
         c.contact_object = vec![0; rows];
         c.contact_link = vec![0; rows];
         c.contact_force_n = vec![1.0; rows];
-        let e = decode(&c.encode_to_vec()).unwrap_err();
+        let e = decode(&c.encode_to_vec()).unwrap_err().to_string();
         assert!(e.contains("bytes of names"), "{e}");
 
-        let e = decode(b"\xff\xff\xff").unwrap_err();
+        let e = decode(b"\xff\xff\xff").unwrap_err().to_string();
         assert!(e.starts_with("not a protobuf cleartrace.Trajectory"), "{e}");
     }
 
@@ -553,3 +557,8 @@ mod tests {
         assert_eq!(tags, described);
     }
 }
+
+/// Why a trajectory message could not be decoded: the field at fault and what is wrong with it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct DecodeError(pub String);

@@ -353,7 +353,11 @@ pub const YAW_MAX_RAD: f64 = 2.0 * core::f64::consts::PI;
 /// Checks what the types cannot: ids that name files, unique names, poses
 /// that are finite and on the table with a yaw within one turn, unit
 /// quaternions.
-pub fn check_scene(scene: &SceneConfig) -> Result<(), String> {
+pub fn check_scene(scene: &SceneConfig) -> Result<(), SceneError> {
+    check_scene_text(scene).map_err(SceneError)
+}
+
+fn check_scene_text(scene: &SceneConfig) -> Result<(), String> {
     cleartrace_schemas::check_file_name(&scene.scene_id)
         .map_err(|why| format!("scene_id {why}"))?;
     if !(1..=3).contains(&scene.level) {
@@ -461,6 +465,11 @@ pub fn read_scene(path: &std::path::Path) -> Result<SceneConfig> {
     check_fields(&value).map_err(err)?;
     let scene: SceneConfig =
         serde_json::from_value(value).map_err(|e| err(format!("not a scene: {e}")))?;
-    check_scene(&scene).map_err(err)?;
+    check_scene(&scene).map_err(|e| err(e.0))?;
     Ok(scene)
 }
+
+/// What is wrong with a scene beyond what its types check: the field and the problem.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct SceneError(pub String);

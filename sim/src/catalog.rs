@@ -515,7 +515,11 @@ pub fn lookup(name_or_id: &str) -> Option<&'static ObjectSpec> {
 
 /// The object a scene entry describes: its own geometry when it has one,
 /// else the catalog entry of its `object_id` or name.
-pub fn resolve(o: &cleartrace_schemas::SceneObject) -> Result<ObjectSpec, String> {
+pub fn resolve(o: &cleartrace_schemas::SceneObject) -> Result<ObjectSpec, ObjectError> {
+    resolve_text(o).map_err(ObjectError)
+}
+
+fn resolve_text(o: &cleartrace_schemas::SceneObject) -> Result<ObjectSpec, String> {
     match &o.geometry {
         Some(g) => ObjectSpec::from_geometry(&o.name, &o.object_id, g),
         None => lookup(&o.object_id)
@@ -1025,3 +1029,8 @@ mod tests {
         }
     }
 }
+
+/// Why a scene's object cannot be simulated: not in the catalog, or a geometry that cannot be built.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ObjectError(pub String);

@@ -121,10 +121,15 @@ impl Policy {
             message: m,
         };
         let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
-        Policy::from_safetensors(&bytes).map_err(err)
+        Policy::from_safetensors_text(&bytes).map_err(err)
     }
 
-    pub fn from_safetensors(bytes: &[u8]) -> std::result::Result<Policy, String> {
+    /// A policy from the bytes of a safetensors file.
+    pub fn from_safetensors(bytes: &[u8]) -> std::result::Result<Policy, PolicyError> {
+        Self::from_safetensors_text(bytes).map_err(PolicyError)
+    }
+
+    fn from_safetensors_text(bytes: &[u8]) -> std::result::Result<Policy, String> {
         let n = u64::from_le_bytes(
             bytes
                 .get(..8)
@@ -224,3 +229,8 @@ impl Policy {
         self.layers.iter().map(|l| (l.inputs, l.outputs)).collect()
     }
 }
+
+/// Why a policy file could not be read: the tensor or header at fault.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct PolicyError(pub String);

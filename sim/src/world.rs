@@ -237,7 +237,7 @@ impl SimWorld {
                 if o.geometry.is_some() {
                     SimError::BadScene {
                         scene: scene.scene_id.clone(),
-                        message,
+                        message: message.to_string(),
                     }
                 } else {
                     SimError::UnknownObject(o.object_id.clone())

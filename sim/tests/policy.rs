@@ -39,9 +39,12 @@ fn the_runner_loads_the_weights_and_checks_shapes() {
     }
     let bad = Policy::from_safetensors(b"\x10\x00\x00\x00\x00\x00\x00\x00{\"0.weight\":1}  ")
         .unwrap_err();
-    assert!(bad.contains("\"0.weight\" is null, expected F32"), "{bad}");
+    assert!(
+        bad.0.contains("\"0.weight\" is null, expected F32"),
+        "{bad}"
+    );
     let past = Policy::from_safetensors(b"\xff\x00\x00\x00\x00\x00\x00\x00{}").unwrap_err();
-    assert!(past.contains("past the end"), "{past}");
+    assert!(past.0.contains("past the end"), "{past}");
     assert!(Policy::from_safetensors(&[0xff; 16]).is_err());
 }
 

@@ -4,16 +4,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use cleartrace_analyze::dataset::{DatasetManifest, RunInput};
 use cleartrace_analyze::diff::Diff;
-use cleartrace_analyze::pages::{write_pages, PagesOptions, Selection};
+use cleartrace_analyze::pages::{PagesOptions, Selection};
 use cleartrace_analyze::query::Dataset;
-use cleartrace_analyze::render::{self, markdown_table, Format};
-use cleartrace_analyze::report::Report;
+use cleartrace_analyze::render::{markdown_table, Format};
 use cleartrace_analyze::taxonomy::TaxonomyConfig;
 
 use crate::exit;
-use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
 pub struct ExportArgs {
@@ -109,14 +106,14 @@ pub struct CounterfactualArgs {
     #[arg(short, long)]
     pub out: PathBuf,
     /// The planner that carries each branch to its end.
-    #[arg(long, value_enum, default_value_t = crate::cmd::replay::WhatIfPlanner::Heuristic)]
-    pub planner: crate::cmd::replay::WhatIfPlanner,
+    #[arg(long, value_enum, default_value_t = crate::args::WhatIfPlanner::Heuristic)]
+    pub planner: crate::args::WhatIfPlanner,
     /// At most this many alternatives per step (default: all 18).
     #[arg(long, value_name = "N")]
     pub candidates: Option<usize>,
     /// Only the failures of this method.
     #[arg(long, value_enum)]
-    pub method: Option<crate::cmd::record::MethodArg>,
+    pub method: Option<crate::args::MethodArg>,
     /// Failed episodes branched in parallel (default: all cores).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -127,10 +124,6 @@ pub struct CounterfactualArgs {
     #[arg(long, default_value_t = 10, value_name = "TRIALS")]
     pub fragility: u32,
 }
-
-/// Standard deviation of the pose noise of the fragility trials (m): the
-/// pose estimator's jitter, far below any clearing stroke.
-pub const FRAGILITY_SIGMA_M: f64 = 0.002;
 
 #[derive(Debug, clap::Args)]
 pub struct DiffArgs {
@@ -282,83 +275,16 @@ pub fn agreement(args: AgreementArgs) -> Result<u8> {
     Ok(exit::OK)
 }
 
-/// Exports runs into a dataset with a progress bar; prints one line.
-pub fn export_runs(
-    runs: &[RunInput],
-    out: &Path,
-    jobs: usize,
-    taxonomy: TaxonomyConfig,
-) -> Result<DatasetManifest> {
-    export_runs_with(runs, out, jobs, taxonomy, false)
-}
-
-/// [`export_runs`], or with `append` adding the runs to the dataset at `out`.
-pub fn export_runs_with(
-    runs: &[RunInput],
-    out: &Path,
-    jobs: usize,
-    taxonomy: TaxonomyConfig,
-    append: bool,
-) -> Result<DatasetManifest> {
-    let total: usize = runs.iter().map(|r| r.files.len()).sum();
-    let progress = Progress::new("exporting", total as u64);
-    let on_file = || progress.inc();
-    let start = Instant::now();
-    let manifest = cleartrace_api::export_runs(runs, out, jobs, taxonomy, append, Some(&on_file))?;
-    progress.finish();
-    print_export(&manifest, out, start.elapsed().as_secs_f64());
-    Ok(manifest)
-}
-
-/// The line and the warnings an export prints.
-fn print_export(manifest: &DatasetManifest, out: &Path, secs: f64) {
-    println!(
-        "{}: {} episodes, {} steps from {} run(s) in {:.1} s ({:.0} step rows/s)",
-        out.display(),
-        manifest.episodes(),
-        manifest.steps(),
-        manifest.runs.len(),
-        secs,
-        manifest.steps() as f64 / secs.max(1e-9)
-    );
-    for r in manifest.runs.iter().filter(|r| r.episodes == 0) {
-        eprintln!(
-            "warning: run {} holds no episode files; it is exported as an empty run",
-            r.name
-        );
-    }
-    let incomplete: u64 = manifest.runs.iter().map(|r| r.incomplete).sum();
-    if incomplete > 0 {
-        eprintln!("warning: {incomplete} episode(s) are incomplete (no outcome or a damaged file); their complete steps are included");
-    }
-    for s in manifest.runs.iter().flat_map(|r| r.skipped.iter()) {
-        eprintln!("warning: skipped {}: {}", s.file.display(), s.reason);
-    }
-}
-
 pub fn export(args: ExportArgs) -> Result<u8> {
-    let progress = std::sync::Mutex::new(None::<Progress>);
-    let on_total = |n: u64| {
-        if let Ok(mut p) = progress.lock() {
-            *p = Some(Progress::new("exporting", n));
-        }
-    };
-    let on_file = || {
-        if let Ok(p) = progress.lock() {
-            if let Some(p) = p.as_ref() {
-                p.inc();
-            }
-        }
-    };
+    use cleartrace_api::Progress as _;
+    let bars = crate::progress::Bars::default();
+    let on_total = |n: u64| bars.start("exporting", n);
+    let on_file = || bars.inc();
     let start = Instant::now();
     let manifest =
         cleartrace_api::export_dataset(&args.request(), Some(&on_total), Some(&on_file))?;
-    if let Ok(mut p) = progress.lock() {
-        if let Some(p) = p.take() {
-            p.finish();
-        }
-    }
-    print_export(&manifest, &args.out, start.elapsed().as_secs_f64());
+    bars.finish();
+    crate::show::print_export(&manifest, &args.out, start.elapsed().as_secs_f64());
     Ok(exit::OK)
 }
 
@@ -375,117 +301,6 @@ impl ExportArgs {
             shard: self.shard,
         }
     }
-}
-
-/// Tables from outside the dataset that a report shows.
-#[derive(Debug, Default)]
-pub struct Additions {
-    /// `analyze counterfactual`'s counterfactual.json.
-    pub counterfactual: Option<cleartrace_analyze::counterfactual::Counterfactual>,
-    /// `replay --replan`'s replan.json.
-    pub replan: Option<cleartrace_analyze::replan::Replanned>,
-}
-
-/// Builds and writes a report with its episode pages; returns it with the
-/// path of report.html. Without a selection, pages are written for the
-/// default of the dataset's size.
-pub fn write_report(
-    dataset: &Path,
-    out: &Path,
-    formats: &[Format],
-    selection: Option<Selection>,
-    pages: PagesOptions,
-    additions: Additions,
-) -> Result<(Report, PathBuf)> {
-    let ds = Dataset::open(dataset)?;
-    let mut report = Report::build(&ds)?;
-    report.counterfactual = additions.counterfactual;
-    report.replan = additions.replan;
-    report.provenance = provenance(&ds, &report)?;
-    let pages = PagesOptions {
-        selection: selection
-            .unwrap_or_else(|| Selection::default_for(report.summary.episodes as usize)),
-        ..pages
-    };
-    let extras = write_pages(
-        &ds,
-        out,
-        &pages,
-        Some(&cleartrace_replay::replay::frame_after_step),
-    )?;
-    let written = render::write_report_with(&report, out, formats, &extras)?;
-    let html = written
-        .iter()
-        .find(|p| p.extension().is_some_and(|e| e == "html"))
-        .cloned()
-        .unwrap_or_else(|| out.join("report.html"));
-    Ok((report, html))
-}
-
-/// Version, revision, command line, data and date of a report.
-fn provenance(ds: &Dataset, report: &Report) -> Result<Vec<(String, String)>> {
-    let outcomes = ds.outcomes()?;
-    let scenes: std::collections::BTreeSet<&str> =
-        outcomes.iter().map(|o| o.scene.as_str()).collect();
-    let levels: Vec<String> = report.levels.iter().map(|l| l.to_string()).collect();
-    let command: Vec<String> = std::env::args()
-        .map(|a| {
-            if a.contains(char::is_whitespace) {
-                format!("'{a}'")
-            } else {
-                a
-            }
-        })
-        .collect();
-    Ok(vec![
-        ("cleartrace version".into(), env!("CARGO_PKG_VERSION").into()),
-        (
-            "revision".into(),
-            option_env!("CLEARTRACE_GIT_REV")
-                .unwrap_or("not recorded in this build (set CLEARTRACE_GIT_REV when building)")
-                .into(),
-        ),
-        ("command line".into(), command.join(" ")),
-        (
-            "runs".into(),
-            ds.manifest
-                .runs
-                .iter()
-                .map(|r| r.name.clone())
-                .collect::<Vec<_>>()
-                .join(", "),
-        ),
-        (
-            "scenes".into(),
-            format!(
-                "{} scenes, levels {}, targets {}; each scene's seed is in its recordings' header (scene.seed)",
-                scenes.len(),
-                levels.join(", "),
-                report.targets.join(", ")
-            ),
-        ),
-        ("methods".into(), report.methods.join(", ")),
-        ("planner".into(), report.planner_sentence()),
-        (
-            "taxonomy".into(),
-            format!("version {} (thresholds in the last table)", report.taxonomy_version),
-        ),
-        ("date".into(), utc_now()),
-    ])
-}
-
-/// The current time as `YYYY-MM-DD HH:MM UTC`.
-fn utc_now() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs()) as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let (y, m, d) = crate::date::civil_from_days(days);
-    format!(
-        "{y:04}-{m:02}-{d:02} {:02}:{:02} UTC",
-        rem / 3600,
-        rem % 3600 / 60
-    )
 }
 
 pub fn report(args: ReportArgs) -> Result<u8> {
@@ -506,7 +321,7 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         }
         let tmp = tempfile::tempdir().context("cannot create a temporary directory")?;
         let ds = tmp.path().join("dataset");
-        export_runs(
+        crate::show::export_runs(
             &runs,
             &ds,
             cleartrace_record::parallel::jobs_or_all_cores(None),
@@ -560,12 +375,13 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         .as_deref()
         .map(cleartrace_analyze::replan::Replanned::read)
         .transpose()?;
-    let additions = Additions {
+    let additions = cleartrace_api::report::Additions {
         counterfactual,
         replan,
     };
-    let (report, html) = write_report(&dataset, &out, &formats, selection, pages, additions)?;
-    print_summary(&report);
+    let (report, html) =
+        crate::show::write_report(&dataset, &out, &formats, selection, pages, additions)?;
+    crate::show::print_summary(&report);
     println!(
         "report: {} and {} ({:.2} s)",
         out.join("report.md").display(),
@@ -577,28 +393,6 @@ pub fn report(args: ReportArgs) -> Result<u8> {
         eprintln!("peak_memory_kb {}", peak_memory_kb().unwrap_or(0));
     }
     Ok(exit::OK)
-}
-
-/// The success-by-level table and the comparisons, as printed after a report.
-pub fn print_summary(report: &Report) {
-    println!("\n{}", report.summary.episodes.to_string() + " episodes");
-    print!("{}", markdown_table(&report.ablation_view()));
-    if !report.comparisons.is_empty() {
-        println!();
-        let t = report.comparisons_view();
-        // The compact form: level, candidate, change, discordant pairs, Holm p.
-        for (row, c) in t.rows.iter().zip(&report.comparisons) {
-            let disc = match (c.comparison.baseline_only, c.comparison.candidate_only) {
-                (Some(b), Some(k)) => format!("discordant {b}/{k}"),
-                _ => "unpaired".into(),
-            };
-            println!(
-                "{:>4} {} vs {}: change {}, {}, p = {} (Holm {})",
-                row[0], row[2], row[1], row[6], disc, row[9], row[10]
-            );
-        }
-    }
-    println!();
 }
 
 pub fn diff(args: DiffArgs) -> Result<u8> {
@@ -637,10 +431,10 @@ pub fn peak_memory_kb() -> Option<u64> {
 
 /// `analyze counterfactual RUN -o OUT`.
 pub fn counterfactual(args: CounterfactualArgs) -> Result<u8> {
-    let c = run_counterfactual(
+    let c = crate::show::counterfactual(
         &args.run,
         &args.out,
-        args.planner,
+        args.planner.into(),
         args.candidates,
         args.method.map(Into::into),
         args.jobs,
@@ -657,171 +451,4 @@ pub fn counterfactual(args: CounterfactualArgs) -> Result<u8> {
         args.out.display()
     );
     Ok(exit::OK)
-}
-
-/// Searches the decisive step of every failed episode of `paths` and writes
-/// OUT/counterfactual.{json,csv,md} and the successful branches.
-pub fn run_counterfactual(
-    paths: &[PathBuf],
-    out: &Path,
-    planner: crate::cmd::replay::WhatIfPlanner,
-    candidates: Option<usize>,
-    method: Option<cleartrace_schemas::Method>,
-    jobs: Option<usize>,
-    fragility_trials: u32,
-) -> Result<cleartrace_analyze::counterfactual::Counterfactual> {
-    use cleartrace_analyze::counterfactual::{Counterfactual, CounterfactualRow};
-    use cleartrace_replay::branch::{alternatives, decisive_step, Continuation};
-    let t = Instant::now();
-    let files = cleartrace_api::files::expand_mcap_paths(paths)?;
-    let root = match paths {
-        [p] if p.is_dir() => p.clone(),
-        _ => PathBuf::new(),
-    };
-    let branches = out.join("branches");
-    std::fs::create_dir_all(&branches)
-        .with_context(|| format!("{}: cannot create", branches.display()))?;
-    let continuation: Continuation = planner.into();
-    let jobs = cleartrace_record::parallel::jobs_or_all_cores(jobs);
-    // The failures: complete, simulated, failed episodes (of one method if asked).
-    let scan = Progress::new("reading", files.len() as u64);
-    let failures: Vec<PathBuf> = cleartrace_record::parallel::map(&files, jobs, |f| {
-        let r = cleartrace_record::read_index(f).ok().filter(|i| {
-            let h = &i.index.header;
-            i.index.outcome.as_ref().is_some_and(|o| o.failed())
-                && cleartrace_replay::replay::not_simulable(h).is_none()
-                && method.is_none_or(|m| h.method == m)
-        });
-        scan.inc();
-        r.map(|_| f.clone())
-    })
-    .into_iter()
-    .flatten()
-    .collect();
-    scan.finish();
-    if failures.is_empty() {
-        eprintln!("no failed simulated episodes in {}", paths[0].display());
-    }
-    let progress = Progress::new("branching failures", failures.len() as u64);
-    let rows =
-        cleartrace_record::parallel::map(&failures, jobs, |f| -> Result<CounterfactualRow> {
-            let ep = cleartrace_record::read_episode(f)?;
-            let rel = f
-                .strip_prefix(&root)
-                .unwrap_or(f)
-                .to_string_lossy()
-                .into_owned();
-            let (row, _) =
-                cleartrace_analyze::rows::episode_rows(&ep, &rel, &TaxonomyConfig::default());
-            let d = decisive_step(&ep, continuation, candidates, &branches)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
-            // Fragility: the same scene from scratch under pose noise, by
-            // the recording's own planner (only a built-in planner can be
-            // run again); the trial files go once counted.
-            let same_planner = matches!(
-                (ep.header.planner.kind, planner),
-                (
-                    cleartrace_schemas::PlannerKind::Heuristic,
-                    crate::cmd::replay::WhatIfPlanner::Heuristic
-                ) | (
-                    cleartrace_schemas::PlannerKind::Lookahead,
-                    crate::cmd::replay::WhatIfPlanner::Lookahead
-                )
-            );
-            let fragility = if fragility_trials > 0 && same_planner {
-                let dir = out.join("fragility").join(
-                    f.file_stem()
-                        .map(|s| s.to_string_lossy().into_owned())
-                        .unwrap_or_default(),
-                );
-                let w = cleartrace_replay::replay::WhatIf {
-                    method: None,
-                    planner: Some(planner.make()),
-                    recorded_actions: false,
-                    planner_name: planner.name().into(),
-                    pose_sigma_m: FRAGILITY_SIGMA_M,
-                    trials: fragility_trials,
-                    seed: 0,
-                    out_dir: dir.clone(),
-                };
-                let r = cleartrace_replay::replay::what_if(f, &w)
-                    .map_err(|e| anyhow::anyhow!("{}: fragility: {e}", f.display()))?;
-                let _ = std::fs::remove_dir_all(&dir);
-                Some(r.successes)
-            } else {
-                None
-            };
-            progress.inc();
-            let b = d.branch.as_ref();
-            Ok(CounterfactualRow {
-                file: rel,
-                episode_id: row.episode_id,
-                method: row.method,
-                // Simulated episodes: their scene names both.
-                level: row.level.unwrap_or_default(),
-                target: row.target.unwrap_or_default(),
-                root_cause: row.root_cause,
-                steps: ep.steps.len() as u32,
-                decisive_step: d.step,
-                recorded_action: b.and_then(|b| b.replaced.as_ref().map(|a| a.display())),
-                alternative: b.map(|b| b.action.display()),
-                alternative_kind: b.map(|b| b.action.kind().as_str().to_string()),
-                saving: d
-                    .saving
-                    .iter()
-                    .map(|s| cleartrace_analyze::counterfactual::SavingAlternative {
-                        action: s.action.display(),
-                        kind: s.action.kind().as_str().to_string(),
-                        steps: s.steps,
-                        branch_file: s
-                            .path
-                            .strip_prefix(out)
-                            .ok()
-                            .map(|p| p.to_string_lossy().into_owned()),
-                    })
-                    .collect(),
-                tried_at_step: d.tried_at_step,
-                noisy_successes: fragility,
-                noisy_trials: fragility_trials,
-                branches: d.branches,
-                branch_file: b.and_then(|b| {
-                    b.path
-                        .strip_prefix(out)
-                        .ok()
-                        .map(|p| p.to_string_lossy().into_owned())
-                }),
-            })
-        });
-    progress.finish();
-    let mut c = Counterfactual {
-        run: root
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into()),
-        continuation: continuation.as_str().into(),
-        alternatives_per_step: alternatives(None, candidates).len(),
-        noise_sigma_m: FRAGILITY_SIGMA_M,
-        rows: rows.into_iter().collect::<Result<Vec<_>>>()?,
-        wall_time_s: 0.0,
-    };
-    c.rows.sort_by(|a, b| a.file.cmp(&b.file));
-    c.wall_time_s = t.elapsed().as_secs_f64();
-    let put = |name: &str, text: String| -> Result<()> {
-        let p = out.join(name);
-        std::fs::write(&p, text).with_context(|| format!("{}: cannot write", p.display()))
-    };
-    put(
-        "counterfactual.json",
-        serde_json::to_string_pretty(&c)? + "\n",
-    )?;
-    put("counterfactual.csv", c.csv())?;
-    let mut md = String::from("# Decisive mistakes\n\n");
-    for t in [c.decisive_view(), c.by_cause_view()] {
-        md.push_str(&format!("## {}\n\n{}\n\n", t.title, t.note));
-        md.push_str(&markdown_table(&t));
-        md.push('\n');
-    }
-    put("counterfactual.md", md)?;
-    let _ = std::fs::remove_dir(out.join("fragility"));
-    Ok(c)
 }

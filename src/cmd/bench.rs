@@ -4,6 +4,9 @@ use anyhow::{bail, Context, Result};
 use cleartrace_sim::bench::{self, Manifest, ManifestEntry, Protocol};
 use cleartrace_sim::SimParams;
 
+use cleartrace_api::batch::RecordRun;
+use cleartrace_replay::planners::{PlannerChoice, PlannerSpec};
+
 use crate::exit;
 use crate::progress::Progress;
 use cleartrace_record::parallel::map_all_cores as parallel_map;
@@ -91,11 +94,11 @@ pub struct BenchArgs {
     /// Methods to run, comma-separated (`--methods full,no-replan`) or the
     /// option repeated (default: all three).
     #[arg(long, value_enum, value_delimiter = ',', hide_default_value = true, default_values_t = [
-        crate::cmd::record::MethodArg::Full,
-        crate::cmd::record::MethodArg::NoReplan,
-        crate::cmd::record::MethodArg::NoVlm,
+        crate::args::MethodArg::Full,
+        crate::args::MethodArg::NoReplan,
+        crate::args::MethodArg::NoVlm,
     ])]
-    pub methods: Vec<crate::cmd::record::MethodArg>,
+    pub methods: Vec<crate::args::MethodArg>,
     /// The planner of `full` and `no-replan` (`no-vlm` consults none):
     /// `heuristic` (fast) or `lookahead` (simulates its candidates; about
     /// ten times slower, docs/VALIDATION.md).
@@ -103,7 +106,7 @@ pub struct BenchArgs {
     pub planner: BenchPlanner,
     /// An object counts as knocked out when its centre leaves |x|, |y| <=
     /// this (metres), or `table` for the table's edge (docs/VALIDATION.md).
-    #[arg(long, value_name = "METRES|table", default_value = "0.25", value_parser = crate::cmd::record::parse_knockout_bound)]
+    #[arg(long, value_name = "METRES|table", default_value = "0.25", value_parser = crate::args::parse_knockout_bound)]
     pub knockout_bound: f32,
     /// Episodes run in parallel (default: all cores).
     #[arg(long)]
@@ -141,11 +144,11 @@ pub enum BenchPlanner {
     Lookahead,
 }
 
-impl From<BenchPlanner> for crate::cmd::record::PlannerArg {
+impl From<BenchPlanner> for PlannerChoice {
     fn from(p: BenchPlanner) -> Self {
         match p {
-            BenchPlanner::Heuristic => crate::cmd::record::PlannerArg::Heuristic,
-            BenchPlanner::Lookahead => crate::cmd::record::PlannerArg::Lookahead,
+            BenchPlanner::Heuristic => PlannerChoice::Heuristic,
+            BenchPlanner::Lookahead => PlannerChoice::Lookahead,
         }
     }
 }
@@ -163,14 +166,11 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         Some(p) => cleartrace_analyze::taxonomy::TaxonomyConfig::load(p)?,
         None => cleartrace_analyze::taxonomy::TaxonomyConfig::default(),
     };
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs").join(crate::date::utc_stamp(now)));
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(cleartrace_api::date::utc_stamp(
+            cleartrace_api::date::unix_now_s(),
+        ))
+    });
     if out.join("episodes").exists() || out.join("dataset").exists() {
         bail!(
             "{}: already holds a benchmark run; choose another --out",
@@ -178,12 +178,28 @@ pub fn run(args: BenchArgs) -> Result<u8> {
         );
     }
     let start = std::time::Instant::now();
+    // A built-in planner, no faults, no cache, each method on the same scenes.
+    let mut planner = PlannerSpec::new(args.planner.into());
+    planner.knockout_bound_m = args.knockout_bound;
+    let prompt = crate::args::prompt_template(args.prompt.as_deref())?;
+    let scenes = cleartrace_api::batch::read_scenes(&args.scenes)?;
     for &method in &args.methods {
         let m: cleartrace_schemas::Method = method.into();
-        let dir = out.join("episodes").join(m.as_str());
         eprintln!("recording {} on {}", m.as_str(), args.scenes.display());
-        let code =
-            crate::cmd::record::run(crate::cmd::record::Args::for_bench(&args, method, dir))?;
+        let code = crate::show::record_with_progress(&RecordRun {
+            scenes: scenes.clone(),
+            scenes_source: args.scenes.display().to_string(),
+            method: m,
+            planner: planner.clone(),
+            prompt: prompt.clone(),
+            out: out.join("episodes").join(m.as_str()),
+            jobs: cleartrace_record::parallel::jobs_or_all_cores(args.jobs),
+            resume: false,
+            durability: cleartrace_record::durable::Durability::Episode,
+            knockout_bound_m: args.knockout_bound,
+            limit: args.limit,
+            shard: args.shard,
+        })?;
         if code != exit::OK {
             eprintln!(
                 "stopped: the episodes recorded so far are in {}",
@@ -205,14 +221,14 @@ pub fn run(args: BenchArgs) -> Result<u8> {
     }];
     let jobs = cleartrace_record::parallel::jobs_or_all_cores(args.jobs);
     let dataset = out.join("dataset");
-    crate::cmd::analyze::export_runs(&runs, &dataset, jobs, taxonomy)?;
+    crate::show::export_runs(&runs, &dataset, jobs, taxonomy)?;
     let full = out.join("episodes").join("full");
     let counterfactual = if args.counterfactual && full.is_dir() {
         eprintln!("searching the decisive steps of the failures of full");
-        Some(crate::cmd::analyze::run_counterfactual(
+        Some(crate::show::counterfactual(
             &[full],
             &out.join("counterfactual"),
-            crate::cmd::replay::WhatIfPlanner::Heuristic,
+            cleartrace_replay::branch::Continuation::Heuristic,
             None,
             None,
             args.jobs,
@@ -221,19 +237,19 @@ pub fn run(args: BenchArgs) -> Result<u8> {
     } else {
         None
     };
-    let (report, html) = crate::cmd::analyze::write_report(
+    let (report, html) = crate::show::write_report(
         &dataset,
         &out.join("report"),
         &[cleartrace_analyze::render::Format::Csv],
         None,
         cleartrace_analyze::pages::PagesOptions::default(),
-        crate::cmd::analyze::Additions {
+        cleartrace_api::report::Additions {
             counterfactual,
             ..Default::default()
         },
     )?;
     print_table1(&report);
-    crate::cmd::analyze::print_summary(&report);
+    crate::show::print_summary(&report);
     println!("episodes: {}", out.join("episodes").display());
     println!("dataset:  {}", dataset.display());
     println!("report:   {}", html.display());

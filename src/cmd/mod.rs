@@ -1,7 +1,6 @@
 pub mod analyze;
 pub mod bench;
 pub mod fixtures;
-pub mod ingest;
 pub mod inspect;
 pub mod perf;
 pub mod proxy;

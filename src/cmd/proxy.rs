@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use cleartrace_proxy::mcp::{EndReason, McpProxyOptions};
-use cleartrace_proxy::vlm::{Miss, Proxy, ProxyConfig};
+use cleartrace_proxy::openai::{Miss, Proxy, ProxyConfig};
 
 use crate::exit;
 

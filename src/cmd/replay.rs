@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 use cleartrace_replay::replay::{replay_file, ReplayMode, ReplayOptions, Verdict};
 
+use crate::args::WhatIfPlanner;
 use crate::progress::Progress;
 use cleartrace_api::files::expand_mcap_paths;
 use cleartrace_record::parallel::map as parallel_map_jobs;
@@ -16,34 +17,6 @@ pub enum ModeArg {
     Sequential,
     /// The recorded parsed actions, open loop.
     Actions,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum WhatIfPlanner {
-    /// The offline geometric planner.
-    Heuristic,
-    /// The planner that simulates every candidate in a model of the observed scene.
-    Lookahead,
-    /// An OpenAI-compatible endpoint (`--vlm-url`, `--model`), with `--replan`.
-    Vlm,
-}
-
-impl WhatIfPlanner {
-    pub fn name(self) -> &'static str {
-        match self {
-            WhatIfPlanner::Vlm => "vlm",
-            p => cleartrace_replay::branch::Continuation::from(p).as_str(),
-        }
-    }
-
-    pub fn make(self) -> fn() -> Box<dyn cleartrace_replay::source::Planner> {
-        match self {
-            WhatIfPlanner::Heuristic | WhatIfPlanner::Vlm => {
-                || Box::new(cleartrace_replay::heuristic::Heuristic::new())
-            }
-            WhatIfPlanner::Lookahead => || Box::new(cleartrace_replay::lookahead::Lookahead::new()),
-        }
-    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -67,12 +40,12 @@ pub struct Args {
     pub jobs: Option<usize>,
     /// What-if: replay the scene under this method (with the heuristic planner).
     #[arg(long, value_enum)]
-    pub method: Option<crate::cmd::record::MethodArg>,
+    pub method: Option<crate::args::MethodArg>,
     /// What-if: replay the scene with this planner instead of the recorded
     /// replies. With --branch: the planner that carries each branch to its
     /// end (default: heuristic).
     #[arg(long, value_enum)]
-    pub planner: Option<WhatIfPlanner>,
+    pub planner: Option<crate::args::WhatIfPlanner>,
     /// Counterfactual branches (docs/COUNTERFACTUAL.md): replay up to step
     /// STEP exactly, replace its action by each alternative of the bounded
     /// action space, and carry every branch to its end with --planner; `all`
@@ -203,17 +176,6 @@ fn what_if(args: &Args, files: &[PathBuf]) -> Result<u8> {
         println!("{}", serde_json::to_string_pretty(&reports)?);
     }
     Ok(0)
-}
-
-impl From<WhatIfPlanner> for cleartrace_replay::branch::Continuation {
-    fn from(p: WhatIfPlanner) -> Self {
-        match p {
-            WhatIfPlanner::Heuristic | WhatIfPlanner::Vlm => {
-                cleartrace_replay::branch::Continuation::Heuristic
-            }
-            WhatIfPlanner::Lookahead => cleartrace_replay::branch::Continuation::Lookahead,
-        }
-    }
 }
 
 /// `replay EPISODE --branch STEP|all`.
@@ -515,19 +477,14 @@ fn replan(args: &Args, files: &[PathBuf]) -> Result<u8> {
     let which = args
         .planner
         .context("--replan needs --planner heuristic|lookahead|vlm")?;
-    let planner_arg = match which {
-        WhatIfPlanner::Heuristic => crate::cmd::record::PlannerArg::Heuristic,
-        WhatIfPlanner::Lookahead => crate::cmd::record::PlannerArg::Lookahead,
-        WhatIfPlanner::Vlm => crate::cmd::record::PlannerArg::Vlm,
-    };
-    let mut rec = crate::cmd::record::Args::builtin(planner_arg);
-    rec.vlm_url = args.vlm_url.clone();
-    rec.model = args.model.clone();
-    rec.api_key_env = args.api_key_env.clone();
-    rec.cache = args.cache.clone();
+    let mut spec = cleartrace_replay::planners::PlannerSpec::new(which.into());
+    spec.vlm_url = args.vlm_url.clone();
+    spec.model = args.model.clone();
+    spec.api_key_env = args.api_key_env.clone();
+    spec.cache = args.cache.clone();
     // Check the planner and the template before any work.
-    crate::cmd::record::make_planner(&rec)?;
-    let prompt = crate::cmd::record::prompt_template(args.prompt.as_deref())?;
+    spec.build()?;
+    let prompt = crate::args::prompt_template(args.prompt.as_deref())?;
     let planner_name = match which {
         WhatIfPlanner::Vlm => format!("vlm model={}", args.model.as_deref().unwrap_or("")),
         p => p.name().to_string(),
@@ -537,9 +494,7 @@ fn replan(args: &Args, files: &[PathBuf]) -> Result<u8> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/replan"));
     let r = Replan {
-        planner: Box::new(move || {
-            crate::cmd::record::make_planner(&rec).map_err(|e| crate::error_chain(&e))
-        }),
+        planner: spec,
         planner_name: planner_name.clone(),
         prompt: prompt.clone(),
         out_dir: out_dir.clone(),

@@ -11,7 +11,7 @@ use cleartrace_schemas::{ChatMessage, TokenUsage, ToolCall, VlmRequest};
 use serde::{Deserialize, Serialize};
 
 use crate::key::SentImage;
-use crate::Error;
+use crate::VlmError;
 
 /// The largest cached reply file read, in bytes.
 pub const MAX_ENTRY_BYTES: u64 = 16 << 20;
@@ -108,9 +108,9 @@ pub struct ServedLog {
 
 impl ServedLog {
     /// Creates `DIR/served/<unix_ns>-<pid>.jsonl`.
-    pub fn create(cache: &CacheDir) -> Result<ServedLog, Error> {
+    pub fn create(cache: &CacheDir) -> Result<ServedLog, VlmError> {
         let dir = cache.dir.join(SERVED_DIR);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        std::fs::create_dir_all(&dir).map_err(|e| VlmError::io(&dir, e))?;
         let t = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos());
@@ -119,7 +119,7 @@ impl ServedLog {
             .create(true)
             .append(true)
             .open(&path)
-            .map_err(|e| Error::io(&path, e))?;
+            .map_err(|e| VlmError::io(&path, e))?;
         Ok(ServedLog {
             file: std::sync::Mutex::new(file),
         })
@@ -169,14 +169,14 @@ pub struct CacheDir {
 
 impl CacheDir {
     /// Opens `dir`, creating it if it does not exist.
-    pub fn open(dir: &Path) -> Result<CacheDir, Error> {
+    pub fn open(dir: &Path) -> Result<CacheDir, VlmError> {
         if dir.exists() && !dir.is_dir() {
-            return Err(Error::Cache {
+            return Err(VlmError::Cache {
                 path: dir.to_path_buf(),
                 message: "is not a directory (a reply cache is a directory of JSON files)".into(),
             });
         }
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| VlmError::io(dir, e))?;
         Ok(CacheDir {
             dir: dir.to_path_buf(),
         })
@@ -189,10 +189,10 @@ impl CacheDir {
     /// Every entry, in file-name order. A `*.json` name that is not a
     /// cached reply (a bad or oversized file, a directory, a FIFO, a
     /// device, a dangling link or a link loop) is an error naming it.
-    pub fn load(&self) -> Result<Vec<CachedReply>, Error> {
+    pub fn load(&self) -> Result<Vec<CachedReply>, VlmError> {
         let (entries, skipped) = self.load_skipping()?;
         match skipped.into_iter().next() {
-            Some(s) => Err(Error::Cache {
+            Some(s) => Err(VlmError::Cache {
                 path: s.path,
                 message: s.reason,
             }),
@@ -204,9 +204,9 @@ impl CacheDir {
     /// that does not, with the reason: for a server that should start with
     /// what it has and say what it left out. Special files are never
     /// opened, so a FIFO cannot block the caller.
-    pub fn load_skipping(&self) -> Result<(Vec<CachedReply>, Vec<SkippedEntry>), Error> {
+    pub fn load_skipping(&self) -> Result<(Vec<CachedReply>, Vec<SkippedEntry>), VlmError> {
         let mut paths: Vec<PathBuf> = std::fs::read_dir(&self.dir)
-            .map_err(|e| Error::io(&self.dir, e))?
+            .map_err(|e| VlmError::io(&self.dir, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|x| x == "json"))
             .collect();
@@ -226,16 +226,16 @@ impl CacheDir {
 
     /// Stores an entry (atomically: a reader never sees half a file) and
     /// the images it names.
-    pub fn store(&self, entry: &CachedReply, images: &[SentImage]) -> Result<(), Error> {
+    pub fn store(&self, entry: &CachedReply, images: &[SentImage]) -> Result<(), VlmError> {
         if !is_hex_key(&entry.key) {
-            return Err(Error::Cache {
+            return Err(VlmError::Cache {
                 path: self.dir.clone(),
                 message: format!("refusing to store a reply under the key {:?}", entry.key),
             });
         }
         if !images.is_empty() {
             let dir = self.dir.join("images");
-            std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            std::fs::create_dir_all(&dir).map_err(|e| VlmError::io(&dir, e))?;
             for i in images {
                 if !is_hex_key(&i.sha256) {
                     continue;
@@ -246,7 +246,7 @@ impl CacheDir {
                 }
             }
         }
-        let mut text = serde_json::to_vec_pretty(entry).map_err(|e| Error::Cache {
+        let mut text = serde_json::to_vec_pretty(entry).map_err(|e| VlmError::Cache {
             path: self.dir.clone(),
             message: e.to_string(),
         })?;
@@ -274,9 +274,9 @@ pub struct SkippedEntry {
 /// Opens `p` for reading only if it is a regular file of at most `limit`
 /// bytes (links followed). Checked before opening: opening a FIFO blocks
 /// until a writer comes, and a device may never end.
-fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, Error> {
+fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, VlmError> {
     use std::io::Read as _;
-    let bad = |message: String| Error::Cache {
+    let bad = |message: String| VlmError::Cache {
         path: p.to_path_buf(),
         message,
     };
@@ -285,7 +285,7 @@ fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, Error> {
         Err(e) if std::fs::symlink_metadata(p).is_ok() => {
             return Err(bad(format!("a link that does not lead to a file ({e})")))
         }
-        Err(e) => return Err(Error::io(p, e)),
+        Err(e) => return Err(VlmError::io(p, e)),
     };
     if meta.is_dir() {
         return Err(bad(format!("a directory, not {what}")));
@@ -304,7 +304,7 @@ fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, Error> {
     let mut data = Vec::new();
     std::fs::File::open(p)
         .and_then(|f| f.take(limit + 1).read_to_end(&mut data))
-        .map_err(|e| Error::io(p, e))?;
+        .map_err(|e| VlmError::io(p, e))?;
     if data.len() as u64 > limit {
         return Err(bad(format!("over the limit of {limit} bytes for {what}")));
     }
@@ -312,9 +312,9 @@ fn read_regular(p: &Path, limit: u64, what: &str) -> Result<Vec<u8>, Error> {
 }
 
 /// Reads one `<key>.json` file, size-checked.
-pub fn read_entry(p: &Path) -> Result<CachedReply, Error> {
+pub fn read_entry(p: &Path) -> Result<CachedReply, VlmError> {
     let text = read_regular(p, MAX_ENTRY_BYTES, "a cached reply")?;
-    serde_json::from_slice(&text).map_err(|e| Error::Cache {
+    serde_json::from_slice(&text).map_err(|e| VlmError::Cache {
         path: p.to_path_buf(),
         message: format!("not a cached reply: {e}"),
     })
@@ -329,7 +329,7 @@ fn is_hex_key(k: &str) -> bool {
     k.len() == 64 && k.bytes().all(|b| b.is_ascii_hexdigit())
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), VlmError> {
     let file_name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -346,7 +346,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     })();
     result.map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
+        VlmError::io(path, e)
     })
 }
 

@@ -20,7 +20,7 @@ use rustls::pki_types::pem::PemObject;
 use rustls::pki_types::CertificateDer;
 
 use crate::redact::redact;
-use crate::Error;
+use crate::VlmError;
 
 /// The largest response body read, in bytes.
 pub const MAX_BODY_BYTES: u64 = 8 << 20;
@@ -118,27 +118,27 @@ impl std::fmt::Debug for ChatClient {
     }
 }
 
-fn read_ca(path: &Path) -> Result<Vec<CertificateDer<'static>>, Error> {
+fn read_ca(path: &Path) -> Result<Vec<CertificateDer<'static>>, VlmError> {
     let len = std::fs::metadata(path)
-        .map_err(|e| Error::io(path, e))?
+        .map_err(|e| VlmError::io(path, e))?
         .len();
     if len > MAX_CA_BYTES {
-        return Err(Error::Config(format!(
+        return Err(VlmError::Config(format!(
             "{}: {len} bytes, over the limit of {MAX_CA_BYTES} for a CA file",
             path.display()
         )));
     }
-    let pem = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let pem = std::fs::read(path).map_err(|e| VlmError::io(path, e))?;
     let certs = CertificateDer::pem_slice_iter(&pem)
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| {
-            Error::Config(format!(
+            VlmError::Config(format!(
                 "{}: not a PEM certificate file: {e}",
                 path.display()
             ))
         })?;
     if certs.is_empty() {
-        return Err(Error::Config(format!(
+        return Err(VlmError::Config(format!(
             "{}: no PEM certificate in the file",
             path.display()
         )));
@@ -148,12 +148,12 @@ fn read_ca(path: &Path) -> Result<Vec<CertificateDer<'static>>, Error> {
 
 impl ChatClient {
     /// Builds the client: checks the URL and reads the CA file.
-    pub fn new(config: ClientConfig) -> Result<ChatClient, Error> {
+    pub fn new(config: ClientConfig) -> Result<ChatClient, VlmError> {
         let url = completions_url(&config.base_url);
         let parsed = reqwest::Url::parse(&url)
-            .map_err(|e| Error::Config(format!("{}: not a URL: {e}", config.base_url)))?;
+            .map_err(|e| VlmError::Config(format!("{}: not a URL: {e}", config.base_url)))?;
         if !matches!(parsed.scheme(), "http" | "https") || parsed.host_str().is_none() {
-            return Err(Error::Config(format!(
+            return Err(VlmError::Config(format!(
                 "{}: not an http:// or https:// URL",
                 config.base_url
             )));
@@ -166,12 +166,12 @@ impl ChatClient {
         if let Some(p) = &config.ca_cert {
             let certs = read_ca(p)?;
             let tls = crate::tls::client_config(certs)
-                .map_err(|e| Error::Config(format!("{}: {e}", p.display())))?;
+                .map_err(|e| VlmError::Config(format!("{}: {e}", p.display())))?;
             b = b.use_preconfigured_tls(tls);
         }
-        let http = b
-            .build()
-            .map_err(|e| Error::Config(format!("cannot set up the HTTP client: {}", chain(&e))))?;
+        let http = b.build().map_err(|e| {
+            VlmError::Config(format!("cannot set up the HTTP client: {}", chain(&e)))
+        })?;
         Ok(ChatClient { config, url, http })
     }
 
@@ -184,7 +184,7 @@ impl ChatClient {
     }
 
     /// `GET .../models`: the server's model list as JSON, or why not.
-    pub fn models(&self, fallback_key: Option<&str>) -> Result<Value, String> {
+    pub fn models(&self, fallback_key: Option<&str>) -> Result<Value, VlmError> {
         let url = format!("{}/models", self.url.trim_end_matches("/chat/completions"));
         let key = self.key().or_else(|| fallback_key.map(str::to_string));
         let mut req = self.http.get(&url);
@@ -207,7 +207,7 @@ impl ChatClient {
             }
             serde_json::from_slice(&body).map_err(|e| format!("{url}: not JSON: {e}"))
         })();
-        result.map_err(|e| redact(&e, key.as_deref()))
+        result.map_err(|e| VlmError::Unavailable(redact(&e, key.as_deref())))
     }
 
     fn key(&self) -> Option<String> {

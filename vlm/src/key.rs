@@ -57,7 +57,11 @@ const TRANSPORT_FIELDS: &[&str] = &["stream", "stream_options", "user", "store",
 /// the engine records, so a request the engine makes and the same request
 /// made by any other client through the proxy have the same key. Every other
 /// field that can change the reply goes into `request.extra`.
-pub fn from_openai(body: &Value) -> Result<KeyedRequest, String> {
+pub fn from_openai(body: &Value) -> Result<KeyedRequest, RequestError> {
+    from_openai_text(body).map_err(RequestError)
+}
+
+fn from_openai_text(body: &Value) -> Result<KeyedRequest, String> {
     let obj = body
         .as_object()
         .ok_or("the request body is not a JSON object")?;
@@ -407,13 +411,15 @@ mod tests {
     fn bad_bodies_say_what_is_wrong() {
         assert!(from_openai(&json!([1]))
             .unwrap_err()
+            .0
             .contains("not a JSON object"));
         assert!(from_openai(&json!({"model": "m"}))
             .unwrap_err()
+            .0
             .contains("messages"));
         let e = from_openai(&json!({"messages": [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": "data:image/png;base64,%%%"}}]}]}))
             .unwrap_err();
-        assert!(e.starts_with("messages[0]: content[0]:"), "{e}");
+        assert!(e.0.starts_with("messages[0]: content[0]:"), "{e}");
     }
 
     #[test]
@@ -447,3 +453,8 @@ mod tests {
         );
     }
 }
+
+/// Why an OpenAI chat-completions body cannot be keyed: the field at fault and the problem.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct RequestError(pub String);

@@ -11,7 +11,7 @@
 //! let body = serde_json::json!({"model": "m", "messages": [{"role": "user", "content": "hi"}]});
 //! let reply = client.complete(&body, false);
 //! println!("{:?} {:?}", reply.content, reply.transport_error);
-//! # Ok::<(), cleartrace_vlm::Error>(())
+//! # Ok::<(), cleartrace_vlm::VlmError>(())
 //! ```
 
 mod cache;
@@ -28,6 +28,6 @@ pub use cache::{
 pub use client::{
     completions_url, ChatClient, ClientConfig, Completion, MAX_BODY_BYTES, MAX_CA_BYTES,
 };
-pub use error::Error;
+pub use error::VlmError;
 pub use key::{cache_key, from_openai, openai_body, openai_messages, KeyedRequest, SentImage};
 pub use redact::{redact, REDACTED};

@@ -17,13 +17,13 @@ use rustls::client::WebPkiServerVerifier;
 use rustls::pki_types::{CertificateDer, ServerName, UnixTime};
 use rustls::{CertificateError, DigitallySignedStruct, RootCertStore, SignatureScheme};
 
-use crate::Error;
+use crate::VlmError;
 
 /// A rustls client configuration that trusts `extra` (DER certificates of
 /// a `--ca-cert` file) beside the platform's and the Mozilla roots.
 pub(crate) fn client_config(
     extra: Vec<CertificateDer<'static>>,
-) -> Result<rustls::ClientConfig, Error> {
+) -> Result<rustls::ClientConfig, VlmError> {
     // ring is the provider of reqwest's rustls features; its post-quantum
     // key exchange is aws-lc-rs only, which this build does not bring in.
     #[allow(deprecated)]
@@ -36,19 +36,19 @@ pub(crate) fn client_config(
     }
     for c in &extra {
         roots.add(c.clone()).map_err(|e| {
-            Error::Config(format!("a certificate of --ca-cert cannot be a root: {e}"))
+            VlmError::Config(format!("a certificate of --ca-cert cannot be a root: {e}"))
         })?;
     }
     let inner = WebPkiServerVerifier::builder_with_provider(Arc::new(roots), provider.clone())
         .build()
-        .map_err(|e| Error::Config(format!("cannot set up certificate verification: {e}")))?;
+        .map_err(|e| VlmError::Config(format!("cannot set up certificate verification: {e}")))?;
     let verifier = Arc::new(PinnedOrWebPki {
         inner,
         pinned: extra,
     });
     let mut config = rustls::ClientConfig::builder_with_provider(provider)
         .with_safe_default_protocol_versions()
-        .map_err(|e| Error::Config(format!("cannot set up TLS: {e}")))?
+        .map_err(|e| VlmError::Config(format!("cannot set up TLS: {e}")))?
         .dangerous()
         .with_custom_certificate_verifier(verifier)
         .with_no_client_auth();

@@ -78,11 +78,11 @@ pub struct ProxyConfig {
 
 /// Why the proxy could not start.
 #[derive(Debug, thiserror::Error)]
-pub enum Error {
+pub enum ProxyError {
     #[error("{0}")]
     Config(String),
     #[error(transparent)]
-    Vlm(#[from] cleartrace_vlm::Error),
+    Vlm(#[from] cleartrace_vlm::VlmError),
     #[error("cannot listen on {addr}: {source}")]
     Listen {
         addr: SocketAddr,
@@ -128,7 +128,7 @@ pub struct Proxy {
 
 impl Proxy {
     /// Opens the cache, checks the upstream settings and binds the address.
-    pub fn bind(config: ProxyConfig) -> Result<Proxy, Error> {
+    pub fn bind(config: ProxyConfig) -> Result<Proxy, ProxyError> {
         let dir = CacheDir::open(&config.cache)?;
         let mut by_key = BTreeMap::new();
         let mut by_step = BTreeMap::new();
@@ -151,7 +151,7 @@ impl Proxy {
                 ..ClientConfig::new(u)
             })?)),
             None if config.miss == Miss::Live => {
-                return Err(Error::Config(
+                return Err(ProxyError::Config(
                     "--miss live needs --upstream URL (or use --miss fail to serve only from the cache)"
                         .into(),
                 ))
@@ -160,7 +160,7 @@ impl Proxy {
         };
         let log = match &config.record_dir {
             Some(d) => {
-                std::fs::create_dir_all(d).map_err(|e| Error::Io {
+                std::fs::create_dir_all(d).map_err(|e| ProxyError::Io {
                     path: d.display().to_string(),
                     source: e,
                 })?;
@@ -173,7 +173,7 @@ impl Proxy {
                     .create(true)
                     .append(true)
                     .open(&p)
-                    .map_err(|e| Error::Io {
+                    .map_err(|e| ProxyError::Io {
                         path: p.display().to_string(),
                         source: e,
                     })?;
@@ -184,10 +184,10 @@ impl Proxy {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .enable_all()
             .build()
-            .map_err(|e| Error::Config(format!("cannot start the server runtime: {e}")))?;
+            .map_err(|e| ProxyError::Config(format!("cannot start the server runtime: {e}")))?;
         let listener = runtime
             .block_on(tokio::net::TcpListener::bind(config.listen))
-            .map_err(|e| Error::Listen {
+            .map_err(|e| ProxyError::Listen {
                 addr: config.listen,
                 source: e,
             })?;
@@ -242,7 +242,7 @@ impl Proxy {
     }
 
     /// Serves until Ctrl-C or SIGTERM; requests in flight are finished.
-    pub fn serve(self) -> Result<(), Error> {
+    pub fn serve(self) -> Result<(), ProxyError> {
         let app = Router::new()
             .route("/v1/chat/completions", post(completions))
             .route("/chat/completions", post(completions))
@@ -256,7 +256,7 @@ impl Proxy {
             axum::serve(listener, app)
                 .with_graceful_shutdown(shutdown())
                 .await
-                .map_err(|e| Error::Config(format!("server error: {e}")))
+                .map_err(|e| ProxyError::Config(format!("server error: {e}")))
         })
     }
 }
@@ -403,7 +403,7 @@ async fn completions(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byt
     };
     let keyed = match from_openai(&body) {
         Ok(k) => k,
-        Err(e) => return error(StatusCode::BAD_REQUEST, "invalid_request_error", e),
+        Err(e) => return error(StatusCode::BAD_REQUEST, "invalid_request_error", e.0),
     };
     let model = keyed.request.model.clone();
     let hit = {

@@ -66,7 +66,7 @@ pub struct VlmClient {
 
 impl VlmClient {
     /// Checks the URL and reads the CA file; fails with a message that names them.
-    pub fn new(config: VlmConfig) -> Result<VlmClient, cleartrace_vlm::Error> {
+    pub fn new(config: VlmConfig) -> Result<VlmClient, cleartrace_vlm::VlmError> {
         let client = ChatClient::new(ClientConfig {
             api_key_env: config.api_key_env.clone(),
             timeout: config.timeout,

@@ -25,3 +25,10 @@ pub fn utc_stamp(unix_s: u64) -> String {
         secs % 60
     )
 }
+
+/// Seconds since the Unix epoch, now (0 on a clock before it).
+pub fn unix_now_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
