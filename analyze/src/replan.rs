@@ -42,6 +42,10 @@ pub struct ReplannedEpisode {
     pub planner_calls: u32,
     pub steps_simulated: u32,
     pub steps_full_run: u32,
+    /// A recording made outside the simulation: the step from whose
+    /// observation the simulation carried it on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulated_from_step: Option<u32>,
 }
 
 const VERDICTS: [(&str, &str); 4] = [
@@ -121,6 +125,16 @@ impl Replanned {
             "`replay --replan` with {}, prompt {}: each recorded episode asked again at every step; the recorded step stands while the new planner chooses the same action, and the episode is simulated from the first step that differs. Kept: every action the same; fixed: a failure became a success; broken: a success became a failure. The exact McNemar test is on the fixed and broken episodes (the discordant pairs), Holm-corrected across levels. Steps simulated are against those a full new run would simulate.",
             self.planner, self.prompt
         );
+        let simulated = self
+            .episodes
+            .iter()
+            .filter(|e| e.simulated_from_step.is_some())
+            .count();
+        if simulated > 0 {
+            note.push_str(&format!(
+                " {simulated} of the episodes were recorded outside the simulation: each was carried on in the simulation from its first changed step (the objects where that step observed them, the robot at home), so its fixed or broken compares a real outcome with a simulated one."
+            ));
+        }
         if let Some(few) = self.too_few_discordant() {
             note.push(' ');
             note.push_str(&few);
@@ -170,14 +184,17 @@ impl Replanned {
                     e.changed_step.map_or("-".into(), |s| s.to_string()),
                     e.recorded_action.clone().unwrap_or_else(|| "-".into()),
                     e.new_action.clone().unwrap_or_else(|| "-".into()),
-                    e.termination.clone(),
+                    match e.simulated_from_step {
+                        Some(k) => format!("{} (simulated from step {k})", e.termination),
+                        None => e.termination.clone(),
+                    },
                 ]
             })
             .collect();
         Table {
             name: "replan_changed",
             title: "Re-planning: the episodes that changed".into(),
-            note: "The first step whose action differs from the recording's, the recorded and the new action there, and how the re-planned episode ended.".into(),
+            note: "The first step whose action differs from the recording's, the recorded and the new action there, and how the re-planned episode ended (in the simulation, from the step named, for an episode recorded outside it).".into(),
             header: [
                 "episode",
                 "level",
@@ -217,6 +234,7 @@ mod tests {
             planner_calls: 2,
             steps_simulated: 1,
             steps_full_run: 3,
+            simulated_from_step: None,
         }
     }
 

@@ -69,6 +69,12 @@ pub struct EngineConfig {
     pub parser: cleartrace_schemas::reply::ParseOptions,
     /// When the recording is synced to the disk (default: every step).
     pub durability: Durability,
+    /// Steps taken before this episode's first one, when it continues
+    /// another (the simulated continuation of a real episode re-planned):
+    /// their actions and feedback are the history its prompts show, and
+    /// its prompts number their steps after them. Empty for an episode of
+    /// its own.
+    pub prior_history: Vec<(Option<Action>, Feedback)>,
 }
 
 impl EngineConfig {
@@ -90,6 +96,7 @@ impl EngineConfig {
             prompt: crate::prompt::PromptTemplate::builtin(),
             parser: cleartrace_schemas::reply::ParseOptions::default(),
             durability: Durability::default(),
+            prior_history: Vec::new(),
         }
     }
 }
@@ -159,8 +166,9 @@ pub fn header(scene: &SceneConfig, planner: &dyn Planner, config: &EngineConfig)
         "skills.stuck_fraction".into(),
         config.skills.stuck_fraction.to_string(),
     );
-    // A template other than the built-in one travels with the recording,
-    // so that a replay renders the same prompts.
+    // The template travels with the recording, so that a replay renders
+    // the same prompts whatever this build's built-in one is (recordings
+    // of the bare `adaclear-v1` did not carry it).
     if config.prompt.version() != TEMPLATE_VERSION {
         settings.insert("prompt.template".into(), config.prompt.text().into());
     }
@@ -269,7 +277,7 @@ impl Episode {
             config: config.clone(),
             target,
             target_z0,
-            history: Vec::new(),
+            history: config.prior_history.clone(),
             max_lift: 0.0,
             hold_s: 0.0,
             success: false,
@@ -537,7 +545,7 @@ fn ask_for_step(
 ) -> Result<Decision, EngineError> {
     let shown = crate::prompt::shown_history(&cx.ep.history);
     let mut messages = cx.config.prompt.step_messages(&StepInput {
-        step: cx.step,
+        step: cx.step + cx.config.prior_history.len() as u32,
         target: &cx.ep.target,
         objects: &cx.obs.objects,
         image_sha256: &cx.obs.image.sha256,

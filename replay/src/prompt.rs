@@ -43,7 +43,8 @@ pub struct PromptError {
 /// the paper's; `--prompt FILE` reads another.
 pub struct PromptTemplate {
     /// What goes into every recorded step's `template_version`: the
-    /// built-in `adaclear-v1`, or a file's name and SHA-256.
+    /// template's name and the SHA-256 of its text (`adaclear-v1 sha256:HEX`
+    /// for the built-in one).
     version: String,
     sha256: String,
     text: String,
@@ -60,11 +61,31 @@ impl std::fmt::Debug for PromptTemplate {
 }
 
 impl PromptTemplate {
-    /// The paper's template (`adaclear-v1`).
+    /// The paper's template, named `adaclear-v1 sha256:HEX` like a file.
     pub fn builtin() -> std::sync::Arc<PromptTemplate> {
         static BUILTIN: std::sync::OnceLock<std::sync::Arc<PromptTemplate>> =
             std::sync::OnceLock::new();
         BUILTIN
+            .get_or_init(|| {
+                let sha = cleartrace_schemas::sha256_hex(BUILTIN_TEMPLATE.as_bytes());
+                std::sync::Arc::new(
+                    PromptTemplate::new(
+                        format!("{TEMPLATE_VERSION} sha256:{sha}"),
+                        BUILTIN_TEMPLATE.into(),
+                    )
+                    .expect("the built-in prompt template renders"),
+                )
+            })
+            .clone()
+    }
+
+    /// The paper's template under the bare name `adaclear-v1`, as
+    /// recordings made before the name carried the SHA-256 call it: what
+    /// their replays render, so that they stay identical.
+    pub fn builtin_unhashed() -> std::sync::Arc<PromptTemplate> {
+        static LEGACY: std::sync::OnceLock<std::sync::Arc<PromptTemplate>> =
+            std::sync::OnceLock::new();
+        LEGACY
             .get_or_init(|| {
                 std::sync::Arc::new(
                     PromptTemplate::new(TEMPLATE_VERSION.into(), BUILTIN_TEMPLATE.into())
@@ -145,7 +166,8 @@ impl PromptTemplate {
         &self.text
     }
 
-    /// `adaclear-v1`, or `NAME sha256:HEX` for a file.
+    /// `NAME sha256:HEX` (`adaclear-v1 sha256:HEX` for the built-in one;
+    /// a bare `adaclear-v1` in recordings of earlier builds).
     pub fn version(&self) -> &str {
         &self.version
     }

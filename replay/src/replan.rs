@@ -11,12 +11,12 @@ use std::sync::Arc;
 
 use cleartrace_record::{read_episode, Episode};
 use cleartrace_schemas::reply::{answer_text, parse_plan, parse_reply_with, ParseOptions, Parsed};
-use cleartrace_schemas::{Action, Feedback, Lineage, Method, StepError, Termination};
+use cleartrace_schemas::{Action, Feedback, Lineage, Method, Source, StepError, Termination};
 use serde::Serialize;
 
 use crate::engine::{run_episode, EngineError};
 use crate::prompt::{PromptTemplate, StepInput};
-use crate::replay::{config_of, not_simulable, scene_of};
+use crate::replay::{config_of, not_simulable, scene_at, scene_of};
 use crate::source::{cache_key, PlanRequest, Planner, Reply};
 
 /// What to re-plan with.
@@ -45,6 +45,15 @@ pub enum Verdict {
 }
 
 impl Verdict {
+    /// A changed episode's verdict from the recorded and the new outcome.
+    fn of(recorded_success: bool, success: bool) -> Verdict {
+        match (recorded_success, success) {
+            (false, true) => Verdict::Fixed,
+            (true, false) => Verdict::Broken,
+            _ => Verdict::ChangedSameOutcome,
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Verdict::Kept => "kept",
@@ -80,6 +89,12 @@ pub struct ReplanReport {
     /// Steps a full new run would have simulated: the recording's for a
     /// kept episode, the branch's otherwise.
     pub steps_full_run: u32,
+    /// For an episode recorded outside the simulation: the recorded step
+    /// from whose observation the simulation carried it on (the robot at
+    /// home, each object where that step saw it). Its `success` is then the
+    /// simulation's, beside a real recorded outcome.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub simulated_from_step: Option<u32>,
 }
 
 fn shown(a: &Result<Parsed, StepError>) -> String {
@@ -165,6 +180,7 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
         planner_calls: 0,
         steps_simulated: 0,
         steps_full_run: ep.steps.len() as u32,
+        simulated_from_step: None,
     };
     // `no-vlm` asks no planner: nothing can change.
     if ep.header.method == Method::NoVlm || ep.steps.is_empty() {
@@ -254,6 +270,28 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
     let Some((at, new_action)) = changed else {
         return Ok(report);
     };
+    if ep.header.source != Source::Sim {
+        let plan = if ep.header.method == Method::NoReplan {
+            let text = answer_text(replies[0].raw.as_deref(), &replies[0].tool_calls);
+            let names: Vec<String> = ep.steps[0]
+                .observation
+                .objects
+                .iter()
+                .map(|o| o.name.clone())
+                .collect();
+            parse_plan(text.as_deref(), &names).unwrap_or_default()
+        } else {
+            Vec::new()
+        };
+        let branch = Branch {
+            at,
+            new_action,
+            replies,
+            plan,
+            planner,
+        };
+        return continue_in_simulation(&ep, path, r, branch, report);
+    }
     // Branch: the recording's scene and budgets, the new planner's replies.
     let mut config = config_of(&ep);
     config.prompt = r.prompt.clone();
@@ -274,15 +312,7 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
             format!("new_action={new_action}"),
         ],
     });
-    std::fs::create_dir_all(&r.out_dir).map_err(|e| cleartrace_record::RecordError::Io {
-        path: r.out_dir.clone(),
-        source: e,
-    })?;
-    let name = path
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "episode.mcap".into());
-    let out = r.out_dir.join(name);
+    let out = branch_path(path, r)?;
     let mut cont = Continue {
         given: replies,
         then: planner,
@@ -308,10 +338,136 @@ pub fn replan(path: &Path, r: &Replan) -> Result<ReplanReport, EngineError> {
     report.recorded_action = Some(recorded_action);
     report.new_action = Some(new_action);
     report.path = Some(out);
-    report.verdict = match (recorded_success, report.success) {
-        (false, true) => Verdict::Fixed,
-        (true, false) => Verdict::Broken,
-        _ => Verdict::ChangedSameOutcome,
-    };
+    report.verdict = Verdict::of(recorded_success, report.success);
     Ok(report)
+}
+
+/// Where the new planner first chose otherwise, and what it has answered.
+struct Branch {
+    /// The first changed step (the recording's length: a plan that goes on
+    /// past the recorded steps).
+    at: usize,
+    new_action: String,
+    /// The new planner's replies of the first pass, by step (one, the
+    /// plan, for `no-replan`).
+    replies: Vec<Reply>,
+    /// `no-replan`: the new plan, parsed.
+    plan: Vec<Result<Parsed, StepError>>,
+    planner: Box<dyn Planner>,
+}
+
+/// A recording outside the simulation cannot be replayed bit for bit, so
+/// its re-planned continuation starts in the simulation from what the
+/// recording observed at the changed step: each object where that step saw
+/// it, the robot at home, the recorded steps before it as the history the
+/// prompts show, the recording's budgets less what those steps spent. When
+/// the change is past the recorded steps (a longer plan), the continuation
+/// starts at the last recorded step and runs its recorded action first.
+fn continue_in_simulation(
+    ep: &Episode,
+    path: &Path,
+    r: &Replan,
+    b: Branch,
+    mut report: ReplanReport,
+) -> Result<ReplanReport, EngineError> {
+    let start = b.at.min(ep.steps.len().saturating_sub(1));
+    let (scene, left_out) = scene_at(ep, start);
+    let prior: Vec<(Option<Action>, Feedback)> = ep.steps[..start]
+        .iter()
+        .map(|s| (s.action.action.clone(), s.outcome.feedback.clone()))
+        .collect();
+    let failures = prior.iter().filter(|(_, f)| !f.success).count() as u32;
+    let recorded_action = if b.at < ep.steps.len() {
+        recorded_shown(ep, b.at)
+    } else {
+        "end of the recording".into()
+    };
+    let mut config = config_of(ep);
+    config.source = Source::Sim;
+    config.prompt = r.prompt.clone();
+    config.max_steps = ep
+        .header
+        .planner
+        .max_steps
+        .saturating_sub(start as u32)
+        .max(1);
+    config.max_replans = ep.header.planner.max_replans.saturating_sub(failures);
+    config.prior_history = prior;
+    config.episode_id = format!("{}/replan", ep.header.episode_id);
+    let mut changes = vec![
+        format!("planner={}", r.planner_name),
+        format!("prompt={}", r.prompt.version()),
+        format!("replanned_from_step={}", b.at),
+        format!("recorded_action={recorded_action}"),
+        format!("new_action={}", b.new_action),
+        format!(
+            "simulated_continuation_from_step={start}: recorded outside the simulation ({:?}); the simulation starts from the objects step {start} observed, the robot at home",
+            ep.header.source
+        ),
+    ];
+    if !left_out.is_empty() {
+        changes.push(format!(
+            "not observed at step {start}, left out: {}",
+            left_out.join(", ")
+        ));
+    }
+    config.lineage = Some(Lineage {
+        source_episode_id: ep.header.episode_id.clone(),
+        mode: "replan".into(),
+        changes,
+    });
+    // The continuation's first answer is the one that changed.
+    let given = if ep.header.method == Method::NoReplan {
+        let mut rest: Vec<(Action, String)> = Vec::new();
+        if b.at >= ep.steps.len() {
+            if let Some(a) = &ep.steps[start].action.action {
+                rest.push((a.clone(), ep.steps[start].action.reason.clone()));
+            }
+        }
+        for item in b.plan.iter().skip(b.at) {
+            match item {
+                Ok(p) => rest.push((p.action.clone(), p.reason.clone())),
+                Err(_) => break,
+            }
+        }
+        let mut reply = b.replies[0].clone();
+        reply.raw = Some(crate::source::plan_reply(&rest));
+        reply.tool_calls.clear();
+        vec![reply]
+    } else {
+        vec![b.replies[b.at].clone()]
+    };
+    let out = branch_path(path, r)?;
+    let mut cont = Continue {
+        given,
+        then: b.planner,
+        calls: 0,
+    };
+    let run = run_episode(&scene, &mut cont, &config, &out)?;
+    report.planner_calls += cont.calls;
+    report.steps_simulated = run.outcome.steps;
+    report.steps_full_run = start as u32 + run.outcome.steps;
+    report.success = run.outcome.succeeded();
+    report.termination = run.outcome.termination;
+    report.changed_step = Some(b.at as u32);
+    report.recorded_action = Some(recorded_action);
+    report.new_action = Some(b.new_action);
+    report.path = Some(out);
+    report.simulated_from_step = Some(start as u32);
+    report.verdict = Verdict::of(report.recorded_success, report.success);
+    Ok(report)
+}
+
+/// Where the branch of the episode at `path` is written: its file name in
+/// the output directory, which is created.
+fn branch_path(path: &Path, r: &Replan) -> Result<PathBuf, EngineError> {
+    std::fs::create_dir_all(&r.out_dir).map_err(|e| cleartrace_record::RecordError::Io {
+        path: r.out_dir.clone(),
+        source: e,
+    })?;
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "episode.mcap".into());
+    Ok(r.out_dir.join(name))
 }

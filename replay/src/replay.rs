@@ -191,13 +191,21 @@ pub fn config_of(ep: &Episode) -> EngineConfig {
     let _ = c.sim.apply_settings(&h.settings);
     // The prompt template it was recorded with (an unreadable one keeps the
     // built-in template, and the replay says where the prompts diverge).
-    if let (Some(text), Some(version)) = (
+    // Recordings of earlier builds name the built-in one `adaclear-v1`
+    // without its text (format 1.0: not at all).
+    match (
         h.settings.get("prompt.template"),
         h.planner.prompt_template_version.as_deref(),
     ) {
-        if let Ok(t) = crate::prompt::PromptTemplate::from_recorded(version, text) {
-            c.prompt = std::sync::Arc::new(t);
+        (_, None | Some(crate::prompt::TEMPLATE_VERSION)) => {
+            c.prompt = crate::prompt::PromptTemplate::builtin_unhashed();
         }
+        (Some(text), Some(version)) => {
+            if let Ok(t) = crate::prompt::PromptTemplate::from_recorded(version, text) {
+                c.prompt = std::sync::Arc::new(t);
+            }
+        }
+        (None, Some(_)) => {}
     }
     c
 }
@@ -532,10 +540,10 @@ pub(crate) fn planar_pose(p: &Pose3) -> cleartrace_schemas::PlanarPose {
 /// The scene to simulate: the recorded scene, or for real and external
 /// episodes the poses of the first observation (what the robot saw).
 pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
-    let mut scene = ep.header.scene.clone();
     if ep.header.source == cleartrace_schemas::Source::Sim {
-        return scene;
+        return ep.header.scene.clone();
     }
+    let mut scene = ep.header.scene.clone();
     let Some(first) = ep.steps.first() else {
         return scene;
     };
@@ -546,6 +554,35 @@ pub fn scene_of(ep: &Episode) -> cleartrace_schemas::SceneConfig {
         }
     }
     scene
+}
+
+/// The scene as step `k` of a recording observed it: each object where it
+/// was detected then, settled there. An obstacle not detected at step `k`
+/// is left out (it was knocked out of view, or hidden); the target stays
+/// where the scene puts it when it was not detected. Returns the names
+/// left out with the scene.
+pub fn scene_at(ep: &Episode, k: usize) -> (cleartrace_schemas::SceneConfig, Vec<String>) {
+    let mut scene = ep.header.scene.clone();
+    let Some(step) = ep.steps.get(k) else {
+        return (scene, Vec::new());
+    };
+    let seen = &step.observation.objects;
+    let place = |o: &mut cleartrace_schemas::SceneObject| {
+        let d = seen.iter().find(|d| d.name == o.name)?;
+        o.pose = planar_pose(&d.world_from_object);
+        o.settled = Some(d.world_from_object);
+        Some(())
+    };
+    place(&mut scene.target);
+    let mut left_out = Vec::new();
+    scene.obstacles.retain_mut(|o| {
+        let kept = place(o).is_some();
+        if !kept {
+            left_out.push(o.name.clone());
+        }
+        kept
+    });
+    (scene, left_out)
 }
 
 /// One step of a sim-to-real comparison.

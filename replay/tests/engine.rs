@@ -63,7 +63,10 @@ fn the_heuristic_clears_before_it_grasps_when_there_is_room() {
     assert!(report.outcome.steps >= 1);
     // Every step carries the real prompt, the heuristic's JSON reply and a reason.
     for st in &ep.steps {
-        assert_eq!(st.prompt.template_version, "adaclear-v1");
+        assert_eq!(
+            st.prompt.template_version,
+            cleartrace_replay::prompt::PromptTemplate::builtin().version()
+        );
         assert!(st
             .vlm
             .raw_reply
@@ -255,5 +258,69 @@ fn a_recording_is_a_cache_that_reproduces_the_episode() {
         assert_eq!(a.vlm.raw_reply, b.vlm.raw_reply);
         assert_eq!(a.prompt.sha256, b.prompt.sha256);
         assert_eq!(a.trajectory.final_digest, b.trajectory.final_digest);
+    }
+}
+
+/// The built-in prompt is named by its SHA-256 like a file, and its text
+/// travels in the header; a recording of an earlier build, which named it
+/// a bare `adaclear-v1` and did not carry it, still replays identically.
+#[test]
+fn the_built_in_prompt_is_recorded_with_its_hash_and_older_recordings_still_replay() {
+    use cleartrace_replay::prompt::{PromptTemplate, BUILTIN_TEMPLATE};
+    use cleartrace_replay::replay::{replay_file, ReplayOptions, Verdict};
+    let dir = tempfile::tempdir().unwrap();
+    let s = scene("mug-l2-00.json");
+    let sha = cleartrace_schemas::sha256_hex(BUILTIN_TEMPLATE.as_bytes());
+    let version = format!("adaclear-v1 sha256:{sha}");
+    assert_eq!(PromptTemplate::builtin().version(), version);
+
+    let now = out(&dir, "now.mcap");
+    run_episode(
+        &s,
+        &mut Heuristic::new(),
+        &EngineConfig::new(Method::Full, "now"),
+        &now,
+    )
+    .unwrap();
+    let ep = read_episode(&now).unwrap();
+    assert_eq!(
+        ep.header.planner.prompt_template_version.as_deref(),
+        Some(version.as_str())
+    );
+    assert_eq!(
+        ep.header
+            .settings
+            .get("prompt.template")
+            .map(String::as_str),
+        Some(BUILTIN_TEMPLATE)
+    );
+    assert!(ep
+        .steps
+        .iter()
+        .all(|st| st.prompt.template_version == version));
+
+    let mut old_config = EngineConfig::new(Method::Full, "before");
+    old_config.prompt = PromptTemplate::builtin_unhashed();
+    let before = out(&dir, "before.mcap");
+    run_episode(&s, &mut Heuristic::new(), &old_config, &before).unwrap();
+    let old = read_episode(&before).unwrap();
+    assert_eq!(
+        old.header.planner.prompt_template_version.as_deref(),
+        Some("adaclear-v1")
+    );
+    assert!(!old.header.settings.contains_key("prompt.template"));
+    // The same messages either way: the name is not part of the request.
+    for (a, b) in ep.steps.iter().zip(&old.steps) {
+        assert_eq!(a.prompt.sha256, b.prompt.sha256);
+        assert_eq!(a.vlm.cache_key, b.vlm.cache_key);
+    }
+    for path in [&now, &before] {
+        let r = replay_file(path, &ReplayOptions::default());
+        assert!(
+            matches!(r.verdict, Verdict::Identical { .. }),
+            "{}: {:?}",
+            path.display(),
+            r.verdict
+        );
     }
 }

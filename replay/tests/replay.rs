@@ -264,13 +264,7 @@ fn what_if_trials_are_recorded_with_lineage_and_repeat_for_a_seed() {
 #[test]
 fn an_external_episode_is_compared_with_the_simulation_step_by_step() {
     let dir = tempfile::tempdir().unwrap();
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/ingest");
-    let real = dir.path().join("real.mcap");
-    let opts = cleartrace_record::IngestOptions {
-        images_dir: Some(root.join("images")),
-        max_line_bytes: None,
-    };
-    cleartrace_record::ingest_jsonl(root.join("episode.jsonl"), &real, &opts).unwrap();
+    let real = ingested(dir.path());
     let gap = cleartrace_replay::replay::sim_to_real(&real, &dir.path().join("sim.mcap")).unwrap();
     assert_eq!(gap.len(), 4);
     assert!(gap.iter().all(|g| g.real_success));
@@ -278,4 +272,115 @@ fn an_external_episode_is_compared_with_the_simulation_step_by_step() {
     let sim = cleartrace_record::read_episode(dir.path().join("sim.mcap")).unwrap();
     assert_eq!(sim.header.lineage.unwrap().mode, "sim-to-real");
     assert_eq!(sim.header.source, cleartrace_schemas::Source::Sim);
+}
+
+/// Re-planning a real episode: while the new planner chooses the recorded
+/// actions nothing is simulated; from the first one it changes, the
+/// simulation carries the episode on from what that step observed, with the
+/// recorded steps before it as the prompt's history, labelled as such.
+#[test]
+fn a_real_episode_is_re_planned_as_a_simulated_continuation_from_its_first_changed_step() {
+    use cleartrace_replay::planners::{PlannerChoice, PlannerSpec};
+    use cleartrace_replay::replan::{replan, Replan, Verdict};
+    let dir = tempfile::tempdir().unwrap();
+    let real = ingested(dir.path());
+    let recorded = cleartrace_record::read_episode(&real).unwrap();
+    let script = |name: &str, lines: &[&str]| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, lines.join("\n")).unwrap();
+        let mut spec = PlannerSpec::new(PlannerChoice::Scripted);
+        spec.script = Some(p);
+        Replan {
+            planner: spec,
+            planner_name: "scripted".into(),
+            prompt: cleartrace_replay::prompt::PromptTemplate::builtin(),
+            out_dir: dir.path().join(name).with_extension("out"),
+        }
+    };
+    let push = |side: &str| {
+        format!(r#"{{"action":"push","args":{{"side":"{side}","dist_m":0.05}},"reason":"r"}}"#)
+    };
+    let grasp = r#"{"action":"grasp","args":{},"reason":"r"}"#;
+
+    // The same choices: kept, nothing simulated.
+    let same = script(
+        "same",
+        &[&push("left"), &push("center"), &push("right"), grasp],
+    );
+    let kept = replan(&real, &same).unwrap();
+    assert_eq!(kept.verdict, Verdict::Kept);
+    assert_eq!((kept.steps_simulated, kept.planner_calls), (0, 4));
+    assert!(kept.simulated_from_step.is_none() && kept.path.is_none());
+
+    // A grasp where the recording pushed right, at step 2.
+    let early = script(
+        "early",
+        &[&push("left"), &push("center"), grasp, grasp, grasp],
+    );
+    let r = replan(&real, &early).unwrap();
+    assert_ne!(r.verdict, Verdict::Kept);
+    assert_eq!(r.changed_step, Some(2));
+    assert_eq!(r.simulated_from_step, Some(2));
+    assert_eq!(r.recorded_action.as_deref(), Some("push(right, 0.050)"));
+    assert_eq!(r.new_action.as_deref(), Some("grasp()"));
+    assert_eq!(r.steps_full_run, 2 + r.steps_simulated);
+    let branch = cleartrace_record::read_episode(r.path.as_ref().unwrap()).unwrap();
+    assert_eq!(branch.header.source, cleartrace_schemas::Source::Sim);
+    let lineage = branch.header.lineage.as_ref().unwrap();
+    assert_eq!(lineage.source_episode_id, recorded.header.episode_id);
+    assert!(
+        lineage
+            .changes
+            .iter()
+            .any(|c| c.starts_with("simulated_continuation_from_step=2")),
+        "{:?}",
+        lineage.changes
+    );
+    // Its first step is the changed one, asked with the recorded history.
+    let first = &branch.steps[0];
+    assert_eq!(
+        first.action.action,
+        Some(cleartrace_schemas::Action::Grasp {})
+    );
+    let text: String = first
+        .prompt
+        .messages
+        .iter()
+        .flat_map(|m| &m.content)
+        .filter_map(|c| match c {
+            cleartrace_schemas::ContentPart::Text { text } => Some(text.as_str()),
+            _ => None,
+        })
+        .collect();
+    assert!(text.contains("Step 2."), "{text}");
+    assert!(
+        text.contains("push(left") && text.contains("push(center"),
+        "{text}"
+    );
+    // The objects start where step 2 observed them.
+    let seen = &recorded.steps[2].observation.objects;
+    for o in &branch.steps[0].observation.objects {
+        let d = seen.iter().find(|d| d.name == o.name).unwrap();
+        let (a, b) = (
+            o.world_from_object.translation_m,
+            d.world_from_object.translation_m,
+        );
+        assert!(
+            (a[0] - b[0]).abs() < 0.01 && (a[1] - b[1]).abs() < 0.01,
+            "{}: {a:?} against {b:?}",
+            o.name
+        );
+    }
+}
+
+/// The real episode of the format fixtures, ingested into `dir`.
+fn ingested(dir: &std::path::Path) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/format/ingest");
+    let real = dir.join("real.mcap");
+    let opts = cleartrace_record::IngestOptions {
+        images_dir: Some(root.join("images")),
+        max_line_bytes: None,
+    };
+    cleartrace_record::ingest_jsonl(root.join("episode.jsonl"), &real, &opts).unwrap();
+    real
 }
