@@ -157,6 +157,18 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
         Ok(())
     })?;
 
+    // The floor of any read: zstd decompression of the file's chunks
+    // alone, nothing parsed.
+    let chunks = compressed_chunks(&file)?;
+    let unzstd_s = best(args.repeat, || {
+        let mut total = 0;
+        for (data, size) in &chunks {
+            total += zstd::bulk::decompress(data, *size)?.len();
+        }
+        std::hint::black_box(total);
+        Ok(())
+    })?;
+
     let mb = payload as f64 / 1e6;
     let n = steps.len() as f64;
     println!(
@@ -181,6 +193,13 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
         "  rust read       {:>8.0} steps/s  {:>7.1} MB/s",
         n / read_s,
         mb / read_s
+    );
+    println!(
+        "  zstd decompress {:>8.0} steps/s  {:>7.1} MB/s   read / decompression time = {:.2}x (the floor of a read: the {} chunks alone)",
+        n / unzstd_s,
+        mb / unzstd_s,
+        read_s / unzstd_s,
+        chunks.len()
     );
 
     println!(
@@ -223,6 +242,23 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
 
     inspect_scaling(&dir, args.inspect_mb)?;
     Ok(exit::OK)
+}
+
+/// The compressed data of every zstd chunk of an MCAP file, with its
+/// uncompressed size.
+fn compressed_chunks(file: &[u8]) -> Result<Vec<(Vec<u8>, usize)>> {
+    let mut out = Vec::new();
+    for r in mcap::read::LinearReader::new(file)? {
+        if let mcap::records::Record::Chunk { header, data } = r? {
+            anyhow::ensure!(
+                header.compression == "zstd",
+                "a {:?} chunk",
+                header.compression
+            );
+            out.push((data.into_owned(), header.uncompressed_size as usize));
+        }
+    }
+    Ok(out)
 }
 
 /// Timings of `bench/perf_io.py`.
