@@ -34,23 +34,19 @@ pub fn stop_on_ctrl_c() -> &'static AtomicBool {
 /// Records `run` with a progress bar and Ctrl-C, then prints its summary;
 /// exit 1 when it was interrupted.
 pub fn record_with_progress(run: &RecordRun) -> Result<u8> {
-    run.planner.build()?; // check the configuration before any work
-    if let Some(shard) = run.shard {
-        let all = run.scenes.len().min(run.limit.unwrap_or(usize::MAX));
-        let n = cleartrace_api::batch::select_scenes(run).len();
+    let selected = cleartrace_api::batch::select_scenes(run).len() as u64;
+    let all = run.scenes.len().min(run.limit.unwrap_or(usize::MAX));
+    if let (Some(shard), true) = (run.shard, all > 0) {
         // One of many shards of an array job may get nothing: that is not
         // a failure of the job, and the run it leaves is empty but valid.
-        if n == 0 && all > 0 {
+        if selected == 0 {
             eprintln!("shard {shard}: 0 of {all} scenes; nothing to record, the run will be empty");
-        } else if all > 0 {
-            eprintln!("shard {shard}: {n} of {all} scenes");
+        } else {
+            eprintln!("shard {shard}: {selected} of {all} scenes");
         }
     }
     let interrupt = stop_on_ctrl_c();
-    let progress = Progress::new(
-        "recording",
-        cleartrace_api::batch::select_scenes(run).len() as u64,
-    );
+    let progress = Progress::new("recording", selected);
     let summary = record_run(run, interrupt, &|_| progress.inc())?;
     progress.finish();
     print_run(&summary);
