@@ -4,23 +4,30 @@
 //!
 //! Rules, in order:
 //! 1. No obstacle within `clear_radius_m` of the target: `grasp`.
-//! 2. Otherwise clear the obstacle nearest the target (the one the skills
-//!    act on): `push` it straight away from the target far enough to leave
-//!    the clear radius, if its destination is inside the workspace and free;
-//!    else `pull` it toward the robot base if that path is free; else push
-//!    anyway with the longest stroke. A stroke is feasible where the closed
-//!    hand has room beside the obstacle, or, for an obstacle that is not
-//!    round, where the skill's one-finger stroke has room
+//! 2. Otherwise, unless some closing direction of the hand keeps the
+//!    fingers' sweep clear of every obstacle, clear the obstacle nearest the
+//!    target (the one the skills act on): of the six pushes and pulls
+//!    (`push` away from the target, `pull` toward the robot base, each from
+//!    the left, centre or right), the feasible one that leaves it farthest
+//!    from the target, moved far enough to leave the clear radius. A stroke
+//!    is feasible when the obstacle ends inside the workspace, is not driven
+//!    toward the target, and the closed hand has room beside it, or, for an
+//!    obstacle that is not round, the skill's one-finger stroke has room
 //!    (`cleartrace_sim::stroke`) and neither the finger nor the obstacle it
-//!    drives runs into another object on the way.
+//!    drives runs into another object on the way. Where the target rolls,
+//!    the obstacle must also land clear of the target and of every other
+//!    object. No feasible stroke: grasp first, and try the strokes anyway
+//!    only after that grasp failed.
 //! 3. Feedback: after `stuck_detected` or `collision_detected`, the same
 //!    obstacle is tried with the other skill, then from the next side; after
 //!    a failed grasp with clutter still near, clear more; after two failed
-//!    grasps in a row, reset the arm and hand once.
+//!    grasps in a row, reset the arm and hand once. A stroke the skill
+//!    refused (`precondition_failed`) is not tried again until some stroke
+//!    has moved something.
 
 use cleartrace_schemas::{
-    Action, ActionKind, DetectedObject, Feedback, ObjectRole, PlannerKind, ResponseSource, Side,
-    VlmRequest, DIST_M_MAX,
+    Action, ActionKind, DetectedObject, ErrorCode, Feedback, ObjectRole, PlannerKind,
+    ResponseSource, Side, VlmRequest, DIST_M_MAX,
 };
 use cleartrace_sim::stroke::FINGER_RADIUS_M;
 use cleartrace_sim::{clearing_path, plan_finger_stroke, Footprint, SkillParams, HAND_RADIUS_M};
@@ -322,21 +329,37 @@ fn recovery(history: &[(Option<Action>, Feedback)]) -> Option<(Action, String)> 
     None
 }
 
-/// The strokes that failed on this obstacle since the last success: they
-/// are not tried again.
+/// The strokes not to try again: those that failed in a row up to now, and
+/// every stroke the skill refused outright (`precondition_failed`: it did
+/// not move, so the scene it refused is still there) since the last stroke
+/// that moved something. A failed grasp in between does not make a refused
+/// stroke feasible.
 fn tried_strokes(history: &[(Option<Action>, Feedback)]) -> Vec<(ActionKind, Side)> {
-    history
+    let stroke = |a: &Option<Action>| match a {
+        Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
+        Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
+        _ => None,
+    };
+    let mut tried: Vec<(ActionKind, Side)> = history
+        .iter()
+        .rev()
+        .take_while(|(a, f)| !f.success && stroke(a).is_some())
+        .filter_map(|(a, _)| stroke(a))
+        .collect();
+    let refused = history
         .iter()
         .rev()
         .take_while(|(a, f)| {
-            !f.success && matches!(a, Some(Action::Push { .. } | Action::Pull { .. }))
+            stroke(a).is_none() || !(f.success || f.error != Some(ErrorCode::PreconditionFailed))
         })
-        .filter_map(|(a, _)| match a {
-            Some(Action::Push { side, .. }) => Some((ActionKind::Push, *side)),
-            Some(Action::Pull { side, .. }) => Some((ActionKind::Pull, *side)),
-            _ => None,
-        })
-        .collect()
+        .filter(|(_, f)| f.error == Some(ErrorCode::PreconditionFailed))
+        .filter_map(|(a, _)| stroke(a));
+    for s in refused {
+        if !tried.contains(&s) {
+            tried.push(s);
+        }
+    }
+    tried
 }
 
 /// The obstacle to clear from around the target, and the scene as the
@@ -418,12 +441,18 @@ impl Clearing<'_> {
                 })
         };
         let end = path.obstacle_end;
+        // Where the target rolls, the obstacle must land clear of it and of
+        // everything else, or the clutter it is driven into rolls the target
+        // away. A target that does not roll takes the lookahead's lesson: its
+        // first clearing moves at level 3 all landed the obstacle against
+        // another object and won 14 times in 20 (docs/VALIDATION.md).
         let lands = end[0].abs() < p.workspace_half_m
             && end[1].abs() < p.workspace_half_m
-            && dist(end, tp) > radius(t) + ro
-            && obstacles
-                .iter()
-                .all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro);
+            && (!self.footprints[0].round
+                || (dist(end, tp) > radius(t) + ro
+                    && obstacles
+                        .iter()
+                        .all(|(k, _)| k.name == o.name || dist(xy(k), end) > radius(k) + ro)));
         // The stroke must not drive the obstacle through the target.
         let toward_target =
             (path.dir[0] * (tp[0] - op[0]) + path.dir[1] * (tp[1] - op[1])) / self.d.max(1e-6);
@@ -514,5 +543,150 @@ impl Planner for Heuristic {
             action_reply(&a, &why).to_string()
         };
         Reply::text(ResponseSource::Heuristic, raw)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cleartrace_sim::{SimParams, SimWorld};
+
+    fn observed(scene: &str) -> Vec<DetectedObject> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/clutter-bench")
+            .join(scene);
+        let scene = cleartrace_sim::bench::read_scene(&path).unwrap();
+        crate::engine::detected(&SimWorld::new(&scene, &SimParams::default()).unwrap())
+    }
+
+    /// Where the stroke leaves the obstacle nearest the target, and the
+    /// other objects it lands against.
+    fn landing(objects: &[DetectedObject], action: &Action) -> ([f64; 2], Vec<String>) {
+        let (pull, side, dist_m) = match *action {
+            Action::Push { side, dist_m } => (false, side, dist_m),
+            Action::Pull { side, dist_m } => (true, side, dist_m),
+            ref a => panic!("not a stroke: {a:?}"),
+        };
+        let t = objects
+            .iter()
+            .find(|o| o.role == ObjectRole::Target)
+            .unwrap();
+        let o = objects
+            .iter()
+            .filter(|o| o.role != ObjectRole::Target)
+            .min_by(|a, b| dist(xy(a), xy(t)).total_cmp(&dist(xy(b), xy(t))))
+            .unwrap();
+        let path = clearing_path(
+            pull,
+            side,
+            dist_m,
+            xy(t),
+            xy(o),
+            radius(o),
+            ROBOT_BASE_XY,
+            &SkillParams::default(),
+        );
+        let end = path.obstacle_end;
+        let against = objects
+            .iter()
+            .filter(|k| k.name != o.name && dist(xy(k), end) <= radius(k) + radius(o))
+            .map(|k| k.name.clone())
+            .collect();
+        (end, against)
+    }
+
+    #[test]
+    fn a_target_that_does_not_roll_is_cleared_into_the_clutter_and_a_rolling_one_is_not() {
+        // Level 3: every stroke would drive the orange against another
+        // object. Beside the potted meat can, which does not roll, that is
+        // what the lookahead found to work; the heuristic clears first.
+        let objects = observed("potted_meat_can-l3-02.json");
+        let (action, why) = Heuristic::new().decide("potted_meat_can", &objects, &[]);
+        assert!(
+            matches!(action, Action::Push { .. } | Action::Pull { .. }),
+            "{action:?}: {why}"
+        );
+        let (end, against) = landing(&objects, &action);
+        assert!(end[0].abs() < 0.18 && end[1].abs() < 0.18, "{end:?}");
+        assert!(!against.is_empty(), "{action:?} lands clear: {why}");
+
+        // The same layout with a target that rolls: no stroke may land the
+        // obstacle against anything, so it grasps first here.
+        let mut rolling = objects.clone();
+        let t = rolling
+            .iter_mut()
+            .find(|o| o.role == ObjectRole::Target)
+            .unwrap();
+        t.name = "apple".into();
+        t.object_id = "013_apple".into();
+        let (action, why) = Heuristic::new().decide("apple", &rolling, &[]);
+        match action {
+            Action::Grasp {} => {}
+            ref stroke => {
+                let (_, against) = landing(&rolling, stroke);
+                assert!(
+                    against.is_empty(),
+                    "{stroke:?} lands against {against:?}: {why}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_stroke_the_skill_refused_is_not_tried_again_after_a_failed_grasp() {
+        let objects = observed("potted_meat_can-l3-03.json");
+        let failed = |action: Action, error: ErrorCode| {
+            (
+                Some(action),
+                Feedback {
+                    action: String::new(),
+                    success: false,
+                    error: Some(error),
+                    message: "refused".into(),
+                    code: None,
+                },
+            )
+        };
+        let push_left = Action::Push {
+            side: Side::Left,
+            dist_m: 0.1,
+        };
+        let history = vec![
+            failed(Action::Grasp {}, ErrorCode::GraspFailed),
+            failed(push_left.clone(), ErrorCode::PreconditionFailed),
+            failed(Action::Grasp {}, ErrorCode::GraspFailed),
+        ];
+        let h = Heuristic::new();
+        let (action, why) = h.decide("potted_meat_can", &objects, &history);
+        assert!(
+            !matches!(
+                action,
+                Action::Push {
+                    side: Side::Left,
+                    ..
+                }
+            ),
+            "{action:?}: {why}"
+        );
+        // A stroke that moved something in between lifts the ban.
+        let mut moved = history.clone();
+        moved.insert(
+            2,
+            (
+                Some(Action::Pull {
+                    side: Side::Center,
+                    dist_m: 0.1,
+                }),
+                Feedback {
+                    action: String::new(),
+                    success: true,
+                    error: None,
+                    message: "pulled".into(),
+                    code: None,
+                },
+            ),
+        );
+        assert!(!tried_strokes(&moved).contains(&(ActionKind::Push, Side::Left)));
+        assert!(tried_strokes(&history).contains(&(ActionKind::Push, Side::Left)));
     }
 }
