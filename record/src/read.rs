@@ -213,6 +213,10 @@ struct Scan {
     limit: usize,
     validate_crcs: bool,
     check_views: bool,
+    /// One zstd context and one buffer for every chunk of the file, instead
+    /// of a context and an allocation per chunk.
+    unzstd: Option<zstd::bulk::Decompressor<'static>>,
+    chunk_buf: Vec<u8>,
 }
 
 const MAX_PROBLEMS: usize = 200;
@@ -318,31 +322,68 @@ impl Scan {
                 self.limit
             ));
         }
-        let bytes: std::borrow::Cow<'_, [u8]> = match header.compression.as_str() {
-            "" => data.into(),
-            "zstd" => match zstd::bulk::decompress(data, size as usize) {
-                Ok(b) => b.into(),
-                Err(e) => return self.damage(format!("chunk {at} does not decompress: {e}")),
-            },
+        let mut buf = std::mem::take(&mut self.chunk_buf);
+        let bytes: &[u8] = match header.compression.as_str() {
+            "" => data,
+            "zstd" => {
+                buf.clear();
+                buf.reserve(size as usize);
+                let unzstd = match self.unzstd.as_mut() {
+                    Some(d) => d,
+                    None => match zstd::bulk::Decompressor::new() {
+                        Ok(d) => self.unzstd.insert(d),
+                        Err(e) => return self.damage(format!("chunk {at}: no zstd context: {e}")),
+                    },
+                };
+                if let Err(e) = unzstd.decompress_to_buffer(data, &mut buf) {
+                    self.chunk_buf = buf;
+                    return self.damage(format!("chunk {at} does not decompress: {e}"));
+                }
+                &buf
+            }
             other => return self.damage(format!("chunk {at} is compressed with {other:?}, which this build does not read (zstd or none)")),
         };
+        self.chunk_records(at, size, header.uncompressed_crc, bytes);
+        self.chunk_buf = buf;
+    }
+
+    /// The records of a decompressed chunk, read in place.
+    fn chunk_records(&mut self, at: u32, size: u64, stored_crc: u32, bytes: &[u8]) {
         if bytes.len() as u64 != size {
             return self.damage(format!(
                 "chunk {at} holds {} bytes, its header says {size}",
                 bytes.len()
             ));
         }
-        if self.validate_crcs && header.uncompressed_crc != 0 {
-            let crc = crc32fast::hash(&bytes);
-            if crc != header.uncompressed_crc {
+        if self.validate_crcs && stored_crc != 0 {
+            let crc = crc32fast::hash(bytes);
+            if crc != stored_crc {
                 return self.damage(format!(
-                    "chunk {at} CRC mismatch (stored {:08x}, computed {crc:08x}): its messages were skipped",
-                    header.uncompressed_crc
+                    "chunk {at} CRC mismatch (stored {stored_crc:08x}, computed {crc:08x}): its messages were skipped"
                 ));
             }
         }
-        for rec in mcap::read::LinearReader::sans_magic(&bytes) {
-            match rec {
+        // A chunk's records are an opcode, a little-endian u64 length and
+        // that many bytes each; `mcap::parse_record` borrows from them,
+        // where mcap's own chunk reader copies every record.
+        let mut rest = bytes;
+        while !rest.is_empty() {
+            let Some((&opcode, after)) = rest.split_first() else {
+                break;
+            };
+            let len = after
+                .get(..8)
+                .map(|l| u64::from_le_bytes(l.try_into().expect("8 bytes")));
+            let Some(body) = len
+                .and_then(|l| usize::try_from(l).ok())
+                .and_then(|l| after.get(8..8usize.checked_add(l)?))
+            else {
+                return self.damage(format!(
+                    "chunk {at} holds a malformed record: a record of opcode {opcode:#04x} runs past the chunk's end"
+                ));
+            };
+            rest = &after[8 + body.len()..];
+            match mcap::parse_record(opcode, body) {
                 Ok(r) => self.record(r),
                 Err(e) => {
                     return self.damage(format!(
@@ -662,6 +703,8 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
         limit,
         validate_crcs: opts.validate_crcs,
         check_views: opts.check_views,
+        unzstd: None,
+        chunk_buf: Vec::new(),
     };
     let mut pos: u64 = 0;
     while let Some(event) = reader.next_event() {

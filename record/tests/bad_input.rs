@@ -344,3 +344,81 @@ fn a_message_that_does_not_match_its_schema_is_named() {
         v.problems
     );
 }
+
+/// The file with step 1's chunk stored uncompressed, its records passed
+/// through `edit` first (the CRC cleared, so it is not checked).
+fn with_plain_chunk(path: &Path, out: &Path, edit: impl Fn(&mut Vec<u8>)) {
+    let bytes = std::fs::read(path).unwrap();
+    let mut chunks = Vec::new();
+    let mut at = 8;
+    while at + 9 <= bytes.len() {
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        if op == 0x06 {
+            chunks.push((at, len));
+        }
+        if op == 0x0f || op == 0x02 {
+            break;
+        }
+        at += 9 + len;
+    }
+    // Schemas and channels, the header, then one chunk per step.
+    let (off, len) = chunks[3];
+    let body = &bytes[off + 9..off + 9 + len];
+    let times = &body[..16];
+    let size = u64::from_le_bytes(body[16..24].try_into().unwrap()) as usize;
+    let clen = u32::from_le_bytes(body[28..32].try_into().unwrap()) as usize;
+    assert_eq!(&body[32..32 + clen], b"zstd");
+    let data = &body[32 + clen + 8..];
+    let mut records = zstd::bulk::decompress(data, size).unwrap();
+    edit(&mut records);
+    let mut chunk = times.to_vec();
+    chunk.extend_from_slice(&(records.len() as u64).to_le_bytes());
+    chunk.extend_from_slice(&0u32.to_le_bytes());
+    chunk.extend_from_slice(&0u32.to_le_bytes());
+    chunk.extend_from_slice(&(records.len() as u64).to_le_bytes());
+    chunk.extend_from_slice(&records);
+    let mut file = bytes[..off].to_vec();
+    file.push(0x06);
+    file.extend_from_slice(&(chunk.len() as u64).to_le_bytes());
+    file.extend_from_slice(&chunk);
+    file.extend_from_slice(&bytes[off + 9 + len..]);
+    std::fs::write(out, file).unwrap();
+}
+
+#[test]
+fn a_record_that_runs_past_its_chunk_is_named_and_the_other_chunks_are_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = good_file(dir.path());
+    // Stored uncompressed and intact: every step reads.
+    let plain = dir.path().join("plain.mcap");
+    with_plain_chunk(&path, &plain, |_| {});
+    let ep = read_episode(&plain).unwrap();
+    assert_eq!(
+        ep.steps.iter().map(|s| s.step()).collect::<Vec<_>>(),
+        vec![0, 1, 2, 3]
+    );
+    // The chunk's first record claims far more bytes than the chunk holds.
+    for claimed in [1u64 << 40, u64::MAX] {
+        let bad = dir.path().join("past.mcap");
+        with_plain_chunk(&path, &bad, |r| {
+            r[1..9].copy_from_slice(&claimed.to_le_bytes())
+        });
+        let ep = read_episode(&bad).unwrap();
+        let d = ep.report.damage.clone().unwrap();
+        assert!(d.contains("runs past the chunk's end"), "{d}");
+        assert_eq!(
+            ep.steps.iter().map(|s| s.step()).collect::<Vec<_>>(),
+            vec![0, 2, 3]
+        );
+        assert!(!validate_file(&bad).is_valid());
+    }
+    // A chunk that ends inside a record's length field, after the step's
+    // records: the step is kept, the damage named.
+    let cut = dir.path().join("cut.mcap");
+    with_plain_chunk(&path, &cut, |r| r.extend_from_slice(&[0x05, 1, 0]));
+    let ep = read_episode(&cut).unwrap();
+    let d = ep.report.damage.clone().unwrap();
+    assert!(d.contains("runs past the chunk's end"), "{d}");
+    assert_eq!(ep.steps.len(), 4);
+}

@@ -310,6 +310,84 @@ fn name_at<'a>(names: &'a [String], field: &str, j: usize, i: u32) -> Result<&'a
         .ok_or_else(|| format!("{field}[{j}] = {i}, but names has {} entries", names.len()))
 }
 
+/// A packed column of fixed-width values, as it is on the wire.
+enum Packed<'a> {
+    U64(&'a mut Vec<u64>),
+    F64(&'a mut Vec<f64>),
+    F32(&'a mut Vec<f32>),
+}
+
+impl Packed<'_> {
+    fn width(&self) -> usize {
+        match self {
+            Packed::U64(_) | Packed::F64(_) => 8,
+            Packed::F32(_) => 4,
+        }
+    }
+
+    /// Appends the values of `bytes` (a multiple of the width).
+    fn extend(self, bytes: &[u8]) {
+        match self {
+            Packed::U64(v) => v.extend(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))),
+            ),
+            Packed::F64(v) => v.extend(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))),
+            ),
+            Packed::F32(v) => v.extend(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
+            ),
+        }
+    }
+}
+
+/// `Columns::decode`, with the packed fixed-width columns (nearly all of a
+/// message's bytes) copied in one pass each, where prost appends them value
+/// by value into a growing `Vec`. Every other field, a column written
+/// unpacked and anything malformed go through prost's own `merge_field`,
+/// so the result and the errors are prost's.
+fn decode_columns(mut buf: &[u8]) -> Result<Columns, prost::DecodeError> {
+    use prost::encoding::{decode_key, decode_varint, DecodeContext, WireType};
+    let mut c = Columns::default();
+    while !buf.is_empty() {
+        let (tag, wire_type) = decode_key(&mut buf)?;
+        if wire_type == WireType::LengthDelimited {
+            let column = match tag {
+                4 => Some(Packed::U64(&mut c.t_ns)),
+                6 => Some(Packed::U64(&mut c.digest)),
+                8 => Some(Packed::F64(&mut c.q_rad)),
+                9 => Some(Packed::F64(&mut c.world_from_tcp)),
+                10 => Some(Packed::F64(&mut c.world_from_target)),
+                13 => Some(Packed::F32(&mut c.geograsp)),
+                18 => Some(Packed::F64(&mut c.contact_force_n)),
+                21 => Some(Packed::F64(&mut c.pose)),
+                _ => None,
+            };
+            if let Some(column) = column {
+                let mut peek = buf;
+                let len = decode_varint(&mut peek)?;
+                if let Some(bytes) = usize::try_from(len)
+                    .ok()
+                    .filter(|&n| n % column.width() == 0)
+                    .and_then(|n| peek.get(..n))
+                {
+                    column.extend(bytes);
+                    buf = &peek[bytes.len()..];
+                    continue;
+                }
+            }
+        }
+        c.merge_field(tag, wire_type, &mut buf, DecodeContext::default())?;
+    }
+    Ok(c)
+}
+
 /// Decodes one trajectory message, checking that its columns agree.
 pub fn decode(data: &[u8]) -> Result<Trajectory, DecodeError> {
     decode_text(data).map_err(DecodeError)
@@ -317,7 +395,7 @@ pub fn decode(data: &[u8]) -> Result<Trajectory, DecodeError> {
 
 fn decode_text(data: &[u8]) -> Result<Trajectory, String> {
     let c =
-        Columns::decode(data).map_err(|e| format!("not a protobuf cleartrace.Trajectory: {e}"))?;
+        decode_columns(data).map_err(|e| format!("not a protobuf cleartrace.Trajectory: {e}"))?;
     let n = c.t_ns.len();
     let per_sample = "one per sample";
     count("finger_contacts", c.finger_contacts.len(), n, per_sample)?;
@@ -488,6 +566,42 @@ mod tests {
         odd.samples[2].q_rad.truncate(7);
         encode(&odd, &mut buf);
         assert_eq!(decode(&buf).unwrap(), odd);
+    }
+
+    #[test]
+    fn the_fast_column_decoder_agrees_with_prost() {
+        use prost::encoding::{double, fixed64};
+        let mut buf = Vec::new();
+        encode(&trajectory(13), &mut buf);
+        assert_eq!(
+            decode_columns(&buf).unwrap(),
+            Columns::decode(buf.as_slice()).unwrap()
+        );
+        // Unpacked columns, and packed ones split in two, as other writers
+        // may write them.
+        let mut other = Vec::new();
+        double::encode_repeated(8, &[1.0, -0.0, 5e-324], &mut other);
+        double::encode_packed(9, &[1.0, 2.0], &mut other);
+        double::encode_packed(9, &[3.0], &mut other);
+        fixed64::encode_packed(4, &[7, 8], &mut other);
+        fixed64::encode_repeated(4, &[9], &mut other);
+        let fast = decode_columns(&other).unwrap();
+        assert_eq!(fast, Columns::decode(other.as_slice()).unwrap());
+        assert_eq!(fast.world_from_tcp, vec![1.0, 2.0, 3.0]);
+        assert_eq!(fast.t_ns, vec![7, 8, 9]);
+        assert_eq!(fast.q_rad[2].to_bits(), 5e-324f64.to_bits());
+        // Cut anywhere, or with a packed length that is not a whole number
+        // of values: an error exactly where prost gives one.
+        encode(&trajectory(2), &mut buf);
+        for cut in 0..buf.len() {
+            assert_eq!(
+                decode_columns(&buf[..cut]).ok(),
+                Columns::decode(&buf[..cut]).ok(),
+                "cut at {cut}"
+            );
+        }
+        let ragged = [0x42u8, 3, 0, 0, 0];
+        assert!(decode_columns(&ragged).is_err() && Columns::decode(&ragged[..]).is_err());
     }
 
     #[test]

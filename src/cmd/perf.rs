@@ -75,12 +75,9 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let (header, steps, outcome) = synth::episode(&spec);
     let path = dir.join("perf.mcap");
 
-    // Rust writer, without fsync (the peers do not sync either).
-    let mut bytes = 0;
-    let write_s = best(args.repeat, || {
-        bytes = record(&path, &header, &steps, &outcome, Durability::None)?;
-        Ok(())
-    })?;
+    // Rust writer, without fsync (the peers do not sync either); timed
+    // below, in turns with its peer.
+    let mut bytes = record(&path, &header, &steps, &outcome, Durability::None)?;
     // The price of `--durability`: the same episode, synced per step and per file.
     let synced = dir.join("synced.mcap");
     let step_s = best(args.repeat, || {
@@ -134,40 +131,55 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     dump.flush()?;
     drop(dump);
 
-    // Peer: zstd alone, one frame per step, same level.
-    let zstd_s = best(args.repeat, || {
-        let mut total = 0;
-        for chunk in &per_step {
-            total += zstd::bulk::compress(chunk, 3)?.len();
-        }
-        std::hint::black_box(total);
-        Ok(())
-    })?;
+    // Peer: zstd alone, one frame per step, same level. The write and its
+    // peer alternate, one of each per round; each keeps its best.
+    let (mut write_s, mut zstd_s) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..args.repeat.max(1) {
+        write_s = write_s.min(best(1, || {
+            bytes = record(&path, &header, &steps, &outcome, Durability::None)?;
+            Ok(())
+        })?);
+        zstd_s = zstd_s.min(best(1, || {
+            let mut total = 0;
+            for chunk in &per_step {
+                total += zstd::bulk::compress(chunk, 3)?.len();
+            }
+            std::hint::black_box(total);
+            Ok(())
+        })?);
+    }
 
     // Rust full read (every step message decoded into typed steps, images
     // base64-decoded; the Foxglove views are not decoded, as by every read
-    // but validate's).
-    let read_s = best(args.repeat, || {
-        let ep = read_episode(&path)?;
-        anyhow::ensure!(
-            ep.steps.len() == steps.len(),
-            "read back {} steps",
-            ep.steps.len()
-        );
-        Ok(())
-    })?;
-
-    // The floor of any read: zstd decompression of the file's chunks
-    // alone, nothing parsed.
+    // but validate's), against the floor of any read: zstd decompression of the file's chunks
+    // alone, nothing parsed, with one context and one buffer for all
+    // chunks as the read has. The two alternate, one of each per round, so
+    // that a busy spell of the machine falls on both; each keeps its best.
     let chunks = compressed_chunks(&file)?;
-    let unzstd_s = best(args.repeat, || {
-        let mut total = 0;
-        for (data, size) in &chunks {
-            total += zstd::bulk::decompress(data, *size)?.len();
-        }
-        std::hint::black_box(total);
-        Ok(())
-    })?;
+    let mut unzstd = zstd::bulk::Decompressor::new()?;
+    let mut buf = Vec::new();
+    let (mut read_s, mut unzstd_s) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..args.repeat.max(1) {
+        read_s = read_s.min(best(1, || {
+            let ep = read_episode(&path)?;
+            anyhow::ensure!(
+                ep.steps.len() == steps.len(),
+                "read back {} steps",
+                ep.steps.len()
+            );
+            Ok(())
+        })?);
+        unzstd_s = unzstd_s.min(best(1, || {
+            let mut total = 0;
+            for (data, size) in &chunks {
+                buf.clear();
+                buf.reserve(*size);
+                total += unzstd.decompress_to_buffer(data, &mut buf)?;
+            }
+            std::hint::black_box(total);
+            Ok(())
+        })?);
+    }
 
     let mb = payload as f64 / 1e6;
     let n = steps.len() as f64;
