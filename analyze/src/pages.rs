@@ -103,15 +103,7 @@ pub fn write_pages(
     render_after: Option<&RenderAfter>,
 ) -> Result<HtmlExtras> {
     let refs = ds.episode_refs()?;
-    let mut labels: BTreeMap<(String, String), BTreeMap<i32, Vec<String>>> = BTreeMap::new();
-    for l in ds.labelled_steps()? {
-        labels
-            .entry((l.run, l.episode_id))
-            .or_default()
-            .entry(l.step)
-            .or_default()
-            .push(l.label);
-    }
+    let labels = ds.labelled_steps()?;
     let groups = choose_examples(&refs, &labels, opts);
 
     let mut chosen: BTreeSet<usize> = groups

@@ -218,15 +218,15 @@ impl Dataset {
             .and(col("valid"))
             .and(col("success"))
             .and(skill.not());
+        // The action of each episode's lowest step: picked inside each
+        // group, not by sorting all steps first.
         let first = self.collect(
             self.steps()?
                 .filter(observation_only.not())
-                .sort(
-                    ["run", "episode_id", "step"],
-                    SortMultipleOptions::default(),
-                )
                 .group_by([col("run"), col("episode_id")])
-                .agg([col("action").first().alias("first_action")]),
+                .agg([col("action")
+                    .get(col("step").arg_min(), false)
+                    .alias("first_action")]),
         )?;
         let mut firsts = std::collections::BTreeMap::new();
         {
@@ -382,6 +382,7 @@ impl Dataset {
         let df = self.collect(
             self.steps()?
                 .select([col("method"), col("labels"), col("vlm_called")])
+                .filter(col("labels").list().len().gt(lit(0)))
                 .explode(
                     cols(["labels"]),
                     ExplodeOptions {
@@ -472,8 +473,12 @@ impl Dataset {
             .collect())
     }
 
-    /// Every step-error label, in run, episode and step order.
-    pub fn labelled_steps(&self) -> Result<Vec<LabelledStep>> {
+    /// Every step-error label, by episode (run, episode id) and step, each
+    /// step's labels in name order.
+    pub fn labelled_steps(&self) -> Result<StepLabels> {
+        // Only the steps with labels are exploded, and the order comes from
+        // the maps: sorting a million exploded rows by their string keys
+        // was the report's slowest query.
         let df = self.collect(
             self.steps()?
                 .select([
@@ -482,6 +487,7 @@ impl Dataset {
                     col("step").cast(DataType::Int64),
                     col("labels"),
                 ])
+                .filter(col("labels").list().len().gt(lit(0)))
                 .explode(
                     cols(["labels"]),
                     ExplodeOptions {
@@ -489,24 +495,39 @@ impl Dataset {
                         keep_nulls: false,
                     },
                 )
-                .filter(col("labels").is_not_null())
-                .sort(
-                    ["run", "episode_id", "step", "labels"],
-                    SortMultipleOptions::default(),
-                ),
+                .filter(col("labels").is_not_null()),
         )?;
-        let (r, e, s, l) = (
-            strs(&df, "run")?,
-            strs(&df, "episode_id")?,
-            ints(&df, "step")?,
-            strs(&df, "labels")?,
+        // Grouped on the columns' own strings: an owned key per episode,
+        // not three owned strings per row.
+        let (rc, ec, lc) = (
+            column(&df, "run", DataType::String)?,
+            column(&df, "episode_id", DataType::String)?,
+            column(&df, "labels", DataType::String)?,
         );
-        Ok((0..df.height())
-            .map(|i| LabelledStep {
-                run: r[i].clone(),
-                episode_id: e[i].clone(),
-                step: s[i] as i32,
-                label: l[i].clone(),
+        let (r, e, l) = (
+            rc.str().map_err(|e| wrong_type("run", e))?,
+            ec.str().map_err(|e| wrong_type("episode_id", e))?,
+            lc.str().map_err(|e| wrong_type("labels", e))?,
+        );
+        let s = ints(&df, "step")?;
+        let mut by_episode: std::collections::HashMap<(&str, &str), BTreeMap<i32, Vec<String>>> =
+            std::collections::HashMap::new();
+        for i in 0..df.height() {
+            let key = (r.get(i).unwrap_or(""), e.get(i).unwrap_or(""));
+            by_episode
+                .entry(key)
+                .or_default()
+                .entry(s[i] as i32)
+                .or_default()
+                .push(l.get(i).unwrap_or("").to_string());
+        }
+        Ok(by_episode
+            .into_iter()
+            .map(|((run, id), mut steps)| {
+                for labels in steps.values_mut() {
+                    labels.sort();
+                }
+                ((run.to_string(), id.to_string()), steps)
             })
             .collect())
     }
@@ -702,14 +723,9 @@ pub struct LabelCount {
     pub all: u64,
 }
 
-/// One step-error label of one step.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
-pub struct LabelledStep {
-    pub run: String,
-    pub episode_id: String,
-    pub step: i32,
-    pub label: String,
-}
+/// Step-error labels by (run, episode id), then by step.
+pub type StepLabels =
+    std::collections::BTreeMap<(String, String), std::collections::BTreeMap<i32, Vec<String>>>;
 
 /// Episodes of one (method, level) with a failure feedback (`n`), and how
 /// many of them still succeeded (`k`).
