@@ -350,7 +350,7 @@ fn tried_strokes(history: &[(Option<Action>, Feedback)]) -> Vec<(ActionKind, Sid
         .iter()
         .rev()
         .take_while(|(a, f)| {
-            stroke(a).is_none() || !(f.success || f.error != Some(ErrorCode::PreconditionFailed))
+            stroke(a).is_none() || (!f.success && f.error == Some(ErrorCode::PreconditionFailed))
         })
         .filter(|(_, f)| f.error == Some(ErrorCode::PreconditionFailed))
         .filter_map(|(a, _)| stroke(a));
