@@ -121,25 +121,31 @@ fn a_huge_length_field_is_not_allocated() {
     }
 }
 
-#[test]
-fn a_bad_chunk_crc_skips_that_chunk_and_keeps_the_rest() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = good_file(dir.path());
-    let bytes = std::fs::read(&path).unwrap();
-    // Find the chunk records (opcode 0x06) by walking the record stream.
-    let mut offsets = Vec::new();
+/// The chunk records (opcode 0x06) of a file, as (offset, body length),
+/// found by walking the record stream up to the data end or the footer.
+fn chunks(bytes: &[u8]) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
     let mut at = 8;
     while at + 9 <= bytes.len() {
         let op = bytes[at];
         let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
         if op == 0x06 {
-            offsets.push((at, len));
+            out.push((at, len));
         }
         if op == 0x0f || op == 0x02 {
             break; // data end, footer
         }
         at += 9 + len;
     }
+    out
+}
+
+#[test]
+fn a_bad_chunk_crc_skips_that_chunk_and_keeps_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = good_file(dir.path());
+    let bytes = std::fs::read(&path).unwrap();
+    let offsets = chunks(&bytes);
     assert!(offsets.len() >= 4, "{offsets:?}");
     // Chunks: schemas and channels, the header, then one per step. Corrupt
     // the CRC field (after start time, end time, size) of step 1's chunk.
@@ -349,21 +355,8 @@ fn a_message_that_does_not_match_its_schema_is_named() {
 /// through `edit` first (the CRC cleared, so it is not checked).
 fn with_plain_chunk(path: &Path, out: &Path, edit: impl Fn(&mut Vec<u8>)) {
     let bytes = std::fs::read(path).unwrap();
-    let mut chunks = Vec::new();
-    let mut at = 8;
-    while at + 9 <= bytes.len() {
-        let op = bytes[at];
-        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
-        if op == 0x06 {
-            chunks.push((at, len));
-        }
-        if op == 0x0f || op == 0x02 {
-            break;
-        }
-        at += 9 + len;
-    }
     // Schemas and channels, the header, then one chunk per step.
-    let (off, len) = chunks[3];
+    let (off, len) = chunks(&bytes)[3];
     let body = &bytes[off + 9..off + 9 + len];
     let times = &body[..16];
     let size = u64::from_le_bytes(body[16..24].try_into().unwrap()) as usize;

@@ -45,6 +45,21 @@ fn best<F: FnMut() -> Result<()>>(n: u32, mut f: F) -> Result<f64> {
     Ok(best)
 }
 
+/// The best time of each of two measurements taken in turns, one of each
+/// per round, so that a busy spell of the machine falls on both.
+fn alternate<A, B>(n: u32, mut a: A, mut b: B) -> Result<(f64, f64)>
+where
+    A: FnMut() -> Result<()>,
+    B: FnMut() -> Result<()>,
+{
+    let (mut best_a, mut best_b) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..n.max(1) {
+        best_a = best_a.min(best(1, &mut a)?);
+        best_b = best_b.min(best(1, &mut b)?);
+    }
+    Ok((best_a, best_b))
+}
+
 fn record(
     path: &Path,
     header: &cleartrace_schemas::EpisodeHeader,
@@ -131,36 +146,34 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     dump.flush()?;
     drop(dump);
 
-    // Peer: zstd alone, one frame per step, same level. The write and its
-    // peer alternate, one of each per round; each keeps its best.
-    let (mut write_s, mut zstd_s) = (f64::INFINITY, f64::INFINITY);
-    for _ in 0..args.repeat.max(1) {
-        write_s = write_s.min(best(1, || {
+    // Peer: zstd alone, one frame per step, same level.
+    let (write_s, zstd_s) = alternate(
+        args.repeat,
+        || {
             bytes = record(&path, &header, &steps, &outcome, Durability::None)?;
             Ok(())
-        })?);
-        zstd_s = zstd_s.min(best(1, || {
+        },
+        || {
             let mut total = 0;
             for chunk in &per_step {
                 total += zstd::bulk::compress(chunk, 3)?.len();
             }
             std::hint::black_box(total);
             Ok(())
-        })?);
-    }
+        },
+    )?;
 
     // Rust full read (every step message decoded into typed steps, images
     // base64-decoded; the Foxglove views are not decoded, as by every read
-    // but validate's), against the floor of any read: zstd decompression of the file's chunks
-    // alone, nothing parsed, with one context and one buffer for all
-    // chunks as the read has. The two alternate, one of each per round, so
-    // that a busy spell of the machine falls on both; each keeps its best.
+    // but validate's), against the floor of any read: zstd decompression
+    // of the file's chunks alone, nothing parsed, with one context and one
+    // buffer for all chunks as the read has.
     let chunks = compressed_chunks(&file)?;
     let mut unzstd = zstd::bulk::Decompressor::new()?;
     let mut buf = Vec::new();
-    let (mut read_s, mut unzstd_s) = (f64::INFINITY, f64::INFINITY);
-    for _ in 0..args.repeat.max(1) {
-        read_s = read_s.min(best(1, || {
+    let (read_s, unzstd_s) = alternate(
+        args.repeat,
+        || {
             let ep = read_episode(&path)?;
             anyhow::ensure!(
                 ep.steps.len() == steps.len(),
@@ -168,8 +181,8 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
                 ep.steps.len()
             );
             Ok(())
-        })?);
-        unzstd_s = unzstd_s.min(best(1, || {
+        },
+        || {
             let mut total = 0;
             for (data, size) in &chunks {
                 buf.clear();
@@ -178,8 +191,8 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
             }
             std::hint::black_box(total);
             Ok(())
-        })?);
-    }
+        },
+    )?;
 
     let mb = payload as f64 / 1e6;
     let n = steps.len() as f64;
