@@ -24,6 +24,26 @@ use crate::write::{check_version, RecordOptions, RecordSummary, Recorder, StepRu
 #[cfg(doc)]
 use crate::durable::Durability;
 
+/// Marks the calling thread as background work of a control loop: on
+/// Linux it is scheduled `SCHED_BATCH`, at the same priority, so that it
+/// still gets its share of the processor but does not preempt a running
+/// loop the moment it is woken. Without it, on a machine whose cores are
+/// all running episodes, handing a step to its writer thread let the writer
+/// take the loop's core at once, and the loop waited out the step's
+/// encoding (2-4 ms with two jobs on two cores). Elsewhere, and if the
+/// kernel refuses, nothing changes.
+pub fn background_thread() {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: `param` is a valid `sched_param` for the call's duration;
+        // pid 0 is the calling thread.
+        unsafe {
+            libc::sched_setscheduler(0, libc::SCHED_BATCH, &param);
+        }
+    }
+}
+
 /// What the writer thread tells the caller.
 #[derive(Default)]
 struct State {
@@ -105,6 +125,7 @@ impl BackgroundRecorder {
         let writer = std::thread::Builder::new()
             .name("cleartrace-recorder".into())
             .spawn(move || {
+                background_thread();
                 let fail = |err| {
                     sh.update(|s| {
                         s.failure = Some(err);

@@ -30,7 +30,7 @@ pub mod synth;
 mod validate;
 mod write;
 
-pub use background::BackgroundRecorder;
+pub use background::{background_thread, BackgroundRecorder};
 pub use error::{RecordError, Result};
 pub use ingest::{image_from_bytes, ingest_jsonl, step_record, IngestOptions};
 pub use read::{

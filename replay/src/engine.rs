@@ -10,12 +10,12 @@ use cleartrace_record::durable::Durability;
 use cleartrace_record::{encode_png_rgb, BackgroundRecorder, RecordOptions, RecordSummary};
 use cleartrace_schemas::{
     topics, Action, CacheStatus, DetectedObject, EpisodeHeader, EpisodeOutcome, ErrorCode,
-    Feedback, Image, ImageFormat, Lineage, Method, ObjectPose, Observation, PlannerConfig,
-    PlannerKind, Prompt, ResponseSource, RobotDescription, SceneConfig, SoftwareInfo, Source,
-    StepAction, StepOutcome, StepRecord, Termination, Trajectory, VlmExchange, VlmRequest,
-    FORMAT_VERSION,
+    Feedback, Image, ImageFormat, ImageRef, Lineage, Method, ObjectPose, Observation,
+    PlannerConfig, PlannerKind, Prompt, ResponseSource, RobotDescription, SceneConfig,
+    SoftwareInfo, Source, StepAction, StepOutcome, StepRecord, Termination, Trajectory,
+    VlmExchange, VlmRequest, FORMAT_VERSION,
 };
-use cleartrace_sim::camera::Camera;
+use cleartrace_sim::camera::{Camera, View};
 use cleartrace_sim::{RobotConfig, SimParams, SimWorld, SkillParams};
 
 use crate::prompt::{StepInput, TEMPLATE_VERSION};
@@ -286,24 +286,40 @@ impl Episode {
     }
 
     fn observe(&self, step: u32) -> (Observation, Image) {
-        let frame = self.camera.render(&self.world);
-        let png = encode_png_rgb(&frame.rgb, frame.width, frame.height);
-        let image = Image {
+        let image = camera_image(&self.camera, &View::of(&self.world));
+        (
+            self.observation(step, image.reference(topics::CAMERA_RGB)),
+            image,
+        )
+    }
+
+    /// The observation of the world as it is now, with its image rendered
+    /// and encoded on a thread of its own: the image reference (and with it
+    /// the prompt's image hash) is [`PENDING_IMAGE`] until the frame is
+    /// collected with [`Frame::collect`].
+    fn observe_beside(&self, step: u32) -> (Observation, Frame) {
+        let view = View::of(&self.world);
+        let frame = Frame::render(self.camera.clone(), view);
+        let pending = ImageRef {
+            sha256: PENDING_IMAGE.into(),
             format: ImageFormat::Png,
-            width: frame.width,
-            height: frame.height,
-            data: png,
+            width: self.camera.width,
+            height: self.camera.height,
+            topic: topics::CAMERA_RGB.into(),
         };
-        let obs = Observation {
+        (self.observation(step, pending), frame)
+    }
+
+    fn observation(&self, step: u32, image: ImageRef) -> Observation {
+        Observation {
             step,
             t_ns: self.world.time_ns(),
             objects: detected(&self.world),
             camera: self.camera.info("camera"),
-            image: image.reference(topics::CAMERA_RGB),
+            image,
             depth: None,
             absent: Vec::new(),
-        };
-        (obs, image)
+        }
     }
 
     /// Runs a parsed action (or turns the rejection into feedback).
@@ -384,6 +400,87 @@ impl Episode {
             objects_after,
         };
         (trajectory, outcome)
+    }
+}
+
+/// The camera's PNG of a view.
+fn camera_image(camera: &Camera, view: &View) -> Image {
+    let frame = camera.render_view(view);
+    Image {
+        format: ImageFormat::Png,
+        width: frame.width,
+        height: frame.height,
+        data: encode_png_rgb(&frame.rgb, frame.width, frame.height),
+    }
+}
+
+/// The image hash a prompt carries while its frame is still being rendered
+/// (never recorded: the step is completed with the real one first).
+const PENDING_IMAGE: &str = "pending";
+
+/// A step's camera image, rendered and encoded beside the loop.
+enum Frame {
+    Rendering {
+        worker: std::thread::JoinHandle<Image>,
+        camera: Camera,
+        view: View,
+    },
+    Ready(Image),
+}
+
+impl Frame {
+    /// Starts rendering `view` on a thread of its own (or renders it now
+    /// when no thread can be started).
+    fn render(camera: Camera, view: View) -> Frame {
+        let (c, v) = (camera.clone(), view.clone());
+        match std::thread::Builder::new()
+            .name("cleartrace-camera".into())
+            .spawn(move || {
+                cleartrace_record::background_thread();
+                camera_image(&c, &v)
+            }) {
+            Ok(worker) => Frame::Rendering {
+                worker,
+                camera,
+                view,
+            },
+            Err(_) => Frame::Ready(camera_image(&camera, &view)),
+        }
+    }
+
+    /// The image, once rendered (rendered again here if its thread died).
+    fn collect(self) -> Image {
+        match self {
+            Frame::Ready(image) => image,
+            Frame::Rendering {
+                worker,
+                camera,
+                view,
+            } => worker
+                .join()
+                .unwrap_or_else(|_| camera_image(&camera, &view)),
+        }
+    }
+}
+
+/// Puts the real image hash where a prompt carries [`PENDING_IMAGE`].
+fn complete_prompt(prompt: &mut Prompt, image_sha256: &str) {
+    let mut changed = false;
+    for m in &mut prompt.messages {
+        for part in &mut m.content {
+            if let cleartrace_schemas::ContentPart::ImageUrl {
+                image_sha256: s, ..
+            } = part
+            {
+                if s == PENDING_IMAGE {
+                    *s = image_sha256.to_string();
+                    changed = true;
+                }
+            }
+        }
+    }
+    if changed {
+        prompt.sha256 = Prompt::hash_messages(&prompt.messages);
     }
 }
 
@@ -673,21 +770,40 @@ pub fn run_episode(
     let mut ended: Option<(Termination, String)> = None;
     let mut plan: Option<Plan> = None;
 
+    // A planner that does not look at the image is asked before the frame
+    // is rendered: the camera and the PNG run beside the skill's physics.
+    let beside = !planner.reads_image();
+    let no_image = Image {
+        format: ImageFormat::Png,
+        width: 0,
+        height: 0,
+        data: Vec::new(),
+    };
+
     while steps < config.max_steps {
         let step = steps;
         let t = Instant::now();
-        let (obs, image) = ep.observe(step);
+        let (mut obs, frame) = if beside {
+            ep.observe_beside(step)
+        } else {
+            let (obs, image) = ep.observe(step);
+            (obs, Frame::Ready(image))
+        };
+        let image = match &frame {
+            Frame::Ready(image) => image,
+            Frame::Rendering { .. } => &no_image,
+        };
         observe_time_s += t.elapsed().as_secs_f64();
         let cx = StepContext {
             step,
             obs: &obs,
-            image: &image,
+            image,
             ep: &ep,
             names: &names,
             request: &request,
             config,
         };
-        let (prompt, reply, parsed) = match (config.method, plan.as_mut()) {
+        let (mut prompt, reply, parsed) = match (config.method, plan.as_mut()) {
             (Method::NoVlm, _) => direct_grasp(step),
             (Method::NoReplan, Some(rest)) => match next_of_plan(step, rest, config) {
                 Some(d) => d,
@@ -706,7 +822,6 @@ pub fn run_episode(
             }
             (Method::Full, _) => ask_for_step(&cx, planner, &mut planner_time_s)?,
         };
-        let key = cache_key(&request, &prompt.messages);
         // A transport failure is not the planner's answer: no reply arrived.
         let parsed = match (&reply.raw, &reply.transport_error, parsed) {
             (None, Some(e), _) if config.method != Method::NoVlm => {
@@ -719,6 +834,14 @@ pub fn run_episode(
         };
         let action = step_action(step, &parsed);
         let (trajectory, outcome) = ep.act(step, &parsed);
+        let t = Instant::now();
+        let image = frame.collect();
+        if beside {
+            obs.image = image.reference(topics::CAMERA_RGB);
+            complete_prompt(&mut prompt, &obs.image.sha256);
+        }
+        observe_time_s += t.elapsed().as_secs_f64();
+        let key = cache_key(&request, &prompt.messages);
         let feedback = outcome.feedback.clone();
         let knocked = outcome.knocked_out.clone();
         let vlm = exchange(step, &request, &key, &reply);

@@ -526,6 +526,10 @@ impl Planner for Heuristic {
     fn kind(&self) -> PlannerKind {
         PlannerKind::Heuristic
     }
+    /// It reads the detected objects' poses, never the pixels.
+    fn reads_image(&self) -> bool {
+        false
+    }
     fn request(&self) -> VlmRequest {
         VlmRequest {
             model: Some(format!(

@@ -440,6 +440,10 @@ impl Planner for Lookahead {
     fn kind(&self) -> PlannerKind {
         PlannerKind::Lookahead
     }
+    /// It simulates from the detected objects' poses, never the pixels.
+    fn reads_image(&self) -> bool {
+        false
+    }
     fn request(&self) -> VlmRequest {
         let d: Vec<String> = self
             .params

@@ -142,6 +142,9 @@ impl Planner for Continue {
     fn settings(&self) -> std::collections::BTreeMap<String, String> {
         self.then.settings()
     }
+    fn reads_image(&self) -> bool {
+        self.then.reads_image()
+    }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply {
         match self.given.get(req.step as usize) {
             Some(r) => r.clone(),

@@ -99,6 +99,14 @@ pub trait Planner: Send {
         BTreeMap::new()
     }
     fn respond(&mut self, req: &PlanRequest<'_>) -> Reply;
+    /// Whether the planner reads the camera image, or anything derived from
+    /// it (the image's hash in the prompt, the cache key). A planner that
+    /// does not is asked before the frame is rendered: the engine renders
+    /// and encodes it beside the skill's physics instead of before the
+    /// question, and records the same bytes.
+    fn reads_image(&self) -> bool {
+        true
+    }
 }
 
 /// A fixed list of replies, for tests: step k gets reply k.
@@ -159,6 +167,9 @@ impl Scripted {
 impl Planner for Scripted {
     fn kind(&self) -> PlannerKind {
         PlannerKind::Scripted
+    }
+    fn reads_image(&self) -> bool {
+        false
     }
     fn request(&self) -> VlmRequest {
         VlmRequest {
@@ -433,6 +444,9 @@ impl FaultInjection {
 impl Planner for FaultInjection {
     fn kind(&self) -> PlannerKind {
         PlannerKind::FaultInjected
+    }
+    fn reads_image(&self) -> bool {
+        self.inner.reads_image()
     }
     fn request(&self) -> VlmRequest {
         self.inner.request()

@@ -324,3 +324,94 @@ fn the_built_in_prompt_is_recorded_with_its_hash_and_older_recordings_still_repl
         );
     }
 }
+
+/// The heuristic, saying that it reads the image: the engine then renders
+/// and encodes each frame before asking, as for a VLM.
+struct LooksAtTheImage(Heuristic);
+
+impl cleartrace_replay::source::Planner for LooksAtTheImage {
+    fn kind(&self) -> cleartrace_schemas::PlannerKind {
+        cleartrace_replay::source::Planner::kind(&self.0)
+    }
+    fn request(&self) -> cleartrace_schemas::VlmRequest {
+        cleartrace_replay::source::Planner::request(&self.0)
+    }
+    fn respond(
+        &mut self,
+        req: &cleartrace_replay::source::PlanRequest<'_>,
+    ) -> cleartrace_replay::source::Reply {
+        assert!(
+            req.image_png.starts_with(b"\x89PNG"),
+            "asked without the image"
+        );
+        self.0.respond(req)
+    }
+}
+
+/// The heuristic as it is (it does not read the image), checking that it is
+/// asked before the frame exists.
+struct AskedBeforeTheFrame(Heuristic, u32);
+
+impl cleartrace_replay::source::Planner for AskedBeforeTheFrame {
+    fn kind(&self) -> cleartrace_schemas::PlannerKind {
+        cleartrace_replay::source::Planner::kind(&self.0)
+    }
+    fn request(&self) -> cleartrace_schemas::VlmRequest {
+        cleartrace_replay::source::Planner::request(&self.0)
+    }
+    fn reads_image(&self) -> bool {
+        cleartrace_replay::source::Planner::reads_image(&self.0)
+    }
+    fn respond(
+        &mut self,
+        req: &cleartrace_replay::source::PlanRequest<'_>,
+    ) -> cleartrace_replay::source::Reply {
+        assert!(req.image_png.is_empty(), "the frame was rendered first");
+        self.1 += 1;
+        self.0.respond(req)
+    }
+}
+
+#[test]
+fn a_frame_rendered_beside_the_physics_records_the_same_steps_as_one_rendered_first() {
+    use cleartrace_replay::source::Planner;
+    assert!(!Heuristic::new().reads_image());
+    let dir = tempfile::tempdir().unwrap();
+    // Two steps in `full` (a refused stroke, then a grasp: the second frame
+    // is collected right after a skill that moved nothing).
+    let s = scene("potted_meat_can-l3-02.json");
+    for method in [Method::Full, Method::NoReplan, Method::NoVlm] {
+        let config = EngineConfig::new(method, "test/beside");
+        let (first, beside) = (out(&dir, "first.mcap"), out(&dir, "beside.mcap"));
+        run_episode(&s, &mut LooksAtTheImage(Heuristic::new()), &config, &first).unwrap();
+        let mut asked = AskedBeforeTheFrame(Heuristic::new(), 0);
+        run_episode(&s, &mut asked, &config, &beside).unwrap();
+        let (a, b) = (
+            read_episode(&first).unwrap(),
+            read_episode(&beside).unwrap(),
+        );
+        assert!(validate_file(&beside).is_valid());
+        if method != Method::NoVlm {
+            assert!(asked.1 >= 1, "{method:?}: the planner was never asked");
+        }
+        assert!(!a.steps.is_empty());
+        assert_eq!(a.steps.len(), b.steps.len(), "{method:?}");
+        for (x, y) in a.steps.iter().zip(&b.steps) {
+            let (mut x, mut y) = (x.clone(), y.clone());
+            // The wait for the planner is wall-clock time.
+            (x.vlm.latency_s, y.vlm.latency_s) = (0.0, 0.0);
+            assert!(y.image.data.starts_with(b"\x89PNG"));
+            assert_eq!(
+                y.observation.image,
+                y.image.reference(&y.observation.image.topic)
+            );
+            assert!(!serde_json::to_string(&y.prompt.messages)
+                .unwrap()
+                .contains("pending"));
+            assert_eq!(x, y, "{method:?}, step {}", x.step());
+        }
+        let (mut x, mut y) = (a.outcome.unwrap(), b.outcome.unwrap());
+        (x.wall_time_s, y.wall_time_s) = (0.0, 0.0);
+        assert_eq!(x, y, "{method:?}");
+    }
+}

@@ -114,6 +114,12 @@ impl Camera {
 
     /// Renders the world.
     pub fn render(&self, world: &SimWorld) -> Frame {
+        self.render_view(&View::of(world))
+    }
+
+    /// Renders what a [`View`] holds: the same frame, bit for bit, as
+    /// [`Camera::render`] of the world the view was taken of.
+    pub fn render_view(&self, view: &View) -> Frame {
         let (w, h) = (self.width as usize, self.height as usize);
         let mut frame = Frame {
             width: self.width,
@@ -124,18 +130,12 @@ impl Camera {
         };
         // Everything but the table, with its label, colour and screen rectangle.
         struct Target<'a> {
-            collider: &'a Collider,
-            label: u8,
-            color: [u8; 3],
+            part: &'a ViewPart,
             rect: [f32; 4],
         }
-        let labels = world.collider_labels();
         let mut targets = Vec::new();
-        for (handle, label, color) in labels {
-            let Some(c) = world.phys.colliders.get(handle) else {
-                continue;
-            };
-            let aabb = c.compute_aabb();
+        for part in &view.parts {
+            let aabb = part.shape.compute_aabb(&part.pose);
             let mut rect = [
                 f32::INFINITY,
                 f32::INFINITY,
@@ -169,12 +169,7 @@ impl Camera {
                     f32::INFINITY,
                 ];
             }
-            targets.push(Target {
-                collider: c,
-                label,
-                color,
-                rect,
-            });
+            targets.push(Target { part, rect });
         }
         let light = Vector::new(0.35, -0.25, 1.0).normalize();
         let forward = self.world_from_camera.rotation * Vector::Z;
@@ -200,14 +195,18 @@ impl Camera {
                         continue;
                     }
                     let max = best.map(|b| b.0).unwrap_or(self.max_depth_m);
-                    if let Some(hit) = tg.collider.shape().cast_ray_and_get_normal(
-                        tg.collider.position(),
-                        &ray,
-                        max,
-                        true,
-                    ) {
+                    if let Some(hit) =
+                        tg.part
+                            .shape
+                            .cast_ray_and_get_normal(&tg.part.pose, &ray, max, true)
+                    {
                         if best.is_none_or(|b| hit.time_of_impact < b.0) {
-                            best = Some((hit.time_of_impact, hit.normal, tg.label, tg.color));
+                            best = Some((
+                                hit.time_of_impact,
+                                hit.normal,
+                                tg.part.label,
+                                tg.part.color,
+                            ));
                         }
                     }
                 }
@@ -226,6 +225,51 @@ impl Camera {
             }
         }
         frame
+    }
+}
+
+/// What the camera sees of a world at one instant: the shape, pose,
+/// segmentation label and colour of everything it draws besides the table.
+/// A view owns what it holds (the shapes are shared, not copied), so a frame
+/// can be rendered from it on another thread while the world moves on.
+#[derive(Clone)]
+pub struct View {
+    parts: Vec<ViewPart>,
+}
+
+#[derive(Clone)]
+struct ViewPart {
+    shape: SharedShape,
+    pose: Pose,
+    label: u8,
+    color: [u8; 3],
+}
+
+impl std::fmt::Debug for View {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("View")
+            .field("parts", &self.parts.len())
+            .finish()
+    }
+}
+
+impl View {
+    /// The view of `world` as it is now.
+    pub fn of(world: &SimWorld) -> View {
+        let parts = world
+            .collider_labels()
+            .into_iter()
+            .filter_map(|(handle, label, color)| {
+                let c = world.phys.colliders.get(handle)?;
+                Some(ViewPart {
+                    shape: c.shared_shape().clone(),
+                    pose: *c.position(),
+                    label,
+                    color,
+                })
+            })
+            .collect();
+        View { parts }
     }
 }
 
