@@ -420,11 +420,7 @@ const PENDING_IMAGE: &str = "pending";
 
 /// A step's camera image, rendered and encoded beside the loop.
 enum Frame {
-    Rendering {
-        worker: std::thread::JoinHandle<Image>,
-        camera: Camera,
-        view: View,
-    },
+    Rendering(std::thread::JoinHandle<Image>),
     Ready(Image),
 }
 
@@ -439,26 +435,19 @@ impl Frame {
                 cleartrace_record::background_thread();
                 camera_image(&c, &v)
             }) {
-            Ok(worker) => Frame::Rendering {
-                worker,
-                camera,
-                view,
-            },
+            Ok(worker) => Frame::Rendering(worker),
             Err(_) => Frame::Ready(camera_image(&camera, &view)),
         }
     }
 
-    /// The image, once rendered (rendered again here if its thread died).
+    /// The image, once rendered. A panic of the rendering thread goes on
+    /// here, as it would have on the loop.
     fn collect(self) -> Image {
         match self {
             Frame::Ready(image) => image,
-            Frame::Rendering {
-                worker,
-                camera,
-                view,
-            } => worker
+            Frame::Rendering(worker) => worker
                 .join()
-                .unwrap_or_else(|_| camera_image(&camera, &view)),
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic)),
         }
     }
 }
@@ -791,7 +780,7 @@ pub fn run_episode(
         };
         let image = match &frame {
             Frame::Ready(image) => image,
-            Frame::Rendering { .. } => &no_image,
+            Frame::Rendering(_) => &no_image,
         };
         observe_time_s += t.elapsed().as_secs_f64();
         let cx = StepContext {
