@@ -106,7 +106,7 @@ fn yawed(q: [f64; 4], yaw: f64) -> [f64; 4] {
 
 #[test]
 fn an_obstacle_turned_by_half_a_radian_is_named_in_the_observation() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let ep = read_episode(&src).unwrap();
     let objects = &ep.steps[1].observation.objects;
     let i = objects
@@ -135,7 +135,7 @@ fn an_obstacle_turned_by_half_a_radian_is_named_in_the_observation() {
 
 #[test]
 fn an_obstacle_yaw_changed_in_the_header_scene_is_named_against_the_attachment() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let dir = scratch();
     let dst = dir.path().join("scene-yaw.mcap");
     edit_file(&src, &dst, Target::message(topics::EPISODE, 0), &mut |t| {
@@ -157,7 +157,7 @@ fn an_obstacle_yaw_changed_in_the_header_scene_is_named_against_the_attachment()
 
 #[test]
 fn a_changed_scene_attachment_alone_is_named() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let dir = scratch();
     let dst = dir.path().join("attachment.mcap");
     edit_file(
@@ -189,7 +189,7 @@ fn a_changed_scene_attachment_alone_is_named() {
 
 #[test]
 fn a_step_outcome_lift_changed_by_five_centimetres_is_named() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let dir = scratch();
     let dst = dir.path().join("lift.mcap");
     edit_file(&src, &dst, Target::message(topics::OUTCOME, 3), &mut |t| {
@@ -211,7 +211,7 @@ fn flip_success(t: &mut Tree) {
 
 #[test]
 fn a_flipped_episode_success_is_named_with_or_without_a_matching_index() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let steps = read_episode(&src).unwrap().steps.len() as u32;
     let dir = scratch();
     for rewrite_index in [false, true] {
@@ -260,7 +260,7 @@ fn a_flipped_episode_success_is_named_with_or_without_a_matching_index() {
 
 #[test]
 fn a_changed_feedback_text_names_the_field_and_both_texts() {
-    let src = fixture("07-lego_duplo-l1-02");
+    let src = fixture("07-lego_duplo-l2-06");
     let dir = scratch();
     let dst = dir.path().join("feedback.mcap");
     edit_file(&src, &dst, Target::message(topics::OUTCOME, 0), &mut |t| {

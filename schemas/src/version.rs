@@ -8,14 +8,15 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 ///
 /// A reader accepts files of the same major version and any minor version
 /// (fields added in a newer minor are ignored); it refuses a newer major.
-pub const FORMAT_VERSION: FormatVersion = FormatVersion { major: 1, minor: 5 };
+pub const FORMAT_VERSION: FormatVersion = FormatVersion { major: 1, minor: 6 };
 
 /// The last format version that came with a change of the simulation (1.2
 /// changed only the trajectory's encoding, 1.3 only what a boundary
 /// recording can say; 1.4 changed the grasp's close; 1.5 caught objects
-/// falling off the table on a floor): episodes simulated before it are not
-/// expected to replay identically.
-pub const SIMULATION_CHANGED: FormatVersion = FormatVersion { major: 1, minor: 5 };
+/// falling off the table on a floor; 1.6 pinches a low target with the
+/// fingertips): episodes simulated before it are not expected to replay
+/// identically.
+pub const SIMULATION_CHANGED: FormatVersion = FormatVersion { major: 1, minor: 6 };
 
 /// `MAJOR.MINOR`, serialised as a string such as `"1.0"`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]

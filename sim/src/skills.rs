@@ -45,6 +45,16 @@ pub struct SkillParams {
     /// closes stops where it is, its joints held at their angles, so that a
     /// grasp in clutter does not flick its neighbours away (N).
     pub finger_stop_force_n: f32,
+    /// A target whose top is lower than this above the table is pinched
+    /// with the fingertips: while the hand closes, the palm rises with them
+    /// so that no fingertip comes lower than `pinch_tip_clearance_m` (m).
+    /// The fingers are longer than such a target is tall: closed from above
+    /// it, their tips meet the table, stall there and snap shut only once the
+    /// lift frees them, flicking the target up and out of the hand (isolated
+    /// lego_duplo: 0 of 36 lifted without the pinch, 36 of 36 with it).
+    pub pinch_below_m: f64,
+    /// How far above the table the fingertips stay in a pinch (m).
+    pub pinch_tip_clearance_m: f64,
     /// Finger-target contacts count when the contact force exceeds this (paper: 0.5 N).
     pub contact_force_n: f32,
     /// Yaw offset of the end effector for `left` (and minus for `right`), paper: pi/6.
@@ -72,6 +82,8 @@ impl Default for SkillParams {
             grasp_lift_m: 0.20,
             close_ticks: 90,
             finger_stop_force_n: 5.0,
+            pinch_below_m: 0.04,
+            pinch_tip_clearance_m: 0.002,
             contact_force_n: 0.5,
             side_yaw_rad: core::f64::consts::FRAC_PI_6,
             policy: None,
@@ -248,16 +260,7 @@ impl<'a> Run<'a> {
                     ),
                 ));
             }
-            // Respect the joint speed limit.
-            let cur = robot.arm_q();
-            let max_step = kinematics::MAX_JOINT_SPEED_RAD_S * dt;
-            let worst = (0..7).map(|k| (q[k] - cur[k]).abs()).fold(0.0, f64::max);
-            let mut next = q;
-            if worst > max_step {
-                for k in 0..7 {
-                    next[k] = cur[k] + (q[k] - cur[k]) * max_step / worst;
-                }
-            }
+            let next = speed_limited(robot.arm_q(), q, dt);
             if let Some((r, _)) = self.world.robot_mut() {
                 r.set_arm_target(next);
             }
@@ -292,7 +295,10 @@ impl<'a> Run<'a> {
     /// finger that presses an obstacle (any object but the target) harder
     /// than [`SkillParams::finger_stop_force_n`] at a tick stops there: its
     /// joints keep the angles they had, while the other fingers close on.
-    fn close_sparing_obstacles(&mut self, ticks: u32) {
+    /// With `pinch`, the palm rises as the fingertips come down, keeping the
+    /// lowest of them [`SkillParams::pinch_tip_clearance_m`] above the table
+    /// (at most the contact speed, within the arm's joint speed limit).
+    fn close_sparing_obstacles(&mut self, ticks: u32, pinch: bool) {
         let stop_n = self.params.finger_stop_force_n;
         const FINGERS: [(&str, &[usize]); 5] = [
             ("thumb", &[0, 1, 2]),
@@ -316,6 +322,13 @@ impl<'a> Run<'a> {
             if let Some((r, phys)) = self.world.robot_mut() {
                 r.set_hand_targets(phys, t);
             }
+            if pinch {
+                let below = self.params.pinch_tip_clearance_m - self.lowest_fingertip_z();
+                if below > 0.0 {
+                    let dt = 1.0 / self.world.params().control_rate_hz();
+                    self.raise_tcp(below.min(self.params.contact_speed_m_s * dt));
+                }
+            }
             self.tick();
             let w = &*self.world;
             let Some(robot) = w.robot() else { return };
@@ -336,6 +349,47 @@ impl<'a> Run<'a> {
         }
     }
 
+    /// The height of the lowest fingertip's surface above the table (m).
+    fn lowest_fingertip_z(&self) -> f64 {
+        let w = &*self.world;
+        let Some(robot) = w.robot() else {
+            return f64::INFINITY;
+        };
+        let low = robot
+            .fingers
+            .iter()
+            .filter_map(|f| w.physics().bodies.get(f.distal).map(|b| (f, b)))
+            .map(|(f, b)| {
+                b.position()
+                    .transform_point(f.dir * crate::robot::PHALANX_M[1])
+                    .z
+                    - crate::robot::PHALANX_RADIUS_M
+            })
+            .fold(f32::INFINITY, f32::min);
+        f64::from(low)
+    }
+
+    /// Sets the arm's target for this tick to the TCP raised by `dz`, the
+    /// joints moving no faster than their speed limit; an unreachable pose
+    /// leaves the arm where it is.
+    fn raise_tcp(&mut self, dz: f64) {
+        let Some(robot) = self.world.robot() else {
+            return;
+        };
+        let cur = robot.arm_q();
+        let tcp = robot.arm.tcp(&cur);
+        let p = kinematics::position(&tcp);
+        let target = pose_matrix([p[0], p[1], p[2] + dz], kinematics::quaternion(&tcp));
+        let (q, pe, _) = robot.arm.ik(&target, &cur, 60);
+        if pe > self.params.ik_tolerance_m {
+            return;
+        }
+        let next = speed_limited(cur, q, 1.0 / self.world.params().control_rate_hz());
+        if let Some((r, _)) = self.world.robot_mut() {
+            r.set_arm_target(next);
+        }
+    }
+
     fn wait(&mut self, ticks: u32) {
         for _ in 0..ticks {
             self.tick();
@@ -345,6 +399,20 @@ impl<'a> Run<'a> {
     fn target_lift(&self) -> f64 {
         f64::from(self.world.pose(self.world.target().body).translation.z) - self.target_z0
     }
+}
+
+/// The arm joints one control tick of `dt` takes from `cur` toward `q`:
+/// all of the way, or scaled down so that no joint exceeds its speed limit.
+fn speed_limited(cur: [f64; 7], q: [f64; 7], dt: f64) -> [f64; 7] {
+    let max_step = kinematics::MAX_JOINT_SPEED_RAD_S * dt;
+    let worst = (0..7).map(|k| (q[k] - cur[k]).abs()).fold(0.0, f64::max);
+    let mut next = q;
+    if worst > max_step {
+        for k in 0..7 {
+            next[k] = cur[k] + (q[k] - cur[k]) * max_step / worst;
+        }
+    }
+    next
 }
 
 fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
@@ -948,7 +1016,7 @@ impl Run<'_> {
                 break;
             }
         }
-        self.close_sparing_obstacles(params.close_ticks);
+        self.close_sparing_obstacles(params.close_ticks, top < params.pinch_below_m);
         self.wait(10);
         self.lift_and_hold(yaw, touched_obstacle, success_hold)
     }

@@ -16,8 +16,18 @@ pub struct SimParams {
     pub physics_dt_s: f32,
     /// Physics steps per control tick: the control rate is `1 / (dt * substeps)` = 60 Hz.
     pub substeps: u32,
-    /// Solver iterations (rapier's default of 4 is too soft for grasping).
+    /// Solver substeps per physics step (rapier's `num_solver_iterations`;
+    /// its default of 4 is too soft for grasping with one pass each).
     pub solver_iterations: usize,
+    /// Projected Gauss-Seidel passes inside each substep (rapier's
+    /// `num_internal_pgs_iterations`). Four substeps of two passes with
+    /// warm-started joints run the physics 1.33x faster and hold the
+    /// isolated grasps as well, but lost 3 level-3 episodes of the bench
+    /// against eight of one (docs/PERFORMANCE.md, "Solver settings").
+    pub pgs_iterations: usize,
+    /// Joint impulses of the previous step start the solver (rapier's
+    /// `warmstart_joints`).
+    pub warmstart_joints: bool,
     /// Friction of the target (paper: 2.0).
     pub target_friction: f32,
     /// Friction of the clutter (paper: 1.0).
@@ -40,6 +50,8 @@ impl Default for SimParams {
             physics_dt_s: 1.0 / 240.0,
             substeps: 4,
             solver_iterations: 8,
+            pgs_iterations: 1,
+            warmstart_joints: false,
             target_friction: 2.0,
             clutter_friction: 1.0,
             table_friction: 0.5,
@@ -58,7 +70,7 @@ impl SimParams {
 
     /// The parameters as sorted key-value pairs, for episode headers.
     pub fn settings(&self) -> Vec<(String, String)> {
-        vec![
+        let mut out = vec![
             (
                 "sim.clutter_friction".into(),
                 self.clutter_friction.to_string(),
@@ -80,13 +92,25 @@ impl SimParams {
                 "sim.target_friction".into(),
                 self.target_friction.to_string(),
             ),
-        ]
+        ];
+        // Named only when not rapier's defaults, which every episode before
+        // format 1.6 ran: their headers replay as they were written.
+        if self.pgs_iterations != 1 {
+            out.push(("sim.pgs_iterations".into(), self.pgs_iterations.to_string()));
+        }
+        if self.warmstart_joints {
+            out.push(("sim.warmstart_joints".into(), "true".into()));
+        }
+        out.sort();
+        out
     }
 }
 
 impl SimParams {
     /// The parameters an episode header's `sim.*` settings name (as
     /// [`SimParams::settings`] writes them); the others keep their values.
+    /// Headers before format 1.6 do not name `sim.pgs_iterations` and
+    /// `sim.warmstart_joints`: they ran the defaults, one pass and cold joints.
     pub fn apply_settings(
         &mut self,
         settings: &std::collections::BTreeMap<String, String>,
@@ -101,6 +125,12 @@ impl SimParams {
                 "sim.damping" => self.damping = parse(key, v)?,
                 "sim.drop_height_m" => self.drop_height_m = parse(key, v)?,
                 "sim.physics_dt_s" => self.physics_dt_s = parse(key, v)?,
+                "sim.pgs_iterations" => self.pgs_iterations = parse(key, v)?,
+                "sim.warmstart_joints" => {
+                    self.warmstart_joints = v
+                        .parse()
+                        .map_err(|_| format!("setting {key} = {v:?} is not true or false"))?
+                }
                 "sim.solver_iterations" => self.solver_iterations = parse(key, v)?,
                 "sim.substeps" => self.substeps = parse(key, v)?,
                 "sim.table_friction" => self.table_friction = parse(key, v)?,
@@ -213,6 +243,8 @@ impl SimWorld {
         phys.gravity = Vector::new(0.0, 0.0, -9.81);
         phys.integration_parameters.dt = params.physics_dt_s;
         phys.integration_parameters.num_solver_iterations = params.solver_iterations;
+        phys.integration_parameters.num_internal_pgs_iterations = params.pgs_iterations;
+        phys.integration_parameters.warmstart_joints = params.warmstart_joints;
         let table =
             RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS_M / 2.0));
         let table_collider =

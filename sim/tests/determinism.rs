@@ -2,8 +2,12 @@ use cleartrace_sim::bench::{self, Protocol};
 use cleartrace_sim::{SimParams, SimWorld};
 
 fn digests(ticks: usize) -> Vec<u64> {
+    digests_with(&SimParams::default(), ticks)
+}
+
+fn digests_with(params: &SimParams, ticks: usize) -> Vec<u64> {
     let scene = bench::example_scene();
-    let mut w = SimWorld::new(&scene, &SimParams::default()).unwrap();
+    let mut w = SimWorld::new(&scene, params).unwrap();
     (0..ticks)
         .map(|_| {
             w.step();
@@ -46,18 +50,41 @@ fn snapshot_restore_continue_equals_the_uninterrupted_run() {
 
 #[test]
 fn a_changed_physics_parameter_changes_the_digests() {
-    let scene = bench::example_scene();
     let params = SimParams {
         clutter_friction: 0.7,
         ..SimParams::default()
     };
-    let mut w = SimWorld::new(&scene, &params).unwrap();
-    let mut changed = Vec::new();
-    for _ in 0..120 {
-        w.step();
-        changed.push(w.digest());
-    }
-    assert_ne!(changed, digests(120));
+    assert_ne!(digests_with(&params, 120), digests(120));
+}
+
+#[test]
+fn the_solver_passes_are_named_in_the_header_only_when_not_the_defaults_and_read_back() {
+    let defaults = SimParams::default().settings();
+    assert!(
+        defaults
+            .iter()
+            .all(|(k, _)| k != "sim.pgs_iterations" && k != "sim.warmstart_joints"),
+        "{defaults:?}"
+    );
+    let params = SimParams {
+        solver_iterations: 4,
+        pgs_iterations: 2,
+        warmstart_joints: true,
+        ..SimParams::default()
+    };
+    let settings: std::collections::BTreeMap<String, String> =
+        params.settings().into_iter().collect();
+    assert_eq!(settings["sim.pgs_iterations"], "2");
+    assert_eq!(settings["sim.warmstart_joints"], "true");
+    let mut read = SimParams::default();
+    read.apply_settings(&settings).unwrap();
+    assert_eq!(read, params);
+    // The solver's passes change the physics: they are not a label.
+    assert_ne!(digests_with(&params, 120), digests(120));
+    let mut bad = settings.clone();
+    bad.insert("sim.warmstart_joints".into(), "yes".into());
+    let err = SimParams::default().apply_settings(&bad).unwrap_err();
+    assert!(err.contains("sim.warmstart_joints"), "{err}");
 }
 
 #[test]

@@ -132,6 +132,60 @@ fn an_isolated_cube_is_grasped_by_friction_and_held() {
 }
 
 #[test]
+fn a_target_lower_than_the_fingers_reach_is_pinched_at_the_table_and_lifted() {
+    // The duplo brick is 24 mm tall. Closed from above it without the pinch,
+    // the fingertips stall on the table and snap shut once the lift frees
+    // them, flicking the brick a centimetre or two up and out of the hand.
+    for (x, y, yaw) in [(0.02, -0.03, 0.4), (-0.05, 0.04, 2.3), (0.08, 0.01, -2.5)] {
+        let pinched = {
+            let mut w = world(obj("lego_duplo", x, y, yaw), vec![]);
+            let z0 = f64::from(w.pose(w.target().body).translation.z);
+            w.execute(&Action::Grasp {}, &SkillParams::default(), z0)
+        };
+        assert!(
+            pinched.episode_success,
+            "pose ({x}, {y}, {yaw}): {:?}",
+            pinched.feedback
+        );
+        let not_pinched = {
+            let mut w = world(obj("lego_duplo", x, y, yaw), vec![]);
+            let z0 = f64::from(w.pose(w.target().body).translation.z);
+            let params = SkillParams {
+                pinch_below_m: 0.0,
+                ..SkillParams::default()
+            };
+            w.execute(&Action::Grasp {}, &params, z0)
+        };
+        assert!(!not_pinched.episode_success, "pose ({x}, {y}, {yaw})");
+        assert!(
+            not_pinched.max_target_lift_m < 0.05,
+            "pose ({x}, {y}, {yaw}): rose {:.3} m",
+            not_pinched.max_target_lift_m
+        );
+        // In the pinch the palm rose with the closing fingertips, the brick
+        // still on the table: from where the descent stopped to the first
+        // sample with the brick a centimetre up, the TCP rose several cm.
+        let z = |s: &cleartrace_schemas::TrajectorySample| s.world_from_tcp.translation_m[2];
+        let (low_i, low) = pinched
+            .samples
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (i, z(s)))
+            .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+        let z0 = pinched.samples[0].world_from_target.translation_m[2];
+        let risen = pinched.samples[low_i..]
+            .iter()
+            .find(|s| s.world_from_target.translation_m[2] > z0 + 0.01)
+            .map(z)
+            .unwrap();
+        assert!(
+            low < 0.05 && risen - low > 0.03,
+            "pose ({x}, {y}, {yaw}): the TCP came down to {low:.3} m and was at {risen:.3} m when the brick rose"
+        );
+    }
+}
+
+#[test]
 fn the_same_skill_sequence_gives_identical_digests_at_every_tick() {
     let run = || {
         let mut w = world(

@@ -205,13 +205,13 @@ pub fn episodes(out: &Path) -> Result<u8> {
         Method::Full,
         6,
         Box::new(|| Box::new(Heuristic::new())),
-    )); // a recovery over three steps
+    )); // the target lifted, dropped and knocked out
     jobs.push((
-        "lego_duplo-l1-02".into(),
+        "lego_duplo-l2-06".into(),
         Method::Full,
         7,
         Box::new(|| Box::new(Heuristic::new())),
-    )); // a recovery over five steps
+    )); // a recovery over five steps: strokes, two of them stuck, then the pinch
     jobs.push((
         "pear-l1-00".into(),
         Method::Full,
@@ -265,7 +265,8 @@ pub fn episodes(out: &Path) -> Result<u8> {
         Box::new(|| {
             Box::new(Scripted::new(vec![
                 r#"{"action": "move_to", "args": {"name": "banana"}}"#.into(),
-                r#"{"action": "grasp", "args": {}, "reason": "try"}"#.into(),
+                r#"{"action": "push", "args": {"side": "left", "dist_m": 0.05}, "reason": "try"}"#
+                    .into(),
             ]))
         }),
     ));
