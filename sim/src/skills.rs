@@ -51,7 +51,7 @@ pub struct SkillParams {
     /// The fingers are longer than such a target is tall: closed from above
     /// it, their tips meet the table, stall there and snap shut only once the
     /// lift frees them, flicking the target up and out of the hand (isolated
-    /// lego_duplo: 0 of 36 lifted without the pinch, 36 of 36 with it).
+    /// lego_duplo: 1 of 36 lifted without the pinch, 36 of 36 with it).
     pub pinch_below_m: f64,
     /// How far above the table the fingertips stay in a pinch (m).
     pub pinch_tip_clearance_m: f64,
