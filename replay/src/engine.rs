@@ -299,7 +299,7 @@ impl Episode {
     /// collected with [`Frame::collect`].
     fn observe_beside(&self, step: u32) -> (Observation, Frame) {
         let view = View::of(&self.world);
-        let frame = Frame::render(self.camera.clone(), view);
+        let frame = Frame::render(&self.camera, view);
         let pending = ImageRef {
             sha256: PENDING_IMAGE.into(),
             format: ImageFormat::Png,
@@ -427,7 +427,7 @@ enum Frame {
 impl Frame {
     /// Starts rendering `view` on a thread of its own (or renders it now
     /// when no thread can be started).
-    fn render(camera: Camera, view: View) -> Frame {
+    fn render(camera: &Camera, view: View) -> Frame {
         let (c, v) = (camera.clone(), view.clone());
         match std::thread::Builder::new()
             .name("cleartrace-camera".into())
@@ -436,7 +436,7 @@ impl Frame {
                 camera_image(&c, &v)
             }) {
             Ok(worker) => Frame::Rendering(worker),
-            Err(_) => Frame::Ready(camera_image(&camera, &view)),
+            Err(_) => Frame::Ready(camera_image(camera, &view)),
         }
     }
 
