@@ -136,7 +136,7 @@ impl Dataset {
                     SortMultipleOptions::default(),
                 ),
         )?;
-        let (m, l, t, s, r, e) = (
+        let (mut m, l, mut t, mut s, mut r, mut e) = (
             strs(&df, "method")?,
             ints(&df, "level")?,
             strs(&df, "target")?,
@@ -145,14 +145,15 @@ impl Dataset {
             strs(&df, "episode_id")?,
         );
         let ok = bools(&df, "success")?;
+        let take = std::mem::take::<String>;
         Ok((0..df.height())
             .map(|i| Outcome {
-                method: m[i].clone(),
+                method: take(&mut m[i]),
                 level: l[i] as i32,
-                target: t[i].clone(),
-                scene: s[i].clone(),
-                run: r[i].clone(),
-                episode_id: e[i].clone(),
+                target: take(&mut t[i]),
+                scene: take(&mut s[i]),
+                run: take(&mut r[i]),
+                episode_id: take(&mut e[i]),
                 success: ok[i],
             })
             .collect())
@@ -186,6 +187,29 @@ impl Dataset {
             return Ok((Vec::new(), Vec::new()));
         }
         let key = ["run", "episode_id"];
+        // The robot's first action: an agent's `observe` at the MCP boundary
+        // (a tool outside the skills that succeeded) is looked through.
+        let skill = cleartrace_schemas::ActionKind::ALL
+            .iter()
+            .map(|k| col("action").eq(lit(k.as_str())))
+            .reduce(|a, b| a.or(b))
+            .unwrap_or_else(|| lit(false))
+            .fill_null(lit(false));
+        let observation_only = col("action")
+            .is_not_null()
+            .and(col("valid"))
+            .and(col("success"))
+            .and(skill.not());
+        // The action of each episode's lowest step: picked inside each
+        // group, not by sorting all steps first, and joined to the episodes
+        // by Polars (null where an episode has no such step).
+        let firsts = self
+            .steps()?
+            .filter(observation_only.not())
+            .group_by([col("run"), col("episode_id")])
+            .agg([col("action")
+                .get(col("step").arg_min(), false)
+                .alias("first_action")]);
         let df = self.collect(
             self.episodes()?
                 .filter(counted())
@@ -203,72 +227,46 @@ impl Dataset {
                     col("steps").cast(DataType::Int64),
                     col("clearing_actions").cast(DataType::Int64),
                 ])
+                .join(
+                    firsts,
+                    [col("run"), col("episode_id")],
+                    [col("run"), col("episode_id")],
+                    JoinArgs::new(JoinType::Left),
+                )
                 .sort(key, SortMultipleOptions::default()),
         )?;
-        // The robot's first action: an agent's `observe` at the MCP boundary
-        // (a tool outside the skills that succeeded) is looked through.
-        let skill = cleartrace_schemas::ActionKind::ALL
-            .iter()
-            .map(|k| col("action").eq(lit(k.as_str())))
-            .reduce(|a, b| a.or(b))
-            .unwrap_or_else(|| lit(false))
-            .fill_null(lit(false));
-        let observation_only = col("action")
-            .is_not_null()
-            .and(col("valid"))
-            .and(col("success"))
-            .and(skill.not());
-        // The action of each episode's lowest step: picked inside each
-        // group, not by sorting all steps first.
-        let first = self.collect(
-            self.steps()?
-                .filter(observation_only.not())
-                .group_by([col("run"), col("episode_id")])
-                .agg([col("action")
-                    .get(col("step").arg_min(), false)
-                    .alias("first_action")]),
-        )?;
-        let mut firsts = std::collections::BTreeMap::new();
-        {
-            let (r, e, a) = (
-                strs(&first, "run")?,
-                strs(&first, "episode_id")?,
-                opt_strs(&first, "first_action")?,
-            );
-            for i in 0..first.height() {
-                firsts.insert((r[i].clone(), e[i].clone()), a[i].clone());
-            }
-        }
-        let (r, e, m, l, t) = (
+        let (mut r, mut e, mut m, l, mut t) = (
             strs(&df, "run")?,
             strs(&df, "episode_id")?,
             strs(&df, "method")?,
             ints(&df, "level")?,
             strs(&df, "target")?,
         );
-        let (ok, rc, rd, pf) = (
+        let (ok, mut rc, mut rd, mut pf) = (
             bools(&df, "success")?,
             opt_strs(&df, "root_cause")?,
             opt_strs(&df, "root_cause_detail")?,
             opt_strs(&df, "planner_finding")?,
         );
         let (st, cl) = (ints(&df, "steps")?, ints(&df, "clearing_actions")?);
-        let pl = strs(&df, "planner")?;
+        let mut pl = strs(&df, "planner")?;
+        let mut first = opt_strs(&df, "first_action")?;
+        let take = std::mem::take::<String>;
         let episodes: Vec<DiagEpisode> = (0..df.height())
             .map(|i| DiagEpisode {
-                run: r[i].clone(),
-                episode_id: e[i].clone(),
-                method: m[i].clone(),
-                planner: pl[i].clone(),
+                run: take(&mut r[i]),
+                episode_id: take(&mut e[i]),
+                method: take(&mut m[i]),
+                planner: take(&mut pl[i]),
                 level: l[i] as i32,
-                target: t[i].clone(),
+                target: take(&mut t[i]),
                 success: ok[i],
-                root_cause: rc[i].clone(),
-                root_cause_detail: rd[i].clone(),
-                planner_finding: pf[i].clone(),
+                root_cause: rc[i].take(),
+                root_cause_detail: rd[i].take(),
+                planner_finding: pf[i].take(),
                 steps: st[i] as i32,
                 clearing_actions: cl[i] as i32,
-                first_action: firsts.get(&(r[i].clone(), e[i].clone())).cloned().flatten(),
+                first_action: first[i].take(),
             })
             .collect();
         let ko = self.collect(
@@ -893,4 +891,87 @@ fn bools(df: &DataFrame, name: &str) -> Result<Vec<bool>> {
     let c = column(df, name, DataType::Boolean)?;
     let ca = c.bool().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(false)).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::DatasetWriter;
+    use crate::rows::{EpisodeRow, StepRow};
+    use crate::taxonomy::TaxonomyConfig;
+    use cleartrace_record::synth::Rng;
+
+    fn synthetic(rng: &mut Rng, i: u64, steps: u32) -> (EpisodeRow, Vec<StepRow>) {
+        loop {
+            let (e, s) =
+                crate::synth::episode(rng, 0, i, "full", "apple", 1, "apple-l1-00000", steps, 1.0);
+            if s.len() >= 3 {
+                return (e, s);
+            }
+        }
+    }
+
+    fn set(step: &mut StepRow, action: Option<&str>, valid: bool, success: bool) {
+        step.action = action.map(str::to_string);
+        step.valid = valid;
+        step.success = success;
+    }
+
+    /// The diagnosis's first action of every episode: the action of its
+    /// lowest step, wherever that row is stored, looking through an MCP
+    /// `observe`, null for a rejected reply or an episode without steps,
+    /// and each run's own where two runs hold the same episode id.
+    #[test]
+    fn the_first_action_is_each_episodes_lowest_step_in_its_own_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = Rng(7);
+        let mut w = DatasetWriter::create(dir.path(), TaxonomyConfig::default()).unwrap();
+        let mut expected = Vec::new();
+        for run in ["a", "b"] {
+            w.begin_run(run).unwrap();
+            // An observe, then a push.
+            let (e, mut s) = synthetic(&mut rng, 0, 4);
+            set(&mut s[0], Some("observe"), true, true);
+            set(
+                &mut s[1],
+                Some(if run == "a" { "push" } else { "pull" }),
+                true,
+                false,
+            );
+            expected.push((
+                run,
+                e.episode_id.clone(),
+                Some(if run == "a" { "push" } else { "pull" }),
+            ));
+            w.push(e, s).unwrap();
+            // A rejected reply first.
+            let (e, mut s) = synthetic(&mut rng, 1, 4);
+            set(&mut s[0], None, false, false);
+            expected.push((run, e.episode_id.clone(), None));
+            w.push(e, s).unwrap();
+            // The lowest step stored last.
+            let (e, mut s) = synthetic(&mut rng, 2, 4);
+            set(&mut s[0], Some("lift"), true, true);
+            s.reverse();
+            expected.push((run, e.episode_id.clone(), Some("lift")));
+            w.push(e, s).unwrap();
+            // No steps at all.
+            let (e, _) = synthetic(&mut rng, 3, 4);
+            expected.push((run, e.episode_id.clone(), None));
+            w.push(e, Vec::new()).unwrap();
+        }
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let (episodes, _) = ds.diagnosis().unwrap();
+        let got: Vec<(String, String, Option<String>)> = episodes
+            .into_iter()
+            .map(|e| (e.run, e.episode_id, e.first_action))
+            .collect();
+        let mut expected: Vec<(String, String, Option<String>)> = expected
+            .into_iter()
+            .map(|(r, e, a)| (r.to_string(), e, a.map(str::to_string)))
+            .collect();
+        expected.sort();
+        assert_eq!(got, expected);
+    }
 }

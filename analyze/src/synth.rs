@@ -92,7 +92,7 @@ pub fn write_scaled(
 }
 
 #[allow(clippy::too_many_arguments)]
-fn episode(
+pub(crate) fn episode(
     rng: &mut Rng,
     run: u64,
     i: u64,

@@ -515,7 +515,7 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
     let peak = peak_kb as f64 / 1024.0;
     println!("report: queries and tests {build_s:.2} s; `analyze report` end to end {cli_s:.2} s (goal < 5 s), peak memory {peak:.0} MB");
 
-    // 4. The peer: DuckDB, the same aggregations over the same files.
+    // 4. The peer: DuckDB, every query of the report over the same files.
     let out = Command::new(&args.python)
         .arg(&args.script)
         .arg(&ds_path)
@@ -531,14 +531,18 @@ pub fn run_analyze(args: AnalyzeArgs) -> Result<u8> {
     }
     let peer: serde_json::Value =
         serde_json::from_slice(&out.stdout).context("DuckDB peer output")?;
+    // `seconds_all`: every query `Report::build` runs, the same work as
+    // `build_s`; `seconds`: the eight aggregations of the earlier figures.
     let duck_s = peer["seconds"].as_f64().unwrap_or(f64::NAN);
+    let duck_all_s = peer["seconds_all"].as_f64().unwrap_or(f64::NAN);
     println!(
-        "duckdb {}: the same aggregations {duck_s:.2} s, peak memory {:.0} MB",
+        "duckdb {}: the report's queries {duck_all_s:.2} s (its eight aggregations alone {duck_s:.2} s), peak memory {:.0} MB",
         peer["duckdb"].as_str().unwrap_or("?"),
         peer["peak_rss_mb"].as_f64().unwrap_or(f64::NAN)
     );
     println!(
-        "ratio: cleartrace queries / duckdb = {:.2} (below 1 is faster than DuckDB)",
+        "ratio: cleartrace queries / duckdb = {:.2}, the same queries on both sides ({:.2} against the eight aggregations alone; below 1 is faster than DuckDB)",
+        build_s / duck_all_s,
         build_s / duck_s
     );
     Ok(exit::OK)
