@@ -14,9 +14,14 @@ import time
 import duckdb
 
 
+def tables(root: str) -> tuple[str, str]:
+    """The episodes and steps tables of a dataset, as DuckDB scans them."""
+    scan = "read_parquet('{}/{}/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
+    return scan.format(root, "episodes"), scan.format(root, "steps")
+
+
 def queries(root: str) -> list[str]:
-    ep = f"read_parquet('{root}/episodes/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
-    st = f"read_parquet('{root}/steps/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
+    ep, st = tables(root)
     return [
         # Table I cells.
         f"SELECT target, level, method, count(*) AS n, sum(success::BIGINT) AS k FROM {ep} GROUP BY ALL",
@@ -49,9 +54,9 @@ def report_queries(root: str) -> list[str]:
     left out of the rates, the root-cause details and the diagnosis (every
     counted episode with its first action, and the knock-outs). With
     `queries`, the same work as the in-process figure."""
-    ep = f"read_parquet('{root}/episodes/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
-    st = f"read_parquet('{root}/steps/*/*.parquet', hive_partitioning = true, hive_types = {{'run': VARCHAR}})"
+    ep, st = tables(root)
     not_infrastructure = "(root_cause IS NULL OR root_cause <> 'infrastructure_error')"
+    # cleartrace_schemas::ActionKind::ALL, as the report's query names them.
     skills = ", ".join(
         f"'{k}'" for k in ["push", "pull", "move_to", "lift", "lower", "grasp", "initarm", "inithand"]
     )

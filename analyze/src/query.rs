@@ -206,7 +206,7 @@ impl Dataset {
         let firsts = self
             .steps()?
             .filter(observation_only.not())
-            .group_by([col("run"), col("episode_id")])
+            .group_by(key.map(col))
             .agg([col("action")
                 .get(col("step").arg_min(), false)
                 .alias("first_action")]);
@@ -229,8 +229,8 @@ impl Dataset {
                 ])
                 .join(
                     firsts,
-                    [col("run"), col("episode_id")],
-                    [col("run"), col("episode_id")],
+                    key.map(col),
+                    key.map(col),
                     JoinArgs::new(JoinType::Left),
                 )
                 .sort(key, SortMultipleOptions::default()),

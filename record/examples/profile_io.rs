@@ -20,14 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
     let what = args.next().unwrap_or_else(|| "both".into());
     let rounds: u32 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
-    let spec = SynthSpec {
-        episode_id: "perf".into(),
-        steps: 200,
-        objects: 10,
-        samples_per_step: 300,
-        ..Default::default()
-    };
-    let (header, steps, outcome) = synth::episode(&spec);
+    let (header, steps, outcome) = synth::episode(&SynthSpec::perf_io(200));
     let dir = tempfile::tempdir()?;
     let path = dir.path().join("perf.mcap");
     let write = || -> Result<(), Box<dyn std::error::Error>> {

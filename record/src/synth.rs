@@ -35,6 +35,19 @@ impl Default for SynthSpec {
 }
 
 impl SynthSpec {
+    /// The workload of `cleartrace perf io` (and of
+    /// `examples/profile_io.rs`, which profiles it): realistic planning
+    /// steps, 10 objects and 300 control samples each.
+    pub fn perf_io(steps: u32) -> SynthSpec {
+        SynthSpec {
+            episode_id: "perf".into(),
+            steps,
+            objects: 10,
+            samples_per_step: 300,
+            ..Default::default()
+        }
+    }
+
     /// The episode `cleartrace fixtures synth-record` writes step by step.
     pub fn streaming(steps: u32, seed: u64) -> SynthSpec {
         SynthSpec {

@@ -80,14 +80,7 @@ pub fn run_io(args: IoArgs) -> Result<u8> {
     let tmp = tempfile::tempdir()?;
     let dir = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
     std::fs::create_dir_all(&dir)?;
-    let spec = SynthSpec {
-        episode_id: "perf".into(),
-        steps: args.steps,
-        objects: 10,
-        samples_per_step: 300,
-        ..Default::default()
-    };
-    let (header, steps, outcome) = synth::episode(&spec);
+    let (header, steps, outcome) = synth::episode(&SynthSpec::perf_io(args.steps));
     let path = dir.join("perf.mcap");
 
     // Rust writer, without fsync (the peers do not sync either); timed
