@@ -103,8 +103,13 @@ pub fn write_pages(
     render_after: Option<&RenderAfter>,
 ) -> Result<HtmlExtras> {
     let refs = ds.episode_refs()?;
-    let labels = ds.labelled_steps()?;
-    let groups = choose_examples(&refs, &labels, opts);
+    let index: BTreeMap<(&str, &str), usize> = refs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| ((r.run.as_str(), r.episode_id.as_str()), i))
+        .collect();
+    let by_label = ds.label_first_steps(|run, id| index.get(&(run, id)).copied())?;
+    let groups = choose_examples(&refs, by_label, opts);
 
     let mut chosen: BTreeSet<usize> = groups
         .iter()
@@ -118,6 +123,12 @@ pub fn write_pages(
         Selection::Examples => {}
     }
     let chosen: Vec<usize> = chosen.into_iter().collect();
+    // The labels of the pages' episodes only.
+    let keys: Vec<(&str, &str)> = chosen
+        .iter()
+        .map(|&i| (refs[i].run.as_str(), refs[i].episode_id.as_str()))
+        .collect();
+    let labels = ds.labelled_steps(Some(&keys))?;
     let roots: BTreeMap<String, PathBuf> = ds
         .manifest
         .runs
@@ -229,15 +240,17 @@ fn cell_anchor(r: &EpisodeRef) -> String {
 /// a group whose every episode is already shown.
 fn choose_examples(
     refs: &[EpisodeRef],
-    labels: &BTreeMap<(String, String), BTreeMap<i32, Vec<String>>>,
+    by_label: BTreeMap<String, Vec<(usize, i32)>>,
     opts: &PagesOptions,
 ) -> Vec<Group> {
-    let order = |i: usize| {
-        sha256_hex(format!("{}/{}/{}", opts.seed, refs[i].run, refs[i].episode_id).as_bytes())
-    };
+    // The seeded order of the episodes, each hashed once.
+    let order: Vec<String> = refs
+        .iter()
+        .map(|r| sha256_hex(format!("{}/{}/{}", opts.seed, r.run, r.episode_id).as_bytes()))
+        .collect();
     let mut used: BTreeSet<usize> = BTreeSet::new();
     let mut pick = |mut candidates: Vec<(usize, i32)>| -> Vec<Example> {
-        candidates.sort_by_cached_key(|&(i, step)| (order(i), step));
+        candidates.sort_unstable_by(|a, b| (&order[a.0], a.1).cmp(&(&order[b.0], b.1)));
         candidates.dedup_by_key(|c| c.0);
         // No episode twice, unless the group would otherwise show none.
         let first = candidates.first().copied();
@@ -295,22 +308,6 @@ fn choose_examples(
             c.clone(),
         )
     });
-    let index: BTreeMap<(&str, &str), usize> = refs
-        .iter()
-        .enumerate()
-        .map(|(i, r)| ((r.run.as_str(), r.episode_id.as_str()), i))
-        .collect();
-    let mut by_label: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
-    for ((run, id), steps) in labels {
-        let Some(&i) = index.get(&(run.as_str(), id.as_str())) else {
-            continue;
-        };
-        for (&step, ls) in steps {
-            for l in ls {
-                by_label.entry(l.clone()).or_default().push((i, step));
-            }
-        }
-    }
     let mut groups: Vec<Group> = causes
         .into_iter()
         .map(|c| Group {

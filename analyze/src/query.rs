@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use polars::prelude::*;
+use polars_core::query_result::QueryResult;
 
 use crate::dataset::{read_manifest, DatasetManifest};
 use crate::error::{AnalyzeError, Result};
@@ -84,6 +85,21 @@ impl Dataset {
 
     fn collect(&self, lf: LazyFrame) -> Result<DataFrame> {
         lf.collect().map_err(|e| self.err(e))
+    }
+
+    /// [`Self::collect`] on Polars' streaming engine, which holds a batch
+    /// of rows at a time rather than every column the query reads: for the
+    /// aggregations over all steps that it runs natively (counts, sums,
+    /// minima; not medians).
+    fn collect_streaming(&self, lf: LazyFrame) -> Result<DataFrame> {
+        match lf.collect_with_engine(Engine::Streaming) {
+            Ok(QueryResult::Single(df)) => Ok(df),
+            Ok(QueryResult::Multiple(_)) => Err(AnalyzeError::Query {
+                path: self.path.clone(),
+                message: "the streaming engine returned several frames for one query".into(),
+            }),
+            Err(e) => Err(self.err(e)),
+        }
     }
 
     /// Episode counts and successes by (target, level, method).
@@ -377,7 +393,7 @@ impl Dataset {
 
     /// Step-error label counts by method.
     pub fn step_labels(&self) -> Result<Vec<LabelCount>> {
-        let df = self.collect(
+        let df = self.collect_streaming(
             self.steps()?
                 .select([col("method"), col("labels"), col("vlm_called")])
                 .filter(col("labels").list().len().gt(lit(0)))
@@ -471,32 +487,79 @@ impl Dataset {
             .collect())
     }
 
-    /// Every step-error label, by episode (run, episode id) and step, each
-    /// step's labels in name order.
-    pub fn labelled_steps(&self) -> Result<StepLabels> {
-        // Only the steps with labels are exploded, and the order comes from
-        // the maps: sorting a million exploded rows by their string keys
-        // was the report's slowest query.
-        let df = self.collect(
-            self.steps()?
-                .select([
-                    col("run"),
-                    col("episode_id"),
-                    col("step").cast(DataType::Int64),
-                    col("labels"),
-                ])
-                .filter(col("labels").list().len().gt(lit(0)))
-                .explode(
-                    cols(["labels"]),
-                    ExplodeOptions {
-                        empty_as_null: false,
-                        keep_nulls: false,
-                    },
-                )
-                .filter(col("labels").is_not_null()),
+    /// Each episode's lowest step with each step-error label: the
+    /// candidates the report's failure examples are drawn from. `index`
+    /// names an episode by its (run, episode id), as the caller numbers
+    /// them; an episode it does not know is left out. By label, each
+    /// label's candidates in no particular order.
+    pub fn label_first_steps(
+        &self,
+        index: impl Fn(&str, &str) -> Option<usize>,
+    ) -> Result<BTreeMap<String, Vec<(usize, i32)>>> {
+        let df = self.collect_streaming(
+            self.exploded_labels()?
+                .group_by([col("labels"), col("run"), col("episode_id")])
+                .agg([col("step").min()]),
         )?;
+        let (lc, rc, ec) = (
+            column(&df, "labels", DataType::String)?,
+            column(&df, "run", DataType::String)?,
+            column(&df, "episode_id", DataType::String)?,
+        );
+        let (l, r, e) = (
+            lc.str().map_err(|e| wrong_type("labels", e))?,
+            rc.str().map_err(|e| wrong_type("run", e))?,
+            ec.str().map_err(|e| wrong_type("episode_id", e))?,
+        );
+        let s = ints(&df, "step")?;
+        let mut out: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
+        for i in 0..df.height() {
+            let (Some(label), Some(episode)) = (
+                l.get(i),
+                index(r.get(i).unwrap_or(""), e.get(i).unwrap_or("")),
+            ) else {
+                continue;
+            };
+            let step = s[i] as i32;
+            match out.get_mut(label) {
+                Some(v) => v.push((episode, step)),
+                None => {
+                    out.insert(label.to_string(), vec![(episode, step)]);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The step-error labels of some episodes (all of them with `None`),
+    /// by episode (run, episode id) and step, each step's labels in name
+    /// order.
+    pub fn labelled_steps(&self, episodes: Option<&[(&str, &str)]>) -> Result<StepLabels> {
+        let mut lf = self.exploded_labels()?;
+        if let Some(keys) = episodes {
+            // Only the episodes asked for, so that a report's few example
+            // pages do not build the labels of every step of the dataset:
+            // their ids filter the scan before the labels are exploded, and
+            // an inner join with their keys keeps the exact pairs.
+            let (runs, ids): (Vec<&str>, Vec<&str>) = keys.iter().copied().unzip();
+            let ids_in = col("episode_id").is_in(
+                lit(Series::new("ids".into(), ids.clone())).implode(false),
+                false,
+            );
+            lf = self.labels_of(self.steps()?.filter(ids_in));
+            let wanted = DataFrame::new_infer_height(vec![
+                Column::new("run".into(), runs),
+                Column::new("episode_id".into(), ids),
+            ])
+            .map_err(|e| self.err(e))?
+            .lazy()
+            .unique(None, UniqueKeepStrategy::Any);
+            let key = [col("run"), col("episode_id")];
+            lf = lf.join(wanted, key.clone(), key, JoinArgs::new(JoinType::Inner));
+        }
+        let df = self.collect_streaming(lf)?;
         // Grouped on the columns' own strings: an owned key per episode,
-        // not three owned strings per row.
+        // not three owned strings per row; the order comes from the maps.
         let (rc, ec, lc) = (
             column(&df, "run", DataType::String)?,
             column(&df, "episode_id", DataType::String)?,
@@ -530,29 +593,40 @@ impl Dataset {
             .collect())
     }
 
+    /// One row per (step, label) of the steps with labels: `run`,
+    /// `episode_id`, `step` and `labels` (one label).
+    fn exploded_labels(&self) -> Result<LazyFrame> {
+        Ok(self.labels_of(self.steps()?))
+    }
+
+    fn labels_of(&self, steps: LazyFrame) -> LazyFrame {
+        // Only the steps with labels are exploded.
+        steps
+            .select([
+                col("run"),
+                col("episode_id"),
+                col("step").cast(DataType::Int64),
+                col("labels"),
+            ])
+            .filter(col("labels").list().len().gt(lit(0)))
+            .explode(
+                cols(["labels"]),
+                ExplodeOptions {
+                    empty_as_null: false,
+                    keep_nulls: false,
+                },
+            )
+            .filter(col("labels").is_not_null())
+    }
+
     /// Per method: planning steps, VLM calls, latency (median, p95, max,
     /// total) and tokens over the steps with a call.
     pub fn planner_costs(&self) -> Result<Vec<Costs>> {
-        let steps = self.collect(
+        // The counts, streamed (integers: exact in any order)...
+        let steps = self.collect_streaming(
             self.steps()?.group_by([col("method")]).agg([
                 len().cast(DataType::Int64).alias("steps"),
                 col("vlm_called").cast(DataType::Int64).sum().alias("calls"),
-                col("latency_s")
-                    .filter(col("vlm_called"))
-                    .median()
-                    .alias("median"),
-                col("latency_s")
-                    .filter(col("vlm_called"))
-                    .quantile(lit(0.95), QuantileMethod::Linear)
-                    .alias("p95"),
-                col("latency_s")
-                    .filter(col("vlm_called"))
-                    .max()
-                    .alias("max"),
-                col("latency_s")
-                    .filter(col("vlm_called"))
-                    .sum()
-                    .alias("total"),
                 col("total_tokens")
                     .sum()
                     .cast(DataType::Int64)
@@ -568,19 +642,42 @@ impl Dataset {
                     .alias("cache_hits"),
             ]),
         )?;
+        // ... and the latencies of the steps with a call, one method's at
+        // a time (the streamed scan keeps only their one column): the exact
+        // median and 95th percentile need every one, and the total is
+        // summed over them in the files' order, in one chunk, so that the
+        // same dataset always gives the same bits.
         let m = strs(&steps, "method")?;
+        let mut med = Vec::with_capacity(m.len());
+        let mut p95 = Vec::with_capacity(m.len());
+        let mut max = Vec::with_capacity(m.len());
+        let mut tot = Vec::with_capacity(m.len());
+        for method in &m {
+            let lat = self.collect_streaming(
+                self.steps()?
+                    .filter(
+                        col("method")
+                            .eq(lit(method.as_str()))
+                            .and(col("vlm_called")),
+                    )
+                    .select([col("latency_s")]),
+            )?;
+            let lat = column(&lat, "latency_s", DataType::Float64)?;
+            let lat = lat.f64().map_err(|e| wrong_type("latency_s", e))?;
+            med.push(lat.median());
+            max.push(lat.max());
+            tot.push(lat.sum().unwrap_or(0.0));
+            p95.push(
+                lat.quantile(0.95, QuantileMethod::Linear)
+                    .map_err(|e| self.err(e))?,
+            );
+        }
         let (s, c, tok, wu, ch) = (
             ints(&steps, "steps")?,
             ints(&steps, "calls")?,
             ints(&steps, "tokens")?,
             ints(&steps, "with_usage")?,
             ints(&steps, "cache_hits")?,
-        );
-        let (med, p95, max, tot) = (
-            floats(&steps, "median")?,
-            floats(&steps, "p95")?,
-            floats(&steps, "max")?,
-            floats(&steps, "total")?,
         );
         let mut out: Vec<Costs> = (0..steps.height())
             .map(|i| Costs {
@@ -590,7 +687,7 @@ impl Dataset {
                 latency_median_s: med[i],
                 latency_p95_s: p95[i],
                 latency_max_s: max[i],
-                latency_total_s: tot[i].unwrap_or(0.0),
+                latency_total_s: tot[i],
                 tokens: tok[i] as u64,
                 calls_with_usage: wu[i] as u64,
                 cache_hits: ch[i] as u64,
@@ -875,12 +972,6 @@ fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {
     Ok((0..ca.len()).map(|i| ca.get(i).unwrap_or(0)).collect())
 }
 
-fn floats(df: &DataFrame, name: &str) -> Result<Vec<Option<f64>>> {
-    let c = column(df, name, DataType::Float64)?;
-    let ca = c.f64().map_err(|e| wrong_type(name, e))?;
-    Ok((0..ca.len()).map(|i| ca.get(i)).collect())
-}
-
 fn opt_bools(df: &DataFrame, name: &str) -> Result<Vec<Option<bool>>> {
     let c = column(df, name, DataType::Boolean)?;
     let ca = c.bool().map_err(|e| wrong_type(name, e))?;
@@ -973,5 +1064,160 @@ mod tests {
             .collect();
         expected.sort();
         assert_eq!(got, expected);
+    }
+
+    /// The planner costs are the exact statistics of the steps with a
+    /// call, per method: a latency recorded on a step without a call does
+    /// not count, a call without a latency counts as a call only.
+    #[test]
+    fn planner_costs_are_exact_over_the_steps_with_a_call() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = Rng(11);
+        let mut w = DatasetWriter::create(dir.path(), TaxonomyConfig::default()).unwrap();
+        w.begin_run("a").unwrap();
+        // method to (steps, calls, latencies with a call, tokens, with usage, hits)
+        type Expected = (u64, u64, Vec<f64>, u64, u64, u64);
+        let mut expected: BTreeMap<String, Expected> = BTreeMap::new();
+        for i in 0..60u64 {
+            let method = ["full", "no-replan", "no-vlm"][(i % 3) as usize];
+            let (mut e, mut steps) = synthetic(&mut rng, i, 6);
+            e.method = method.into();
+            let x = expected.entry(method.into()).or_default();
+            for (k, s) in steps.iter_mut().enumerate() {
+                s.method = method.into();
+                let r = rng.next_u64();
+                s.vlm_called = method != "no-vlm" && r % 4 != 0;
+                s.latency_s = (r % 7 != 0).then(|| (r % 10_000) as f64 / 997.0);
+                s.total_tokens = (r % 5 != 0).then_some((r % 900) as i64);
+                s.cache = if r % 3 == 0 { "hit" } else { "miss" }.into();
+                x.0 += 1;
+                if s.vlm_called {
+                    x.1 += 1;
+                    x.2.extend(s.latency_s);
+                }
+                x.3 += s.total_tokens.unwrap_or(0) as u64;
+                x.4 += u64::from(s.total_tokens.is_some());
+                x.5 += u64::from(s.cache == "hit");
+                s.step = k as i32;
+            }
+            w.push(e, steps).unwrap();
+        }
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let got = ds.planner_costs().unwrap();
+        assert_eq!(got.len(), 3);
+        for c in got {
+            let (steps, calls, mut lat, tokens, with_usage, hits) = expected[&c.method].clone();
+            assert_eq!(
+                (c.steps, c.calls, c.tokens, c.calls_with_usage, c.cache_hits),
+                (steps, calls, tokens, with_usage, hits),
+                "{}",
+                c.method
+            );
+            lat.sort_by(f64::total_cmp);
+            // Linear interpolation between the order statistics around
+            // (n - 1) q.
+            let q = |q: f64| {
+                (!lat.is_empty()).then(|| {
+                    let h = (lat.len() - 1) as f64 * q;
+                    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+                    lat[lo] + (h - lo as f64) * (lat[hi] - lat[lo])
+                })
+            };
+            let close = |a: Option<f64>, b: Option<f64>| match (a, b) {
+                (Some(a), Some(b)) => (a - b).abs() <= 1e-12 * b.abs().max(1.0),
+                (a, b) => a == b,
+            };
+            assert!(
+                close(c.latency_median_s, q(0.5)),
+                "{}: median {:?}",
+                c.method,
+                c.latency_median_s
+            );
+            assert!(
+                close(c.latency_p95_s, q(0.95)),
+                "{}: p95 {:?}",
+                c.method,
+                c.latency_p95_s
+            );
+            assert_eq!(c.latency_max_s, lat.last().copied(), "{}", c.method);
+            assert!(
+                close(Some(c.latency_total_s), Some(lat.iter().sum())),
+                "{}",
+                c.method
+            );
+        }
+    }
+
+    /// The failure examples' candidates are each episode's lowest step with
+    /// each label, and the labels of a few episodes are exactly theirs in
+    /// the table of every episode's, also where two runs share an id.
+    #[test]
+    fn the_labels_of_some_episodes_agree_with_the_labels_of_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = Rng(3);
+        let mut w = DatasetWriter::create(dir.path(), TaxonomyConfig::default()).unwrap();
+        let names = ["collision", "no_progress", "invalid_args"];
+        for run in ["a", "b"] {
+            w.begin_run(run).unwrap();
+            for i in 0..12u64 {
+                let (e, mut steps) = synthetic(&mut rng, i, 6);
+                for s in &mut steps {
+                    let r = rng.next_u64();
+                    s.labels = names
+                        .iter()
+                        .enumerate()
+                        .filter(|(k, _)| r >> k & 1 == 1)
+                        .map(|(_, n)| n.to_string())
+                        .collect();
+                }
+                // The lowest labelled step stored last.
+                steps.reverse();
+                w.push(e, steps).unwrap();
+            }
+        }
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let all = ds.labelled_steps(None).unwrap();
+        assert!(all.len() > 10, "{} episodes with labels", all.len());
+
+        // Each label's candidates: the lowest step of every episode with it.
+        let keys: Vec<(String, String)> = all.keys().cloned().collect();
+        let index = |run: &str, id: &str| keys.iter().position(|k| k.0 == run && k.1 == id);
+        let mut got = ds.label_first_steps(index).unwrap();
+        let mut expected: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
+        for (i, steps) in all.values().enumerate() {
+            for name in names {
+                if let Some((&step, _)) = steps.iter().find(|(_, l)| l.iter().any(|l| l == name)) {
+                    expected
+                        .entry(name.to_string())
+                        .or_default()
+                        .push((i, step));
+                }
+            }
+        }
+        for v in got.values_mut() {
+            v.sort();
+        }
+        assert_eq!(got, expected);
+        // An episode the caller does not number is left out.
+        let none = ds.label_first_steps(|_, _| None).unwrap();
+        assert!(none.is_empty());
+
+        // A few episodes: theirs alone, each run's own.
+        let some: Vec<(&str, &str)> = keys
+            .iter()
+            .step_by(3)
+            .map(|(r, e)| (r.as_str(), e.as_str()))
+            .collect();
+        assert!(some.iter().any(|k| k.0 == "a") && some.iter().any(|k| k.0 == "b"));
+        let got = ds.labelled_steps(Some(&some)).unwrap();
+        let expected: StepLabels = all
+            .iter()
+            .filter(|(k, _)| some.contains(&(k.0.as_str(), k.1.as_str())))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        assert_eq!(got, expected);
+        assert!(ds.labelled_steps(Some(&[])).unwrap().is_empty());
     }
 }
