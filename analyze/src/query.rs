@@ -501,17 +501,7 @@ impl Dataset {
                 .group_by([col("labels"), col("run"), col("episode_id")])
                 .agg([col("step").min()]),
         )?;
-        let (lc, rc, ec) = (
-            column(&df, "labels", DataType::String)?,
-            column(&df, "run", DataType::String)?,
-            column(&df, "episode_id", DataType::String)?,
-        );
-        let (l, r, e) = (
-            lc.str().map_err(|e| wrong_type("labels", e))?,
-            rc.str().map_err(|e| wrong_type("run", e))?,
-            ec.str().map_err(|e| wrong_type("episode_id", e))?,
-        );
-        let s = ints(&df, "step")?;
+        let (r, e, l, s) = label_rows(&df)?;
         let mut out: BTreeMap<String, Vec<(usize, i32)>> = BTreeMap::new();
         for i in 0..df.height() {
             let (Some(label), Some(episode)) = (
@@ -535,42 +525,39 @@ impl Dataset {
     /// by episode (run, episode id) and step, each step's labels in name
     /// order.
     pub fn labelled_steps(&self, episodes: Option<&[(&str, &str)]>) -> Result<StepLabels> {
-        let mut lf = self.exploded_labels()?;
-        if let Some(keys) = episodes {
-            // Only the episodes asked for, so that a report's few example
-            // pages do not build the labels of every step of the dataset:
-            // their ids filter the scan before the labels are exploded, and
-            // an inner join with their keys keeps the exact pairs.
-            let (runs, ids): (Vec<&str>, Vec<&str>) = keys.iter().copied().unzip();
-            let ids_in = col("episode_id").is_in(
-                lit(Series::new("ids".into(), ids.clone())).implode(false),
-                false,
-            );
-            lf = self.labels_of(self.steps()?.filter(ids_in));
-            let wanted = DataFrame::new_infer_height(vec![
-                Column::new("run".into(), runs),
-                Column::new("episode_id".into(), ids),
-            ])
-            .map_err(|e| self.err(e))?
-            .lazy()
-            .unique(None, UniqueKeepStrategy::Any);
-            let key = [col("run"), col("episode_id")];
-            lf = lf.join(wanted, key.clone(), key, JoinArgs::new(JoinType::Inner));
-        }
+        let lf = match episodes {
+            None => self.exploded_labels()?,
+            Some(keys) => {
+                // Only the episodes asked for, so that a report's few
+                // example pages do not build the labels of every step of
+                // the dataset: their ids filter the scan before the labels
+                // are exploded, and an inner join with their keys keeps the
+                // exact pairs.
+                let (runs, ids): (Vec<&str>, Vec<&str>) = keys.iter().copied().unzip();
+                let ids_in = col("episode_id").is_in(
+                    lit(Series::new("ids".into(), ids.clone())).implode(false),
+                    false,
+                );
+                let wanted = DataFrame::new_infer_height(vec![
+                    Column::new("run".into(), runs),
+                    Column::new("episode_id".into(), ids),
+                ])
+                .map_err(|e| self.err(e))?
+                .lazy()
+                .unique(None, UniqueKeepStrategy::Any);
+                let key = [col("run"), col("episode_id")];
+                self.labels_of(self.steps()?.filter(ids_in)).join(
+                    wanted,
+                    key.clone(),
+                    key,
+                    JoinArgs::new(JoinType::Inner),
+                )
+            }
+        };
         let df = self.collect_streaming(lf)?;
         // Grouped on the columns' own strings: an owned key per episode,
         // not three owned strings per row; the order comes from the maps.
-        let (rc, ec, lc) = (
-            column(&df, "run", DataType::String)?,
-            column(&df, "episode_id", DataType::String)?,
-            column(&df, "labels", DataType::String)?,
-        );
-        let (r, e, l) = (
-            rc.str().map_err(|e| wrong_type("run", e))?,
-            ec.str().map_err(|e| wrong_type("episode_id", e))?,
-            lc.str().map_err(|e| wrong_type("labels", e))?,
-        );
-        let s = ints(&df, "step")?;
+        let (r, e, l, s) = label_rows(&df)?;
         let mut by_episode: std::collections::HashMap<(&str, &str), BTreeMap<i32, Vec<String>>> =
             std::collections::HashMap::new();
         for i in 0..df.height() {
@@ -964,6 +951,20 @@ fn opt_ints(df: &DataFrame, name: &str) -> Result<Vec<Option<i64>>> {
     let c = column(df, name, DataType::Int64)?;
     let ca = c.i64().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i)).collect())
+}
+
+/// The `run`, `episode_id`, `labels` and `step` columns of exploded labels.
+fn label_rows(df: &DataFrame) -> Result<(StringChunked, StringChunked, StringChunked, Vec<i64>)> {
+    let text = |name: &str| -> Result<StringChunked> {
+        let c = column(df, name, DataType::String)?;
+        c.str().cloned().map_err(|e| wrong_type(name, e))
+    };
+    Ok((
+        text("run")?,
+        text("episode_id")?,
+        text("labels")?,
+        ints(df, "step")?,
+    ))
 }
 
 fn ints(df: &DataFrame, name: &str) -> Result<Vec<i64>> {
