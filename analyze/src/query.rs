@@ -394,25 +394,18 @@ impl Dataset {
     /// Step-error label counts by method.
     pub fn step_labels(&self) -> Result<Vec<LabelCount>> {
         let df = self.collect_streaming(
-            self.steps()?
-                .select([col("method"), col("labels"), col("vlm_called")])
-                .filter(col("labels").list().len().gt(lit(0)))
-                .explode(
-                    cols(["labels"]),
-                    ExplodeOptions {
-                        empty_as_null: false,
-                        keep_nulls: false,
-                    },
-                )
-                .filter(col("labels").is_not_null())
-                .group_by([col("method"), col("labels")])
-                .agg([
-                    col("vlm_called")
-                        .cast(DataType::Int64)
-                        .sum()
-                        .alias("with_call"),
-                    len().cast(DataType::Int64).alias("n"),
-                ]),
+            explode_labels(
+                self.steps()?
+                    .select([col("method"), col("labels"), col("vlm_called")]),
+            )
+            .group_by([col("method"), col("labels")])
+            .agg([
+                col("vlm_called")
+                    .cast(DataType::Int64)
+                    .sum()
+                    .alias("with_call"),
+                len().cast(DataType::Int64).alias("n"),
+            ]),
         )?;
         let (m, l, w, n) = (
             strs(&df, "method")?,
@@ -546,7 +539,7 @@ impl Dataset {
                 .lazy()
                 .unique(None, UniqueKeepStrategy::Any);
                 let key = [col("run"), col("episode_id")];
-                self.labels_of(self.steps()?.filter(ids_in)).join(
+                labels_of(self.steps()?.filter(ids_in)).join(
                     wanted,
                     key.clone(),
                     key,
@@ -583,27 +576,7 @@ impl Dataset {
     /// One row per (step, label) of the steps with labels: `run`,
     /// `episode_id`, `step` and `labels` (one label).
     fn exploded_labels(&self) -> Result<LazyFrame> {
-        Ok(self.labels_of(self.steps()?))
-    }
-
-    fn labels_of(&self, steps: LazyFrame) -> LazyFrame {
-        // Only the steps with labels are exploded.
-        steps
-            .select([
-                col("run"),
-                col("episode_id"),
-                col("step").cast(DataType::Int64),
-                col("labels"),
-            ])
-            .filter(col("labels").list().len().gt(lit(0)))
-            .explode(
-                cols(["labels"]),
-                ExplodeOptions {
-                    empty_as_null: false,
-                    keep_nulls: false,
-                },
-            )
-            .filter(col("labels").is_not_null())
+        Ok(labels_of(self.steps()?))
     }
 
     /// Per method: planning steps, VLM calls, latency (median, p95, max,
@@ -951,6 +924,30 @@ fn opt_ints(df: &DataFrame, name: &str) -> Result<Vec<Option<i64>>> {
     let c = column(df, name, DataType::Int64)?;
     let ca = c.i64().map_err(|e| wrong_type(name, e))?;
     Ok((0..ca.len()).map(|i| ca.get(i)).collect())
+}
+
+/// The `run`, `episode_id`, `step` and `labels` of exploded labels.
+fn labels_of(steps: LazyFrame) -> LazyFrame {
+    explode_labels(steps.select([
+        col("run"),
+        col("episode_id"),
+        col("step").cast(DataType::Int64),
+        col("labels"),
+    ]))
+}
+
+/// A row per label of the rows with labels (only those are exploded), the
+/// label in `labels`.
+fn explode_labels(lf: LazyFrame) -> LazyFrame {
+    lf.filter(col("labels").list().len().gt(lit(0)))
+        .explode(
+            cols(["labels"]),
+            ExplodeOptions {
+                empty_as_null: false,
+                keep_nulls: false,
+            },
+        )
+        .filter(col("labels").is_not_null())
 }
 
 /// The `run`, `episode_id`, `labels` and `step` columns of exploded labels.
