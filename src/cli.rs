@@ -267,6 +267,12 @@ where
     if !matches!(cli.command, Command::Serve(_)) {
         restore_default_sigpipe();
     }
+    if matches!(
+        cli.command,
+        Command::Analyze(AnalyzeCommand::Report(_) | AnalyzeCommand::Diff(_))
+    ) {
+        one_malloc_arena();
+    }
     let result = match cli.command {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Validate(a) => cmd::validate::run(a),
@@ -345,3 +351,25 @@ fn restore_default_sigpipe() {
 
 #[cfg(not(unix))]
 fn restore_default_sigpipe() {}
+
+/// The report's and the diff's Polars queries allocate a query's columns on
+/// its worker threads and free them on others. With glibc's default of an
+/// arena per thread, what one query freed stays in that thread's arena
+/// while the next grows another, and the process holds about twice its
+/// live heap; one arena lets each query reuse what the last freed
+/// (`analyze report` on 100k episodes: 290-296 MB resident at its peak
+/// against 371-399 MB, in the same time; docs/PERFORMANCE.md). A
+/// `MALLOC_ARENA_MAX` in the environment is left to glibc.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn one_malloc_arena() {
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: called on the main thread before any other thread exists;
+        // M_ARENA_MAX takes any positive count.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 1);
+        }
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn one_malloc_arena() {}
