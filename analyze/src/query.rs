@@ -175,6 +175,17 @@ impl Dataset {
             .collect())
     }
 
+    /// How many scenes (by scene id) the counted episodes ran.
+    pub fn counted_scenes(&self) -> Result<usize> {
+        let df = self.collect(
+            self.episodes()?
+                .filter(counted())
+                .group_by([col("scene")])
+                .agg([len()]),
+        )?;
+        Ok(df.height())
+    }
+
     /// Episodes left out of the success rates for an infrastructure error.
     pub fn infrastructure_errors(&self) -> Result<u64> {
         self.count(not_infrastructure().not())
@@ -1217,5 +1228,43 @@ mod tests {
             .collect();
         assert_eq!(got, expected);
         assert!(ds.labelled_steps(Some(&[])).unwrap().is_empty());
+    }
+
+    /// The report's scene count is of the counted episodes' scenes: an
+    /// infrastructure error's or an unknown outcome's scene alone is not
+    /// counted, a scene run by several methods or runs is counted once.
+    #[test]
+    fn the_counted_scenes_are_the_outcomes_scenes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = Rng(5);
+        let mut w = DatasetWriter::create(dir.path(), TaxonomyConfig::default()).unwrap();
+        for run in ["a", "b"] {
+            w.begin_run(run).unwrap();
+            for i in 0..8u64 {
+                let (mut e, s) = synthetic(&mut rng, i, 3);
+                e.scene = format!("scene-{}", i % 3);
+                e.success = Some(i % 2 == 0);
+                w.push(e, s).unwrap();
+            }
+            let (mut e, s) = synthetic(&mut rng, 8, 3);
+            e.scene = "infrastructure-only".into();
+            e.root_cause = Some("infrastructure_error".into());
+            e.success = Some(false);
+            w.push(e, s).unwrap();
+            let (mut e, s) = synthetic(&mut rng, 9, 3);
+            e.scene = "unknown-only".into();
+            e.success = None;
+            w.push(e, s).unwrap();
+        }
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let scenes: std::collections::BTreeSet<String> = ds
+            .outcomes()
+            .unwrap()
+            .into_iter()
+            .map(|o| o.scene)
+            .collect();
+        assert_eq!(scenes.len(), 3);
+        assert_eq!(ds.counted_scenes().unwrap(), scenes.len());
     }
 }

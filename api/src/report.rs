@@ -74,9 +74,7 @@ pub fn write_report(
 
 /// Version, revision, command line, data and date of a report.
 fn provenance(ds: &Dataset, report: &Report, command_line: &str) -> Result<Vec<(String, String)>> {
-    let outcomes = ds.outcomes()?;
-    let scenes: std::collections::BTreeSet<&str> =
-        outcomes.iter().map(|o| o.scene.as_str()).collect();
+    let scenes = ds.counted_scenes()?;
     let levels: Vec<String> = report.levels.iter().map(|l| l.to_string()).collect();
     Ok(vec![
         ("cleartrace version".into(), env!("CARGO_PKG_VERSION").into()),
@@ -100,7 +98,7 @@ fn provenance(ds: &Dataset, report: &Report, command_line: &str) -> Result<Vec<(
             "scenes".into(),
             format!(
                 "{} scenes, levels {}, targets {}; each scene's seed is in its recordings' header (scene.seed)",
-                scenes.len(),
+                scenes,
                 levels.join(", "),
                 report.targets.join(", ")
             ),
