@@ -673,6 +673,9 @@ pub fn read_episode(path: impl AsRef<Path>) -> Result<Episode> {
 /// complete step read before the damage, and `report.damage` says what
 /// stopped the read. Errors are for files that hold no readable episode
 /// header, or a format this build cannot read.
+/// The least a read of the file asks of the system at once.
+const READ_AHEAD: usize = 256 << 10;
+
 pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Episode> {
     let path = path.as_ref();
     let mut file = File::open(path).map_err(io_err(path))?;
@@ -716,7 +719,10 @@ pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<E
             Ok(LinearReadEvent::ReadRequest(n)) => {
                 let remaining =
                     usize::try_from(file_bytes.saturating_sub(pos)).unwrap_or(usize::MAX);
-                let n = n.min(remaining).min(16 << 20);
+                // The reader asks for one record at a time, often a 9-byte
+                // opcode and length; reading ahead takes a file in a few
+                // dozen system calls instead of one or two a record.
+                let n = n.max(READ_AHEAD).min(remaining).min(16 << 20);
                 let got = if n == 0 {
                     0
                 } else {

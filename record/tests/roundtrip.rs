@@ -121,6 +121,29 @@ fn a_dropped_recorder_still_leaves_a_readable_file() {
 }
 
 #[test]
+fn a_file_being_recorded_reads_as_every_step_written_so_far() {
+    // Steps of about 70 kB: the file soon outgrows what one read of it asks
+    // for at once, and each step's chunk is written whole when the step is.
+    let dir = tempfile::tempdir().unwrap();
+    let (header, steps, outcome) = synth::episode(&SynthSpec::perf_io(8));
+    let path = dir.path().join("live.mcap");
+    let mut rec = RecordOptions::default().create(&path, &header).unwrap();
+    for (k, s) in steps.iter().enumerate() {
+        rec.write_step(s).unwrap();
+        let ep = read_episode(&path).unwrap();
+        assert_eq!(ep.steps, steps[..=k], "after step {k}");
+        assert_eq!(ep.outcome, None);
+        let damage = ep.report.damage.unwrap_or_default();
+        assert!(damage.contains("(truncated)"), "after step {k}: {damage}");
+    }
+    assert!(std::fs::metadata(&path).unwrap().len() > 512 << 10);
+    rec.finish(&outcome).unwrap();
+    let ep = read_episode(&path).unwrap();
+    assert!(!ep.is_damaged(), "{:?}", ep.report.damage);
+    assert_eq!((ep.steps, ep.outcome), (steps, Some(outcome)));
+}
+
+#[test]
 fn every_truncation_keeps_the_steps_before_it_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
     let spec = SynthSpec {
