@@ -10,6 +10,7 @@ use cleartrace_schemas::{
     StepRecord, StepSummary, Trajectory, FORMAT_VERSION,
 };
 use mcap::records::{MessageHeader, Metadata};
+use mcap::write::NoSeek;
 use mcap::{Attachment, WriteOptions};
 use serde::Serialize;
 
@@ -75,7 +76,11 @@ impl RecordOptions {
             .compression_level(self.zstd_level)
             .compression_threads(0)
             .chunk_size(Some(self.chunk_size))
-            .create(BufWriter::with_capacity(1 << 20, file))
+            // A chunk (one step) is compressed in memory and written once:
+            // a writer that seeks back to each chunk's header costs a
+            // flush and a system call for every record's position.
+            .disable_seeking(true)
+            .create(NoSeek::new(BufWriter::with_capacity(1 << 20, file)))
             .map_err(|e| mcap_err(&path, e))?;
         let mut channels = BTreeMap::new();
         // Format 1.2 writes the trajectory as protobuf columns; an older
@@ -226,12 +231,15 @@ pub struct RecordSummary {
     pub bytes: u64,
 }
 
+/// The file as the MCAP writer sees it: buffered, its position counted.
+type Sink = NoSeek<BufWriter<File>>;
+
 /// Writes one episode, step by step. Call [`Recorder::finish`]; a recorder
 /// that is dropped unfinished closes the file (every step written so far
 /// stays readable, there is no outcome) and says so on stderr.
 pub struct Recorder {
     path: PathBuf,
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<mcap::Writer<Sink>>,
     /// The same file, for `fsync` (the MCAP writer owns the buffered one).
     sync_file: Option<File>,
     durability: Durability,
@@ -289,7 +297,7 @@ impl Recorder {
 
     fn mcap<T>(
         &mut self,
-        f: impl FnOnce(&mut mcap::Writer<BufWriter<File>>) -> mcap::McapResult<T>,
+        f: impl FnOnce(&mut mcap::Writer<Sink>) -> mcap::McapResult<T>,
     ) -> Result<T> {
         let path = &self.path;
         let w = self.writer.as_mut().ok_or_else(|| RecordError::Invalid {
