@@ -33,6 +33,89 @@ fn roll_pitch_yaw(q: Rotation) -> [f32; 3] {
     [roll, pitch, yaw]
 }
 
+/// A point cloud by coordinate, for the nearest-point search of the
+/// observation.
+struct Cloud {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+/// Points searched side by side: each lane keeps the first nearest of its
+/// own points, a comparison and a select the compiler vectorises.
+const LANES: usize = 8;
+
+impl Cloud {
+    fn new(points: impl ExactSizeIterator<Item = Vector>) -> Cloud {
+        let n = points.len();
+        // Indices are u32 (a surface sample has 1024 points).
+        assert!(n < u32::MAX as usize, "a cloud of {n} points");
+        let mut c = Cloud {
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+        };
+        for p in points {
+            c.x.push(p.x);
+            c.y.push(p.y);
+            c.z.push(p.z);
+        }
+        c
+    }
+
+    /// The squared distance from `at` to the nearest point and the vector to
+    /// it; of equally near points, the first. Bit for bit what a scan of the
+    /// points in order with `(p - at).length_squared()` and `<` gives,
+    /// `(INFINITY, ZERO)` included when no distance is below infinity.
+    fn nearest(&self, at: Vector) -> (f32, Vector) {
+        let d2 = |i: usize| {
+            let (dx, dy, dz) = (self.x[i] - at.x, self.y[i] - at.y, self.z[i] - at.z);
+            dx * dx + dy * dy + dz * dz
+        };
+        let n = self.x.len();
+        let blocks = n / LANES * LANES;
+        // Indices as u32, the width of an f32, so that a lane's compare and
+        // its selects fill the same vector registers.
+        let (mut lane_d, mut lane_i) = ([f32::INFINITY; LANES], [u32::MAX; LANES]);
+        for base in (0..blocks).step_by(LANES) {
+            let (x, y, z) = (
+                &self.x[base..base + LANES],
+                &self.y[base..base + LANES],
+                &self.z[base..base + LANES],
+            );
+            for l in 0..LANES {
+                let (dx, dy, dz) = (x[l] - at.x, y[l] - at.y, z[l] - at.z);
+                let d = dx * dx + dy * dy + dz * dz;
+                if d < lane_d[l] {
+                    lane_d[l] = d;
+                    lane_i[l] = (base + l) as u32;
+                }
+            }
+        }
+        // The lowest distance of the lanes, and of its lanes the first point.
+        let (mut best_d, mut best_i) = (f32::INFINITY, u32::MAX);
+        for (d, i) in lane_d.into_iter().zip(lane_i) {
+            if d < best_d || (d == best_d && i < best_i) {
+                (best_d, best_i) = (d, i);
+            }
+        }
+        for i in blocks..n {
+            let d = d2(i);
+            if d < best_d {
+                (best_d, best_i) = (d, i as u32);
+            }
+        }
+        if best_i == u32::MAX {
+            return (f32::INFINITY, Vector::ZERO);
+        }
+        let i = best_i as usize;
+        (
+            best_d,
+            Vector::new(self.x[i] - at.x, self.y[i] - at.y, self.z[i] - at.z),
+        )
+    }
+}
+
 impl SimWorld {
     /// The GeoGrasp observation of the target: for each of the 18 hand
     /// keypoints, the unit vector to the nearest of the target's 1024 surface
@@ -42,21 +125,12 @@ impl SimWorld {
         let robot = self.robot.as_ref()?;
         let target = self.target();
         let pose = self.pose(target.body);
-        let cloud: Vec<Vector> = self.surfaces[0]
-            .iter()
-            .map(|p| pose.transform_point(*p))
-            .collect();
+        let cloud = Cloud::new(self.surfaces[0].iter().map(|p| pose.transform_point(*p)));
         let keypoints = robot.keypoints(&self.phys);
         let mut values = [0.0f32; OBS_DIM];
         let mut distances_m = [0.0f32; 18];
         for (k, x) in keypoints.iter().enumerate() {
-            let mut best = (f32::INFINITY, Vector::ZERO);
-            for p in &cloud {
-                let d = (*p - *x).length_squared();
-                if d < best.0 {
-                    best = (d, *p - *x);
-                }
-            }
+            let best = cloud.nearest(*x);
             let dist = libm::sqrtf(best.0);
             let unit = if dist > 1e-9 {
                 best.1 / dist
@@ -234,3 +308,62 @@ impl Policy {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{0}")]
 pub struct PolicyError(pub String);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The scan the observation was defined by.
+    fn nearest_by_scan(cloud: &[Vector], at: Vector) -> (f32, Vector) {
+        let mut best = (f32::INFINITY, Vector::ZERO);
+        for p in cloud {
+            let d = (*p - at).length_squared();
+            if d < best.0 {
+                best = (d, *p - at);
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn the_lane_search_finds_the_scans_nearest_point_bit_for_bit() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 24) as f32 * 0.2 - 0.1
+        };
+        let bits =
+            |(d, v): (f32, Vector)| (d.to_bits(), v.x.to_bits(), v.y.to_bits(), v.z.to_bits());
+        for n in [0, 1, 7, 8, 9, 100, 1024, 1031] {
+            let mut points: Vec<Vector> = (0..n)
+                .map(|_| Vector::new(next(), next(), next()))
+                .collect();
+            // Equally near points in other lanes and in the tail: the first wins.
+            if n > 20 {
+                points[n - 1] = points[3];
+                points[17] = points[3];
+                points[12] = -points[3];
+            }
+            let cloud = Cloud::new(points.iter().copied());
+            let mut probes: Vec<Vector> = (0..50)
+                .map(|_| Vector::new(next(), next(), next()))
+                .collect();
+            probes.push(Vector::ZERO);
+            probes.push(Vector::new(f32::NAN, 0.0, 0.0));
+            probes.push(Vector::new(f32::INFINITY, 0.0, 0.0));
+            probes.push(Vector::new(3e19, -3e19, 3e19));
+            if let Some(p) = points.get(5) {
+                probes.push(*p);
+            }
+            for at in probes {
+                assert_eq!(
+                    bits(cloud.nearest(at)),
+                    bits(nearest_by_scan(&points, at)),
+                    "{n} points, at {at:?}"
+                );
+            }
+        }
+    }
+}
