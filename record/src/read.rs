@@ -662,6 +662,9 @@ impl Scan {
     }
 }
 
+/// The least a read of the file asks of the system at once.
+const READ_AHEAD: usize = 256 << 10;
+
 /// Reads an episode with the default limits. See [`read_episode_with`].
 pub fn read_episode(path: impl AsRef<Path>) -> Result<Episode> {
     read_episode_with(path, &ReadOptions::default())
@@ -673,9 +676,6 @@ pub fn read_episode(path: impl AsRef<Path>) -> Result<Episode> {
 /// complete step read before the damage, and `report.damage` says what
 /// stopped the read. Errors are for files that hold no readable episode
 /// header, or a format this build cannot read.
-/// The least a read of the file asks of the system at once.
-const READ_AHEAD: usize = 256 << 10;
-
 pub fn read_episode_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Episode> {
     let path = path.as_ref();
     let mut file = File::open(path).map_err(io_err(path))?;
