@@ -68,10 +68,7 @@ impl Cloud {
     /// points in order with `(p - at).length_squared()` and `<` gives,
     /// `(INFINITY, ZERO)` included when no distance is below infinity.
     fn nearest(&self, at: Vector) -> (f32, Vector) {
-        let d2 = |i: usize| {
-            let (dx, dy, dz) = (self.x[i] - at.x, self.y[i] - at.y, self.z[i] - at.z);
-            dx * dx + dy * dy + dz * dz
-        };
+        let to = |i: usize| Vector::new(self.x[i] - at.x, self.y[i] - at.y, self.z[i] - at.z);
         let n = self.x.len();
         let blocks = n / LANES * LANES;
         // Indices as u32, the width of an f32, so that a lane's compare and
@@ -100,7 +97,7 @@ impl Cloud {
             }
         }
         for i in blocks..n {
-            let d = d2(i);
+            let d = to(i).length_squared();
             if d < best_d {
                 (best_d, best_i) = (d, i as u32);
             }
@@ -108,11 +105,7 @@ impl Cloud {
         if best_i == u32::MAX {
             return (f32::INFINITY, Vector::ZERO);
         }
-        let i = best_i as usize;
-        (
-            best_d,
-            Vector::new(self.x[i] - at.x, self.y[i] - at.y, self.z[i] - at.z),
-        )
+        (best_d, to(best_i as usize))
     }
 }
 
